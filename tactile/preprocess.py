@@ -1,0 +1,138 @@
+"""The one image preprocessing pipeline shared by training and serving.
+
+It is the Bristol group's pipeline, parameterised by the ``processed_image_params.json`` their datasets
+carry: grey -> crop to ``bbox`` -> resize -> adaptive threshold ``[block, C]`` -> circle mask.
+
+Already-processed frames (what ``processed_images/`` folders hold, and what a rig may send) are
+recognised by content, per frame: a single-channel 8-bit image whose only values are 0 and 255 has
+been thresholded already, so cropping, thresholding and masking are skipped and it is only resized.
+Anything else (grey levels, colour) is a raw camera frame and gets the whole pipeline. The decision is
+a pure function of the pixels, so training and serving make it identically. ``input_mode`` can pin it
+to ``raw`` or ``processed`` instead.
+
+The output is a uint8 ``(size, size)`` image; :func:`to_tensor` scales it to float32 ``[0, 1]`` with a
+channel axis. Everything is OpenCV with fixed interpolation, so the same params give the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from tactile.frames import FrameError
+
+InputMode = Literal["auto", "raw", "processed"]
+
+
+class PreprocessParams(BaseModel):
+    """Everything that decides the tensor a model sees. A checkpoint carries one."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    # Model input side in pixels (square). 128 for the CNN and CPU ViTs, 224 for the paper's ViT-B/16.
+    size: int = Field(128, ge=8, le=1024)
+    # Crop [x0, y0, x1, y1] of the raw camera frame; None = no crop.
+    bbox: tuple[int, int, int, int] | None = None
+    # Adaptive threshold [block, C] (Gaussian, as the group's code); None = keep grey levels.
+    thresh: tuple[int, int] | None = None
+    # Circle mask radius in bbox pixels (scaled with the resize); None = no mask.
+    circle_mask_radius: float | None = None
+    input_mode: InputMode = "auto"
+
+    @field_validator("bbox")
+    @classmethod
+    def _bbox_ok(cls, v):
+        if v is not None:
+            x0, y0, x1, y1 = v
+            if x0 < 0 or y0 < 0 or x1 <= x0 or y1 <= y0:
+                raise ValueError(f"bbox must be [x0, y0, x1, y1] with x1 > x0 >= 0 and y1 > y0 >= 0, got {v}")
+        return v
+
+    @field_validator("thresh")
+    @classmethod
+    def _thresh_ok(cls, v):
+        if v is not None and (v[0] < 3 or v[0] % 2 == 0):
+            raise ValueError(f"adaptive threshold block must be odd and >= 3, got {v[0]}")
+        return v
+
+    @classmethod
+    def from_bristol_json(cls, path: str | Path, size: int = 128, **overrides) -> "PreprocessParams":
+        """Read a dataset's ``processed_image_params.json`` (extra collection keys are ignored)."""
+        raw = json.loads(Path(path).read_text())
+        fields = {k: raw[k] for k in ("bbox", "thresh", "circle_mask_radius") if raw.get(k) is not None}
+        return cls(size=size, **{**fields, **overrides})
+
+    def with_overrides(self, **overrides) -> "PreprocessParams":
+        return self.model_validate({**self.model_dump(), **overrides})
+
+
+def is_processed(image: np.ndarray) -> bool:
+    """A single-channel image holding only 0 and 255 has been thresholded already."""
+    if image.ndim != 2 or image.dtype != np.uint8:
+        return False
+    # Fast check without np.unique: every pixel is 0 or 255.
+    return bool(np.all((image == 0) | (image == 255)))
+
+
+def _to_grey(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 1:
+        return image[:, :, 0]
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    raise FrameError(f"frame has shape {image.shape}; expected grey (H, W) or colour (H, W, 3|4)")
+
+
+def _circle_mask(size: int, radius: float) -> np.ndarray:
+    mask = np.zeros((size, size), np.uint8)
+    c = (size - 1) / 2.0
+    yy, xx = np.ogrid[:size, :size]
+    mask[(yy - c) ** 2 + (xx - c) ** 2 <= radius**2] = 255
+    return mask
+
+
+def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
+    """Decoded frame (uint8, grey or BGR) -> processed uint8 ``(size, size)`` image."""
+    if image.dtype != np.uint8:
+        raise FrameError(f"frame has dtype {image.dtype}; only 8-bit frames are supported")
+    if image.size == 0:
+        raise FrameError("frame is empty")
+    grey = _to_grey(image)
+    processed = params.input_mode == "processed" or (params.input_mode == "auto" and is_processed(grey))
+    if processed:
+        return cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
+
+    if params.bbox is not None:
+        x0, y0, x1, y1 = params.bbox
+        h, w = grey.shape
+        if x1 > w or y1 > h:
+            raise FrameError(f"frame is {w}x{h} but the sensor's crop box {list(params.bbox)} needs at least {x1}x{y1}")
+        grey = grey[y0:y1, x0:x1]
+    crop_w = grey.shape[1]
+    out = cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
+    if params.thresh is not None:
+        block, c = params.thresh
+        # The block is given for the crop's resolution; scale it to the model's, keeping it odd and >= 3.
+        block = max(3, int(round(block * params.size / crop_w)) | 1)
+        out = cv2.adaptiveThreshold(out, 255, cv2.ADAPTIVE_THRESH_GAUSSIAN_C, cv2.THRESH_BINARY, block, c)
+    if params.circle_mask_radius is not None:
+        r = params.circle_mask_radius * params.size / crop_w
+        out = cv2.bitwise_and(out, _circle_mask(params.size, r))
+    return out
+
+
+def to_tensor(processed: np.ndarray | list[np.ndarray]):
+    """Processed uint8 image(s) -> float32 torch tensor ``(1, H, W)`` or ``(B, 1, H, W)`` in [0, 1]."""
+    import torch
+
+    arr = np.stack(processed) if isinstance(processed, list) else processed
+    t = torch.from_numpy(np.ascontiguousarray(arr)).to(torch.float32).div_(255.0)
+    return t.unsqueeze(-3)

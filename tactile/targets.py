@@ -1,0 +1,105 @@
+"""The contact targets a tactile model predicts, and their normalisation.
+
+A model always regresses targets normalised to [-1, 1] from the ranges a dataset declares; the
+:class:`TargetSpec` a checkpoint carries turns them back into physical units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str  # the name users see in predictions ("z", "Rx", ...)
+    unit: str
+    column: str  # the Bristol layout's CSV column
+    description: str
+
+
+# The paper's six contact variables, in the order models emit them.
+CONTACT_TARGETS: tuple[Target, ...] = (
+    Target("z", "mm", "pose_z", "indentation depth"),
+    Target("Rx", "deg", "pose_Rx", "tilt about x"),
+    Target("Ry", "deg", "pose_Ry", "tilt about y"),
+    Target("Fx", "N", "force_x", "tangential force along x"),
+    Target("Fy", "N", "force_y", "tangential force along y"),
+    Target("Fz", "N", "force_z", "normal force"),
+)
+# Shear of the Bristol datasets: optional extra targets, never predicted unless asked for.
+SHEAR_TARGETS: tuple[Target, ...] = (
+    Target("shear_x", "mm", "shear_x", "tangential slide along x before the frame"),
+    Target("shear_y", "mm", "shear_y", "tangential slide along y before the frame"),
+    Target("shear_Rz", "deg", "shear_Rz", "twist about z before the frame"),
+)
+ALL_TARGETS: dict[str, Target] = {t.name: t for t in CONTACT_TARGETS + SHEAR_TARGETS}
+DEFAULT_TARGET_NAMES: tuple[str, ...] = tuple(t.name for t in CONTACT_TARGETS)
+POSE_TARGET_NAMES: tuple[str, ...] = ("z", "Rx", "Ry")
+FORCE_TARGET_NAMES: tuple[str, ...] = ("Fx", "Fy", "Fz")
+
+
+def target(name: str) -> Target:
+    try:
+        return ALL_TARGETS[name]
+    except KeyError:
+        raise ValueError(f"unknown contact target {name!r}; known: {', '.join(ALL_TARGETS)}") from None
+
+
+class TargetSpec(BaseModel):
+    """Which targets a model predicts (in output order) and the ranges that normalise them.
+
+    ``ranges[name] = (lo, hi)`` maps ``lo -> -1`` and ``hi -> +1``. Serialisable: checkpoints carry it.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    names: tuple[str, ...]
+    ranges: dict[str, tuple[float, float]]
+
+    @field_validator("names")
+    @classmethod
+    def _known(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        if not names:
+            raise ValueError("a model needs at least one target")
+        for n in names:
+            target(n)
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate targets in {names}")
+        return names
+
+    @model_validator(mode="after")
+    def _ranges_cover_names(self) -> "TargetSpec":
+        for n in self.names:
+            if n not in self.ranges:
+                raise ValueError(f"no normalisation range for target {n!r}")
+            lo, hi = self.ranges[n]
+            if not (np.isfinite(lo) and np.isfinite(hi)) or hi <= lo:
+                raise ValueError(f"range for {n!r} must be finite with hi > lo, got {(lo, hi)}")
+        return self
+
+    @property
+    def units(self) -> dict[str, str]:
+        return {n: target(n).unit for n in self.names}
+
+    def _lo_hi(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.array([self.ranges[n][0] for n in self.names], dtype=np.float64)
+        hi = np.array([self.ranges[n][1] for n in self.names], dtype=np.float64)
+        return lo, hi
+
+    def normalise(self, values: np.ndarray) -> np.ndarray:
+        """Physical units -> [-1, 1]; NaN (absent target) stays NaN."""
+        lo, hi = self._lo_hi()
+        return (2.0 * (np.asarray(values, dtype=np.float64) - lo) / (hi - lo) - 1.0).astype(np.float32)
+
+    def denormalise(self, values: np.ndarray) -> np.ndarray:
+        """[-1, 1] -> physical units."""
+        lo, hi = self._lo_hi()
+        return ((np.asarray(values, dtype=np.float64) + 1.0) * 0.5 * (hi - lo) + lo).astype(np.float32)
+
+    def scale(self) -> np.ndarray:
+        """Units per normalised unit, per target: turns a normalised MAE into one in units."""
+        lo, hi = self._lo_hi()
+        return ((hi - lo) / 2.0).astype(np.float32)
