@@ -1,0 +1,917 @@
+"""The checkpoint registry: versioned, verified models and sensor records over a plain directory.
+
+Layout (see docs/architecture.md and docs/store.md)::
+
+    $TACTILE_STORE/
+      models/<name>/<version>/model.safetensors
+      models/<name>/<version>/manifest.json   # {name, version, created, parent, files: {file: sha256}, checkpoint}
+      models/<name>/aliases.json              # {"latest": "3", "production": "2"}, replaced atomically
+      sensors/<id>.json                       # {id, model, preprocess_overrides, notes, created}
+      .tmp/                                   # publishes and atomic writes in flight; never read
+
+Hidden bookkeeping next to these: ``.lock`` (the writers' lock), ``.generation`` (a counter bumped on every
+change) and ``models/<name>/.last_version`` (high-water mark, so a removed version number is never reused).
+
+Crash safety rests on three POSIX facts: a rename within one filesystem is atomic, ``fsync`` of a file and then of
+its directory makes the data and the name durable, and an ``flock`` dies with its process. A version is built in
+``.tmp/`` and renamed into place whole, so a reader either sees all of it or none of it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import errno
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+import socket
+import stat
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from model_store.errors import (
+    ConflictError,
+    IntegrityError,
+    InvalidReferenceError,
+    NotFoundError,
+    StoreError,
+)
+from model_store.safetensors_check import read_safetensors_header
+
+log = logging.getLogger(__name__)
+
+ENV_ROOT = "TACTILE_STORE"
+# Test hook: a publish calls os._exit at the named step (see _crash_point); unset in normal use.
+ENV_CRASH_AT = "TACTILE_STORE_CRASH_AT"
+CRASH_STEPS = ("copied", "validated", "locked", "manifest", "renamed", "aliased")
+
+WEIGHTS_FILE = "model.safetensors"
+MANIFEST_FILE = "manifest.json"
+ALIASES_FILE = "aliases.json"
+LAST_VERSION_FILE = ".last_version"
+
+MAX_JSON_BYTES = 16 * 1024 * 1024
+# A .tmp entry whose owner cannot be checked (other host, unparsable name) is stale after this long.
+STALE_TMP_SECONDS = 3600
+LOCK_TIMEOUT_SECONDS = 60.0
+_CHUNK = 1 << 20
+
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+_FILE_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+_VERSION_RE = re.compile(r"[1-9][0-9]{0,17}")
+_SHA256_RE = re.compile(r"[0-9a-f]{64}")
+_RESERVED_KEYS = ("name", "version", "created", "parent", "files")
+
+
+def _utcnow() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+def _crash_point(step: str) -> None:
+    # Lets the crash-consistency tests stop a publish dead at an exact step, like a power cut or kill -9.
+    if os.environ.get(ENV_CRASH_AT) == step:
+        os._exit(86)
+
+
+# --------------------------------------------------------------------------------------------- validation
+
+
+def check_name(value: Any, what: str = "name") -> str:
+    """A model name, alias or sensor id: 1-64 of ``[A-Za-z0-9_.-]``, starting alphanumeric, no ``..``."""
+    if not isinstance(value, str) or not _NAME_RE.fullmatch(value) or ".." in value:
+        raise InvalidReferenceError(
+            f"invalid {what} {value!r}: use 1-64 characters from A-Z a-z 0-9 _ . -, starting with a letter or "
+            "digit, without '..' or '/'"
+        )
+    return value
+
+
+def check_alias(value: Any) -> str:
+    check_name(value, "alias")
+    if _VERSION_RE.fullmatch(value) or value.isdigit():
+        raise InvalidReferenceError(f"invalid alias {value!r}: an alias cannot be a number (numbers are versions)")
+    return value
+
+
+def check_version(value: Any) -> str:
+    """Versions are positive integers written as strings; an int is accepted too."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = str(value)
+    if not isinstance(value, str) or not _VERSION_RE.fullmatch(value):
+        raise InvalidReferenceError(f"invalid version {value!r}: versions are positive integers (1, 2, ...)")
+    return value
+
+
+def check_file_name(value: Any, label: str) -> str:
+    """A file listed in a manifest must be a plain name inside its version folder."""
+    if (not isinstance(value, str) or not _FILE_RE.fullmatch(value) or ".." in value
+            or value == MANIFEST_FILE):
+        raise IntegrityError(
+            f"{label}: manifest lists file {value!r}, which is not a plain file name inside the version folder; "
+            "refused"
+        )
+    return value
+
+
+def parse_ref(ref: Any) -> tuple[str, str | None]:
+    """``name`` | ``name:alias`` | ``name:version`` -> (name, selector or None)."""
+    if not isinstance(ref, str) or not ref:
+        raise InvalidReferenceError(f"invalid model reference {ref!r}: expected NAME, NAME:ALIAS or NAME:VERSION")
+    name, sep, sel = ref.partition(":")
+    check_name(name, "model name")
+    if not sep:
+        return name, None
+    if _VERSION_RE.fullmatch(sel):
+        return name, sel
+    if not sel:
+        raise InvalidReferenceError(f"invalid model reference {ref!r}: nothing after ':'")
+    return name, check_alias(sel)
+
+
+# --------------------------------------------------------------------------------------------- file helpers
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _open_nofollow(path: Path) -> int:
+    try:
+        return os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise IntegrityError(f"{path} is a symbolic link; refused") from None
+        raise
+
+
+def _read_json(path: Path, label: str, limit: int = MAX_JSON_BYTES) -> Any:
+    """Read a small JSON file without following links and without trusting its size."""
+    fd = _open_nofollow(path)
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise IntegrityError(f"{label}: {path.name} is not a regular file")
+        if st.st_size > limit:
+            raise IntegrityError(f"{label}: {path.name} is {st.st_size} bytes (limit {limit})")
+        raw = f.read(limit + 1)
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise IntegrityError(f"{label}: {path.name} is not valid JSON ({exc})") from None
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    fd = _open_nofollow(path)
+    with os.fdopen(fd, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _dumps(data: Any) -> bytes:
+    return (json.dumps(data, indent=2, sort_keys=True) + "\n").encode("utf-8")
+
+
+# --------------------------------------------------------------------------------------------- records
+
+
+class VersionInfo(BaseModel):
+    """One published version, as read from its manifest."""
+
+    model_config = ConfigDict(frozen=True)
+
+    name: str
+    version: str
+    created: str
+    parent: str | None = None
+    aliases: list[str] = Field(default_factory=list)
+    files: dict[str, str]
+    path: Path
+    manifest: dict[str, Any]
+
+    @property
+    def ref(self) -> str:
+        return f"{self.name}:{self.version}"
+
+    @property
+    def weights(self) -> Path:
+        return self.path / WEIGHTS_FILE
+
+    @property
+    def checkpoint(self) -> dict[str, Any]:
+        ckpt = self.manifest.get("checkpoint")
+        return ckpt if isinstance(ckpt, dict) else {}
+
+
+class SensorRecord(BaseModel):
+    """A fingertip bound to a model reference, with its own preprocessing overrides."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: str
+    model: str
+    preprocess_overrides: dict[str, Any] = Field(default_factory=dict)
+    notes: str = ""
+    created: str = Field(default_factory=_utcnow)
+
+
+class VerifyResult(BaseModel):
+    """One line of :meth:`ModelStore.verify_all`: what was checked and, if it failed, why."""
+
+    subject: str          # "name:version", "name (aliases)" or "sensor <id>"
+    ok: bool
+    error: str | None = None
+
+
+# --------------------------------------------------------------------------------------------- the store
+
+
+class ModelStore:
+    """A checkpoint registry over a directory. Safe for many reader and writer processes on one filesystem."""
+
+    def __init__(self, root: str | os.PathLike | None = None, *, create: bool = True,
+                 lock_timeout: float = LOCK_TIMEOUT_SECONDS):
+        if root is None:
+            root = os.environ.get(ENV_ROOT)
+            if not root:
+                raise StoreError(f"no model store given: pass a directory or set {ENV_ROOT}")
+        self.root = Path(root).expanduser().absolute()
+        self.lock_timeout = lock_timeout
+        self._models = self.root / "models"
+        self._sensors = self.root / "sensors"
+        self._tmp = self.root / ".tmp"
+        self._host = re.sub(r"[^A-Za-z0-9.-]", "_", socket.gethostname()) or "host"
+        self._tls = threading.local()
+        if create:
+            try:
+                for d in (self._models, self._sensors, self._tmp):
+                    d.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise StoreError(f"cannot create model store at {self.root}: {exc}") from None
+        elif not self._models.is_dir():
+            raise NotFoundError(f"{self.root} is not a model store (no models/ folder)")
+        else:
+            for d in (self._sensors, self._tmp):
+                with contextlib.suppress(OSError):  # a read-only mount is fine for readers
+                    d.mkdir(exist_ok=True)
+
+    def __repr__(self) -> str:
+        return f"ModelStore({str(self.root)!r})"
+
+    # ----------------------------------------------------------------------------------------- locking
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """Exclusive writer lock (flock on .lock): released by the kernel if the holder dies."""
+        depth = getattr(self._tls, "depth", 0)
+        if depth:  # re-entrant within one thread
+            self._tls.depth = depth + 1
+            try:
+                yield
+            finally:
+                self._tls.depth -= 1
+            return
+        fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            deadline = time.monotonic() + self.lock_timeout
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        raise ConflictError(
+                            f"model store {self.root} is locked by another writer for more than "
+                            f"{self.lock_timeout:.0f} s"
+                        ) from None
+                    time.sleep(0.005)
+            self._tls.depth = 1
+            try:
+                yield
+            finally:
+                self._tls.depth = 0
+        finally:
+            os.close(fd)  # closing the descriptor drops the flock
+
+    def _tag(self) -> str:
+        # host--pid--uuid: lets a cleaner tell a live publish from a crashed one.
+        return f"{self._host}--{os.getpid()}--{uuid.uuid4().hex}"
+
+    # ----------------------------------------------------------------------------------------- atomic writes
+
+    def _atomic_write(self, target: Path, payload: bytes, durable: bool = True) -> None:
+        tmp = self._tmp / f"{self._tag()}.{target.name}"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            with os.fdopen(fd, "wb") as f:
+                f.write(payload)
+                if durable:
+                    f.flush()
+                    os.fsync(f.fileno())
+            os.replace(tmp, target)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            raise
+        if durable:
+            _fsync_dir(target.parent)
+
+    def _bump_generation(self) -> None:
+        path = self.root / ".generation"
+        try:
+            n = int(path.read_text().strip() or 0)
+        except (FileNotFoundError, ValueError):
+            n = 0
+        # Not fsynced: after a power cut every reader restarts anyway; the dir mtimes in generation() cover a crash
+        # between a change and this bump.
+        self._atomic_write(path, f"{n + 1}\n".encode(), durable=False)
+
+    def generation(self) -> str:
+        """A cheap token that changes whenever anything visible changes (for hot reload by polling)."""
+        h = hashlib.blake2b(digest_size=12)
+        try:
+            h.update((self.root / ".generation").read_bytes())
+        except FileNotFoundError:
+            pass
+        dirs = [self._models, self._sensors]
+        with contextlib.suppress(FileNotFoundError):
+            dirs += sorted(p for p in self._models.iterdir() if p.is_dir())
+        for d in dirs:
+            with contextlib.suppress(FileNotFoundError):
+                st = os.stat(d)
+                h.update(f"{d.name}:{st.st_mtime_ns}:{st.st_ino};".encode())
+            with contextlib.suppress(FileNotFoundError, NotADirectoryError):
+                st = os.stat(d / ALIASES_FILE)
+                h.update(f"a:{st.st_mtime_ns}:{st.st_ino}:{st.st_size};".encode())
+        return h.hexdigest()
+
+    # ----------------------------------------------------------------------------------------- stale temp entries
+
+    def _tmp_entry_is_stale(self, entry: Path, max_age_s: float) -> bool:
+        try:
+            age = time.time() - entry.lstat().st_mtime
+        except FileNotFoundError:
+            return False
+        parts = entry.name.rsplit("--", 2)
+        if len(parts) == 3 and parts[0] == self._host and parts[1].isdigit():
+            pid = int(parts[1])
+            if pid == os.getpid():
+                return False  # ours: a publish in another thread of this process
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                return True  # owner is dead: a crashed publish
+            except PermissionError:
+                pass  # alive, owned by another user
+        return age > max_age_s
+
+    def clean_tmp(self, max_age_s: float = STALE_TMP_SECONDS) -> list[str]:
+        """Delete .tmp entries left by crashed publishes (dead owner on this host, or older than ``max_age_s``)."""
+        removed = []
+        with contextlib.suppress(FileNotFoundError):
+            for entry in sorted(self._tmp.iterdir()):
+                if self._tmp_entry_is_stale(entry, max_age_s):
+                    try:
+                        if entry.is_dir() and not entry.is_symlink():
+                            shutil.rmtree(entry)
+                        else:
+                            entry.unlink()
+                        removed.append(entry.name)
+                    except FileNotFoundError:
+                        pass
+                    except OSError as exc:
+                        log.warning("could not remove stale %s: %s", entry, exc)
+        return removed
+
+    def pending_tmp(self) -> list[str]:
+        with contextlib.suppress(FileNotFoundError):
+            return sorted(p.name for p in self._tmp.iterdir())
+        return []
+
+    # ----------------------------------------------------------------------------------------- reading
+
+    def _model_dir(self, name: str) -> Path:
+        d = self._models / check_name(name, "model name")
+        if not d.is_dir() or d.is_symlink():
+            raise NotFoundError(f"no model named {name!r} in the store")
+        return d
+
+    def _version_numbers(self, model_dir: Path) -> list[str]:
+        out = []
+        with contextlib.suppress(FileNotFoundError):
+            for p in model_dir.iterdir():
+                if _VERSION_RE.fullmatch(p.name) and p.is_dir() and not p.is_symlink():
+                    out.append(p.name)
+        return sorted(out, key=int)
+
+    def list_models(self) -> list[str]:
+        """Names of models with at least one published version."""
+        names = []
+        with contextlib.suppress(FileNotFoundError):
+            for p in self._models.iterdir():
+                if _NAME_RE.fullmatch(p.name) and ".." not in p.name and p.is_dir() and self._version_numbers(p):
+                    names.append(p.name)
+        return sorted(names)
+
+    def aliases(self, name: str) -> dict[str, str]:
+        d = self._model_dir(name)
+        return self._read_aliases(d, name)
+
+    def _read_aliases(self, model_dir: Path, name: str) -> dict[str, str]:
+        try:
+            data = _read_json(model_dir / ALIASES_FILE, f"model {name!r}")
+        except FileNotFoundError:
+            return {}
+        if not isinstance(data, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) and _NAME_RE.fullmatch(k) and not k.isdigit()
+            and _VERSION_RE.fullmatch(v) for k, v in data.items()
+        ):
+            raise IntegrityError(f"model {name!r}: {ALIASES_FILE} is malformed (expected {{alias: version}})")
+        return dict(sorted(data.items()))
+
+    def _read_manifest(self, vdir: Path, label: str) -> dict[str, Any]:
+        try:
+            manifest = _read_json(vdir / MANIFEST_FILE, label)
+        except FileNotFoundError:
+            raise IntegrityError(f"{label}: {MANIFEST_FILE} is missing") from None
+        if not isinstance(manifest, dict):
+            raise IntegrityError(f"{label}: {MANIFEST_FILE} is not a JSON object")
+        return manifest
+
+    def _version_info(self, name: str, version: str, manifest: dict | None = None,
+                      aliases: dict[str, str] | None = None) -> VersionInfo:
+        d = self._model_dir(name)
+        vdir = d / version
+        label = f"{name}:{version}"
+        if not vdir.is_dir() or vdir.is_symlink():
+            raise NotFoundError(f"model {name!r} has no version {version}")
+        if manifest is None:
+            manifest = self._read_manifest(vdir, label)
+        if aliases is None:
+            aliases = self._read_aliases(d, name)
+        files = manifest.get("files")
+        if manifest.get("name") != name or str(manifest.get("version")) != version:
+            raise IntegrityError(
+                f"{label}: manifest says {manifest.get('name')!r}:{manifest.get('version')!r}; it was moved or edited"
+            )
+        if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+            raise IntegrityError(f"{label}: manifest 'files' must map file names to sha256 digests")
+        created = manifest.get("created")
+        parent = manifest.get("parent")
+        return VersionInfo(
+            name=name, version=version, created=created if isinstance(created, str) else "",
+            parent=parent if isinstance(parent, str) else None,
+            aliases=sorted(a for a, v in aliases.items() if v == version),
+            files=files, path=vdir, manifest=manifest,
+        )
+
+    def versions(self, name: str) -> list[VersionInfo]:
+        """All published versions of ``name``, oldest first. A version whose manifest is unreadable is left out
+        here (with a warning) and reported by :meth:`verify_all`."""
+        d = self._model_dir(name)
+        aliases = self._read_aliases(d, name)
+        out = []
+        for v in self._version_numbers(d):
+            try:
+                out.append(self._version_info(name, v, aliases=aliases))
+            except NotFoundError:
+                continue  # removed while listing
+            except StoreError as exc:
+                log.warning("skipping unreadable version: %s", exc)
+        return out
+
+    def _latest_number(self, name: str, model_dir: Path) -> str:
+        numbers = self._version_numbers(model_dir)
+        if not numbers:
+            raise NotFoundError(f"model {name!r} has no published versions")
+        return numbers[-1]
+
+    def _resolve_number(self, ref: str) -> tuple[str, str]:
+        name, sel = parse_ref(ref)
+        d = self._model_dir(name)
+        aliases = self._read_aliases(d, name)
+        if sel is None:
+            sel = "production" if "production" in aliases else "latest"
+        if _VERSION_RE.fullmatch(sel):
+            version = sel
+        elif sel in aliases:
+            version = aliases[sel]
+        elif sel == "latest":
+            version = self._latest_number(name, d)  # no explicit 'latest' alias: the highest version
+        else:
+            known = ", ".join(aliases) or "none"
+            raise NotFoundError(f"model {name!r} has no alias {sel!r} (aliases: {known})")
+        if not (d / version).is_dir():
+            raise NotFoundError(f"{ref!r} refers to version {version} of {name!r}, which does not exist")
+        return name, version
+
+    def resolve(self, ref: str) -> VersionInfo:
+        """``name`` (production, else latest), ``name:alias`` or ``name:version`` -> that version."""
+        name, version = self._resolve_number(ref)
+        return self._version_info(name, version)
+
+    def manifest(self, name: str, version: str | int) -> dict[str, Any]:
+        return self._version_info(name, check_version(version)).manifest
+
+    # ----------------------------------------------------------------------------------------- verification
+
+    def verify(self, name: str, version: str | int) -> VersionInfo:
+        """Recompute every file's sha256 against the manifest and check the weights are well-formed safetensors.
+
+        Raises :class:`IntegrityError` naming the model, version and file for any discrepancy.
+        """
+        version = check_version(version)
+        d = self._model_dir(name)
+        label = f"{name}:{version}"
+        vdir = d / version
+        try:
+            st = os.lstat(vdir)
+        except FileNotFoundError:
+            raise NotFoundError(f"model {name!r} has no version {version}") from None
+        if not stat.S_ISDIR(st.st_mode):
+            raise IntegrityError(f"{label}: {vdir} is not a directory (symbolic link?); refused")
+        info = self._version_info(name, version)
+        files = info.files
+        if not files:
+            raise IntegrityError(f"{label}: manifest lists no files")
+        for fname, digest in files.items():
+            check_file_name(fname, label)
+            if not _SHA256_RE.fullmatch(digest):
+                raise IntegrityError(f"{label}: manifest digest for {fname} is not a sha256 hex string")
+        if WEIGHTS_FILE not in files:
+            raise IntegrityError(f"{label}: manifest does not list {WEIGHTS_FILE}")
+        present = set(os.listdir(vdir))
+        unlisted = sorted(present - set(files) - {MANIFEST_FILE})
+        if unlisted:
+            raise IntegrityError(f"{label}: files not listed in the manifest: {', '.join(unlisted)}")
+        for fname, digest in files.items():
+            path = vdir / fname
+            try:
+                fst = os.lstat(path)
+            except FileNotFoundError:
+                raise IntegrityError(f"{label}: {fname} is missing") from None
+            if not stat.S_ISREG(fst.st_mode):
+                raise IntegrityError(f"{label}: {fname} is not a regular file (symbolic link?); refused")
+            actual = sha256_file(path)
+            if actual != digest:
+                why = ""
+                if fname == WEIGHTS_FILE:
+                    try:
+                        read_safetensors_header(path, label=f"{label}/{fname}")
+                    except IntegrityError as exc:
+                        why = f"; {exc}"
+                raise IntegrityError(
+                    f"{label}: {fname} fails its sha256 check (manifest {digest[:12]}..., file {actual[:12]}..., "
+                    f"{fst.st_size} bytes): it was modified, truncated or corrupted{why}"
+                )
+        read_safetensors_header(vdir / WEIGHTS_FILE, label=f"{label}/{WEIGHTS_FILE}")
+        return info
+
+    def weights_path(self, name: str, version: str | int, verify: bool = True) -> Path:
+        """Path of the version's model.safetensors, verified first unless ``verify=False``."""
+        version = check_version(version)
+        info = self.verify(name, version) if verify else self._version_info(name, version)
+        return info.weights
+
+    def weights_bytes(self, name: str, version: str | int) -> bytes:
+        """The weights read once into memory and checked there (sha256 + header), so the bytes a caller loads with
+        ``safetensors.torch.load`` are exactly the bytes that were verified (no check-then-read window)."""
+        info = self.verify(name, version)  # also checks the manifest and the rest of the folder
+        fd = _open_nofollow(info.weights)
+        with os.fdopen(fd, "rb") as f:
+            data = f.read()
+        if hashlib.sha256(data).hexdigest() != info.files[WEIGHTS_FILE]:
+            raise IntegrityError(f"{info.ref}: {WEIGHTS_FILE} changed while being read")
+        return data
+
+    def verify_all(self, fix: bool = False) -> list[VerifyResult]:
+        """Verify every version of every model, every alias and every sensor record."""
+        results: list[VerifyResult] = []
+        if fix:
+            self.clean_tmp()
+        model_dirs: list[Path] = []
+        with contextlib.suppress(FileNotFoundError):
+            model_dirs = sorted(p for p in self._models.iterdir() if p.is_dir())
+        for d in model_dirs:
+            name = d.name
+            try:
+                check_name(name, "model name")
+            except StoreError as exc:
+                results.append(VerifyResult(subject=f"models/{name}", ok=False, error=str(exc)))
+                continue
+            numbers = self._version_numbers(d)
+            for v in numbers:
+                try:
+                    self.verify(name, v)
+                    results.append(VerifyResult(subject=f"{name}:{v}", ok=True))
+                except StoreError as exc:
+                    results.append(VerifyResult(subject=f"{name}:{v}", ok=False, error=str(exc)))
+            try:
+                dangling = [f"{a} -> {v}" for a, v in self._read_aliases(d, name).items() if v not in numbers]
+                results.append(VerifyResult(
+                    subject=f"{name} (aliases)", ok=not dangling,
+                    error=f"aliases point at missing versions: {', '.join(dangling)}" if dangling else None))
+            except StoreError as exc:
+                results.append(VerifyResult(subject=f"{name} (aliases)", ok=False, error=str(exc)))
+        for path in sorted(self._sensors.glob("*.json")):
+            sid = path.stem
+            try:
+                rec = self.get_sensor(sid)
+                self._resolve_number(rec.model)
+                results.append(VerifyResult(subject=f"sensor {sid}", ok=True))
+            except StoreError as exc:
+                results.append(VerifyResult(subject=f"sensor {sid}", ok=False, error=str(exc)))
+        return results
+
+    # ----------------------------------------------------------------------------------------- publishing
+
+    def _canonical_parent(self, name: str, parent: str) -> str:
+        ref = f"{name}:{parent}" if _VERSION_RE.fullmatch(str(parent)) else str(parent)
+        try:
+            pname, pversion = self._resolve_number(ref)
+        except StoreError as exc:
+            raise StoreError(f"parent {parent!r} of {name!r}: {exc}") from None
+        return f"{pname}:{pversion}"
+
+    def _copy_weights(self, weights: str | os.PathLike | bytes | bytearray | memoryview, dst: Path) -> str:
+        h = hashlib.sha256()
+        fd = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        with os.fdopen(fd, "wb") as out:
+            if isinstance(weights, (bytes, bytearray, memoryview)):
+                h.update(weights)
+                out.write(weights)
+            else:
+                src = Path(weights)
+                try:
+                    st = os.stat(src)
+                except FileNotFoundError:
+                    raise NotFoundError(f"weights file {src} does not exist") from None
+                if not stat.S_ISREG(st.st_mode):
+                    raise IntegrityError(f"weights {src} is not a regular file")
+                with open(src, "rb") as f:
+                    while chunk := f.read(_CHUNK):
+                        h.update(chunk)
+                        out.write(chunk)
+            out.flush()
+            os.fsync(out.fileno())
+        return h.hexdigest()
+
+    def _check_incoming_files(self, name: str, files: Any, digest: str) -> None:
+        label = f"publish of {name!r}"
+        if files is None:
+            return
+        if not isinstance(files, dict):
+            raise IntegrityError(f"{label}: manifest 'files' must be an object")
+        for fname, expected in files.items():
+            check_file_name(fname, label)
+            if fname != WEIGHTS_FILE:
+                raise IntegrityError(f"{label}: manifest lists {fname!r}, which is not part of this publish")
+            if isinstance(expected, str) and expected.lower() != digest:
+                raise IntegrityError(
+                    f"{label}: {WEIGHTS_FILE} does not match the sha256 its manifest records "
+                    f"({expected[:12]}... vs {digest[:12]}...)"
+                )
+
+    def _next_version(self, model_dir: Path) -> str:
+        numbers = [int(v) for v in self._version_numbers(model_dir)]
+        with contextlib.suppress(FileNotFoundError, ValueError):
+            numbers.append(int((model_dir / LAST_VERSION_FILE).read_text().strip()))
+        return str(max(numbers, default=0) + 1)
+
+    def publish(
+        self,
+        name: str,
+        weights: str | os.PathLike | bytes,
+        manifest: dict[str, Any],
+        parent: str | None = None,
+        aliases: Iterable[str] = ("latest",),
+        validate: Callable[[Path, dict[str, Any]], None] | None = None,
+    ) -> VersionInfo:
+        """Publish a new immutable version of ``name`` atomically and point ``aliases`` at it.
+
+        ``weights`` is a path to a safetensors file or its bytes; ``manifest`` the checkpoint's manifest (with its
+        ``checkpoint`` section). ``validate(tmp_weights_path, manifest)`` may raise to refuse the checkpoint; it runs
+        on the store's private copy before the version becomes visible. ``parent`` is a version number of the same
+        model or any reference in the store, recorded as ``name:version``.
+        """
+        check_name(name, "model name")
+        aliases = tuple(check_alias(a) for a in aliases)
+        if not isinstance(manifest, dict):
+            raise InvalidReferenceError(f"publish of {name!r}: manifest must be a JSON object")
+        if not isinstance(manifest.get("checkpoint"), dict):
+            raise IntegrityError(f"publish of {name!r}: manifest has no 'checkpoint' section")
+        try:
+            body = json.loads(json.dumps(manifest))  # a deep, JSON-only copy
+        except (TypeError, ValueError) as exc:
+            raise InvalidReferenceError(f"publish of {name!r}: manifest is not JSON-serialisable ({exc})") from None
+        parent_ref = self._canonical_parent(name, parent) if parent is not None else None
+        self.clean_tmp()
+
+        work = self._tmp / self._tag()
+        work.mkdir()
+        try:
+            weights_tmp = work / WEIGHTS_FILE
+            digest = self._copy_weights(weights, weights_tmp)
+            _crash_point("copied")
+            self._check_incoming_files(name, body.get("files"), digest)
+            read_safetensors_header(weights_tmp, label=f"publish of {name!r}: {WEIGHTS_FILE}")
+            for key in _RESERVED_KEYS:
+                body.pop(key, None)
+            full = {"name": name, "created": _utcnow(), "parent": parent_ref, "files": {WEIGHTS_FILE: digest},
+                    **body}
+            if validate is not None:
+                try:
+                    validate(weights_tmp, copy.deepcopy(full))
+                except StoreError:
+                    raise
+                except Exception as exc:  # the validator's own reason, e.g. a tensor shape mismatch
+                    raise IntegrityError(f"publish of {name!r} refused by validation: {exc}") from exc
+            _crash_point("validated")
+
+            with self._locked():
+                _crash_point("locked")
+                model_dir = self._models / name
+                if not model_dir.is_dir():
+                    model_dir.mkdir()
+                    _fsync_dir(self._models)
+                version = self._next_version(model_dir)
+                full["version"] = version
+                mpath = work / MANIFEST_FILE
+                with open(mpath, "xb") as f:
+                    f.write(_dumps(full))
+                    f.flush()
+                    os.fsync(f.fileno())
+                for p in (weights_tmp, mpath):
+                    os.chmod(p, 0o444)  # published versions are immutable
+                _fsync_dir(work)
+                # High-water mark first: a crash before the rename then only skips a number, never reuses one.
+                self._atomic_write(model_dir / LAST_VERSION_FILE, f"{version}\n".encode())
+                _crash_point("manifest")
+                target = model_dir / version
+                if target.exists():  # cannot happen under the lock; refuse rather than overwrite
+                    raise ConflictError(f"{name}:{version} already exists")
+                os.rename(work, target)
+                _fsync_dir(model_dir)
+                _crash_point("renamed")
+                if aliases:
+                    current = self._read_aliases(model_dir, name)
+                    current.update({a: version for a in aliases})
+                    self._atomic_write(model_dir / ALIASES_FILE, _dumps(dict(sorted(current.items()))))
+                _crash_point("aliased")
+                self._bump_generation()
+        except BaseException:
+            if work.exists():
+                shutil.rmtree(work, ignore_errors=True)
+            raise
+        log.info("published %s:%s (%s)", name, version, digest[:12])
+        return self._version_info(name, version)
+
+    # ----------------------------------------------------------------------------------------- aliases
+
+    def set_alias(self, name: str, alias: str, version: str | int) -> None:
+        check_alias(alias)
+        version = check_version(version)
+        with self._locked():
+            d = self._model_dir(name)
+            if not (d / version).is_dir():
+                raise NotFoundError(f"model {name!r} has no version {version}")
+            current = self._read_aliases(d, name)
+            current[alias] = version
+            self._atomic_write(d / ALIASES_FILE, _dumps(dict(sorted(current.items()))))
+            self._bump_generation()
+
+    def remove_alias(self, name: str, alias: str) -> None:
+        check_alias(alias)
+        with self._locked():
+            d = self._model_dir(name)
+            current = self._read_aliases(d, name)
+            if alias not in current:
+                raise NotFoundError(f"model {name!r} has no alias {alias!r}")
+            del current[alias]
+            self._atomic_write(d / ALIASES_FILE, _dumps(current))
+            self._bump_generation()
+
+    # ----------------------------------------------------------------------------------------- removal
+
+    def users_of(self, name: str, version: str | int) -> tuple[list[str], list[str]]:
+        """(aliases, sensor ids) that currently point at ``name:version``."""
+        version = check_version(version)
+        d = self._model_dir(name)
+        aliases = sorted(a for a, v in self._read_aliases(d, name).items() if v == version)
+        sensors = []
+        for rec in self.list_sensors():
+            try:
+                if self._resolve_number(rec.model) == (name, version):
+                    sensors.append(rec.id)
+            except StoreError:
+                continue
+        return aliases, sensors
+
+    def remove(self, name: str, version: str | int, force: bool = False) -> None:
+        """Delete a version. Refused while an alias or a sensor points at it, unless ``force`` (which also drops
+        the aliases pointing at it; such sensors then follow their reference to whatever it resolves to next)."""
+        version = check_version(version)
+        with self._locked():
+            d = self._model_dir(name)
+            vdir = d / version
+            if not vdir.is_dir():
+                raise NotFoundError(f"model {name!r} has no version {version}")
+            aliases, sensors = self.users_of(name, version)
+            if (aliases or sensors) and not force:
+                users = [f"alias {a}" for a in aliases] + [f"sensor {s}" for s in sensors]
+                raise ConflictError(
+                    f"{name}:{version} is in use by {', '.join(users)}; move them first or use force"
+                )
+            if aliases:
+                # Aliases first: a crash before the rename leaves a version no alias points at, never a dangling alias.
+                current = {a: v for a, v in self._read_aliases(d, name).items() if v != version}
+                self._atomic_write(d / ALIASES_FILE, _dumps(current))
+            trash = self._tmp / f"{self._tag()}.rm"
+            os.rename(vdir, trash)  # atomic: readers see the whole version or none of it
+            _fsync_dir(d)
+            self._bump_generation()
+        shutil.rmtree(trash, ignore_errors=True)
+
+    # ----------------------------------------------------------------------------------------- sensors
+
+    def _sensor_path(self, sensor_id: str) -> Path:
+        return self._sensors / f"{check_name(sensor_id, 'sensor id')}.json"
+
+    def put_sensor(self, record: SensorRecord) -> SensorRecord:
+        """Create or replace a sensor record; its model reference must resolve now."""
+        if not isinstance(record, SensorRecord):
+            record = SensorRecord.model_validate(record)
+        path = self._sensor_path(record.id)
+        parse_ref(record.model)
+        if record.preprocess_overrides:
+            from tactile.preprocess import PreprocessParams  # schema only; imported lazily (pulls in OpenCV)
+
+            unknown = sorted(set(record.preprocess_overrides) - set(PreprocessParams.model_fields))
+            if unknown:
+                raise InvalidReferenceError(
+                    f"sensor {record.id!r}: unknown preprocess overrides {unknown} "
+                    f"(known: {', '.join(PreprocessParams.model_fields)})"
+                )
+            try:
+                PreprocessParams().with_overrides(**record.preprocess_overrides)
+            except ValueError as exc:
+                raise InvalidReferenceError(f"sensor {record.id!r}: invalid preprocess overrides: {exc}") from None
+        with self._locked():
+            self._resolve_number(record.model)
+            self._atomic_write(path, _dumps(record.model_dump(mode="json")))
+            self._bump_generation()
+        return record
+
+    def get_sensor(self, sensor_id: str) -> SensorRecord:
+        path = self._sensor_path(sensor_id)
+        try:
+            data = _read_json(path, f"sensor {sensor_id!r}")
+        except FileNotFoundError:
+            raise NotFoundError(f"no sensor {sensor_id!r} in the store") from None
+        try:
+            rec = SensorRecord.model_validate(data)
+        except ValueError as exc:
+            raise IntegrityError(f"sensor {sensor_id!r}: record is malformed: {exc}") from None
+        if rec.id != sensor_id:
+            raise IntegrityError(f"sensor {sensor_id!r}: record names itself {rec.id!r}")
+        return rec
+
+    def list_sensors(self) -> list[SensorRecord]:
+        """All readable sensor records by id; a malformed one is skipped with a warning (verify_all reports it)."""
+        out = []
+        with contextlib.suppress(FileNotFoundError):
+            for path in sorted(self._sensors.glob("*.json")):
+                try:
+                    out.append(self.get_sensor(path.stem))
+                except NotFoundError:
+                    continue
+                except StoreError as exc:
+                    log.warning("skipping sensor record: %s", exc)
+        return out
+
+    def delete_sensor(self, sensor_id: str) -> None:
+        path = self._sensor_path(sensor_id)
+        with self._locked():
+            try:
+                path.unlink()
+            except FileNotFoundError:
+                raise NotFoundError(f"no sensor {sensor_id!r} in the store") from None
+            _fsync_dir(self._sensors)
+            self._bump_generation()
