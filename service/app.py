@@ -1,0 +1,67 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+Start-up returns at once (``/v2/health/live`` answers immediately); seeding an empty store and loading and warming
+the served models happen in the background, and ``/v2/health/ready`` answers 503 until they are done.
+"""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+import tactile
+from model_store import ModelStore
+from service.errors import install_error_handlers
+from service.inference import Inference
+from service.logs import get_logger
+from service.metrics import Metrics
+from service.middleware import BodyLimitMiddleware, MetricsMiddleware
+from service.registry import Registry
+from service.routers import health, metrics, models, oip, predict, sensors, stream
+from service.seed import seed_store_if_empty
+from service.settings import Settings
+
+log = get_logger("app")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    app_metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = ModelStore(settings.store)
+        registry = Registry(store, settings, app_metrics)
+        inference = Inference(settings)
+        app.state.store = store
+        app.state.registry = registry
+        app.state.inference = inference
+        log.info(
+            "starting",
+            extra={"store": str(store.root), "api_key_configured": settings.api_key_configured, "precision": settings.precision},
+        )
+        if not settings.api_key_configured:
+            log.warning("no TACTILE_API_KEY set: uploads, alias moves and sensor registration are disabled")
+        registry.start(seed=lambda: seed_store_if_empty(store, settings.default_model_dir, settings.default_model_name))
+        try:
+            yield
+        finally:
+            await registry.stop()
+            inference.close()
+
+    app = FastAPI(
+        title="tactile-serve",
+        version=tactile.__version__,
+        description="TacTip tactile inference: batch and streaming contact-target prediction from the model store.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = app_metrics
+    install_error_handlers(app)
+    for r in (health.router, oip.router, models.router, sensors.router, predict.router, stream.router, metrics.router):
+        app.include_router(r)
+    # Outermost last: metrics + last-resort 500 wrap the body limit, which wraps the routes.
+    app.add_middleware(BodyLimitMiddleware, settings=settings)
+    app.add_middleware(MetricsMiddleware, metrics=app_metrics)
+    return app

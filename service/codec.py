@@ -1,0 +1,33 @@
+"""Turning request payloads into frame bytes, with an error that names the bad element."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+
+from service.errors import ApiError, too_large
+from service.settings import Settings
+
+
+def check_frame_count(n: int, settings: Settings, what: str = "frames") -> None:
+    if n > settings.max_frames_per_request:
+        raise too_large(f"{n} {what} in one request; the limit is {settings.max_frames_per_request} (TACTILE_MAX_FRAMES_PER_REQUEST)")
+    if n == 0:
+        raise ApiError(422, f"no {what} given", code="no_frames")
+
+
+def decode_base64_frames(items: list, settings: Settings, where: str = "frames") -> list[bytes]:
+    """Base64 strings -> bytes; 400 naming the first element that is not base64, 413 for an oversized one."""
+    out = []
+    # A base64 string is 4/3 the size of its bytes: refuse oversized frames before decoding them.
+    max_chars = (settings.max_frame_bytes * 4) // 3 + 4
+    for i, item in enumerate(items):
+        if not isinstance(item, str):
+            raise ApiError(400, f"{where}[{i}] must be a base64 string, got {type(item).__name__}", code="bad_base64")
+        if len(item) > max_chars:
+            raise too_large(f"{where}[{i}] is larger than the frame limit of {settings.max_frame_bytes} bytes")
+        try:
+            out.append(base64.b64decode(item, validate=True))
+        except (binascii.Error, ValueError):
+            raise ApiError(400, f"{where}[{i}] is not valid base64", code="bad_base64") from None
+    return out

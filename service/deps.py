@@ -1,0 +1,54 @@
+"""FastAPI dependencies, as ``Annotated`` aliases the routers declare in their signatures."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends
+from starlette.requests import HTTPConnection, Request
+
+from model_store import ModelStore
+from service.auth import check_api_key
+from service.inference import Inference
+from service.metrics import Metrics
+from service.registry import Registry
+from service.settings import Settings
+
+
+def get_settings(conn: HTTPConnection) -> Settings:
+    return conn.app.state.settings
+
+
+def get_store(conn: HTTPConnection) -> ModelStore:
+    return conn.app.state.store
+
+
+def get_registry(conn: HTTPConnection) -> Registry:
+    return conn.app.state.registry
+
+
+def get_inference(conn: HTTPConnection) -> Inference:
+    return conn.app.state.inference
+
+
+def get_metrics(conn: HTTPConnection) -> Metrics:
+    return conn.app.state.metrics
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[ModelStore, Depends(get_store)]
+RegistryDep = Annotated[Registry, Depends(get_registry)]
+InferenceDep = Annotated[Inference, Depends(get_inference)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+
+
+def require_api_key(request: Request, settings: SettingsDep) -> None:
+    check_api_key(request, settings.api_key.get_secret_value() if settings.api_key is not None else None)
+
+
+ApiKeyDep = Annotated[None, Depends(require_api_key)]
+
+
+def tag_model(request: Request, model_label: str) -> None:
+    """Name the model a request used, for the per-model request metrics."""
+    request.scope["tactile.model"] = model_label

@@ -1,0 +1,93 @@
+"""The one path from frame bytes to contact targets, shared by every transport.
+
+``POST /v1/predict``, ``POST /v2/models/{name}/infer`` and ``WS /v1/stream`` all call :meth:`Inference.infer_frames`:
+decode (header checks first) and preprocess with the route's sensor overrides in a thread pool, queue the processed
+images on the model's batcher, and turn the model's outputs into physical units. Nothing transport-specific happens
+in between, so the transports cannot disagree about a frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.batcher import BatcherClosed, QueueFull
+from service.errors import ApiError, frame_error, unavailable
+from service.registry import Route
+from service.settings import Settings
+from tactile.frames import FrameError, decode_frame
+
+
+@dataclass(frozen=True)
+class InferenceResult:
+    model: str
+    version: str
+    sensor: str | None
+    target_names: tuple[str, ...]
+    units: dict[str, str]
+    values: np.ndarray  # (N, T) float32, physical units
+    predictions: list[dict[str, float]]  # one {target: value} per frame, input order
+    latency_ms: float
+
+
+class Inference:
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self._pool = ThreadPoolExecutor(max_workers=settings.preprocess_threads, thread_name_prefix="preprocess")
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def _prepare(self, predictor, overrides: dict | None, data: bytes) -> np.ndarray:
+        image = decode_frame(data, max_side=self.settings.max_frame_side, max_bytes=self.settings.max_frame_bytes)
+        return predictor.preprocess(image, overrides)
+
+    async def prepare_frames(self, predictor, overrides: dict | None, frames: list[bytes]) -> np.ndarray:
+        """Decode and preprocess off the event loop; ``(N, S, S)`` uint8. 422 naming the first bad frame."""
+        if not frames:
+            raise ApiError(422, "no frames given", code="no_frames")
+        loop = asyncio.get_running_loop()
+        jobs = [loop.run_in_executor(self._pool, self._prepare, predictor, overrides, f) for f in frames]
+        results = await asyncio.gather(*jobs, return_exceptions=True)
+        for i, r in enumerate(results):
+            if isinstance(r, FrameError):
+                raise frame_error(r, i if len(frames) > 1 else None)
+            if isinstance(r, BaseException):
+                raise r
+        return np.stack(results)
+
+    async def infer_frames(self, route: Route, frames: list[bytes], *, wait: bool = False) -> InferenceResult:
+        """Frames (PNG/JPEG bytes) -> contact targets in units, through the route's model batcher.
+
+        ``wait`` is for streams (wait for queue room); HTTP gets 503 + Retry-After at once when the queue is full.
+        """
+        t0 = time.perf_counter()
+        processed = await self.prepare_frames(route.model.predictor, route.overrides, frames)
+        return await self.infer_processed(route, processed, wait=wait, t0=t0)
+
+    async def infer_processed(self, route: Route, processed: np.ndarray, *, wait: bool = False, t0: float | None = None):
+        t0 = time.perf_counter() if t0 is None else t0
+        model = route.model
+        try:
+            values = await model.batcher.submit(processed, wait=wait)
+        except QueueFull as e:
+            raise unavailable(str(e), self.settings.retry_after_s, code="queue_full") from None
+        except BatcherClosed:
+            raise unavailable(
+                f"model {model.label} was just replaced by a reload; retry", self.settings.retry_after_s, code="reloaded"
+            ) from None
+        predictor = model.predictor
+        return InferenceResult(
+            model=model.name,
+            version=model.version,
+            sensor=route.sensor,
+            target_names=tuple(predictor.target_names),
+            units=dict(predictor.units),
+            values=values,
+            predictions=predictor.to_dicts(values),
+            latency_ms=(time.perf_counter() - t0) * 1000.0,
+        )

@@ -1,0 +1,40 @@
+"""Prometheus metrics of one app instance (its own registry, so several apps can live in one process)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+_LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.requests = Counter(
+            "tactile_requests", "HTTP requests and WebSocket frames answered", ["endpoint", "model", "status"], registry=r
+        )
+        self.latency = Histogram(
+            "tactile_request_latency_seconds",
+            "Time from request (or WebSocket frame) received to answer ready",
+            ["endpoint", "model"],
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.frames = Counter("tactile_frames", "Frames run through a model", ["model", "transport"], registry=r)
+        self.batch_size = Histogram(
+            "tactile_batch_size", "Frames per model call", ["model"], buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256), registry=r
+        )
+        self.queue_depth = Gauge("tactile_queue_depth", "Frames waiting in a model's batch queue", ["model"], registry=r)
+        self.queue_full = Counter("tactile_queue_full", "Requests refused because a batch queue was full", ["model"], registry=r)
+        self.dropped = Counter(
+            "tactile_dropped_frames", "Stream frames dropped because the client outpaced the model", ["sensor"], registry=r
+        )
+        self.loaded = Gauge(
+            "tactile_model_loaded_info", "1 for each model version loaded and serving", ["model", "version"], registry=r
+        )
+        self.reload_failures = Counter(
+            "tactile_reload_failures", "Model loads that failed (the previous version, if any, kept serving)", ["model"], registry=r
+        )
+        self.reloads = Counter("tactile_reloads", "Registry reloads that swapped in a new set of models", registry=r)
+        self.ws_connections = Gauge("tactile_ws_connections", "Open streaming sockets", registry=r)

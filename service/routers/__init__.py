@@ -1,0 +1,1 @@
+"""One router per concern: health, Open Inference Protocol, models, sensors, predict, stream, metrics."""

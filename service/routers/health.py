@@ -1,0 +1,53 @@
+"""Liveness and readiness (Open Inference Protocol paths, as KServe and Triton clients expect)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+
+from service.deps import RegistryDep
+from service.registry import label
+from service.schemas import LiveResponse, ModelReadyResponse, ReadyResponse, ServedVersion
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/v2/health/live", response_model=LiveResponse)
+async def live() -> LiveResponse:
+    """The process answers (models may still be loading)."""
+    return LiveResponse()
+
+
+@router.get("/v2/health/ready", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}})
+async def ready(registry: RegistryDep):
+    """200 once every served model is loaded and warmed, 503 before."""
+    snap = registry.snapshot
+    served = []
+    for key in sorted(snap.models):
+        refs = sorted(r for r, k in snap.refs.items() if k == key)
+        refs += sorted(f"sensor:{s.id}" for s in snap.sensors.values() if s.serving == key)
+        served.append(ServedVersion(model=key[0], version=key[1], refs=refs))
+    body = ReadyResponse(
+        ready=registry.ready,
+        models=served,
+        loading=sorted(label(k) for k in registry.loading()),
+        failed=sorted(label(k) for k in snap.failures),
+        seconds_to_ready=registry.ready_after_s,
+        error=registry.initial_error,
+    )
+    return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
+
+
+@router.get("/v2/models/{name}/ready", response_model=ModelReadyResponse, responses={503: {"model": ModelReadyResponse}})
+async def model_ready(name: str, registry: RegistryDep):
+    """200 when the model's default version (production, else latest) is loaded and warmed."""
+    snap = registry.snapshot
+    key = snap.refs.get(name)
+    if key is None:
+        # Unknown names get a 404 (and malformed ones a 400) from the same lookup the inference path uses.
+        state = registry.model_state(name)
+        if state["status"] == "not_served" and name not in snap.wanted_refs:
+            await registry.route_for_model(name)  # raises 404/400 for unknown or invalid names
+        body = ModelReadyResponse(name=name, ready=False, status=state["status"])
+        return JSONResponse(body.model_dump(), status_code=503)
+    return ModelReadyResponse(name=name, ready=True, version=key[1], status="ready")

@@ -1,0 +1,18 @@
+"""``GET /metrics`` in the Prometheus text format."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from service.deps import MetricsDep, RegistryDep
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/metrics", response_class=Response)
+async def metrics(metrics: MetricsDep, registry: RegistryDep) -> Response:
+    for m in registry.snapshot.models.values():  # depth right now, not as of the last enqueue
+        metrics.queue_depth.labels(m.label).set(m.batcher.depth)
+    return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,118 @@
+"""Open Inference Protocol (KServe v2) inference over JSON: frames as BYTES, base64-encoded."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+from fastapi import APIRouter, Request
+
+import tactile
+from model_store import StoreError
+from service.codec import check_frame_count, decode_base64_frames
+from service.deps import InferenceDep, RegistryDep, SettingsDep, StoreDep, tag_model
+from service.errors import bad_request, store_error
+from service.registry import Registry, Route
+from service.schemas import (
+    ERRORS,
+    InferOutputTensor,
+    InferRequest,
+    InferResponse,
+    ModelMetadataResponse,
+    ServerMetadataResponse,
+    TensorMetadata,
+)
+
+router = APIRouter(tags=["open inference protocol"])
+
+
+@router.get("/v2", response_model=ServerMetadataResponse)
+async def server_metadata() -> ServerMetadataResponse:
+    return ServerMetadataResponse(name="tactile-serve", version=tactile.__version__, extensions=["sensor_parameter"])
+
+
+async def _route(registry: Registry, name: str, version: str | None, parameters: dict | None) -> Route:
+    sensor = (parameters or {}).get("sensor")
+    if sensor is None:
+        return await registry.route_for_model(name, version)
+    if not isinstance(sensor, str):
+        raise bad_request("parameters.sensor must be a sensor id string")
+    sroute = await registry.route_for_sensor(sensor)
+    if version is None and sroute.model.name == name:
+        return sroute  # exactly what /v1/predict and the stream serve for this sensor
+    mroute = await registry.route_for_model(name, version)
+    return Route(model=mroute.model, sensor=sensor, overrides=sroute.overrides)
+
+
+def _frames_of(body: InferRequest, settings) -> list[bytes]:
+    if len(body.inputs) != 1:
+        raise bad_request(f"expected exactly one input tensor of frames, got {len(body.inputs)}")
+    tensor = body.inputs[0]
+    if tensor.datatype != "BYTES":
+        raise bad_request(f"input {tensor.name!r} has datatype {tensor.datatype!r}; frames are sent as BYTES (base64 PNG/JPEG)")
+    if not tensor.shape or any(d < 0 for d in tensor.shape):
+        raise bad_request(f"input {tensor.name!r} has shape {tensor.shape}; expected [N] or [N, 1]")
+    data = tensor.data
+    if data and all(isinstance(d, list) for d in data):  # [[b64], [b64]] for shape [N, 1]
+        data = [x for row in data for x in row]
+    n = math.prod(tensor.shape)
+    if n != len(data):
+        raise bad_request(f"input {tensor.name!r}: shape {tensor.shape} holds {n} elements but data has {len(data)}")
+    check_frame_count(len(data), settings)
+    return decode_base64_frames(data, settings, where="inputs[0].data")
+
+
+async def _infer(name: str, version: str | None, body: InferRequest, request: Request, registry, inference, settings):
+    frames = _frames_of(body, settings)
+    route = await _route(registry, name, version, body.parameters)
+    tag_model(request, route.model.label)
+    result = await inference.infer_frames(route, frames)
+    wanted = [o.name for o in body.outputs] if body.outputs else list(result.target_names)
+    unknown = [w for w in wanted if w not in result.target_names]
+    if unknown:
+        raise bad_request(f"unknown outputs {unknown}; this model has {list(result.target_names)}")
+    n = len(frames)
+    outputs = [
+        InferOutputTensor(
+            name=t,
+            shape=[n],
+            parameters={"unit": result.units[t]},
+            data=result.values[:, result.target_names.index(t)].tolist(),
+        )
+        for t in wanted
+    ]
+    params = {"sensor": route.sensor} if route.sensor else None
+    return InferResponse(model_name=result.model, model_version=result.version, id=body.id, parameters=params, outputs=outputs)
+
+
+@router.post("/v2/models/{name}/infer", response_model=InferResponse, responses=ERRORS)
+async def infer(name: str, body: InferRequest, request: Request, registry: RegistryDep, inference: InferenceDep, settings: SettingsDep):
+    """Contact targets for a batch of frames, one FP32 output per target (in units: mm, deg, N)."""
+    return await _infer(name, None, body, request, registry, inference, settings)
+
+
+@router.post("/v2/models/{name}/versions/{version}/infer", response_model=InferResponse, responses=ERRORS)
+async def infer_version(
+    name: str, version: str, body: InferRequest, request: Request, registry: RegistryDep, inference: InferenceDep, settings: SettingsDep
+):
+    return await _infer(name, version, body, request, registry, inference, settings)
+
+
+@router.get("/v2/models/{name}", response_model=ModelMetadataResponse, responses=ERRORS)
+async def model_metadata(name: str, registry: RegistryDep, store: StoreDep) -> ModelMetadataResponse:
+    route = await registry.route_for_model(name)
+    predictor = route.model.predictor
+    try:
+        versions = [v.version for v in await asyncio.to_thread(store.versions, name)]
+    except StoreError as e:
+        raise store_error(e) from None
+    return ModelMetadataResponse(
+        name=name,
+        versions=versions,
+        platform="pytorch_safetensors",
+        inputs=[TensorMetadata(name="frames", datatype="BYTES", shape=[-1], parameters={"encoding": "base64 PNG/JPEG"})],
+        outputs=[
+            TensorMetadata(name=t, datatype="FP32", shape=[-1], parameters={"unit": predictor.units[t]})
+            for t in predictor.target_names
+        ],
+    )

@@ -1,0 +1,186 @@
+"""The sensors API: the fingertips the service knows, each bound to a model reference."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+from fastapi import APIRouter, Request, Response
+from pydantic import ValidationError
+
+from model_store import SensorRecord, StoreError
+from model_store.errors import NotFoundError
+from service.bodies import content_kind, form_files, form_text, json_body_doc, read_form, read_json, validation_error
+from service.codec import decode_base64_frames
+from service.deps import ApiKeyDep, InferenceDep, RegistryDep, SettingsDep, StoreDep
+from service.errors import ApiError, frame_error, store_error
+from service.registry import Registry, SensorState
+from service.schemas import AUTH_ERRORS, ERRORS, SensorCreate, SensorCreated, SensorInfo, ShiftScore
+from tactile.checkpoint import CheckpointError
+from tactile.frames import FrameError
+from tactile.preprocess import PreprocessParams
+
+router = APIRouter(tags=["sensors"])
+
+
+def _info(record: SensorRecord, state: SensorState | None) -> SensorInfo:
+    if state is None or state.ref != record.model:
+        # In the store but not yet seen by the registry (registered a moment ago): the next reload loads it.
+        status, version, wanted, error = "loading", None, None, None
+    else:
+        status = state.status
+        version = state.serving[1] if state.serving else None
+        wanted = state.wanted[1] if state.wanted else None
+        error = state.error
+    return SensorInfo(
+        id=record.id,
+        model=record.model,
+        version=version,
+        wanted_version=wanted,
+        status=status,
+        error=error,
+        preprocess_overrides=record.preprocess_overrides,
+        notes=record.notes,
+        created=record.created,
+    )
+
+
+async def _store_call(fn, *args, **kwargs):
+    try:
+        return await asyncio.to_thread(fn, *args, **kwargs)
+    except StoreError as e:
+        raise store_error(e) from None
+
+
+@router.get("/v1/sensors", response_model=list[SensorInfo])
+async def list_sensors(store: StoreDep, registry: RegistryDep):
+    records = await _store_call(store.list_sensors)
+    snap = registry.snapshot
+    return [_info(r, snap.sensors.get(r.id)) for r in records]
+
+
+@router.get("/v1/sensors/{sensor_id}", response_model=SensorInfo, responses=ERRORS)
+async def get_sensor(sensor_id: str, store: StoreDep, registry: RegistryDep):
+    record = await _store_call(store.get_sensor, sensor_id)
+    return _info(record, registry.snapshot.sensors.get(sensor_id))
+
+
+_SENSOR_MULTIPART = {
+    "type": "object",
+    "required": ["id", "model"],
+    "properties": {
+        "id": {"type": "string"},
+        "model": {"type": "string"},
+        "preprocess_overrides": {"type": "string", "description": "JSON object"},
+        "notes": {"type": "string"},
+        "replace": {"type": "boolean"},
+        "frames": {"type": "array", "items": {"type": "string", "format": "binary"}},
+    },
+}
+
+
+async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[bytes]]:
+    kind = content_kind(request)
+    if kind == "json":
+        body = await read_json(request, SensorCreate)
+        samples = body.sample_frames or []
+        if len(samples) > settings.max_sample_frames:
+            raise ApiError(413, f"{len(samples)} sample frames; the limit is {settings.max_sample_frames}", code="too_large")
+        return body, decode_base64_frames(samples, settings, where="sample_frames")
+    form = await read_form(request, max_files=settings.max_sample_frames, max_fields=16)
+    try:
+        overrides_text = form_text(form, "preprocess_overrides")
+        try:
+            overrides = json.loads(overrides_text) if overrides_text else {}
+        except ValueError as e:
+            raise ApiError(400, f"preprocess_overrides is not valid JSON: {e}", code="bad_json") from None
+        fields = {
+            "id": form_text(form, "id", required=True),
+            "model": form_text(form, "model", required=True),
+            "preprocess_overrides": overrides,
+            "notes": form_text(form, "notes") or "",
+            "replace": (form_text(form, "replace") or "false").lower() in ("1", "true", "yes"),
+        }
+        try:
+            body = SensorCreate.model_validate(fields)
+        except ValidationError as e:
+            raise validation_error(e) from None
+        frames = await form_files(form, "frames", settings.max_frame_bytes)
+    finally:
+        await form.close()
+    return body, frames
+
+
+@router.post(
+    "/v1/sensors",
+    status_code=201,
+    response_model=SensorCreated,
+    responses={**ERRORS, **AUTH_ERRORS, 409: {"model": dict}},
+    openapi_extra=json_body_doc(SensorCreate, multipart=_SENSOR_MULTIPART),
+)
+async def register_sensor(
+    request: Request, _: ApiKeyDep, store: StoreDep, registry: RegistryDep, inference: InferenceDep, settings: SettingsDep
+):
+    """Register a fingertip bound to a model reference. With sample frames, the answer carries a
+    distribution-shift score of those frames against the model's training data."""
+    body, frames = await _parse_create(request, settings)
+    if not body.replace:
+        try:
+            await asyncio.to_thread(store.get_sensor, body.id)
+        except NotFoundError:
+            pass
+        except StoreError as e:
+            raise store_error(e) from None
+        else:
+            raise ApiError(409, f"sensor {body.id!r} exists; DELETE it first or send \"replace\": true", code="conflict")
+    info = await _store_call(store.resolve, body.model)
+    _check_overrides(info.checkpoint.get("preprocess") or {}, body.preprocess_overrides)
+    shift = None
+    shift_error = None
+    if frames:
+        predictor = await _predictor(registry, info.name, info.version)
+        try:
+            processed = await inference.prepare_frames(predictor, body.preprocess_overrides or None, frames)
+        except ApiError:
+            raise
+        except FrameError as e:
+            raise frame_error(e) from None
+        try:
+            result = await asyncio.to_thread(predictor.shift_score, processed)
+        except CheckpointError as e:  # e.g. a checkpoint trained before shift references existed
+            shift_error = f"no distribution-shift score: {e}"
+        else:
+            shift = ShiftScore(
+                score=float(result["score"]), level=str(result["level"]), details=result.get("details") or {}, frames=len(frames)
+            )
+    record = SensorRecord(id=body.id, model=body.model, preprocess_overrides=body.preprocess_overrides, notes=body.notes)
+    record = await _store_call(store.put_sensor, record)
+    registry.poke()
+    out = _info(record, None).model_dump()
+    out["wanted_version"] = info.version
+    return SensorCreated(**out, shift=shift, shift_error=shift_error)
+
+
+def _check_overrides(checkpoint_preprocess: dict, overrides: dict) -> None:
+    if not overrides:
+        return
+    try:
+        PreprocessParams.model_validate(checkpoint_preprocess).with_overrides(**overrides)
+    except ValidationError as e:
+        raise validation_error(e, where="preprocess_overrides") from None
+    except (TypeError, ValueError) as e:
+        raise ApiError(422, f"invalid preprocess_overrides: {e}", code="validation_error") from None
+
+
+async def _predictor(registry: Registry, name: str, version: str):
+    try:
+        return await registry.predictor_for(name, version)
+    except StoreError as e:
+        raise store_error(e) from None
+
+
+@router.delete("/v1/sensors/{sensor_id}", status_code=204, responses={**ERRORS, **AUTH_ERRORS})
+async def delete_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, registry: RegistryDep):
+    await _store_call(store.delete_sensor, sensor_id)
+    registry.poke()
+    return Response(status_code=204)

@@ -1,0 +1,243 @@
+"""WebSocket streaming: ``WS /v1/stream?sensor=ID`` (one fingertip) and ``WS /v1/stream`` (a whole hand).
+
+Protocol (also in docs/service.md):
+
+* One fingertip: every binary message is one frame (PNG/JPEG bytes).
+* A hand: every binary message is ``[1 byte: n][n bytes: sensor id, UTF-8][frame bytes]``.
+* Each frame gets a sequence number ``seq`` (per sensor, per socket, from 0) when it arrives, and one JSON answer
+  ``{"seq", "sensor", "model", "version", <targets...>, "latency_ms", "dropped"}`` or, when that frame cannot be used,
+  ``{"seq", "sensor", "error", "code"}``. Answers of one sensor come in ``seq`` order.
+* Each sensor of a socket holds at most ``TACTILE_WS_PENDING_FRAMES`` unprocessed frames; when a new frame arrives and
+  the buffer is full the *oldest* is dropped (a controller wants the newest contact state) and ``dropped`` counts the
+  sensor's dropped frames so far. Answered + dropped = sent, always; memory stays bounded.
+* A message larger than ``TACTILE_WS_MAX_MESSAGE_BYTES`` gets an error message and the socket is closed with 1009.
+  Text messages, malformed hand framing and unknown sensors get an error message; the socket stays open.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from fastapi import APIRouter, WebSocket
+from starlette.websockets import WebSocketDisconnect, WebSocketState
+
+from service.deps import InferenceDep, MetricsDep, RegistryDep, SettingsDep
+from service.errors import ApiError
+from service.logs import get_logger
+
+router = APIRouter(tags=["stream"])
+log = get_logger("stream")
+
+CLOSE_POLICY = 1008
+CLOSE_TOO_BIG = 1009
+ENDPOINT = "/v1/stream"
+
+
+@dataclass
+class Lane:
+    """One sensor's frames on one socket: a bounded drop-oldest buffer and the task that drains it in order."""
+
+    sensor: str
+    capacity: int
+    pending: deque = field(default_factory=deque)
+    seq: int = 0
+    dropped: int = 0
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+    task: asyncio.Task | None = None
+
+
+class StreamSession:
+    def __init__(self, ws: WebSocket, registry, inference, settings, metrics, sensor: str | None):
+        self.ws = ws
+        self.registry = registry
+        self.inference = inference
+        self.settings = settings
+        self.metrics = metrics
+        self.single = sensor
+        self.lanes: dict[str, Lane] = {}
+        self.outbox: asyncio.Queue[str | None] = asyncio.Queue(maxsize=settings.ws_send_buffer)
+        self.closed = False
+
+    # ---- sending: one task, so answers are never interleaved and a slow reader only blocks its own socket ----
+
+    async def _sender(self) -> None:
+        try:
+            while True:
+                text = await self.outbox.get()
+                if text is None:
+                    return
+                await self.ws.send_text(text)
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            self.closed = True
+
+    async def emit(self, message: dict) -> None:
+        if not self.closed:
+            await self.outbox.put(json.dumps(message))
+
+    # ---- receiving ------------------------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        sender = asyncio.get_running_loop().create_task(self._sender())
+        try:
+            if self.single is not None and not await self._open_lane(self.single):
+                await self._drain_and_close(sender, CLOSE_POLICY)
+                return
+            while not self.closed:
+                message = await self.ws.receive()
+                if message["type"] == "websocket.disconnect":
+                    break
+                data = message.get("bytes")
+                if data is None:
+                    await self.emit({"error": "send frames as binary WebSocket messages (see docs/service.md)", "code": "text_message"})
+                    continue
+                if len(data) > self.settings.ws_max_message_bytes:
+                    await self.emit(
+                        {
+                            "error": f"message is {len(data)} bytes; the limit is {self.settings.ws_max_message_bytes}",
+                            "code": "message_too_big",
+                        }
+                    )
+                    await self._drain_and_close(sender, CLOSE_TOO_BIG)
+                    return
+                if self.single is not None:
+                    self._push(self.lanes[self.single], data)
+                    continue
+                parsed = self._split_hand_message(data)
+                if isinstance(parsed, dict):
+                    await self.emit(parsed)
+                    continue
+                sensor, frame = parsed
+                lane = self.lanes.get(sensor)
+                if lane is None:
+                    if len(self.lanes) >= self.settings.ws_max_sensors_per_socket:
+                        await self.emit(
+                            {
+                                "sensor": sensor,
+                                "error": f"this socket already streams {len(self.lanes)} sensors, the limit",
+                                "code": "too_many_sensors",
+                            }
+                        )
+                        continue
+                    if not await self._open_lane(sensor):
+                        continue
+                    lane = self.lanes[sensor]
+                self._push(lane, frame)
+        except WebSocketDisconnect:
+            pass
+        finally:
+            self.closed = True
+            for lane in self.lanes.values():
+                if lane.task is not None:
+                    lane.task.cancel()
+            sender.cancel()
+            await asyncio.gather(sender, *(lane.task for lane in self.lanes.values() if lane.task), return_exceptions=True)
+
+    async def _drain_and_close(self, sender: asyncio.Task, code: int) -> None:
+        await self.outbox.put(None)
+        try:
+            async with asyncio.timeout(2.0):
+                await sender
+        except TimeoutError:
+            sender.cancel()
+        self.closed = True
+        if self.ws.application_state == WebSocketState.CONNECTED:
+            try:
+                await self.ws.close(code)
+            except (RuntimeError, OSError):
+                pass
+
+    def _split_hand_message(self, data: bytes):
+        """``[n][id][frame]`` -> (sensor id, frame) or an error message."""
+        if len(data) < 2 or data[0] == 0 or len(data) < 1 + data[0]:
+            return {
+                "error": "malformed hand message: expected [1 byte id length n > 0][n bytes sensor id][frame bytes]",
+                "code": "bad_framing",
+            }
+        n = data[0]
+        try:
+            sensor = bytes(data[1 : 1 + n]).decode("utf-8")
+        except UnicodeDecodeError:
+            return {"error": "malformed hand message: the sensor id is not UTF-8", "code": "bad_framing"}
+        return sensor, data[1 + n :]
+
+    async def _open_lane(self, sensor: str) -> bool:
+        try:
+            await self.registry.route_for_sensor(sensor)
+        except ApiError as e:
+            if e.status in (400, 404, 409):
+                await self.emit({"sensor": sensor, "error": e.message, "code": e.code})
+                return False
+            # 503 (its model is loading): open the lane; its frames get an error answer until the model is ready.
+        lane = Lane(sensor=sensor, capacity=self.settings.ws_pending_frames)
+        lane.task = asyncio.get_running_loop().create_task(self._drain_lane(lane), name=f"lane-{sensor}")
+        self.lanes[sensor] = lane
+        return True
+
+    def _push(self, lane: Lane, frame: bytes) -> None:
+        if len(lane.pending) >= lane.capacity:
+            lane.pending.popleft()  # drop the oldest unprocessed frame, keep the newest
+            lane.dropped += 1
+            self.metrics.dropped.labels(lane.sensor).inc()
+        lane.pending.append((lane.seq, frame, time.perf_counter()))
+        lane.seq += 1
+        lane.wake.set()
+
+    # ---- processing: one frame of a lane at a time, so its answers stay in order ----------------------------
+
+    async def _drain_lane(self, lane: Lane) -> None:
+        while not self.closed:
+            if not lane.pending:
+                lane.wake.clear()
+                await lane.wake.wait()
+                continue
+            seq, frame, t0 = lane.pending.popleft()
+            await self.emit(await self._answer(lane, seq, frame, t0))
+
+    async def _answer(self, lane: Lane, seq: int, frame: bytes, t0: float) -> dict:
+        model_label = ""
+        try:
+            route = await self.registry.route_for_sensor(lane.sensor)
+            model_label = route.model.label
+            result = await self.inference.infer_frames(route, [frame], wait=True)
+        except ApiError as e:
+            self.metrics.requests.labels(ENDPOINT, model_label, str(e.status)).inc()
+            return {"seq": seq, "sensor": lane.sensor, "error": e.message, "code": e.code}
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # a bug, not the client's fault: report it on this frame and keep streaming
+            log.exception("stream frame failed", extra={"sensor": lane.sensor, "seq": seq})
+            self.metrics.requests.labels(ENDPOINT, model_label, "500").inc()
+            return {"seq": seq, "sensor": lane.sensor, "error": f"internal error: {type(e).__name__}", "code": "internal_error"}
+        latency = time.perf_counter() - t0
+        self.metrics.requests.labels(ENDPOINT, model_label, "200").inc()
+        self.metrics.latency.labels(ENDPOINT, model_label).observe(latency)
+        return {
+            "seq": seq,
+            "sensor": lane.sensor,
+            "model": result.model,
+            "version": result.version,
+            **result.predictions[0],
+            "latency_ms": round(latency * 1000.0, 3),
+            "dropped": lane.dropped,
+        }
+
+
+@router.websocket("/v1/stream")
+async def stream(
+    websocket: WebSocket,
+    registry: RegistryDep,
+    inference: InferenceDep,
+    settings: SettingsDep,
+    metrics: MetricsDep,
+    sensor: str | None = None,
+):
+    await websocket.accept()
+    metrics.ws_connections.inc()
+    try:
+        await StreamSession(websocket, registry, inference, settings, metrics, sensor).run()
+    finally:
+        metrics.ws_connections.dec()

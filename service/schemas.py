@@ -1,0 +1,243 @@
+"""Request and response schemas, one family per concern (they are also the OpenAPI document)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+# ---------------------------------------------------------------------------------------------------- errors
+
+
+class ErrorResponse(BaseModel):
+    error: str = Field(description="What is wrong, for a human")
+    status: int
+    code: str = Field(description="Machine-readable kind: bad_frame, not_found, queue_full, ...")
+    details: list[dict[str, Any]] | None = None
+
+
+ERRORS = {
+    400: {"model": ErrorResponse},
+    404: {"model": ErrorResponse},
+    413: {"model": ErrorResponse},
+    422: {"model": ErrorResponse},
+    503: {"model": ErrorResponse},
+}
+AUTH_ERRORS = {401: {"model": ErrorResponse}, 403: {"model": ErrorResponse}}
+
+# ---------------------------------------------------------------------------------------------------- health
+
+
+class LiveResponse(BaseModel):
+    live: bool = True
+
+
+class ServedVersion(BaseModel):
+    model: str
+    version: str
+    refs: list[str]
+
+
+class ReadyResponse(BaseModel):
+    ready: bool
+    models: list[ServedVersion]
+    loading: list[str] = Field(description="name:version being loaded now")
+    failed: list[str] = Field(description="name:version that could not be loaded (see GET /v1/models/{name})")
+    seconds_to_ready: float | None = None
+    error: str | None = None
+
+
+class ModelReadyResponse(BaseModel):
+    name: str
+    ready: bool
+    version: str | None = None
+    status: str
+
+
+# ---------------------------------------------------------------------------------------------------- Open Inference Protocol
+
+
+class InferInputTensor(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: str = Field(description="BYTES: each element is one PNG/JPEG frame, base64-encoded")
+    parameters: dict[str, Any] | None = None
+    data: list[Any]
+
+
+class InferRequestedOutput(BaseModel):
+    name: str
+    parameters: dict[str, Any] | None = None
+
+
+class InferRequest(BaseModel):
+    id: str | None = None
+    parameters: dict[str, Any] | None = Field(None, description='{"sensor": "<id>"} applies that sensor\'s preprocessing')
+    inputs: list[InferInputTensor]
+    outputs: list[InferRequestedOutput] | None = None
+
+
+class InferOutputTensor(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: Literal["FP32"] = "FP32"
+    parameters: dict[str, Any] | None = None
+    data: list[float]
+
+
+class InferResponse(BaseModel):
+    model_config = ConfigDict(protected_namespaces=())
+
+    model_name: str
+    model_version: str
+    id: str | None = None
+    parameters: dict[str, Any] | None = None
+    outputs: list[InferOutputTensor]
+
+
+class TensorMetadata(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+    parameters: dict[str, Any] | None = None
+
+
+class ModelMetadataResponse(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorMetadata]
+    outputs: list[TensorMetadata]
+
+
+class ServerMetadataResponse(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+# ---------------------------------------------------------------------------------------------------- models
+
+
+class LoadError(BaseModel):
+    version: str
+    message: str
+    at: float = Field(description="Unix time of the failed load")
+
+
+class LoadedVersion(BaseModel):
+    version: str
+    refs: list[str] = Field(description="References served by this version (name, name:production, ...)")
+    sensors: list[str]
+    loaded_at: float
+    load_seconds: float
+
+
+class TargetInfo(BaseModel):
+    name: str
+    unit: str
+    range: tuple[float, float] | None = None
+
+
+class VersionSummary(BaseModel):
+    version: str
+    created: str
+    parent: str | None = None
+    aliases: list[str]
+    files: dict[str, str]
+
+
+class ModelSummary(BaseModel):
+    name: str
+    versions: list[str]
+    aliases: dict[str, str]
+    default_version: str | None = Field(None, description="What the bare name resolves to (production, else latest)")
+    status: Literal["ready", "loading", "failed", "not_served"]
+    loaded: list[LoadedVersion]
+    last_error: LoadError | None = None
+
+
+class ModelDetail(ModelSummary):
+    version_details: list[VersionSummary]
+    architecture: dict[str, Any]
+    targets: list[TargetInfo]
+    preprocess: dict[str, Any]
+    metrics: dict[str, Any]
+    provenance: dict[str, Any]
+    training: dict[str, Any]
+
+
+class PublishResponse(BaseModel):
+    name: str
+    version: str
+    aliases: list[str]
+    created: str
+    parent: str | None = None
+    files: dict[str, str]
+
+
+class AliasRequest(BaseModel):
+    version: str = Field(description='The version to point the alias at, e.g. "3"')
+
+
+class AliasResponse(BaseModel):
+    name: str
+    alias: str
+    version: str
+
+
+# ---------------------------------------------------------------------------------------------------- sensors
+
+
+class SensorCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: str
+    model: str = Field(description="name, name:alias or name:version")
+    preprocess_overrides: dict[str, Any] = Field(default_factory=dict)
+    notes: str = ""
+    sample_frames: list[str] | None = Field(None, description="base64 PNG/JPEG frames for a distribution-shift score")
+    replace: bool = Field(False, description="replace an existing sensor with this id instead of refusing (409)")
+
+
+class ShiftScore(BaseModel):
+    score: float
+    level: str
+    details: dict[str, Any] = Field(default_factory=dict)
+    frames: int
+
+
+class SensorInfo(BaseModel):
+    id: str
+    model: str = Field(description="The reference the sensor was registered with")
+    version: str | None = Field(None, description="The version serving it now")
+    wanted_version: str | None = Field(None, description="What the reference resolves to in the store")
+    status: Literal["ready", "loading", "failed", "unresolvable"]
+    error: str | None = None
+    preprocess_overrides: dict[str, Any]
+    notes: str
+    created: str
+
+
+class SensorCreated(SensorInfo):
+    shift: ShiftScore | None = Field(None, description="Distribution shift of the sample frames vs the training data")
+    shift_error: str | None = None
+
+
+# ---------------------------------------------------------------------------------------------------- predict
+
+
+class PredictRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    sensor: str
+    frames: list[str] = Field(description="base64 PNG/JPEG frames (raw camera frames or processed images)")
+
+
+class PredictResponse(BaseModel):
+    sensor: str
+    model: str
+    version: str
+    units: dict[str, str]
+    predictions: list[dict[str, float]]
+    latency_ms: float

@@ -1,0 +1,53 @@
+"""Seeding an empty store with the shipped default checkpoint and its default sensors.
+
+``service/default_model/`` holds a checkpoint (``model.safetensors`` + ``manifest.json``, made by ``tactile-train`` on
+simulated data, provenance in its manifest) and ``sensors.json``: ``[{"id": "sim_tip_0", "model": "default",
+"preprocess_overrides": {}, "notes": "..."}, ...]`` (or ``{"sensors": [...]}``). It is published through the store's
+normal verification, as model ``default`` with aliases latest and production.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from model_store import ModelStore, SensorRecord
+from service.logs import get_logger
+
+log = get_logger("seed")
+
+
+def seed_store_if_empty(store: ModelStore, default_dir: Path, name: str = "default") -> bool:
+    """Publish the default checkpoint and its sensors when the store has no models; True when it did."""
+    if store.list_models():
+        return False
+    weights = default_dir / "model.safetensors"
+    manifest_path = default_dir / "manifest.json"
+    if not weights.is_file() or not manifest_path.is_file():
+        log.warning(
+            "the store is empty and there is no default checkpoint to seed it with; nothing will be served until a "
+            "model is published (tactile-train ... or POST /v1/models/{name}/versions)",
+            extra={"store": str(store.root), "default_model_dir": str(default_dir)},
+        )
+        return False
+    from tactile.checkpoint import validate_checkpoint
+
+    manifest = json.loads(manifest_path.read_text())
+    info = store.publish(name, weights, manifest, aliases=("latest", "production"), validate=validate_checkpoint)
+    log.info("seeded the empty store with the default model", extra={"model": info.name, "version": info.version})
+    sensors_path = default_dir / "sensors.json"
+    if sensors_path.is_file():
+        raw = json.loads(sensors_path.read_text())
+        entries = raw.get("sensors", []) if isinstance(raw, dict) else raw
+        for entry in entries:
+            record = SensorRecord(
+                id=entry["id"],
+                model=entry.get("model", name),
+                preprocess_overrides=entry.get("preprocess_overrides") or {},
+                notes=entry.get("notes", ""),
+            )
+            store.put_sensor(record)
+        log.info("registered the default sensors", extra={"sensors": [e["id"] for e in entries]})
+    else:
+        log.warning("the default checkpoint has no sensors.json; no sensors registered", extra={"path": str(sensors_path)})
+    return True

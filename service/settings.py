@@ -1,0 +1,97 @@
+"""Service settings, from the environment (prefix ``TACTILE_``) and the ``tactile-serve`` flags.
+
+Every limit the service enforces on its clients lives here, so an operator can see and change all of them in
+one place (see docs/service.md for the table).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MiB = 1024 * 1024
+
+
+def default_store_dir() -> Path:
+    """The store used when neither ``--store`` nor ``TACTILE_STORE`` is given: per user, outside any checkout, so
+    ``tactile-train`` and ``tactile-serve`` find the same one wherever they are started."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "tactile" / "store"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TACTILE_", extra="ignore", frozen=True)
+
+    # Where the model store lives (TACTILE_STORE).
+    store: Path = Field(default_factory=default_store_dir)
+    # The key mutating endpoints require (TACTILE_API_KEY). Unset or empty: they refuse.
+    api_key: SecretStr | None = None
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+
+    # Seed an empty store from this checkpoint folder (model.safetensors + manifest.json + sensors.json).
+    default_model_dir: Path = Field(default_factory=lambda: Path(__file__).resolve().parent / "default_model")
+    default_model_name: str = "default"
+    # Which aliases of every model in the store are kept loaded (besides what sensors point at).
+    serve_aliases: tuple[str, ...] = ("production", "latest")
+
+    # Request limits.
+    max_frames_per_request: int = Field(64, ge=1)
+    max_frame_bytes: int = Field(8 * MiB, ge=64)
+    max_frame_side: int = Field(4096, ge=8)
+    max_body_bytes: int = Field(64 * MiB, ge=1024)
+    # Checkpoint uploads are bigger than frame batches (a ViT-B is ~350 MB).
+    max_upload_bytes: int = Field(2048 * MiB, ge=1024)
+    max_sample_frames: int = Field(64, ge=1)
+
+    # Dynamic batching, one batcher per loaded model.
+    max_batch_size: int = Field(32, ge=1)
+    max_batch_wait_ms: float = Field(2.0, ge=0)
+    queue_size: int = Field(256, ge=1)
+    # Seconds a client is told to wait (Retry-After) when a queue is full or a model is still loading.
+    retry_after_s: int = Field(1, ge=1)
+    # Threads for decoding and preprocessing frames (off the event loop).
+    preprocess_threads: int = Field(default_factory=lambda: max(1, min(4, os.cpu_count() or 1)), ge=1)
+
+    # How often the registry polls the store for changes (hot reload), in seconds.
+    reload_poll_s: float = Field(1.0, gt=0)
+    # A replaced model keeps its batcher this long so requests already routed to it finish.
+    unload_grace_s: float = Field(5.0, ge=0)
+
+    # WebSocket streaming.
+    ws_pending_frames: int = Field(2, ge=1)
+    ws_max_message_bytes: int = Field(8 * MiB + 256, ge=64)
+    # Outgoing answers buffered per socket before the socket stops taking frames (then frames are dropped).
+    ws_send_buffer: int = Field(64, ge=1)
+    ws_max_sensors_per_socket: int = Field(16, ge=1)
+
+    precision: Literal["fp32", "bf16"] = "fp32"
+
+    log_level: str = "INFO"
+    log_json: bool = True
+
+    @field_validator("api_key")
+    @classmethod
+    def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
+        # compose files pass TACTILE_API_KEY="" when the operator set nothing: that means "no key", not "the empty key".
+        if v is not None and not v.get_secret_value().strip():
+            return None
+        return v
+
+    @model_validator(mode="after")
+    def _limits_consistent(self) -> "Settings":
+        if self.max_frames_per_request > self.queue_size:
+            raise ValueError(
+                f"max_frames_per_request ({self.max_frames_per_request}) must not exceed queue_size "
+                f"({self.queue_size}): such a request could never be queued"
+            )
+        return self
+
+    @property
+    def api_key_configured(self) -> bool:
+        return self.api_key is not None
