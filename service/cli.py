@@ -35,13 +35,20 @@ def main(argv: list[str] | None = None) -> None:
     from service.logs import configure_logging
 
     configure_logging(settings.log_level, settings.log_json)
-    uvicorn.run(
-        create_app(settings),
+    uvicorn.Server(uvicorn_config(create_app(settings), settings)).run()
+
+
+def uvicorn_config(app, settings):
+    """The uvicorn configuration of the service (one worker; shared with the tests' live server)."""
+    import uvicorn
+
+    return uvicorn.Config(
+        app,
         host=settings.host,
         port=settings.port,
         workers=1,
         log_config=None,
-        # Above our own limit, so a moderately oversized message gets our JSON error before the 1009 close.
+        # Above our own limit, so a moderately oversized message gets our JSON error before uvicorn's 1009 close.
         ws_max_size=2 * settings.ws_max_message_bytes,
         timeout_graceful_shutdown=10,
     )
