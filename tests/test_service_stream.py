@@ -1,0 +1,173 @@
+"""WebSocket streaming against a real uvicorn on 127.0.0.1: answer order, drop-oldest under overload, the hand
+multiplexing framing, per-frame errors that do not kill the socket, oversized messages, and the tactile-serve CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import pytest
+from test_service_support import KEY, LiveServer, b64, build_default_model, make_settings, wait_for
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from service.testing import frames
+from tactile.predictor import Predictor
+
+FR = frames(6, seed=9)
+
+
+@pytest.fixture(autouse=True)
+def _no_tactile_env(monkeypatch):
+    for k in list(os.environ):
+        if k.startswith("TACTILE_"):
+            monkeypatch.delenv(k)
+
+
+@pytest.fixture(scope="module")
+def default_dir(tmp_path_factory):
+    return build_default_model(tmp_path_factory.mktemp("default_model"))
+
+
+def hand_message(sensor: str, frame: bytes) -> bytes:
+    sid = sensor.encode()
+    return bytes([len(sid)]) + sid + frame
+
+
+def dropped_so_far(server: LiveServer, sensor: str) -> float:
+    text = httpx.get(server.http + "/metrics").text
+    m = re.search(rf'^tactile_dropped_frames_total{{sensor="{sensor}"}} (\S+)$', text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+def test_stream_answers_in_order_and_drops_oldest_when_outpaced(tmp_path, default_dir, monkeypatch):
+    gate = threading.Event()
+    gate.set()
+    original = Predictor.predict_processed
+
+    def gated(self, images):  # a model that stalls while the gate is closed: the client outpaces it
+        gate.wait(30)
+        return original(self, images)
+
+    monkeypatch.setattr(Predictor, "predict_processed", gated)
+    sent = 50
+    with LiveServer(make_settings(tmp_path, default_dir, ws_pending_frames=2)) as server:
+        with connect(server.ws + "/v1/stream?sensor=sim_tip_0", open_timeout=10) as ws:
+            gate.clear()
+            for i in range(sent):
+                ws.send(FR[i % len(FR)])
+            # One frame is inside the stalled model, two wait in the socket's buffer, the rest were dropped oldest-first.
+            wait_for(lambda: dropped_so_far(server, "sim_tip_0") == sent - 3, what="47 frames dropped")
+            gate.set()
+            answers = [json.loads(ws.recv(timeout=10)) for _ in range(3)]
+            seqs = [a["seq"] for a in answers]
+            assert seqs == sorted(seqs) and seqs[-2:] == [sent - 2, sent - 1]  # the newest frames survive
+            assert answers[-1]["dropped"] == sent - 3
+            assert len(answers) + answers[-1]["dropped"] == sent  # answered + dropped = sent: nothing lost silently
+            assert all(a["sensor"] == "sim_tip_0" and "Fz" in a and a["latency_ms"] > 0 for a in answers)
+            # At a pace the model keeps up with, nothing more is dropped and seq keeps counting.
+            for i in range(5):
+                ws.send(FR[i])
+                a = json.loads(ws.recv(timeout=10))
+                assert a["seq"] == sent + i and a["dropped"] == sent - 3
+
+
+def test_stream_hand_multiplexing_and_per_frame_errors(tmp_path, default_dir):
+    settings = make_settings(tmp_path, default_dir, ws_pending_frames=64, ws_max_message_bytes=20_000)
+    tips = ["sim_tip_0", "sim_tip_1", "sim_tip_2"]
+    with LiveServer(settings) as server:
+        with connect(server.ws + "/v1/stream", open_timeout=10, max_size=None) as ws:
+            for i in range(3):
+                for tip in tips:
+                    ws.send(hand_message(tip, FR[i]))
+            answers = [json.loads(ws.recv(timeout=10)) for _ in range(9)]
+            for tip in tips:
+                mine = [a for a in answers if a["sensor"] == tip]
+                assert [a["seq"] for a in mine] == [0, 1, 2] and all(a["dropped"] == 0 for a in mine)
+            # Same frame, same model: every fingertip on the default model gets the same numbers.
+            firsts = [next(a for a in answers if a["sensor"] == t and a["seq"] == 0) for t in tips]
+            assert firsts[0]["Fz"] == firsts[1]["Fz"] == firsts[2]["Fz"]
+
+            ws.send(hand_message("ghost_tip", FR[0]))
+            err = json.loads(ws.recv(timeout=10))
+            assert err["sensor"] == "ghost_tip" and err["code"] == "not_found"
+            ws.send(b"\x00abc")
+            assert json.loads(ws.recv(timeout=10))["code"] == "bad_framing"
+            ws.send(b"\x09short")
+            assert json.loads(ws.recv(timeout=10))["code"] == "bad_framing"
+            ws.send("a text message")
+            assert json.loads(ws.recv(timeout=10))["code"] == "text_message"
+            ws.send(hand_message("sim_tip_1", b"\x89PNG\r\n\x1a\n garbage"))
+            err = json.loads(ws.recv(timeout=10))
+            assert err["seq"] == 3 and err["sensor"] == "sim_tip_1" and err["code"] == "bad_frame"
+            ws.send(hand_message("sim_tip_1", FR[0]))  # the socket lives on
+            assert json.loads(ws.recv(timeout=10))["seq"] == 4
+
+            ws.send(hand_message("sim_tip_0", b"\x89PNG" + b"\x00" * 30_000))
+            err = json.loads(ws.recv(timeout=10))
+            assert err["code"] == "message_too_big" and "20000" in err["error"]
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+            assert closed.value.rcvd.code == 1009
+        # The service itself is unharmed.
+        assert httpx.get(server.http + "/v2/health/ready").status_code == 200
+
+
+def test_stream_unknown_sensor_is_refused_with_a_message(tmp_path, default_dir):
+    with LiveServer(make_settings(tmp_path, default_dir)) as server:
+        with connect(server.ws + "/v1/stream?sensor=ghost", open_timeout=10) as ws:
+            err = json.loads(ws.recv(timeout=10))
+            assert err["code"] == "not_found" and "ghost" in err["error"]
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+            assert closed.value.rcvd.code == 1008
+
+
+def test_stream_and_http_agree_over_the_network(tmp_path, default_dir):
+    with LiveServer(make_settings(tmp_path, default_dir)) as server:
+        with connect(server.ws + "/v1/stream?sensor=sim_tip_2", open_timeout=10) as ws:
+            for i, frame in enumerate(FR[:3]):
+                ws.send(frame)
+                streamed = json.loads(ws.recv(timeout=10))
+                r = httpx.post(server.http + "/v1/predict", json={"sensor": "sim_tip_2", "frames": b64([frame])})
+                http = r.json()["predictions"][0]
+                assert streamed["seq"] == i
+                assert {t: streamed[t] for t in http} == http
+
+
+def test_tactile_serve_cli_starts_on_an_empty_store(tmp_path, default_dir):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_API_KEY": KEY}
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "--host", "127.0.0.1", "--port", str(port), "--store", str(tmp_path / "s")]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+
+        def ready():
+            try:
+                return httpx.get(f"http://127.0.0.1:{port}/v2/health/ready", timeout=1).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_for(ready, 60, interval=0.1, what="tactile-serve ready")
+        elapsed = time.perf_counter() - t0
+        assert elapsed < 60
+        r = httpx.get(f"http://127.0.0.1:{port}/v1/sensors")
+        assert [s["id"] for s in r.json()] == ["sim_tip_0", "sim_tip_1", "sim_tip_2"]
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=20)
+    lines = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+    assert any(line["msg"] == "registry ready" for line in lines), err[-2000:]
+    assert all({"ts", "level", "logger", "msg"} <= set(line) for line in lines)
+    assert KEY not in err
