@@ -1,0 +1,95 @@
+"""The Bristol group's baseline CNN for TacTip pose/force regression.
+
+Four conv blocks of 32 filters (kernels 11, 9, 7, 5, 'same' padding), each conv -> batch norm -> ReLU ->
+2x2 max-pool, then two 512-unit fully connected layers with ReLU (optional dropout) and a linear layer to
+the targets. At 128x128 input the conv stack ends at 32 x 8 x 8.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from tactile.models import register_model
+
+KERNELS = (11, 9, 7, 5)
+
+
+class SimpleCNN(nn.Module):
+    def __init__(
+        self,
+        num_targets: int = 6,
+        image_size: int = 128,
+        filters: int = 32,
+        kernels: tuple[int, ...] | list[int] = KERNELS,
+        fc_units: int = 512,
+        dropout: float = 0.0,
+    ):
+        super().__init__()
+        kernels = tuple(int(k) for k in kernels)
+        reduction = 2 ** len(kernels)
+        if image_size % reduction:
+            raise ValueError(f"simple_cnn needs an image size divisible by {reduction}, got {image_size}")
+        self.num_targets = int(num_targets)
+        self.config = {
+            "num_targets": int(num_targets),
+            "image_size": int(image_size),
+            "filters": int(filters),
+            "kernels": list(kernels),
+            "fc_units": int(fc_units),
+            "dropout": float(dropout),
+        }
+        blocks: list[nn.Module] = []
+        c_in = 1
+        for k in kernels:
+            blocks += [
+                nn.Conv2d(c_in, filters, k, padding="same", bias=False),  # bias is redundant before batch norm
+                nn.BatchNorm2d(filters),
+                nn.ReLU(inplace=True),
+                nn.MaxPool2d(2),
+            ]
+            c_in = filters
+        self.conv = nn.Sequential(*blocks)
+        side = image_size // reduction
+        self.fc = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(filters * side * side, fc_units),
+            nn.ReLU(inplace=True),
+            nn.Dropout(dropout),
+            nn.Linear(fc_units, fc_units),
+            nn.ReLU(inplace=True),
+        )
+        self.fc_dropout = nn.Dropout(dropout)
+        self.out = nn.Linear(fc_units, num_targets)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The last FC layer's activations, before dropout: what the output layer reads."""
+        return self.fc(self.conv(x))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.fc_dropout(self.features(x)))
+
+    def param_group(self, group: str) -> list[str]:
+        """Parameter names of an unfreezing group: ``head`` (the FC layers) or ``all``."""
+        names = [n for n, _ in self.named_parameters()]
+        if group == "head":
+            return [n for n in names if n.startswith(("fc.", "out."))]
+        if group == "all":
+            return names
+        raise ValueError(f"simple_cnn has unfreezing groups 'head' and 'all', not {group!r}")
+
+
+@register_model(
+    "simple_cnn",
+    description="Bristol baseline CNN: 4x conv32 (k 11/9/7/5) + BN + ReLU + pool, 2x FC512, 128 px grey",
+    default_size=128,
+)
+def simple_cnn(
+    num_targets: int = 6,
+    image_size: int = 128,
+    filters: int = 32,
+    kernels: tuple[int, ...] | list[int] = KERNELS,
+    fc_units: int = 512,
+    dropout: float = 0.0,
+) -> SimpleCNN:
+    return SimpleCNN(num_targets, image_size, filters, kernels, fc_units, dropout)

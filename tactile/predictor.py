@@ -1,0 +1,235 @@
+"""The one path from a decoded frame to contact targets in physical units.
+
+The service (HTTP and WebSocket) and evaluation both go through :class:`Predictor`:
+frame -> :func:`tactile.preprocess.preprocess` (the checkpoint's params, plus a sensor's overrides) ->
+batch -> model under ``torch.inference_mode`` -> denormalise with the checkpoint's target ranges.
+
+Distribution shift. :meth:`Predictor.shift_score` says whether a sample of frames looks like the
+training data. The reference (``meta.reference``, written by the trainer with
+:meth:`Predictor.build_reference`) is a PCA model of the model's embedding (``model.features``) over up
+to 1000 training frames: the mean, the top 32 principal directions with their variances, and one pooled
+variance for the rest; plus the distances of held-out (validation) frames. A frame's distance is its
+Mahalanobis distance under that model divided by sqrt(D) (about 1 in distribution). A diagonal
+(per-dimension) distance is not enough: frames unlike any training frame (noise, inverted images) can
+land near the mean in every single dimension yet off the low-dimensional subspace where tactile frames'
+embeddings lie (they vary in a few contact variables), which the residual term measures. The sample's
+``score`` is its mean frame distance divided by the median held-out frame distance: about 1 for frames
+like the training sensor's.
+
+Levels, calibrated from the held-out frames themselves:
+- ``shifted``: the score is above the 99th percentile of the scores of held-out batches of the same size
+  (2000 seeded bootstrap batches), i.e. a held-out batch of that size scores this high 1% of the time;
+- ``far``: the score is also above the 99th percentile of single held-out frames' distances (relative to
+  their median), i.e. the sample's *average* frame is farther than 99% of individual held-out frames.
+Embeddings for scoring are always computed in fp32 so they match the reference whatever the precision.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from tactile.checkpoint import CheckpointError, CheckpointMeta, load_model, read_manifest
+from tactile.preprocess import PreprocessParams, preprocess, to_tensor
+
+Precision = Literal["fp32", "bf16"]
+OVERRIDE_KEYS = frozenset({"bbox", "thresh", "circle_mask_radius", "input_mode"})
+REFERENCE_KIND = "embedding-pca-v1"
+_COMPONENTS = 32  # principal directions kept; the rest is one pooled residual variance
+_STD_FLOOR = 0.1  # fraction of the median per-dimension std below which a std is floored
+_BOOTSTRAP = 2000
+
+
+def white_fraction(images: np.ndarray) -> np.ndarray:
+    """Per image, the fraction of pixels that are white (> 127): a cheap model-free image statistic."""
+    imgs = np.asarray(images)
+    return (imgs.reshape(len(imgs), -1) > 127).mean(axis=1)
+
+
+class Predictor:
+    def __init__(self, model, meta: CheckpointMeta, precision: Precision = "fp32", max_batch: int = 256):
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if getattr(model, "num_targets", len(meta.targets.names)) != len(meta.targets.names):
+            raise CheckpointError(f"the model has {model.num_targets} outputs but the meta names {len(meta.targets.names)} targets")
+        self.model = model.eval()
+        self.meta = meta
+        self.precision: Precision = precision
+        self.max_batch = int(max_batch)
+        self.params: PreprocessParams = meta.preprocess
+        self.spec = meta.targets
+        self.target_names: list[str] = list(meta.targets.names)
+        self.units: dict[str, str] = dict(meta.targets.units)
+        self._params_cache: dict[tuple, PreprocessParams] = {}
+        self._thresholds: dict[int, tuple[float, float]] = {}
+
+    @classmethod
+    def from_files(cls, weights_path: str | Path, manifest: str | Path | dict, **kw) -> "Predictor":
+        meta = read_manifest(manifest)
+        return cls(load_model(weights_path, meta), meta, **kw)
+
+    # -- preprocessing ------------------------------------------------------------------------------
+    def params_for(self, overrides: dict | None = None) -> PreprocessParams:
+        if not overrides:
+            return self.params
+        bad = set(overrides) - OVERRIDE_KEYS
+        if bad:
+            raise ValueError(f"preprocess overrides may set {sorted(OVERRIDE_KEYS)}, not {sorted(bad)}")
+        key = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()))
+        params = self._params_cache.get(key)
+        if params is None:
+            params = self.params.with_overrides(**overrides)
+            if len(self._params_cache) < 256:  # a handful of sensors; bounded anyway
+                self._params_cache[key] = params
+        return params
+
+    def preprocess(self, frame: np.ndarray, overrides: dict | None = None) -> np.ndarray:
+        """Decoded frame -> uint8 ``(S, S)`` model input (a sensor's overrides: bbox, thresh, circle_mask_radius)."""
+        return preprocess(frame, self.params_for(overrides))
+
+    # -- inference ----------------------------------------------------------------------------------
+    def _batch(self, images) -> np.ndarray:
+        arr = np.stack(images) if isinstance(images, (list, tuple)) else np.asarray(images)
+        s = self.params.size
+        if arr.ndim == 2:
+            arr = arr[None]
+        if arr.ndim != 3 or arr.shape[1:] != (s, s) or arr.dtype != np.uint8:
+            raise ValueError(f"processed images must be uint8 (B, {s}, {s}), got {arr.dtype} {arr.shape}")
+        return arr
+
+    def _run(self, fn, arr: np.ndarray, precision: Precision) -> np.ndarray:
+        import torch
+
+        outs = []
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            for i in range(0, len(arr), self.max_batch):
+                outs.append(fn(to_tensor(arr[i : i + self.max_batch])).float().numpy())
+        return np.concatenate(outs) if outs else np.empty((0, 0), np.float32)
+
+    def predict_processed(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+        """``(B, S, S)`` uint8 -> ``(B, T)`` float32 in the targets' units."""
+        arr = self._batch(images)
+        if len(arr) == 0:
+            return np.empty((0, len(self.target_names)), np.float32)
+        return self.spec.denormalise(self._run(self.model, arr, self.precision))
+
+    def predict(self, frames: list[np.ndarray], overrides: dict | None = None) -> np.ndarray:
+        return self.predict_processed([self.preprocess(f, overrides) for f in frames])
+
+    def to_dicts(self, values: np.ndarray) -> list[dict[str, float]]:
+        return [{n: float(v) for n, v in zip(self.target_names, row)} for row in np.atleast_2d(values)]
+
+    def warmup(self, batch_sizes=(1, 8)) -> None:
+        s = self.params.size
+        for b in batch_sizes:
+            self.predict_processed(np.zeros((b, s, s), np.uint8))
+
+    def embed_processed(self, images) -> np.ndarray:
+        """``model.features`` of processed images, ``(B, D)`` float32 (fp32, to match the reference)."""
+        return self._run(self.model.features, self._batch(images), "fp32")
+
+    # -- distribution shift -------------------------------------------------------------------------
+    def build_reference(self, train_images: np.ndarray, heldout_images: np.ndarray | None = None, max_frames: int = 1000,
+                        seed: int = 0, components: int = _COMPONENTS) -> dict:
+        """Embedding statistics of training frames and distances of held-out frames (see module doc)."""
+        rng = np.random.default_rng(seed)
+        train = np.asarray(train_images)
+        if len(train) < 2:
+            raise ValueError("a distribution-shift reference needs at least 2 training frames")
+        if len(train) > max_frames:
+            train = train[np.sort(rng.choice(len(train), max_frames, replace=False))]
+        source = "val"
+        held = None if heldout_images is None else np.asarray(heldout_images)
+        if held is None or len(held) == 0:
+            held, source = train, "train"  # no held-out frames: optimistic, and recorded as such
+        elif len(held) > max_frames:
+            held = held[np.sort(rng.choice(len(held), max_frames, replace=False))]
+        emb = self.embed_processed(train).astype(np.float64)
+        n, dim = emb.shape
+        mean = emb.mean(0)
+        std = emb.std(0)
+        std = np.maximum(std, _STD_FLOOR * float(np.median(std)) + 1e-12)
+        # Principal directions of the training embeddings: tactile frames vary in a few contact variables, so
+        # their embeddings lie near a low-dimensional subspace; what leaves it is unlike the training data.
+        _, sv, vt = np.linalg.svd(emb - mean, full_matrices=False)
+        var = sv**2 / max(n - 1, 1)
+        k = int(min(components, n - 1, dim - 1))
+        total = float(var.sum())
+        floor = 1e-6 * total / dim + 1e-12
+        resid = max(float(var[k:].sum()) / (dim - k), floor)
+        ref = {
+            "kind": REFERENCE_KIND, "dim": int(dim),
+            "mean": [float(x) for x in mean], "std": [float(x) for x in std],
+            "components": [[float(np.float32(x)) for x in row] for row in vt[:k]],
+            "variances": [float(max(v, floor)) for v in var[:k]],
+            "residual_variance": resid,
+        }
+        d_held = self._distances(self.embed_processed(held), ref)
+        wf = white_fraction(train)
+        ref.update(
+            heldout_distances=[round(float(x), 5) for x in d_held],
+            heldout_source=source,
+            train_frames=int(n),
+            white_fraction={"mean": float(wf.mean()), "std": float(wf.std())},
+        )
+        return ref
+
+    @staticmethod
+    def _distances(emb: np.ndarray, ref: dict) -> np.ndarray:
+        """Per frame: Mahalanobis distance under the reference's PCA model, divided by sqrt(D) (about 1 when in distribution)."""
+        c = np.asarray(emb, np.float64) - np.asarray(ref["mean"])
+        v = np.asarray(ref["components"], np.float64).reshape(-1, c.shape[1])
+        proj = c @ v.T
+        resid = c - proj @ v
+        d2 = (proj**2 / np.asarray(ref["variances"])).sum(1) + (resid**2).sum(1) / ref["residual_variance"]
+        return np.sqrt(d2 / c.shape[1])
+
+    def _levels(self, n: int, held: np.ndarray) -> tuple[float, float]:
+        if n not in self._thresholds:
+            med = float(np.median(held))
+            rng = np.random.default_rng(n)  # seeded: the same sample size always gets the same thresholds
+            means = held[rng.integers(0, len(held), size=(_BOOTSTRAP, n))].mean(axis=1) / med
+            shifted = float(np.quantile(means, 0.99))
+            far = max(shifted, float(np.quantile(held / med, 0.99)))
+            if len(self._thresholds) < 1024:
+                self._thresholds[n] = (shifted, far)
+            return shifted, far
+        return self._thresholds[n]
+
+    def shift_score(self, images_processed) -> dict:
+        """How far a sample of processed frames is from the training data; see the module docstring."""
+        ref = self.meta.reference
+        if not ref or ref.get("kind") != REFERENCE_KIND:
+            raise CheckpointError("this checkpoint carries no distribution-shift reference (meta.reference)")
+        arr = self._batch(images_processed)
+        if len(arr) == 0:
+            raise ValueError("shift_score needs at least one frame")
+        emb = self.embed_processed(arr).astype(np.float64)
+        if emb.shape[1] != ref["dim"]:
+            raise CheckpointError(f"reference has {ref['dim']} embedding dims but the model gives {emb.shape[1]}")
+        held = np.asarray(ref["heldout_distances"], np.float64)
+        med = float(np.median(held))
+        d = self._distances(emb, ref)
+        score = float(d.mean() / med)
+        shifted_at, far_at = self._levels(len(arr), held)
+        level = "far" if score > far_at else "shifted" if score > shifted_at else "in-distribution"
+        n = len(arr)
+        z_mean = (emb.mean(0) - np.asarray(ref["mean"])) / (np.asarray(ref["std"]) / np.sqrt(n))
+        wf = white_fraction(arr)
+        wf_ref = ref["white_fraction"]
+        wf_z = (float(wf.mean()) - wf_ref["mean"]) / (max(wf_ref["std"], 1e-6) / np.sqrt(n))
+        return {
+            "score": score,
+            "level": level,
+            "details": {
+                "frames": n,
+                "thresholds": {"shifted": shifted_at, "far": far_at},
+                "frame_distance": {"mean": float(d.mean()), "median": float(np.median(d)), "max": float(d.max()),
+                                   "heldout_median": med},
+                "mean_embedding_z": {"rms": float(np.sqrt((z_mean**2).mean())), "max_abs": float(np.abs(z_mean).max())},
+                "white_fraction": {"mean": float(wf.mean()), "train_mean": wf_ref["mean"], "z": float(wf_z)},
+                "heldout_source": ref.get("heldout_source"),
+            },
+        }

@@ -1,0 +1,273 @@
+"""tactile-train and the training library: end to end on tiny procedurally drawn sensor folders."""
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from tactile.checkpoint import read_manifest
+from tactile.dataset import TactileDataset, folder_fingerprint, merged_target_spec
+from tactile.frames import read_frame_file
+from tactile.models import create_model
+from tactile.predictor import Predictor
+from training.cli import main as train_main
+from training.evaluate import evaluate
+from training.trainer import TrainConfig, _masked_mse, fit, load_folders, make_parts, parse_unfreeze, TrainError
+
+
+def draw_tactip(z, rx, ry, size=64, shift=(0.0, 0.0)):
+    """A binary TacTip-like frame: a disc of pins pushed outward around a contact point set by Rx/Ry, by z."""
+    img = np.zeros((size, size), np.uint8)
+    c = (size - 1) / 2
+    cx, cy = c + ry / 25 * size * 0.2 + shift[0], c + rx / 25 * size * 0.2 + shift[1]
+    step = size / 9
+    for gy in np.arange(step, size - step / 2, step):
+        for gx in np.arange(step, size - step / 2, step):
+            if (gx - c) ** 2 + (gy - c) ** 2 > (size * 0.45) ** 2:
+                continue
+            dx, dy = gx - cx, gy - cy
+            r = np.hypot(dx, dy) + 1e-6
+            push = z * 0.9 * np.exp(-((r / (size * 0.3)) ** 2))
+            cv2.circle(img, (int(round(gx + dx / r * push)), int(round(gy + dy / r * push))), max(1, int(size / 40 + z * 0.3)), 255, -1)
+    return img
+
+
+def make_sensor_folder(root, n=24, seed=0, forces=False, size=64, sensor_id=None):
+    """A sensor folder in the Bristol layout: processed_images/, targets_images.csv, collect_params.json."""
+    root = Path(root)
+    (root / "processed_images").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    cols = ["sensor_image", "pose_z", "pose_Rx", "pose_Ry"] + (["force_x", "force_y", "force_z"] if forces else [])
+    rows = []
+    for i in range(n):
+        z, rx, ry = rng.uniform(1, 5), rng.uniform(-25, 25), rng.uniform(-25, 25)
+        name = f"image_{i + 1}.png"
+        cv2.imwrite(str(root / "processed_images" / name), draw_tactip(z, rx, ry, size))
+        rows.append([name, z, rx, ry] + ([rx * 0.1, ry * 0.1, z * 2.0] if forces else []))
+    with (root / "targets_images.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        w.writerows(rows)
+    collect = {"pose_llims": [0, 0, 1, -25, -25, 0], "pose_ulims": [0, 0, 5, 25, 25, 0]}
+    if forces:
+        collect.update(force_llims=[-3, -3, 0], force_ulims=[3, 3, 10])
+    (root / "collect_params.json").write_text(json.dumps(collect))
+    if sensor_id:
+        (root / "sensor.json").write_text(json.dumps({"id": sensor_id}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def sensors(tmp_path_factory):
+    base = tmp_path_factory.mktemp("sensors")
+    return make_sensor_folder(base / "tip_a", n=24, seed=0), make_sensor_folder(base / "tip_f", n=24, seed=1, forces=True)
+
+
+def _state_equal(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def _fit(folders, epochs=2, **kw):
+    fs = load_folders(folders, size=32)
+    tr, va = make_parts(fs, 0.25, 0)
+    spec = merged_target_spec(fs)
+    cfg = TrainConfig(epochs=epochs, batch_size=8, progress=False, **kw)
+    return fit(cfg, tr, va, spec, fs[0].preprocess), fs, tr, va, spec
+
+
+# ---------------------------------------------------------------- end to end
+def test_cli_trains_a_checkpoint_the_predictor_serves(sensors, tmp_path, capsys):
+    tip_a, tip_f = sensors
+    out = tmp_path / "ck"
+    rc = train_main(["--arch", "tacvit_test", "--data", str(tip_a), str(tip_f), "--out", str(out), "--epochs", "2",
+                     "--batch-size", "8", "--val-fraction", "0.25", "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "val MAE" in printed and "mm" in printed
+    meta = read_manifest(out / "manifest.json")
+    assert meta.arch == "tacvit_test" and meta.lora_merged and meta.pretrained is None
+    assert meta.targets.names == ("z", "Rx", "Ry", "Fx", "Fy", "Fz")
+    assert set(meta.metrics["val_mae"]) == set(meta.targets.names) and meta.metrics["val_frames"] == 12
+    assert all(np.isfinite(v) and v > 0 for v in meta.metrics["val_mae"].values())
+    assert meta.training["unfreeze"] == [["all", 0]] and meta.training["epochs_run"] == 2
+    data = {Path(d["path"]).name: d for d in meta.provenance["data"]}
+    assert data["tip_a"]["sha256"] == folder_fingerprint(tip_a) and data["tip_a"]["frames"] == 24
+    assert meta.provenance["seed"] == 0 and meta.provenance["code_version"]
+    assert meta.reference["dim"] == 32 and len(meta.reference["heldout_distances"]) == 12
+
+    p = Predictor.from_files(out / "model.safetensors", out / "manifest.json")
+    frames = [read_frame_file(tip_a / "processed_images" / f"image_{i}.png") for i in (1, 2, 3)]
+    rows = p.to_dicts(p.predict(frames))
+    assert len(rows) == 3 and all(set(r) == {"z", "Rx", "Ry", "Fx", "Fy", "Fz"} for r in rows)
+    # the stored metric is what the predictor path gives on the same held-back frames
+    fs = load_folders([tip_a, tip_f], size=32)
+    _, va = make_parts(fs, 0.25, 0)
+    ev = evaluate(p, TactileDataset(va, meta.targets, meta.preprocess))
+    assert ev.mae == pytest.approx(meta.metrics["val_mae"], rel=1e-5)
+    assert ev.errors.shape == (12, 6) and np.isnan(ev.errors[:6, 3:]).all()  # tip_a has no forces
+
+
+def test_cli_publishes_to_the_store(sensors, tmp_path):
+    store_mod = pytest.importorskip("model_store")
+    tip_a, _ = sensors
+    rc = train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--publish", "cnn-tiny",
+                     "--store", str(tmp_path / "store"), "--out", str(tmp_path / "ck"), "--epochs", "1", "--no-progress"])
+    assert rc == 0
+    info = store_mod.ModelStore(tmp_path / "store").resolve("cnn-tiny:latest")
+    p = Predictor.from_files(info.weights, info.manifest)
+    assert p.meta.arch == "simple_cnn" and p.predict([np.zeros((64, 64), np.uint8)]).shape == (1, 3)
+
+
+# ---------------------------------------------------------------- determinism and resume
+def test_training_is_deterministic(sensors):
+    a, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2)
+    b, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2)
+    assert _state_equal(a.model, b.model)
+    assert a.meta.metrics["val_mae"] == b.meta.metrics["val_mae"]
+    c, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2, seed=1)
+    assert not _state_equal(a.model, c.model)  # the seed matters, so the equality above means something
+
+
+def test_resume_continues_exactly(sensors, tmp_path):
+    fs = load_folders(list(sensors), size=32)
+    tr, va = make_parts(fs, 0.25, 0)
+    spec = merged_target_spec(fs)
+
+    def cfg(epochs, out=None):
+        return TrainConfig(arch="tacvit_test", epochs=epochs, batch_size=8, progress=False, out_dir=out,
+                           model={"dropout": 0.1}, max_shift=2, merge_lora=False)
+
+    straight = fit(cfg(3), tr, va, spec, fs[0].preprocess)
+    fit(cfg(2, str(tmp_path)), tr, va, spec, fs[0].preprocess)
+    state = json.loads((tmp_path / "resume" / "state.json").read_text())
+    assert state["epoch"] == 2 and (tmp_path / "resume" / state["tensors"]).is_file()
+    assert not list((tmp_path / "resume").glob("*.pt*")) and not list((tmp_path / "resume").glob("*.pkl"))
+    resumed = fit(cfg(3, str(tmp_path)), tr, va, spec, fs[0].preprocess, resume_from=tmp_path)
+    assert _state_equal(straight.model, resumed.model)
+    assert [h["val_score"] for h in resumed.history] == [h["val_score"] for h in straight.history]
+
+
+def test_cli_resume(sensors, tmp_path):
+    tip_a, _ = sensors
+    out = tmp_path / "run"
+    assert train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(out), "--epochs", "1", "--no-progress"]) == 0
+    assert train_main(["--resume", str(out), "--epochs", "2", "--no-progress"]) == 0
+    meta = read_manifest(out)
+    assert meta.training["epochs_run"] == 2 and meta.provenance["resumed_from"] == str(out.resolve())
+
+
+# ---------------------------------------------------------------- loss, schedule
+def test_masked_targets_get_no_gradient(sensors):
+    model = create_model("simple_cnn", num_targets=6, image_size=32)
+    x = torch.rand(4, 1, 32, 32)
+    y = torch.rand(4, 6) * 2 - 1
+    mask = torch.tensor([[1, 1, 1, 0, 0, 0]] * 4, dtype=torch.float32)  # a folder without forces
+    loss = _masked_mse(model(x), y, mask)
+    loss.backward()
+    g = model.out.weight.grad
+    assert torch.isfinite(loss) and g[:3].abs().sum() > 0 and torch.equal(g[3:], torch.zeros_like(g[3:]))
+    assert torch.equal(model.out.bias.grad[3:], torch.zeros(3))
+    # a whole run over a folder without forces and one with them stays finite
+    res, *_ = _fit(list(sensors), epochs=1, arch="simple_cnn")
+    assert all(np.isfinite(h["train_loss"]) for h in res.history)
+    assert set(res.meta.metrics["val_mae"]) == {"z", "Rx", "Ry", "Fx", "Fy", "Fz"}
+
+
+def test_unfreeze_schedule_for_a_pretrained_tacvit(sensors, tmp_path):
+    from transformers import ViTConfig, ViTModel
+
+    cfg = ViTConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=32,
+                    patch_size=16, num_channels=1)
+    torch.manual_seed(0)
+    vit = ViTModel(cfg, add_pooling_layer=False)
+    vit.save_pretrained(tmp_path / "snap")
+    res, *_ = _fit(list(sensors), epochs=3, arch="tacvit_test", pretrained=str(tmp_path / "snap"),
+                   unfreeze="head:0,lora:1,blocks1:2", merge_lora=False, patience=5, out_dir=str(tmp_path / "run"))
+    assert res.meta.pretrained == str((tmp_path / "snap").resolve())
+    assert [h["groups"] for h in res.history] == [["head"], ["head", "lora"], ["head", "lora", "blocks1"]]
+    # the last epoch's weights (the resume state; the returned model is the best epoch's)
+    from training.trainer import read_resume_state
+
+    _, tensors = read_resume_state(tmp_path / "run")
+    last = {k[len("model.encoder.model."):]: v for k, v in tensors.items() if k.startswith("model.encoder.model.")}
+    # block 0 and the embeddings were never unfrozen: still the snapshot's weights; block 1 and LoRA trained
+    assert torch.equal(last["layers.0.attention.q_proj.base_layer.weight"], vit.layers[0].attention.q_proj.weight)
+    assert torch.equal(last["embeddings.patch_embeddings.projection.weight"], vit.embeddings.patch_embeddings.projection.weight)
+    assert not torch.equal(last["layers.1.mlp.fc1.weight"], vit.layers[1].mlp.fc1.weight)
+    assert last["layers.0.attention.q_proj.lora_B.default.weight"].abs().sum() > 0
+    assert res.meta.training["unfreeze"] == [["head", 0], ["lora", 1], ["blocks1", 2]]
+    with pytest.raises(TrainError, match="epoch 0"):
+        parse_unfreeze("lora:1,all:3")
+    with pytest.raises(TrainError):
+        _fit(list(sensors), epochs=1, arch="simple_cnn", unfreeze="head:0,lora:1")
+
+
+# ---------------------------------------------------------------- clear errors
+def _cli_error(args, capsys):
+    rc = train_main(args)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and "error:" in err
+    return err
+
+
+def test_cli_errors_are_one_line_and_exit_2(sensors, tmp_path, capsys):
+    tip_a, _ = sensors
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "no targets" in _cli_error(["--arch", "simple_cnn", "--data", str(empty), "--out", str(tmp_path / "o")], capsys)
+
+    nolabels = tmp_path / "nolabels"
+    (nolabels / "processed_images").mkdir(parents=True)
+    (nolabels / "targets_images.csv").write_text("sensor_image,object_label\nimage_1.png,surface\n")
+    assert "none of the target columns" in _cli_error(["--arch", "simple_cnn", "--data", str(nolabels), "--out", str(tmp_path / "o")], capsys)
+
+    broken = make_sensor_folder(tmp_path / "broken", n=4)
+    (broken / "processed_images" / "image_3.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
+    assert "image_3.png" in _cli_error(["--arch", "simple_cnn", "--data", str(broken), "--out", str(tmp_path / "o"), "--no-progress"], capsys)
+
+    assert "Q" in _cli_error(["--arch", "simple_cnn", "--data", str(tip_a), "--out", str(tmp_path / "o"), "--targets", "z,Q"], capsys)
+    assert "config.json" in _cli_error(["--arch", "tacvit_test", "--data", str(tip_a), "--out", str(tmp_path / "o"),
+                                        "--pretrained", str(tmp_path / "missing")], capsys)
+    assert "unfreeze" in _cli_error(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(tmp_path / "o"),
+                                     "--unfreeze", "lora:0", "--no-progress"], capsys)
+    assert "resume" in _cli_error(["--resume", str(tmp_path / "never")], capsys)
+
+
+def test_help_lists_the_architectures(capsys):
+    with pytest.raises(SystemExit) as e:
+        train_main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for name in ("simple_cnn", "tacvit_b16_224", "tacvit_s16_128", "tacvit_ti16_128", "tacvit_test"):
+        assert name in out
+
+
+# ---------------------------------------------------------------- distribution shift
+def test_shift_score_flags_frames_unlike_the_training_sensor(tmp_path):
+    # enough held-out frames (60) for the calibration to mean something
+    tip = make_sensor_folder(tmp_path / "tip", n=120, seed=3, size=32)
+    fs = load_folders([tip], size=32)
+    tr, va = make_parts(fs, 0.5, 0)
+    res = fit(TrainConfig(arch="tacvit_test", epochs=2, batch_size=16, progress=False), tr, va, merged_target_spec(fs), fs[0].preprocess)
+    assert res.meta.reference["heldout_source"] == "val" and len(res.meta.reference["heldout_distances"]) == 60
+    p = Predictor(res.model, res.meta)
+    rng = np.random.default_rng(7)
+    fresh = np.stack([p.preprocess(draw_tactip(rng.uniform(1, 5), rng.uniform(-25, 25), rng.uniform(-25, 25), size=32))
+                      for _ in range(12)])
+    same = p.shift_score(fresh)
+    inv = p.shift_score(255 - fresh)
+    rnd = p.shift_score((rng.random(fresh.shape) > 0.5).astype(np.uint8) * 255)
+    assert same["level"] == "in-distribution", same
+    assert 0.7 < same["score"] < same["details"]["thresholds"]["shifted"]
+    for other in (inv, rnd):
+        assert other["level"] == "far", other
+        assert other["score"] > 1.5 * same["score"]
+    assert inv["details"]["white_fraction"]["z"] > 5
+    # calibration: thresholds come from held-out batches of the same size, so they tighten with more frames
+    assert p.shift_score(fresh[:1])["details"]["thresholds"]["shifted"] > same["details"]["thresholds"]["shifted"]

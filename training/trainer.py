@@ -1,0 +1,550 @@
+"""Training TacViT and the baseline CNN on TacTip sensor folders: the library behind ``tactile-train``.
+
+Usage from code (the experiments use this)::
+
+    folders = load_folders(["data/sensor_a"], targets=None, size=128)
+    train_parts, val_parts = make_parts(folders, val_fraction=0.2, seed=0)
+    spec = merged_target_spec(folders)
+    result = fit(TrainConfig(arch="simple_cnn", epochs=30), train_parts, val_parts, spec, folders[0].preprocess)
+    save_checkpoint(result.model, result.meta, "ckpt/")
+
+What training does, and why:
+- the loss is MSE on targets normalised to [-1, 1] by the data's declared ranges, masked so a target a
+  folder does not label (e.g. forces on the real sets) contributes neither loss nor gradient;
+- AdamW; early stopping on the validation mean normalised MAE (every target weighs the same whatever its
+  unit) with patience, keeping the best epoch's weights; the learning rate halves when validation stalls;
+- gradual unfreezing (pretrained encoders): head first, then LoRA, then the last encoder blocks, then
+  everything, on an epoch schedule; patience restarts whenever a new group is unfrozen, so early stopping
+  cannot end a run in a frozen phase. From scratch everything trains from epoch 0 (a frozen random
+  encoder is noise);
+- determinism: every random draw of an epoch (shuffle order, augmentation shifts, dropout) is reseeded
+  from (seed, epoch), and deterministic algorithms are requested, so two runs with the same seed give
+  identical weights and a resumed run continues exactly as the uninterrupted one would (the resume state
+  therefore needs no generator states: they are a function of the seed and the epoch);
+- resumable: after every epoch the model, optimizer, scheduler, best weights and counters are written to
+  ``<out>/resume/`` as safetensors (tensors, optimizer state flattened) + JSON (everything else), never
+  pickle; ``state.json`` is replaced atomically last, so a crash leaves the previous epoch's state.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Literal, Sequence
+
+import numpy as np
+
+from tactile.checkpoint import CheckpointMeta, _fsync_write
+from tactile.dataset import DatasetError, SensorFolder, TactileDataset, folder_fingerprint, read_sensor_folder, split_indices
+from tactile.preprocess import PreprocessParams
+from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec
+
+RESUME_DIR = "resume"
+RESUME_FORMAT = 1
+
+
+class TrainError(ValueError):
+    """A training request that cannot be carried out (bad schedule, mismatched resume state, ...)."""
+
+
+@dataclass
+class TrainConfig:
+    arch: str = "simple_cnn"
+    # Extra constructor config for the architecture (dropout, lora_r, head_hidden, ...).
+    model: dict = field(default_factory=dict)
+    # Local folder with a ViT snapshot to initialise the encoder from; None = from scratch.
+    pretrained: str | None = None
+    # Upper bound: early stopping usually ends first. ~40 epochs of 2400 frames converge the CNN.
+    epochs: int = 40
+    # 32 is the Bristol group's batch size; small batches also regularise on a few thousand frames.
+    batch_size: int = 32
+    # None = 1e-3 for the CNN and for head/LoRA fine-tuning of a pretrained encoder, 3e-4 for a ViT trained
+    # from scratch (transformers from scratch diverge at 1e-3 with AdamW and no warm-up).
+    lr: float | None = None
+    # AdamW's default; not applied to biases, norms, position embeddings or the CLS token.
+    weight_decay: float = 0.01
+    # Learning-rate multiplier for the encoder's own (non-LoRA) weights. None = 0.1 when pretrained (keep
+    # what was learnt), 1.0 from scratch.
+    encoder_lr_mult: float | None = None
+    # "group:epoch,..." e.g. "head:0,lora:2,blocks4:5,all:8"; None = that for pretrained TacViT, "all:0" otherwise.
+    unfreeze: str | None = None
+    # "bf16" = torch.autocast on CPU (AMX/AVX512-BF16 machines run matmuls ~2x faster); weights stay fp32.
+    precision: Literal["fp32", "bf16"] = "fp32"
+    # Epochs without a better validation score before stopping; 8 lets the halved LR have an effect.
+    patience: int = 8
+    # Halve the LR after this many epochs without improvement (ReduceLROnPlateau).
+    lr_patience: int = 3
+    seed: int = 0
+    # Recorded in the checkpoint; the split itself is made by make_parts.
+    val_fraction: float = 0.2
+    # Random translation augmentation in pixels (0 = off); the pins move, their deformation does not.
+    max_shift: int = 0
+    # Torch CPU threads; None = all cores.
+    threads: int | None = None
+    # DataLoader workers; 0 is right here: frames are cached in memory, and it keeps runs deterministic.
+    workers: int = 0
+    # Fold LoRA into the encoder for the returned (served) model; the resume state keeps the adapters.
+    merge_lora: bool = True
+    # Frames used for the distribution-shift reference statistics (more = slower for big ViTs).
+    reference_frames: int = 1000
+    # Where the resume state goes after each epoch; None = no resume state.
+    out_dir: str | None = None
+    progress: bool = True
+
+
+@dataclass
+class TrainResult:
+    model: object
+    meta: CheckpointMeta
+    history: list[dict]
+    best_epoch: int
+
+
+# -- data -------------------------------------------------------------------------------------------
+
+
+def load_folders(dirs: Sequence[str | Path], targets: Sequence[str] | None = None, size: int = 128, limit: int | None = None) -> list[SensorFolder]:
+    """Read each sensor folder (labels and frame list; frames are decoded later)."""
+    if not dirs:
+        raise DatasetError("no data folders given")
+    names = tuple(targets) if targets else DEFAULT_TARGET_NAMES
+    return [read_sensor_folder(d, targets=names, size=size, limit=limit) for d in dirs]
+
+
+def make_parts(folders: Sequence[SensorFolder], val_fraction: float, seed: int):
+    """A seeded per-folder split, so every sensor is represented in validation."""
+    train, val = [], []
+    for f in folders:
+        if len(f) == 0:
+            raise DatasetError(f"{f.root}: no frames")
+        tr, va = split_indices(len(f), val_fraction, seed)
+        train.append((f, tr))
+        if len(va):
+            val.append((f, va))
+    return train, val
+
+
+_FINGERPRINTS: dict[tuple, str] = {}
+
+
+def _fingerprint(root: Path) -> str:
+    """folder_fingerprint, cached per process for unchanged folders (experiments train many times)."""
+    root = root.resolve()
+    stamp = tuple(sorted((p.name, p.stat().st_mtime_ns) for p in root.iterdir() if p.is_file()))
+    key = (str(root), stamp)
+    if key not in _FINGERPRINTS:
+        _FINGERPRINTS[key] = folder_fingerprint(root)
+    return _FINGERPRINTS[key]
+
+
+def code_version() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        if out.returncode == 0 and re.fullmatch(r"[0-9a-f]{40}", out.stdout.strip()):
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return f"tactile-serving {version('tactile-serving')}"
+    except PackageNotFoundError:
+        import tactile
+
+        return f"tactile {tactile.__version__}"
+
+
+# -- unfreezing -------------------------------------------------------------------------------------
+
+
+def parse_unfreeze(schedule: str) -> list[tuple[str, int]]:
+    """``"head:0,lora:2,blocks4:5,all:8"`` -> ``[("head", 0), ("lora", 2), ...]`` sorted by epoch."""
+    out = []
+    for item in (s.strip() for s in schedule.split(",")):
+        if not item:
+            continue
+        m = re.fullmatch(r"([A-Za-z]+\d*):(\d+)", item)
+        if not m:
+            raise TrainError(f"unfreeze schedule item {item!r} is not GROUP:EPOCH (e.g. head:0,lora:2,blocks4:5,all:8)")
+        out.append((m.group(1), int(m.group(2))))
+    if not out:
+        raise TrainError("empty unfreeze schedule")
+    out.sort(key=lambda ge: ge[1])
+    if out[0][1] != 0:
+        raise TrainError(f"unfreeze schedule {schedule!r} trains nothing at epoch 0; start a group at 0 (e.g. head:0)")
+    return out
+
+
+def default_unfreeze(model) -> str:
+    if getattr(model, "pretrained_from", None) is None:
+        return "all:0"
+    k = min(4, int(model.config.get("num_layers", 4)))
+    if getattr(model, "has_lora", False):
+        return f"head:0,lora:2,blocks{k}:5,all:8"
+    return f"head:0,blocks{k}:3,all:6"
+
+
+def _apply_unfreeze(model, schedule, epoch: int, groups: dict[str, set[str]]) -> list[str]:
+    active = [g for g, e in schedule if e <= epoch]
+    trainable = set().union(*(groups[g] for g in active))
+    for n, p in model.named_parameters():
+        p.requires_grad_(n in trainable)
+    return active
+
+
+# -- optimiser --------------------------------------------------------------------------------------
+
+
+def _no_decay(name: str, p) -> bool:
+    return p.ndim < 2 or "position_embeddings" in name or "cls_token" in name
+
+
+def _param_groups(model, lr: float, encoder_lr_mult: float, weight_decay: float):
+    fast = set(model.param_group("head"))
+    fast |= {n for n, _ in model.named_parameters() if "lora_" in n}
+    buckets: dict[tuple[bool, bool], list] = {}
+    for n, p in model.named_parameters():
+        buckets.setdefault((n in fast, _no_decay(n, p)), []).append(p)
+    groups = []
+    for (is_fast, no_decay), params in sorted(buckets.items()):
+        groups.append({"params": params, "lr": lr * (1.0 if is_fast else encoder_lr_mult), "weight_decay": 0.0 if no_decay else weight_decay})
+    return groups
+
+
+def _flatten_optimizer(opt) -> tuple[dict, dict]:
+    import torch
+
+    sd = opt.state_dict()
+    tensors, extra = {}, {}
+    for idx, st in sd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"opt.{idx}.{k}"] = v.detach().contiguous()
+            else:
+                extra.setdefault(str(idx), {})[k] = v
+    return tensors, {"param_groups": sd["param_groups"], "extra": extra}
+
+
+def _unflatten_optimizer(tensors: dict, info: dict) -> dict:
+    state: dict[int, dict] = {}
+    for key, v in tensors.items():
+        if key.startswith("opt."):
+            _, idx, k = key.split(".", 2)
+            state.setdefault(int(idx), {})[k] = v
+    for idx, st in info.get("extra", {}).items():
+        state.setdefault(int(idx), {}).update(st)
+    return {"state": state, "param_groups": info["param_groups"]}
+
+
+# -- resume state -----------------------------------------------------------------------------------
+
+
+def write_resume_state(out_dir: Path, tensors: dict, info: dict) -> Path:
+    """Tensors to a new ``state-EPOCH.safetensors``, then ``state.json`` naming it, replaced atomically."""
+    from safetensors.torch import save
+
+    d = Path(out_dir) / RESUME_DIR
+    d.mkdir(parents=True, exist_ok=True)
+    name = f"state-{info['epoch']:04d}.safetensors"
+    _fsync_write(d / name, save({k: v.contiguous() for k, v in tensors.items()}))
+    _fsync_write(d / "state.json", (json.dumps({**info, "tensors": name}, indent=1) + "\n").encode())
+    for old in d.glob("state-*.safetensors"):
+        if old.name != name:
+            old.unlink(missing_ok=True)
+    return d
+
+
+def read_resume_state(ckpt_dir: str | Path) -> tuple[dict, dict]:
+    from tactile.checkpoint import CheckpointError, read_weights
+
+    d = Path(ckpt_dir)
+    if (d / RESUME_DIR).is_dir():
+        d = d / RESUME_DIR
+    state_json = d / "state.json"
+    if not state_json.is_file():
+        raise TrainError(f"{ckpt_dir}: no resume state ({RESUME_DIR}/state.json); was it written by tactile-train?")
+    try:
+        info = json.loads(state_json.read_text())
+    except json.JSONDecodeError as e:
+        raise TrainError(f"{state_json}: not valid JSON ({e})") from None
+    if info.get("format") != RESUME_FORMAT:
+        raise TrainError(f"{state_json}: resume format {info.get('format')!r} is not supported")
+    try:
+        tensors = read_weights(d / info["tensors"])
+    except CheckpointError as e:
+        raise TrainError(f"resume state: {e}") from None
+    return info, tensors
+
+
+# -- the loop ---------------------------------------------------------------------------------------
+
+
+def _epoch_seed(seed: int, epoch: int) -> int:
+    return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
+
+
+def _masked_mse(pred, y, mask):
+    err = (pred - y) ** 2 * mask
+    return err.sum() / mask.sum().clamp_min(1.0)
+
+
+def _validate(model, dataset: TactileDataset, precision: str, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Per-target normalised MAE over labelled val frames, and the number of labelled frames per target."""
+    import torch
+
+    from tactile.preprocess import to_tensor
+
+    model.eval()
+    abs_sum = np.zeros(len(dataset.spec.names))
+    count = np.zeros(len(dataset.spec.names))
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        for i in range(0, len(dataset), batch):
+            out = model(to_tensor(dataset.images[i : i + batch])).float().numpy()
+            m = dataset.mask[i : i + batch]
+            abs_sum += (np.abs(out - dataset.targets[i : i + batch]) * m).sum(0)
+            count += m.sum(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return abs_sum / count, count
+
+
+def fit(
+    cfg: TrainConfig,
+    train_parts,
+    val_parts,
+    spec: TargetSpec,
+    params: PreprocessParams,
+    *,
+    resume_from: str | Path | None = None,
+    parent: str | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
+) -> TrainResult:
+    """Train ``cfg.arch`` on ``train_parts``, early-stop on ``val_parts``; returns the best model and its meta.
+
+    ``parts`` are ``[(SensorFolder, indices)]``. ``params`` is the checkpoint's preprocessing (each folder's
+    own params, at ``params.size``, are used to read its frames). ``resume_from`` is a folder holding a
+    resume state written by an earlier ``fit`` with the same data.
+    """
+    import torch
+    from tqdm.auto import tqdm
+
+    from tactile.models import create_model, merge_lora
+    from tactile.predictor import Predictor
+    from training.evaluate import evaluate
+
+    if cfg.precision not in ("fp32", "bf16"):
+        raise TrainError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
+    if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.patience < 1:
+        raise TrainError("epochs, batch size and patience must be >= 1")
+    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    deterministic_before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.manual_seed(cfg.seed)  # model initialisation
+    t_start = time.monotonic()
+    try:
+        train_ds = TactileDataset(train_parts, spec, params, max_shift=cfg.max_shift, seed=cfg.seed, progress=cfg.progress)
+        val_ds = TactileDataset(val_parts, spec, params, progress=cfg.progress)
+        if len(train_ds) == 0:
+            raise DatasetError("no training frames")
+        if not train_ds.mask.any():
+            raise DatasetError(f"no training frame labels any of the targets {list(spec.names)}")
+
+        state_info, state_tensors = (None, None)
+        if resume_from is not None:
+            state_info, state_tensors = read_resume_state(resume_from)
+            if state_info["arch"] != cfg.arch:
+                raise TrainError(f"resume state is for {state_info['arch']}, not {cfg.arch}")
+            if list(state_info["spec"]["names"]) != list(spec.names):
+                raise TrainError(f"resume state predicts {state_info['spec']['names']}, not {list(spec.names)}")
+            model = create_model(cfg.arch, **state_info["model_config"])
+            model.pretrained_from = state_info.get("pretrained_from")
+            model.load_state_dict({k[6:]: v for k, v in state_tensors.items() if k.startswith("model.")}, strict=True)
+        else:
+            extra = dict(cfg.model)
+            if cfg.pretrained is not None:
+                extra["pretrained"] = cfg.pretrained
+            model = create_model(cfg.arch, num_targets=len(spec.names), image_size=params.size, **extra)
+            if not hasattr(model, "pretrained_from"):
+                model.pretrained_from = None
+        pretrained = model.pretrained_from
+        schedule_text = cfg.unfreeze or default_unfreeze(model)
+        schedule = parse_unfreeze(schedule_text)
+        try:
+            groups = {g: set(model.param_group(g)) for g, _ in schedule}
+        except ValueError as e:
+            raise TrainError(f"unfreeze schedule {schedule_text!r}: {e}") from None
+        lr = cfg.lr if cfg.lr is not None else (1e-3 if (pretrained is not None or not cfg.arch.startswith("tacvit")) else 3e-4)
+        enc_mult = cfg.encoder_lr_mult if cfg.encoder_lr_mult is not None else (0.1 if pretrained is not None else 1.0)
+
+        opt = torch.optim.AdamW(_param_groups(model, lr, enc_mult, cfg.weight_decay), lr=lr)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
+        history: list[dict] = []
+        best_score, best_epoch, bad, start = float("inf"), -1, 0, 0
+        best_state = None
+        wall_before = 0.0
+        if state_info is not None:
+            opt.load_state_dict(_unflatten_optimizer(state_tensors, state_info["optimizer"]))
+            sched.load_state_dict(state_info["scheduler"])
+            best_state = {k[5:]: v for k, v in state_tensors.items() if k.startswith("best.")}
+            best_score, best_epoch, bad = state_info["best_score"], state_info["best_epoch"], state_info["bad_epochs"]
+            start, history, wall_before = state_info["epoch"], state_info["history"], state_info.get("wall_s", 0.0)
+            if best_state is None or not best_state:
+                raise TrainError("resume state has no best weights")
+
+        scale = spec.scale()
+        names = list(spec.names)
+        loader_gen = torch.Generator()
+        loader = torch.utils.data.DataLoader(
+            train_ds, batch_size=cfg.batch_size, shuffle=True, generator=loader_gen, num_workers=cfg.workers, drop_last=False
+        )
+        active_before = [g for g, e in schedule if e < start]
+        bar = tqdm(range(start, cfg.epochs), desc=f"train {cfg.arch}", unit="epoch", initial=start, total=cfg.epochs,
+                   disable=not cfg.progress, dynamic_ncols=True)
+        stopped_early = False
+        for epoch in bar:
+            t0 = time.monotonic()
+            active = _apply_unfreeze(model, schedule, epoch, groups)
+            if active != active_before and epoch > 0:
+                bad = 0  # a newly unfrozen group gets a fresh patience budget
+            active_before = active
+            # Every random draw of this epoch comes from (seed, epoch): reproducible and resumable.
+            es = _epoch_seed(cfg.seed, epoch)
+            torch.manual_seed(es)
+            loader_gen.manual_seed(es)
+            train_ds._rng = np.random.default_rng(es)  # TactileDataset's augmentation generator
+
+            model.train()
+            loss_sum, n_seen = 0.0, 0
+            batches = tqdm(loader, desc=f"epoch {epoch + 1}", unit="batch", leave=False, disable=not cfg.progress, dynamic_ncols=True)
+            for x, y, mask, _ in batches:
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+                    out = model(x)
+                loss = _masked_mse(out.float(), y, mask)
+                if not torch.isfinite(loss):
+                    raise TrainError(f"training diverged at epoch {epoch + 1} (loss {loss.item()}); lower --lr")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                loss_sum += loss.item() * len(x)
+                n_seen += len(x)
+                batches.set_postfix(loss=f"{loss.item():.4f}")
+            train_loss = loss_sum / max(n_seen, 1)
+
+            if len(val_ds):
+                mae_norm, counts = _validate(model, val_ds, cfg.precision)
+                labelled = counts > 0
+                score = float(np.mean(mae_norm[labelled]))
+                val_mae = {n: float(mae_norm[j] * scale[j]) for j, n in enumerate(names) if labelled[j]}
+            else:  # no validation frames: the training loss is all there is
+                score, val_mae = train_loss, {}
+            improved = score < best_score
+            if improved:
+                best_score, best_epoch, bad = score, epoch, 0
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            else:
+                bad += 1
+            sched.step(score)
+            rec = {
+                "epoch": epoch + 1, "train_loss": train_loss, "val_score": score, "val_mae": val_mae,
+                "lr": opt.param_groups[0]["lr"], "groups": active, "seconds": round(time.monotonic() - t0, 3),
+                "img_per_s": round(n_seen / max(time.monotonic() - t0, 1e-9), 1),
+            }
+            history.append(rec)
+            maes = " ".join(f"{n} {v:.3g}{spec.units[n]}" for n, v in val_mae.items())
+            bar.set_postfix_str(f"loss {train_loss:.4f} | val {maes}")
+            if cfg.progress:
+                tqdm.write(f"epoch {epoch + 1}/{cfg.epochs} loss {train_loss:.4f} val score {score:.4f} {maes}{' *' if improved else ''}")
+            if cfg.out_dir is not None:
+                tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+                tensors.update({f"best.{k}": v for k, v in best_state.items()})
+                opt_tensors, opt_info = _flatten_optimizer(opt)
+                tensors.update(opt_tensors)
+                write_resume_state(Path(cfg.out_dir), tensors, {
+                    "format": RESUME_FORMAT, "epoch": epoch + 1, "best_score": best_score, "best_epoch": best_epoch,
+                    "bad_epochs": bad, "history": history, "arch": cfg.arch, "model_config": model.config,
+                    "pretrained_from": pretrained, "cfg": asdict(cfg), "spec": spec.model_dump(mode="json"),
+                    "params": params.model_dump(mode="json"), "optimizer": opt_info, "scheduler": sched.state_dict(),
+                    "data": _parts_record(train_parts, val_parts), "parent": parent,
+                    "wall_s": wall_before + time.monotonic() - t_start,
+                })
+            if on_epoch is not None:
+                on_epoch(rec)
+            if bad >= cfg.patience:
+                stopped_early = True
+                if cfg.progress:
+                    tqdm.write(f"early stop: no better validation score for {cfg.patience} epochs; best epoch {best_epoch + 1}")
+                break
+        bar.close()
+        if best_state is None:
+            raise TrainError(f"resume state already covers {start} epochs; ask for more than {start} with --epochs")
+
+        model.load_state_dict(best_state)
+        if cfg.merge_lora:
+            merge_lora(model)
+        model.eval()
+        wall = wall_before + time.monotonic() - t_start
+        training = {
+            "epochs_max": cfg.epochs, "epochs_run": len(history), "best_epoch": best_epoch + 1, "stopped_early": stopped_early,
+            "batch_size": cfg.batch_size, "lr": lr, "weight_decay": cfg.weight_decay, "encoder_lr_mult": enc_mult,
+            "unfreeze": [[g, e] for g, e in schedule], "unfreeze_text": schedule_text, "precision": cfg.precision,
+            "patience": cfg.patience, "lr_patience": cfg.lr_patience, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
+            "max_shift": cfg.max_shift, "threads": torch.get_num_threads(), "wall_s": round(wall, 1),
+            "torch": torch.__version__, "history": history, "model_overrides": cfg.model,
+        }
+        provenance = {
+            "data": _data_provenance(train_parts, val_parts),
+            "seed": cfg.seed,
+            "code_version": code_version(),
+            "parent": parent,
+        }
+        meta = CheckpointMeta(
+            arch=cfg.arch, config=json.loads(json.dumps(model.config)), preprocess=params, targets=spec,
+            pretrained=pretrained, lora_merged=bool(model.config.get("lora_merged", False)),
+            training=training, provenance=provenance,
+        )
+        predictor = Predictor(model, meta)
+        eval_ds = val_ds if len(val_ds) else train_ds
+        ev = evaluate(predictor, eval_ds)
+        key = "val_mae" if len(val_ds) else "train_mae"
+        metrics = {
+            key: ev.mae,
+            "val_frames": len(val_ds),
+            "train_frames": len(train_ds),
+            "val_score": float(best_score),
+            "units": dict(spec.units),
+        }
+        reference = predictor.build_reference(train_ds.images, val_ds.images if len(val_ds) else None,
+                                              max_frames=cfg.reference_frames, seed=cfg.seed)
+        meta = meta.model_copy(update={"metrics": metrics, "reference": reference})
+        return TrainResult(model, meta, history, best_epoch + 1)
+    finally:
+        torch.use_deterministic_algorithms(deterministic_before)
+
+
+def _parts_record(train_parts, val_parts) -> list[dict]:
+    rec: dict[str, dict] = {}
+    for kind, parts in (("train", train_parts), ("val", val_parts)):
+        for folder, idx in parts:
+            root = Path(folder.root).resolve()
+            r = rec.setdefault(str(root), {"path": str(root), "sha256": _fingerprint(root), "train": [], "val": []})
+            r[kind] = [int(i) for i in idx]
+    return list(rec.values())
+
+
+def _data_provenance(train_parts, val_parts) -> list[dict]:
+    out: dict[str, dict] = {}
+    for kind, parts in (("train_frames", train_parts), ("val_frames", val_parts)):
+        for folder, idx in parts:
+            root = Path(folder.root).resolve()
+            r = out.setdefault(str(root), {
+                "path": str(root), "sensor_id": folder.sensor_id, "sha256": _fingerprint(root),
+                "frames": 0, "train_frames": 0, "val_frames": 0, "targets": list(folder.present),
+            })
+            r[kind] += len(idx)
+            r["frames"] += len(idx)
+    return list(out.values())
