@@ -1,0 +1,104 @@
+"""``tactile-experiments``: run the paper's protocols, rebuild tables and figures, list the planned runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from training.experiments.profiles import PROFILES, get_profile
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="The paper's protocols (Tr1-Te1, Tr5-Te1, Tr4-TeU, real cross-sensor) with tables, figures and a report.")
+
+_PROFILE_HELP = "; ".join(f"{p.name}: {p.description}" for p in PROFILES.values())
+
+
+def _profile(name: str):
+    try:
+        return get_profile(name)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--profile") from None
+
+
+@app.command()
+def run(
+    profile: str = typer.Option("smoke", "--profile", help=_PROFILE_HELP),
+    out: Path = typer.Option(..., "--out", help="study folder (data, runs, tables, figures, report.md)"),
+    force: bool = typer.Option(False, "--force", help="re-run finished runs (and the pretraining) instead of skipping them"),
+    only: Optional[str] = typer.Option(None, "--only", help="run ids matching these comma-separated patterns, e.g. 'sim/Tr4-TeU/*'"),
+    real_data: Optional[Path] = typer.Option(None, "--real-data", help="folder with the real sensor folders "
+                                             "(default $TACTILE_REAL_DATA or ../shared/data/tactip_real)"),
+    pretrained: Optional[Path] = typer.Option(None, "--pretrained", help="local ImageNet ViT snapshot (paper profile)"),
+    publish_best: Optional[str] = typer.Option(None, "--publish-best", help="publish each family's best run as NAME-<family>"),
+    publish_from: str = typer.Option("sim/Tr5-Te1/*", "--publish-from", help="which runs --publish-best chooses among"),
+    store: Optional[Path] = typer.Option(None, "--store", help="model store folder for --publish-best", envvar="TACTILE_STORE"),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default: all cores)"),
+) -> None:
+    """Run (or resume) a study and write its tables, figures and report."""
+    from training.experiments.runner import StudyError, StudyOptions, default_real_root, run_study
+
+    prof = _profile(profile)
+    if pretrained is not None and not pretrained.is_dir():
+        raise typer.BadParameter(f"{pretrained}: not a folder (expected a local ViT snapshot)", param_hint="--pretrained")
+    opts = StudyOptions(out=out, force=force, only=only, real_root=real_data or default_real_root(), pretrained=pretrained,
+                        publish_best=publish_best, publish_from=publish_from, store=store, threads=threads)
+    try:
+        run_study(prof, opts)
+    except StudyError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+
+
+@app.command()
+def report(
+    profile: str = typer.Option("smoke", "--profile"),
+    out: Path = typer.Option(..., "--out", help="an existing study folder"),
+    real_data: Optional[Path] = typer.Option(None, "--real-data"),
+) -> None:
+    """Rebuild tables, figures and report.md from the finished runs, training nothing."""
+    from training.experiments.protocols import plan_units, read_metrics
+    from training.experiments.runner import PRETRAIN_DIR, _console, default_real_root, finish_outputs
+    from training.pretrain import load_meta
+
+    prof = _profile(profile)
+    metrics = read_metrics(out)
+    if not metrics:
+        raise typer.BadParameter(f"{out}: no finished runs (runs/**/metrics.json)", param_hint="--out")
+    sim = sorted({s for m in metrics if m["domain"] == "sim" for s in m["train_sensors"]})
+    real_root = real_data or default_real_root()
+    real = [s for s in prof.real.sensors if (real_root / s).is_dir() or any(s in m["train_sensors"] for m in metrics)]
+    units = plan_units(prof, sim, real)
+    finish_outputs(prof, units, out, metrics, load_meta(out / PRETRAIN_DIR) or None,
+                   {"device": "n/a (report only)", "cpu_count": None, "wall_s": 0, "runs_done_now": 0,
+                    "runs_skipped": len(metrics), "real_sensors": real})
+    _console().print(f"wrote {out / 'report.md'}")
+
+
+@app.command("list")
+def list_runs(
+    profile: str = typer.Option("smoke", "--profile"),
+    out: Optional[Path] = typer.Option(None, "--out", help="a study folder, to mark finished runs"),
+    sim_sensors: int = typer.Option(None, help="override the number of simulated fingertips"),
+) -> None:
+    """List a profile's planned runs (and which are finished in --out)."""
+    from rich.table import Table
+
+    from training.experiments.protocols import plan_units
+    from training.experiments.runner import _console
+
+    prof = _profile(profile)
+    n = sim_sensors or prof.sim.sensors
+    units = plan_units(prof, [f"sim_tip_{i}" for i in range(n)], list(prof.real.sensors))
+    t = Table(title=f"profile {prof.name}: {len(units)} runs")
+    for c in ("run id", "trains on", "evaluations", "done"):
+        t.add_column(c)
+    for u in units:
+        t.add_row(u.id, ", ".join(u.train_sensors), ", ".join(f"{e.protocol}:{e.test_sensor}" for e in u.evaluations),
+                  "yes" if out and u.done(out) else "")
+    _console().print(t)
+
+
+if __name__ == "__main__":
+    app()

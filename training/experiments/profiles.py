@@ -1,0 +1,184 @@
+"""Experiment profiles: how big each part of the study is, and why.
+
+A profile is a typed, frozen description of one whole study: the simulated hand's size, the real data
+used, the held-back splits, the model families with their architecture and training settings, and the
+tactile pretraining. ``smoke`` is for the test suite, ``cpu`` is the committed run on the 2-core
+development machine, ``paper`` is the paper's setting for a GPU machine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+# Protocol names, as the paper writes them.
+TR1_TE1 = "Tr1-Te1"  # train on one fingertip, test on its held-back frames
+TR5_TE1 = "Tr5-Te1"  # train on all five, test on each
+TR4_TEU = "Tr4-TeU"  # train on four, test on the unseen fifth
+SIM_PROTOCOLS = (TR1_TE1, TR5_TE1, TR4_TEU)
+REAL_OWN = "real Tr1-Te1"  # a real sensor alone, tested on its own held-back split
+REAL_CROSS = "real Tr1-TeU"  # trained on one real sensor, tested on the other one (the real unseen-sensor case)
+REAL_PROTOCOLS = (REAL_OWN, REAL_CROSS)
+ALL_PROTOCOLS = SIM_PROTOCOLS + REAL_PROTOCOLS
+REAL_SENSORS = ("franka_tactip_1", "cr_tactip")
+
+
+@dataclass(frozen=True)
+class SimData:
+    sensors: int = 5  # the paper's hand has five fingertips
+    per_sensor: int = 400  # labelled frames per fingertip
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class RealData:
+    sensors: tuple[str, ...] = REAL_SENSORS
+    limit: Optional[int] = None  # first N frames of each sensor (the sets are in random pose order)
+
+
+@dataclass(frozen=True)
+class Splits:
+    test_fraction: float = 0.25  # of each sensor's frames: never trained on, the same in every protocol
+    val_fraction: float = 0.1  # of the rest: early stopping
+
+
+@dataclass(frozen=True)
+class Family:
+    """One model family of the comparison."""
+
+    key: str  # short id used in run ids and file names
+    label: str  # shown in tables
+    arch: str  # registered architecture
+    config: dict = field(default_factory=dict)  # create_model overrides
+    train: dict = field(default_factory=dict)  # TrainConfig overrides
+    # Encoder initialisation: None = from scratch, "tactile" = this profile's tactile pretraining,
+    # "imagenet" = the --pretrained snapshot given on the command line.
+    init: Optional[str] = None
+    protocols: tuple[str, ...] = ALL_PROTOCOLS
+    role: str = "vit"
+    size: Optional[int] = None  # model input side; None = the profile's  # "cnn" = the baseline the TacViT/CNN ratios divide by
+
+
+@dataclass(frozen=True)
+class Pretrain:
+    sim_fingertips: int = 200
+    frames_per_fingertip: int = 30
+    use_real: bool = True  # real sensors' train+val frames, unlabelled (their test split is excluded)
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 1e-3
+    mask_ratio: float = 0.75
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    description: str
+    size: int  # model input side in pixels, for every family
+    sim: SimData
+    real: RealData
+    splits: Splits
+    families: tuple[Family, ...]
+    pretrain: Optional[Pretrain] = None
+    seed: int = 0
+    device: str = "auto"  # "auto" = cuda when available
+    plot_max_points: int = 3000  # scatter plots subsample beyond this many frames
+
+    def family(self, key: str) -> Family:
+        for f in self.families:
+            if f.key == key:
+                return f
+        raise KeyError(f"profile {self.name!r} has no family {key!r}; it has {[f.key for f in self.families]}")
+
+    def size_of(self, family: Family) -> int:
+        return family.size or self.size
+
+    @property
+    def baseline(self) -> Family:
+        return next(f for f in self.families if f.role == "cnn")
+
+
+# The CPU TacViT encoder: ViT-Ti width (192, 3 heads) at half its depth, patch 8 at 64 px (64 tokens).
+# Measured here (idle, batch 32, fwd+bwd): ViT-Ti/8 12 layers 72 img/s, 6 layers 135 img/s,
+# ViT-Ti/16 12 layers 116 img/s (but only 16 tokens at 64 px), 6 layers at 96 px 53 img/s.
+# Patch 8 keeps ~8 pins per patch row at 64 px; 6 layers halves the cost for little loss at this data size.
+CPU_VIT = {
+    "image_size": 64,
+    "patch_size": 8,
+    "hidden_size": 192,
+    "num_layers": 6,
+    "num_heads": 3,
+    "intermediate_size": 768,
+    # Full fine-tuning, no LoRA: adapters help when a big pretrained encoder must stay put; a 2.7M-parameter
+    # encoder trained from scratch or from our own MAE weights is cheap to train whole, and trains better so.
+    "lora_r": 0,
+}
+
+SMOKE = Profile(
+    name="smoke",
+    description="the test suite's end-to-end check: tiny data and models, 1 epoch; the numbers mean nothing",
+    size=32,
+    sim=SimData(sensors=5, per_sensor=40, seed=0),
+    real=RealData(limit=24),
+    splits=Splits(test_fraction=0.25, val_fraction=0.15),
+    families=(
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 32, "filters": 4, "fc_units": 16},
+               {"epochs": 1, "batch_size": 16}, role="cnn"),
+        Family("tacvit", "TacViT", "tacvit_test", {"image_size": 32}, {"epochs": 1, "batch_size": 16}),
+        Family("tacvit_pt", "TacViT (tactile-pretrained)", "tacvit_test", {"image_size": 32},
+               {"epochs": 1, "batch_size": 16}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
+    ),
+    pretrain=Pretrain(sim_fingertips=4, frames_per_fingertip=6, epochs=1, batch_size=16),
+)
+
+CPU = Profile(
+    name="cpu",
+    description="the committed run on the 2-core development machine (about 40 min idle, more when shared)",
+    size=64,
+    # 5 x 300 frames: 225 test-free frames per fingertip (202 train + 23 val); Tr4 trains on ~810.
+    # Measured through training.trainer here: the CPU TacViT ~95 img/s, the CNN ~215 img/s at 64 px when
+    # the machine is idle, about a third of that under `nice` while other jobs run.
+    sim=SimData(sensors=5, per_sensor=300, seed=0),
+    # 600 of each real sensor's 3000 frames (405 train, 45 val, 150 test): as long as half a Tr4 fold.
+    real=RealData(limit=600),
+    splits=Splits(test_fraction=0.25, val_fraction=0.1),
+    families=(
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, {"epochs": 15, "batch_size": 32}, role="cnn"),
+        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), {"epochs": 15, "batch_size": 32}),
+        # Pretrained TacViT only where the question is asked: the unseen sim fingertip and the unseen real sensor.
+        Family("tacvit_pt", "TacViT (tactile-pretrained)", "tacvit_ti16_128", dict(CPU_VIT),
+               {"epochs": 15, "batch_size": 32}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
+    ),
+    # 6000 frames of 200 random fingertips (+ ~900 real train/val frames), 8 epochs: ~3 min idle, since the
+    # MAE encoder sees only a quarter of the 64 patches.
+    pretrain=Pretrain(sim_fingertips=200, frames_per_fingertip=30, epochs=8, batch_size=64, lr=1e-3),
+)
+
+# The paper: ViT-B/16 at 224 px from google/vit-base-patch16-224 (local snapshot via --pretrained), LoRA on the
+# attention projections, gradual unfreezing, and the group's CNN at 128 px. Bigger hand, all real frames.
+PAPER = Profile(
+    name="paper",
+    description="the paper's setting (ViT-B/16 224 px, ImageNet init, LoRA + gradual unfreezing); for a GPU",
+    size=224,
+    sim=SimData(sensors=5, per_sensor=2000, seed=0),
+    real=RealData(limit=None),
+    splits=Splits(test_fraction=0.2, val_fraction=0.1),
+    families=(
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 128}, {"epochs": 100, "batch_size": 16}, role="cnn", size=128),
+        Family("tacvit", "TacViT", "tacvit_b16_224", {}, {"epochs": 50, "batch_size": 16}, init="imagenet"),
+    ),
+    pretrain=None,
+    device="auto",
+)
+
+PROFILES: dict[str, Profile] = {p.name: p for p in (SMOKE, CPU, PAPER)}
+
+
+def get_profile(name: str) -> Profile:
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}") from None
+
+
+__all__ = ["Profile", "Family", "SimData", "RealData", "Splits", "Pretrain", "PROFILES", "get_profile", "replace"]
