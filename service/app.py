@@ -33,7 +33,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         store = ModelStore(settings.store)
         registry = Registry(store, settings, app_metrics)
-        inference = Inference(settings)
+        inference = Inference(settings, app_metrics)
         app.state.store = store
         app.state.registry = registry
         app.state.inference = inference

@@ -18,6 +18,7 @@ import numpy as np
 from service.batcher import BatcherClosed, QueueFull
 from service.errors import ApiError, frame_error, unavailable
 from service.registry import Route
+from service.metrics import Metrics
 from service.settings import Settings
 from tactile.frames import FrameError, decode_frame
 
@@ -35,8 +36,9 @@ class InferenceResult:
 
 
 class Inference:
-    def __init__(self, settings: Settings):
+    def __init__(self, settings: Settings, metrics: Metrics | None = None):
         self.settings = settings
+        self.metrics = metrics
         self._pool = ThreadPoolExecutor(max_workers=settings.preprocess_threads, thread_name_prefix="preprocess")
 
     def close(self) -> None:
@@ -60,16 +62,18 @@ class Inference:
                 raise r
         return np.stack(results)
 
-    async def infer_frames(self, route: Route, frames: list[bytes], *, wait: bool = False) -> InferenceResult:
+    async def infer_frames(self, route: Route, frames: list[bytes], *, wait: bool = False, transport: str = "http") -> InferenceResult:
         """Frames (PNG/JPEG bytes) -> contact targets in units, through the route's model batcher.
 
         ``wait`` is for streams (wait for queue room); HTTP gets 503 + Retry-After at once when the queue is full.
         """
         t0 = time.perf_counter()
         processed = await self.prepare_frames(route.model.predictor, route.overrides, frames)
-        return await self.infer_processed(route, processed, wait=wait, t0=t0)
+        return await self.infer_processed(route, processed, wait=wait, t0=t0, transport=transport)
 
-    async def infer_processed(self, route: Route, processed: np.ndarray, *, wait: bool = False, t0: float | None = None):
+    async def infer_processed(
+        self, route: Route, processed: np.ndarray, *, wait: bool = False, t0: float | None = None, transport: str = "http"
+    ) -> InferenceResult:
         t0 = time.perf_counter() if t0 is None else t0
         model = route.model
         try:
@@ -80,6 +84,8 @@ class Inference:
             raise unavailable(
                 f"model {model.label} was just replaced by a reload; retry", self.settings.retry_after_s, code="reloaded"
             ) from None
+        if self.metrics is not None:
+            self.metrics.frames.labels(model.label, transport).inc(len(processed))
         predictor = model.predictor
         return InferenceResult(
             model=model.name,

@@ -11,7 +11,8 @@ import logging
 import sys
 import time
 
-_STANDARD = set(vars(logging.LogRecord("x", 0, "x", 0, "x", None, None))) | {"message", "asctime", "taskName"}
+# uvicorn adds "color_message" (the same text with ANSI colours) to its records: not wanted in JSON.
+_STANDARD = set(vars(logging.LogRecord("x", 0, "x", 0, "x", None, None))) | {"message", "asctime", "taskName", "color_message"}
 
 
 class JsonFormatter(logging.Formatter):

@@ -66,7 +66,7 @@ async def _infer(name: str, version: str | None, body: InferRequest, request: Re
     frames = _frames_of(body, settings)
     route = await _route(registry, name, version, body.parameters)
     tag_model(request, route.model.label)
-    result = await inference.infer_frames(route, frames)
+    result = await inference.infer_frames(route, frames, transport="oip")
     wanted = [o.name for o in body.outputs] if body.outputs else list(result.target_names)
     unknown = [w for w in wanted if w not in result.target_names]
     if unknown:

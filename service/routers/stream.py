@@ -202,7 +202,7 @@ class StreamSession:
         try:
             route = await self.registry.route_for_sensor(lane.sensor)
             model_label = route.model.label
-            result = await self.inference.infer_frames(route, [frame], wait=True)
+            result = await self.inference.infer_frames(route, [frame], wait=True, transport="ws")
         except ApiError as e:
             self.metrics.requests.labels(ENDPOINT, model_label, str(e.status)).inc()
             return {"seq": seq, "sensor": lane.sensor, "error": e.message, "code": e.code}
