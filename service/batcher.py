@@ -165,6 +165,11 @@ class Batcher:
                 await self._task
             except asyncio.CancelledError:
                 pass
+            # Frames a waiting stream queued behind the stop marker: tell their callers, never leave them hanging.
+            while not self._queue.empty():
+                item = self._queue.get_nowait()
+                if item is not _STOP and not item[1].done():
+                    item[1].set_exception(BatcherClosed(self.label))
         self._executor.shutdown(wait=False)
         if self._metrics:
             try:

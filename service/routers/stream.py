@@ -200,9 +200,16 @@ class StreamSession:
     async def _answer(self, lane: Lane, seq: int, frame: bytes, t0: float) -> dict:
         model_label = ""
         try:
-            route = await self.registry.route_for_sensor(lane.sensor)
-            model_label = route.model.label
-            result = await self.inference.infer_frames(route, [frame], wait=True, transport="ws")
+            for attempt in (1, 2):
+                route = await self.registry.route_for_sensor(lane.sensor)
+                model_label = route.model.label
+                try:
+                    result = await self.inference.infer_frames(route, [frame], wait=True, transport="ws")
+                    break
+                except ApiError as e:
+                    if e.code != "reloaded" or attempt == 2:
+                        raise
+                    # The version was swapped out under this frame: route it again, to the new one.
         except ApiError as e:
             self.metrics.requests.labels(ENDPOINT, model_label, str(e.status)).inc()
             return {"seq": seq, "sensor": lane.sensor, "error": e.message, "code": e.code}

@@ -1,0 +1,119 @@
+"""The dynamic batcher on its own: batches fill up to the limit, every caller gets its own frame's answer, the
+queue is bounded (all or nothing for HTTP), a model error reaches its callers only, and closing answers or refuses
+every frame (none is left hanging)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import numpy as np
+import pytest
+
+from service.batcher import Batcher, BatcherClosed, QueueFull
+
+
+def _images(values):
+    return np.stack([np.full((4, 4), v, np.uint8) for v in values])
+
+
+class Model:
+    """Answers each image with (its value, batch size) and can be held inside a call."""
+
+    def __init__(self):
+        self.batches: list[int] = []
+        self.gate = threading.Event()
+        self.gate.set()
+        self.fail_on: int | None = None
+
+    def __call__(self, images):
+        self.gate.wait(10)
+        if self.fail_on is not None and self.fail_on in images[:, 0, 0]:
+            raise RuntimeError("model blew up")
+        self.batches.append(len(images))
+        return np.stack([[float(img[0, 0]), float(len(images))] for img in images]).astype(np.float32)
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 20))
+
+
+def test_batches_fill_and_answers_go_to_their_callers():
+    async def main():
+        model = Model()
+        b = Batcher("m:1", model, max_batch_size=4, max_wait_s=0.05, queue_size=64)
+        b.start()
+        results = await asyncio.gather(*(b.submit(_images([v])) for v in range(10)))
+        await b.close()
+        return model, results
+
+    model, results = run(main())
+    assert [int(r[0, 0]) for r in results] == list(range(10))
+    assert max(model.batches) == 4 and sum(model.batches) == 10
+    assert len(model.batches) <= 4  # batched, not one call per frame
+
+
+def test_queue_full_is_all_or_nothing_and_streams_wait():
+    async def main():
+        model = Model()
+        b = Batcher("m:1", model, max_batch_size=1, max_wait_s=0.0, queue_size=3)
+        b.start()
+        model.gate.clear()
+        first = asyncio.create_task(b.submit(_images([1])))
+        await asyncio.sleep(0.05)  # taken by the batcher, held inside the model
+        queued = asyncio.create_task(b.submit(_images([2, 3])))
+        await asyncio.sleep(0.01)
+        with pytest.raises(QueueFull):
+            await b.submit(_images([4, 5]))  # 2 + 2 > 3: refused whole
+        assert b.depth == 2
+        waiting = asyncio.create_task(b.submit(_images([6, 7]), wait=True))  # a stream waits for room instead
+        await asyncio.sleep(0.01)
+        model.gate.set()
+        out = await asyncio.gather(first, queued, waiting)
+        await b.close()
+        return out
+
+    first, queued, waiting = run(main())
+    assert [int(x) for x in queued[:, 0]] == [2, 3] and [int(x) for x in waiting[:, 0]] == [6, 7]
+
+
+def test_model_error_reaches_its_callers_and_the_batcher_lives_on():
+    async def main():
+        model = Model()
+        model.fail_on = 13
+        b = Batcher("m:1", model, max_batch_size=8, max_wait_s=0.0, queue_size=16)
+        b.start()
+        with pytest.raises(RuntimeError, match="blew up"):
+            await b.submit(_images([13]))
+        ok = await b.submit(_images([5]))
+        await b.close()
+        return ok
+
+    assert int(run(main())[0, 0]) == 5
+
+
+def test_close_answers_queued_frames_and_refuses_the_rest():
+    async def main():
+        model = Model()
+        b = Batcher("m:1", model, max_batch_size=1, max_wait_s=0.0, queue_size=2)
+        b.start()
+        model.gate.clear()
+        held = asyncio.create_task(b.submit(_images([1])))
+        await asyncio.sleep(0.05)  # inside the held model call
+        queued = asyncio.create_task(b.submit(_images([2, 3])))  # fills the queue
+        await asyncio.sleep(0.01)
+        behind = asyncio.create_task(b.submit(_images([4, 5]), wait=True))  # a stream waiting for room
+        await asyncio.sleep(0.01)
+        closing = asyncio.create_task(b.close())  # its stop marker queues between frames 4 and 5
+        await asyncio.sleep(0.01)
+        model.gate.set()
+        await closing
+        with pytest.raises(BatcherClosed):
+            await b.submit(_images([9]))
+        return await asyncio.gather(held, queued, behind, return_exceptions=True), model
+
+    (held, queued, behind), model = run(main())
+    assert int(held[0, 0]) == 1 and [int(x) for x in queued[:, 0]] == [2, 3]
+    # Frame 5 landed behind the stop marker: its caller is told, not left waiting forever.
+    assert isinstance(behind, BatcherClosed)
+    assert sum(model.batches) == 4  # frames 1-4 ran, 5 did not
