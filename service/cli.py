@@ -29,6 +29,14 @@ def main(argv: list[str] | None = None) -> None:
         print(f"tactile-serve: invalid settings:\n{e}", file=sys.stderr)
         raise SystemExit(2) from None
 
+    from model_store import ModelStore, StoreError
+
+    try:
+        ModelStore(settings.store)  # fail here, with the store's message, rather than inside uvicorn's start-up
+    except StoreError as e:
+        print(f"tactile-serve: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
     import uvicorn
 
     from service.app import create_app

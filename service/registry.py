@@ -168,12 +168,16 @@ class Registry:
         """Ready once the first load has finished: every version served then is loaded and warmed.
 
         Versions that failed to load are not served (they are reported, see ``failures``), so they do not hold
-        readiness back; a store that has models but could load none of them is not ready.
+        readiness back; a store that has models but could load none of them is not ready, and neither is a
+        service whose seeding failed, until something is published and loaded.
         """
         if not self._initial_done:
             return False
         snap = self._snapshot
-        return bool(snap.models) or not snap.wanted_refs
+        if snap.models:
+            return True
+        # Nothing loaded: ready only if there is nothing to load and start-up did not fail (e.g. seeding).
+        return not snap.wanted_refs and self._initial_error is None
 
     @property
     def initial_error(self) -> str | None:

@@ -535,3 +535,25 @@ def test_openapi_documents_every_endpoint(client):
     ]:
         assert p in paths, p
     assert "multipart/form-data" in paths["/v1/predict"]["post"]["requestBody"]["content"]
+
+
+def test_seeding_failure_is_reported_and_not_ready(tmp_path, default_dir):
+    broken = tmp_path / "broken_default"
+    broken.mkdir()
+    (broken / "manifest.json").write_text((default_dir / "manifest.json").read_text())
+    (broken / "model.safetensors").write_bytes(b"\x80\x04 pickle, not safetensors")
+    with running(make_settings(tmp_path, broken), ready=False) as c:
+        wait_for(lambda: c.get("/v2/health/ready").json()["error"], what="seeding error reported")
+        r = c.get("/v2/health/ready")
+        assert r.status_code == 503 and "seeding the store failed" in r.json()["error"]
+        assert c.get("/v2/health/live").status_code == 200
+        assert c.get("/v1/models").json() == []
+
+
+def test_cli_refuses_an_unusable_store(tmp_path, capsys):
+    from service.cli import main
+
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(SystemExit) as e:
+        main(["--store", str(tmp_path / "file" / "store")])
+    assert e.value.code == 2 and "cannot create model store" in capsys.readouterr().err
