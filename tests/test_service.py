@@ -272,6 +272,12 @@ def test_upload_refuses_bad_checkpoints(client, tmp_path, default_dir):
     (bad / "manifest.json").write_text(json.dumps(wrong))
     r = _upload(client, bad)
     assert r.status_code == 422 and "shape" in r.json()["error"]
+    # A manifest whose recorded hash disagrees with the file, or that names a file outside its version folder.
+    (bad / "model.safetensors").write_bytes((default_dir / "model.safetensors").read_bytes())
+    for files in ({"model.safetensors": "0" * 64}, {"../../etc/passwd": "0" * 64}):
+        (bad / "manifest.json").write_text(json.dumps({**manifest, "files": files}))
+        r = _upload(client, bad)
+        assert r.status_code == 422 and r.json()["code"] == "verification_failed", (files, r.text)
     # Malformed manifest JSON, missing file, wrong content type, bad name.
     r = client.post(
         "/v1/models/default/versions", files={"file": ("m", b"x")}, data={"manifest": "{not json"}, headers=AUTH

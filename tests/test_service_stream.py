@@ -141,33 +141,71 @@ def test_stream_and_http_agree_over_the_network(tmp_path, default_dir):
                 assert {t: streamed[t] for t in http} == http
 
 
-def test_tactile_serve_cli_starts_on_an_empty_store(tmp_path, default_dir):
+def _spawn_cli(port: int, store, default_dir):
+    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_API_KEY": KEY, "TACTILE_RELOAD_POLL_S": "0.1"}
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "--host", "127.0.0.1", "--port", str(port), "--store", str(store)]
+    return subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_cli_ready(port: int, proc) -> None:
+    def ready():
+        assert proc.poll() is None, proc.stderr.read()[-3000:]
+        try:
+            return httpx.get(f"http://127.0.0.1:{port}/v2/health/ready", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_for(ready, 60, interval=0.1, what="tactile-serve ready")
+
+
+def test_tactile_serve_cli_on_an_empty_store_and_restart_after_kill9(tmp_path, default_dir):
+    import signal
     import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_API_KEY": KEY}
-    cmd = [sys.executable, "-c", "from service.cli import main; main()", "--host", "127.0.0.1", "--port", str(port), "--store", str(tmp_path / "s")]
+    base = f"http://127.0.0.1:{port}"
+    store = tmp_path / "s"
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+    proc = _spawn_cli(port, store, default_dir)
     try:
-
-        def ready():
-            try:
-                return httpx.get(f"http://127.0.0.1:{port}/v2/health/ready", timeout=1).status_code == 200
-            except httpx.HTTPError:
-                return False
-
-        wait_for(ready, 60, interval=0.1, what="tactile-serve ready")
-        elapsed = time.perf_counter() - t0
-        assert elapsed < 60
-        r = httpx.get(f"http://127.0.0.1:{port}/v1/sensors")
-        assert [s["id"] for s in r.json()] == ["sim_tip_0", "sim_tip_1", "sim_tip_2"]
+        _wait_cli_ready(port, proc)
+        assert time.perf_counter() - t0 < 60
+        assert [s["id"] for s in httpx.get(base + "/v1/sensors").json()] == ["sim_tip_0", "sim_tip_1", "sim_tip_2"]
+        # Publish a second version through the API and make it production, then kill -9 mid-stream.
+        files = {
+            "file": ("model.safetensors", (default_dir / "model.safetensors").read_bytes()),
+            "manifest": ("manifest.json", (default_dir / "manifest.json").read_bytes()),
+        }
+        assert httpx.post(base + "/v1/models/default/versions", files=files, headers={"X-API-Key": KEY}).status_code == 201
+        r = httpx.put(base + "/v1/models/default/aliases/production", json={"version": "2"}, headers={"X-API-Key": KEY})
+        assert r.status_code == 200
+        wait_for(lambda: httpx.get(base + "/v1/sensors/sim_tip_0").json()["version"] == "2", what="sensor on v2")
+        before = {s["id"]: s["version"] for s in httpx.get(base + "/v1/sensors").json()}
+        with connect(f"ws://127.0.0.1:{port}/v1/stream?sensor=sim_tip_0", open_timeout=10) as ws:
+            ws.send(FR[0])
+            assert json.loads(ws.recv(timeout=10))["version"] == "2"
+            for f in FR:
+                ws.send(f)
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
     finally:
-        proc.terminate()
+        if proc.poll() is None:
+            proc.terminate()
         _, err = proc.communicate(timeout=20)
     lines = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
     assert any(line["msg"] == "registry ready" for line in lines), err[-2000:]
     assert all({"ts", "level", "logger", "msg"} <= set(line) for line in lines)
     assert KEY not in err
+
+    proc = _spawn_cli(port, store, default_dir)  # same store, after the crash
+    try:
+        _wait_cli_ready(port, proc)
+        assert {s["id"]: s["version"] for s in httpx.get(base + "/v1/sensors").json()} == before
+        model = httpx.get(base + "/v1/models/default").json()
+        assert model["versions"] == ["1", "2"] and model["aliases"] == {"latest": "2", "production": "2"}
+        assert httpx.post(base + "/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR[:1])}).json()["version"] == "2"
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=20)
