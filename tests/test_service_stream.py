@@ -209,3 +209,24 @@ def test_tactile_serve_cli_on_an_empty_store_and_restart_after_kill9(tmp_path, d
     finally:
         proc.terminate()
         proc.communicate(timeout=20)
+
+
+def test_a_client_that_never_reads_does_not_stall_the_others(tmp_path, default_dir):
+    with LiveServer(make_settings(tmp_path, default_dir, ws_send_buffer=8)) as server:
+        with connect(server.ws + "/v1/stream?sensor=sim_tip_1", open_timeout=10, close_timeout=1) as hog:
+            for i in range(1500):  # and never reads an answer
+                hog.send(FR[i % len(FR)])
+            wait_for(lambda: dropped_so_far(server, "sim_tip_1") > 0, what="the hog's frames being dropped")
+            with connect(server.ws + "/v1/stream?sensor=sim_tip_0", open_timeout=10) as ws:
+                for i in range(20):
+                    t = time.perf_counter()
+                    ws.send(FR[i % len(FR)])
+                    answer = json.loads(ws.recv(timeout=5))
+                    assert answer["seq"] == i and answer["dropped"] == 0
+                    assert time.perf_counter() - t < 2.0
+
+        def sockets_open():
+            text = httpx.get(server.http + "/metrics").text
+            return float(re.search(r"^tactile_ws_connections (\S+)$", text, re.M).group(1))
+
+        wait_for(lambda: sockets_open() == 0, what="both sockets cleaned up")

@@ -73,6 +73,9 @@ class StreamSession:
                 await self.ws.send_text(text)
         except (WebSocketDisconnect, RuntimeError, OSError):
             self.closed = True
+            # The client is gone: keep emptying the outbox so no lane (or the receive loop) waits on it forever.
+            while await self.outbox.get() is not None:
+                pass
 
     async def emit(self, message: dict) -> None:
         if not self.closed:
@@ -128,6 +131,8 @@ class StreamSession:
                 self._push(lane, frame)
         except WebSocketDisconnect:
             pass
+        except RuntimeError as e:  # receive() after the connection went away
+            log.debug("stream ended", extra={"reason": str(e)})
         finally:
             self.closed = True
             for lane in self.lanes.values():
