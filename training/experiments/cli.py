@@ -34,7 +34,9 @@ def run(
     publish_best: Optional[str] = typer.Option(None, "--publish-best", help="publish each family's best run as NAME-<family>"),
     publish_from: str = typer.Option("sim/Tr5-Te1/*", "--publish-from", help="which runs --publish-best chooses among"),
     store: Optional[Path] = typer.Option(None, "--store", help="model store folder for --publish-best", envvar="TACTILE_STORE"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default: all cores)"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: all cores). On a "
+                                          "shared machine 1 is much faster: OpenMP threads spin-wait at barriers when "
+                                          "other jobs hold the cores"),
 ) -> None:
     """Run (or resume) a study and write its tables, figures and report."""
     from training.experiments.runner import StudyError, StudyOptions, default_real_root, run_study

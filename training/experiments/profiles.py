@@ -133,25 +133,26 @@ SMOKE = Profile(
 
 CPU = Profile(
     name="cpu",
-    description="the committed run on the 2-core development machine (about 40 min idle, more when shared)",
+    description="the committed run on the 2-core development machine (about 45 min while other jobs share it)",
     size=64,
-    # 5 x 300 frames: 225 test-free frames per fingertip (202 train + 23 val); Tr4 trains on ~810.
-    # Measured through training.trainer here: the CPU TacViT ~95 img/s, the CNN ~215 img/s at 64 px when
-    # the machine is idle, about a third of that under `nice` while other jobs run.
-    sim=SimData(sensors=5, per_sensor=300, seed=0),
-    # 600 of each real sensor's 3000 frames (405 train, 45 val, 150 test): as long as half a Tr4 fold.
-    real=RealData(limit=600),
+    # 5 x 250 frames: 187 test-free frames per fingertip (169 train + 18 val); Tr4 trains on ~675.
+    # Measured here with --threads 1 while other jobs held the cores: the CPU TacViT trains at 50-80 img/s,
+    # MAE pretraining at ~180 img/s (2 threads: 10-14 img/s, OpenMP barriers starve under contention;
+    # idle 2 threads: 135 img/s). The sizes are what fits ~45 minutes at those rates.
+    sim=SimData(sensors=5, per_sensor=250, seed=0),
+    # 500 of each real sensor's 3000 frames (337 train, 38 val, 125 test): half a Tr4 fold each.
+    real=RealData(limit=500),
     splits=Splits(test_fraction=0.25, val_fraction=0.1),
     families=(
-        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, {"epochs": 15, "batch_size": 32}, role="cnn"),
-        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), {"epochs": 15, "batch_size": 32}),
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, {"epochs": 10, "batch_size": 32}, role="cnn"),
+        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), {"epochs": 10, "batch_size": 32}),
         # Pretrained TacViT only where the question is asked: the unseen sim fingertip and the unseen real sensor.
         Family("tacvit_pt", "TacViT (tactile-pretrained)", "tacvit_ti16_128", dict(CPU_VIT),
-               {"epochs": 15, "batch_size": 32}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
+               {"epochs": 10, "batch_size": 32}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
     ),
-    # 6000 frames of 200 random fingertips (+ ~900 real train/val frames), 8 epochs: ~3 min idle, since the
-    # MAE encoder sees only a quarter of the 64 patches.
-    pretrain=Pretrain(sim_fingertips=200, frames_per_fingertip=30, epochs=8, batch_size=64, lr=1e-3),
+    # 5000 frames of 200 random fingertips (+ ~750 real train/val frames), 8 epochs: ~4-5 min, since the MAE
+    # encoder sees only a quarter of the 64 patches.
+    pretrain=Pretrain(sim_fingertips=200, frames_per_fingertip=25, epochs=8, batch_size=64, lr=1e-3),
 )
 
 # The paper: ViT-B/16 at 224 px from google/vit-base-patch16-224 (local snapshot via --pretrained), LoRA on the

@@ -99,7 +99,7 @@ def find_real_sensors(profile: Profile, real_root: Optional[Path], console) -> l
 
 
 def train_family(*, family: Family, train_parts, val_parts, spec, size: int, init: Optional[Path], device: str,
-                 seed: int, run_dir: Path, on_epoch=None):
+                 seed: int, run_dir: Path, on_epoch=None, threads: Optional[int] = None):
     """Train one model of ``family`` with the project's trainer; saves its checkpoint in ``run_dir``'s sibling
     staging folder and returns ``(model, info)``."""
     from training.trainer import TrainConfig, fit
@@ -113,7 +113,7 @@ def train_family(*, family: Family, train_parts, val_parts, spec, size: int, ini
     if unknown:
         raise StudyError(f"family {family.key!r}: unknown training settings {sorted(unknown)}")
     cfg = TrainConfig(arch=family.arch, model=model_cfg, pretrained=str(init) if init else None, seed=seed,
-                      progress=False, reference_frames=200, **family.train)
+                      progress=False, reference_frames=200, threads=threads, **family.train)
     params = train_parts[0][0].preprocess.with_overrides(size=size)
     result = fit(cfg, train_parts, val_parts, spec, params, on_epoch=on_epoch)
     h = result.history
@@ -144,7 +144,7 @@ class StudyOptions:
 
 
 def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Path], real_dirs: Sequence[Path],
-                              force: bool, console) -> Path:
+                              force: bool, console, threads: Optional[int] = None) -> Path:
     from tactile.models import model_info
     from training.pretrain import PretrainConfig, load_meta, pretrain
 
@@ -164,7 +164,7 @@ def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Pa
         real=list(real_dirs) if p.use_real else [], real_limit=profile.real.limit, split_seed=profile.seed,
         test_fraction=profile.splits.test_fraction, val_fraction=profile.splits.val_fraction, exclude=list(sim_dirs),
         epochs=p.epochs, batch_size=p.batch_size, lr=p.lr, mask_ratio=p.mask_ratio, arch=arch, seed=profile.seed,
-        progress=True,
+        progress=True, threads=threads,
     )
     console.print(f"tactile pretraining: MAE on {p.sim_fingertips} random fingertips × {p.frames_per_fingertip} frames"
                   f"{' + real train/val frames' if pc.real else ''}, {p.epochs} epochs → {target}")
@@ -220,7 +220,7 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
     if profile.pretrain is not None and any(profile.family(u.family).init == "tactile" for u in selected):
         if any(profile.family(u.family).init == "tactile" for u in todo) or (out / PRETRAIN_DIR / "config.json").is_file():
             init_paths["tactile"] = ensure_pretrained_encoder(profile, out, sim_dirs, real_dirs,
-                                                              opts.force and bool(todo), console)
+                                                              opts.force and bool(todo), console, opts.threads)
     if (out / PRETRAIN_DIR).is_dir():
         from training.pretrain import load_meta
 
@@ -264,7 +264,7 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console) -> i
                                                   f"val {rec.get('val_score', float('nan')):.4f}")
 
             def train_fn(**kw):
-                model, info, meta = train_family(**kw, on_epoch=on_epoch)
+                model, info, meta = train_family(**kw, on_epoch=on_epoch, threads=opts.threads)
                 if opts.save_checkpoints:
                     _stash_checkpoint(model, meta, out, u)
                 return model, info

@@ -14,17 +14,16 @@ import numpy as np
 def random_fingertip(rng: np.random.Generator, spread: float = 1.5, sensor_id: str = "pretrain_tip"):
     """A new random fingertip. ``spread > 1`` widens every parameter range beyond a hand's variation
     (and varies the pin count), which is what pretraining wants: more variety than the five."""
-    from tactile.sim.model import random_fingertip as _random
+    import tactile.sim as sim
 
-    return _random(rng, sensor_id=sensor_id, spread=spread)
+    return sim.random_fingertip(rng, sensor_id=sensor_id, spread=spread)
 
 
 def render_unlabelled(sensor, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` frames of ``sensor`` at random contact poses over the real sets' ranges (labels discarded)."""
     import tactile.sim as sim
-    from tactile.sim.model import sample_poses
 
-    poses = sample_poses(rng, n)
+    poses = sim.sample_poses(rng, n)
     return np.asarray(sim.render_frames(sensor, poses, rng))
 
 

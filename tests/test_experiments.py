@@ -1,0 +1,245 @@
+"""tactile-experiments: the smoke profile end to end, and the planning, tables and report logic on their own."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from training.experiments.cli import app
+from training.experiments.profiles import (
+    CPU, PAPER, REAL_CROSS, REAL_OWN, SMOKE, TR1_TE1, TR4_TEU, TR5_TE1,
+)
+from training.experiments.protocols import filter_units, plan_units
+from training.experiments.report import write_report
+from training.experiments.runner import StudyError, StudyOptions, run_study
+from training.experiments.splits import sensor_split
+from training.experiments.tables import build_tables, table_markdown
+
+REPO = Path(__file__).resolve().parents[1]
+REAL = Path(os.environ.get("TACTILE_REAL_DATA", REPO.parent / "shared" / "data" / "tactip_real"))
+HAS_REAL = all((REAL / s / "targets_images.csv").is_file() for s in SMOKE.real.sensors)
+SIM = [f"sim_tip_{i}" for i in range(5)]
+SIX = ["z", "Rx", "Ry", "Fx", "Fy", "Fz"]
+
+
+def _finite(v) -> bool:
+    return v is not None and math.isfinite(v)
+
+
+# -- the smoke profile, run once for the module --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    # One torch thread: on a shared 2-core machine it is several times faster than two.
+    result = run_study(SMOKE, StudyOptions(out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1))
+    return out, result
+
+
+def test_smoke_tables_have_the_papers_shape(smoke):
+    out, result = smoke
+    tables = json.loads((out / "tables.json").read_text())
+    want = [TR4_TEU, TR5_TE1, TR1_TE1] + ([REAL_OWN, REAL_CROSS] if HAS_REAL else [])
+    assert sorted(tables) == sorted(want)
+    for proto in (TR1_TE1, TR5_TE1, TR4_TEU):
+        t = tables[proto]
+        assert t["complete"] and not t["missing_runs"]
+        assert t["sensors"] == SIM and len(t["rows"]) == 5
+        assert t["targets"] == SIX
+        fams = ["cnn", "tacvit", "tacvit_pt"] if proto == TR4_TEU else ["cnn", "tacvit"]
+        assert t["families"] == fams
+        for row in t["rows"]:
+            for f in fams:
+                assert all(_finite(row["mae"][f][tg]) and row["mae"][f][tg] >= 0 for tg in SIX), (proto, row)
+        for f in fams:
+            assert all(_finite(t["mean"][f][tg]) and _finite(t["std"][f][tg]) for tg in SIX)
+            assert all(t["n"][f][tg] == 5 for tg in SIX)
+        assert set(t["ratio_to_cnn"]) == set(fams) - {"cnn"}
+        assert all(_finite(r) and r > 0 for rs in t["ratio_to_cnn"].values() for r in rs.values())
+        # The mean is the mean of the rows (not something else).
+        assert t["mean"]["cnn"]["z"] == pytest.approx(np.mean([r["mae"]["cnn"]["z"] for r in t["rows"]]))
+
+
+@pytest.mark.skipif(not HAS_REAL, reason=f"real TacTip data not found at {REAL} (set TACTILE_REAL_DATA)")
+def test_smoke_real_tables_cover_both_sensors_pose_only(smoke):
+    out, _ = smoke
+    tables = json.loads((out / "tables.json").read_text())
+    for proto in (REAL_OWN, REAL_CROSS):
+        t = tables[proto]
+        assert t["complete"]
+        assert sorted(t["sensors"]) == sorted(SMOKE.real.sensors)
+        assert t["targets"] == ["z", "Rx", "Ry"]  # no forces on the real sets
+        for row in t["rows"]:
+            assert all(_finite(row["mae"][f][tg]) for f in t["families"] for tg in t["targets"])
+    assert tables[REAL_CROSS]["families"] == ["cnn", "tacvit", "tacvit_pt"]
+
+
+def test_smoke_writes_every_output(smoke):
+    out, result = smoke
+    for name in ("tables.md", "tables.csv", "tables.json", "report.md", "study.json"):
+        assert (out / name).is_file(), name
+    tables = json.loads((out / "tables.json").read_text())
+    figs = {p.name for p in (out / "figures").glob("*.png")}
+    for proto in tables:
+        slug = proto.replace(" ", "_")
+        assert f"strip_{slug}.png" in figs and f"scatter_{slug}.png" in figs
+        assert (out / f"table_{slug}.md").is_file()
+    # One finished run folder per planned unit, each with finite metrics and per-frame errors.
+    study = json.loads((out / "study.json").read_text())
+    assert sorted(study["runs_finished"]) == sorted(study["runs_planned"])
+    for run_id in study["runs_planned"]:
+        m = json.loads((out / "runs" / run_id / "metrics.json").read_text())
+        assert m["id"] == run_id
+        assert all(_finite(v) for e in m["evaluations"] for v in e["mae"].values())
+        z = np.load(out / "runs" / run_id / "errors.npz")
+        for e in m["evaluations"]:
+            err = z[f"{e['test_sensor']}__abs_error"]
+            assert err.shape == (e["frames"], len(m["targets"]))
+            # metrics.json's MAE is the mean of the stored per-frame errors.
+            assert np.nanmean(err[:, 0]) == pytest.approx(e["mae"][m["targets"][0]], rel=1e-5)
+    # The CSV is long-format: protocol, sensor, family, target, unit, mae — one line per cell.
+    with (out / "tables.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    t4 = [r for r in rows if r["protocol"] == TR4_TEU and r["test_sensor"].startswith("sim_tip")]
+    assert len(t4) == 5 * 3 * 6
+    report = (out / "report.md").read_text()
+    assert "paper TacViT" in report and "0.0800" in report and "Tactile self-supervised pretraining" in report
+    assert "strip_Tr4-TeU.png" in report
+
+
+def test_rerun_skips_finished_runs_and_force_redoes_them(smoke):
+    out, _ = smoke
+    opts = StudyOptions(out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1)
+    run_study(SMOKE, opts)
+    study = json.loads((out / "study.json").read_text())
+    assert study["run_info"]["runs_done_now"] == 0
+    assert study["run_info"]["runs_skipped"] == len(study["runs_planned"])
+    run_dir = out / "runs" / "sim" / TR1_TE1 / "cnn" / "sensor=sim_tip_0"
+    before = (run_dir / "metrics.json").stat().st_ino, (run_dir / "metrics.json").stat().st_mtime_ns
+    run_study(SMOKE, replace_opts(opts, force=True, only=f"sim/{TR1_TE1}/cnn/sensor=sim_tip_0"))
+    info = json.loads((out / "study.json").read_text())["run_info"]
+    assert info["runs_done_now"] == 1
+    after = (run_dir / "metrics.json").stat().st_ino, (run_dir / "metrics.json").stat().st_mtime_ns
+    assert after != before  # rewritten, by replacing the whole run folder: no temp folders left behind
+    assert not list(run_dir.parent.glob(".*tmp*"))
+
+
+def replace_opts(opts: StudyOptions, **kw) -> StudyOptions:
+    from dataclasses import replace as dc_replace
+
+    return dc_replace(opts, **kw)
+
+
+def test_publish_best_puts_each_family_in_the_store(smoke, tmp_path):
+    from model_store.store import ModelStore
+
+    out, _ = smoke
+    store = tmp_path / "store"
+    run_study(SMOKE, StudyOptions(out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1,
+                                  publish_best="smoke", store=store))
+    s = ModelStore(store)
+    names = s.list_models()
+    assert "smoke-cnn" in names and "smoke-tacvit" in names
+    info = s.resolve("smoke-tacvit:latest")
+    exp = info.checkpoint["metrics"]["experiment"]
+    assert exp["run_id"] == f"sim/{TR5_TE1}/tacvit/all"
+    assert len(exp["evaluations"]) == 5
+
+
+# -- planning, splits, tables, report (no training) ----------------------------------------------------
+
+
+def test_plan_counts_and_order():
+    units = plan_units(SMOKE, SIM, ["franka_tactip_1", "cr_tactip"])
+    ids = [u.id for u in units]
+    assert len(ids) == len(set(ids)) == 13 + 13 + 7
+    # The questions asked (unseen fingertip, unseen sensor) run first, so a study cut short still answers them.
+    assert all("Tr4-TeU" in i for i in ids[:15])
+    assert all(i.startswith("real/") for i in ids[15:21])
+    tr4 = [u for u in units if u.id.startswith("sim/Tr4-TeU/cnn/")]
+    for u in tr4:
+        held = u.evaluations[0].test_sensor
+        assert held not in u.train_sensors and len(u.train_sensors) == 4
+    real = [u for u in units if u.id == "real/Tr1/cnn/train=cr_tactip"][0]
+    assert [(e.protocol, e.test_sensor) for e in real.evaluations] == [(REAL_OWN, "cr_tactip"), (REAL_CROSS, "franka_tactip_1")]
+    assert plan_units(SMOKE, SIM, []) and all(u.domain == "sim" for u in plan_units(SMOKE, SIM, []))
+    assert [u.id for u in filter_units(units, "sim/Tr4-TeU/tacvit_pt/*")] == [f"sim/Tr4-TeU/tacvit_pt/heldout={s}" for s in SIM]
+
+
+def test_splits_are_disjoint_deterministic_and_per_sensor():
+    a = sensor_split(100, "sim_tip_0", 0, 0.25, 0.1)
+    b = sensor_split(100, "sim_tip_0", 0, 0.25, 0.1)
+    c = sensor_split(100, "sim_tip_1", 0, 0.25, 0.1)
+    assert len(a.test) == 25 and len(a.val) + len(a.train) == 75
+    assert not set(a.test) & set(a.train) and not set(a.test) & set(a.val) and not set(a.val) & set(a.train)
+    assert sorted(np.concatenate([a.train, a.val, a.test])) == list(range(100))
+    assert np.array_equal(a.test, b.test) and not np.array_equal(a.test, c.test)
+    with pytest.raises(ValueError):
+        sensor_split(2, "x", 0, 0.25, 0.1)
+
+
+def _fake_metrics(units, mae_of):
+    out = []
+    for u in units:
+        evs = [{"protocol": e.protocol, "test_sensor": e.test_sensor, "frames": 10,
+                "mae": {t: mae_of(u.family, t) for t in (SIX if u.domain == "sim" else SIX[:3])}} for e in u.evaluations]
+        out.append({"id": u.id, "evaluations": evs})
+    return out
+
+
+def test_missing_runs_are_marked_not_hidden():
+    units = plan_units(SMOKE, SIM, [])
+    metrics = [m for m in _fake_metrics(units, lambda f, t: 1.0) if m["id"] != "sim/Tr4-TeU/tacvit/heldout=sim_tip_3"]
+    t = build_tables(SMOKE, units, metrics)[TR4_TEU]
+    assert not t["complete"] and t["missing_runs"] == ["sim/Tr4-TeU/tacvit/heldout=sim_tip_3"]
+    assert t["n"]["tacvit"]["z"] == 4 and t["n"]["cnn"]["z"] == 5
+    md = table_markdown(t)
+    assert "Incomplete: 1 run(s) not finished" in md and "—" in md
+
+
+def test_report_states_where_we_are_worse_from_the_numbers(tmp_path):
+    units = plan_units(SMOKE, SIM, [])
+    # TacViT twice the CNN's error on every target: the report must say it loses on all six.
+    metrics = _fake_metrics(units, lambda f, t: {"cnn": 0.5, "tacvit": 1.0, "tacvit_pt": 0.25}[f])
+    tables = build_tables(SMOKE, units, metrics)
+    assert tables[TR4_TEU]["ratio_to_cnn"]["tacvit"]["Fz"] == pytest.approx(2.0)
+    write_report(SMOKE, tables, tmp_path, {"device": "cpu", "cpu_count": 2, "wall_s": 1.0}, None)
+    text = (tmp_path / "report.md").read_text()
+    assert "our TacViT beats our CNN on 0 of 6 targets; it is worse on z, Rx, Ry, Fx, Fy, Fz." in text
+    assert "our TacViT (tactile-pretrained) beats our CNN on 6 of 6 targets" in text
+    # 1.0 mm against the paper's 0.080 mm is 12.5x worse; 1.0 deg is better than its 2.71 and 1.83 deg.
+    assert "Our TacViT is worse than the paper's TacViT on 4 of 6 targets (our MAE / paper MAE: z 12.5×, Fx 5.6×" in text
+
+
+def test_profiles_are_consistent():
+    for p in (SMOKE, CPU, PAPER):
+        assert p.baseline.arch == "simple_cnn"
+        keys = [f.key for f in p.families]
+        assert len(keys) == len(set(keys))
+        if any(f.init == "tactile" for f in p.families):
+            assert p.pretrain is not None
+    assert CPU.family("tacvit").config["patch_size"] == 8 and CPU.size % 8 == 0
+    assert PAPER.family("tacvit").arch == "tacvit_b16_224" and PAPER.family("tacvit").init == "imagenet"
+
+
+def test_paper_profile_needs_a_local_snapshot(tmp_path):
+    with pytest.raises(StudyError, match="--pretrained"):
+        run_study(PAPER, StudyOptions(out=tmp_path / "paper"))
+    assert not (tmp_path / "paper" / "data").exists()  # refused before generating anything
+
+
+def test_cli_errors_are_clear(tmp_path):
+    r = CliRunner().invoke(app, ["run", "--profile", "nope", "--out", str(tmp_path)])
+    assert r.exit_code != 0 and "unknown profile" in r.output
+    r = CliRunner().invoke(app, ["run", "--profile", "paper", "--out", str(tmp_path), "--pretrained", str(tmp_path / "x")])
+    assert r.exit_code != 0 and "not a folder" in r.output
+    r = CliRunner().invoke(app, ["list", "--profile", "cpu"])
+    assert r.exit_code == 0 and "Tr4-TeU" in r.output
