@@ -95,7 +95,7 @@ def strip_plot(profile: Profile, frames: dict, protocol: str, path: Path, seed: 
     fig.legend(handles, lbls, loc="upper center", ncol=len(fams), markerscale=4, frameon=False)
     fig.suptitle(f"{protocol}: per-frame absolute error (bar: median)", y=0.995, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=getattr(profile, "plot_dpi", 110))
     plt.close(fig)
     return path
 
@@ -151,7 +151,7 @@ def scatter_plot(profile: Profile, frames: dict, protocol: str, path: Path, max_
             ax.tick_params(labelsize=7)
     fig.suptitle(f"{protocol}: predicted vs true (all test fingertips)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=getattr(profile, "plot_dpi", 100))
     plt.close(fig)
     return path
 

@@ -83,6 +83,7 @@ class Profile:
     seed: int = 0
     device: str = "auto"  # "auto" = cuda when available
     plot_max_points: int = 3000  # scatter plots subsample beyond this many frames
+    plot_dpi: int = 110
 
     def family(self, key: str) -> Family:
         for f in self.families:
@@ -129,6 +130,7 @@ SMOKE = Profile(
                {"epochs": 1, "batch_size": 16}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
     ),
     pretrain=Pretrain(sim_fingertips=4, frames_per_fingertip=6, epochs=1, batch_size=16),
+    plot_dpi=40,  # the figures are only checked to exist; rendering them is most of a smoke run's time
 )
 
 CPU = Profile(
