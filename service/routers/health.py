@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 
 from service.deps import RegistryDep
 from service.registry import label
-from service.schemas import LiveResponse, ModelReadyResponse, ReadyResponse, ServedVersion
+from service.schemas import ErrorResponse, LiveResponse, ModelReadyResponse, ReadyResponse, ServedVersion
 
 router = APIRouter(tags=["health"])
 
@@ -38,7 +38,11 @@ async def ready(registry: RegistryDep):
     return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
 
 
-@router.get("/v2/models/{name}/ready", response_model=ModelReadyResponse, responses={503: {"model": ModelReadyResponse}})
+@router.get(
+    "/v2/models/{name}/ready",
+    response_model=ModelReadyResponse,
+    responses={400: {"model": ErrorResponse}, 404: {"model": ErrorResponse}, 503: {"model": ModelReadyResponse}},
+)
 async def model_ready(name: str, registry: RegistryDep):
     """200 when the model's default version (production, else latest) is loaded and warmed."""
     snap = registry.snapshot
