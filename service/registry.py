@@ -372,9 +372,14 @@ class Registry:
 
         name, version = key
         t0 = time.perf_counter()
+        if self.settings.torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(self.settings.torch_threads)  # process-wide; the same value for every model
         weights = self.store.weights_path(name, version, verify=True)  # hashes checked on every load
         manifest = self.store.manifest(name, version)
-        predictor = Predictor.from_files(weights, manifest, precision=self.settings.precision)
+        predictor = Predictor.from_files(weights, manifest, precision=self.settings.precision,
+                                         channels_last=self.settings.channels_last, compile=self.settings.compile)
         predictor.warmup()
         return predictor, manifest, time.perf_counter() - t0
 

@@ -70,7 +70,13 @@ class Settings(BaseSettings):
     ws_send_buffer: int = Field(64, ge=1)
     ws_max_sensors_per_socket: int = Field(16, ge=1)
 
-    precision: Literal["fp32", "bf16"] = "fp32"
+    # Serving speed (docs/performance.md): fp32, bf16 (autocast) or bf16-weights (a bf16 copy of the model, the
+    # fastest on AMX CPUs); channels_last for CNNs; torch.compile of the serving copy (slower start, see the doc).
+    precision: Literal["fp32", "bf16", "bf16-weights"] = "fp32"
+    channels_last: bool = False
+    compile: bool = False
+    # torch intra-op threads for the model (None: torch's default, one per core).
+    torch_threads: int | None = Field(None, ge=1)
 
     log_level: str = "INFO"
     log_json: bool = True

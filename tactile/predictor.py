@@ -22,6 +22,14 @@ Levels, calibrated from the held-out frames themselves:
 - ``far``: the score is also above the 99th percentile of single held-out frames' distances (relative to
   their median), i.e. the sample's *average* frame is farther than 99% of individual held-out frames.
 Embeddings for scoring are always computed in fp32 so they match the reference whatever the precision.
+
+Serving precision and compilation (see docs/performance.md for what each buys on an AMX CPU):
+- ``fp32``: the model as trained;
+- ``bf16``: fp32 weights under ``torch.autocast`` (casts every weight on every call);
+- ``bf16-weights``: a bf16 copy of the model fed bf16 inputs (no per-call casts; the oneDNN/AMX bf16 kernels run
+  directly); the fp32 model stays for embeddings;
+- ``channels_last``: NHWC activations for convolutional models (oneDNN's preferred layout);
+- ``compile``: ``torch.compile`` (inductor, weights frozen) of the serving copy; compiled on the first calls.
 """
 
 from __future__ import annotations
@@ -34,7 +42,8 @@ import numpy as np
 from tactile.checkpoint import CheckpointError, CheckpointMeta, load_model, read_manifest
 from tactile.preprocess import PreprocessParams, preprocess, to_tensor
 
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["fp32", "bf16", "bf16-weights"]
+PRECISIONS = ("fp32", "bf16", "bf16-weights")
 OVERRIDE_KEYS = frozenset({"bbox", "thresh", "circle_mask_radius", "input_mode"})
 REFERENCE_KIND = "embedding-pca-v1"
 _COMPONENTS = 32  # principal directions kept; the rest is one pooled residual variance
@@ -49,9 +58,10 @@ def white_fraction(images: np.ndarray) -> np.ndarray:
 
 
 class Predictor:
-    def __init__(self, model, meta: CheckpointMeta, precision: Precision = "fp32", max_batch: int = 256):
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+    def __init__(self, model, meta: CheckpointMeta, precision: Precision = "fp32", max_batch: int = 256,
+                 channels_last: bool = False, compile: bool = False):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}; got {precision!r}")
         if getattr(model, "num_targets", len(meta.targets.names)) != len(meta.targets.names):
             raise CheckpointError(f"the model has {model.num_targets} outputs but the meta names {len(meta.targets.names)} targets")
         self.model = model.eval()
@@ -64,6 +74,28 @@ class Predictor:
         self.units: dict[str, str] = dict(meta.targets.units)
         self._params_cache: dict[tuple, PreprocessParams] = {}
         self._thresholds: dict[int, tuple[float, float]] = {}
+        self.channels_last = bool(channels_last)
+        self.compiled = bool(compile)
+        self._serve_model, self._input_dtype = self._serving_model()
+
+    def _serving_model(self):
+        """The module predictions run through, and the dtype its input gets (see the module docstring)."""
+        import copy
+
+        import torch
+
+        serve, dtype = self.model, torch.float32
+        if self.precision == "bf16-weights":
+            serve, dtype = copy.deepcopy(self.model).to(torch.bfloat16).eval(), torch.bfloat16
+        if self.channels_last:
+            if serve is self.model:
+                serve = copy.deepcopy(self.model).eval()
+            serve = serve.to(memory_format=torch.channels_last)
+        if self.compiled:
+            # Frozen weights let inductor constant-fold and prepack them for oneDNN; batch sizes vary under the
+            # batcher, so the batch dimension is compiled dynamic after the first recompile.
+            serve = torch.compile(serve, options={"freezing": True})
+        return serve, dtype
 
     @classmethod
     def from_files(cls, weights_path: str | Path, manifest: str | Path | dict, **kw) -> "Predictor":
@@ -103,9 +135,13 @@ class Predictor:
         import torch
 
         outs = []
+        serving = fn is self._serve_model
+        dtype = self._input_dtype if serving else torch.float32
+        layout = torch.channels_last if serving and self.channels_last else torch.contiguous_format
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
             for i in range(0, len(arr), self.max_batch):
-                outs.append(fn(to_tensor(arr[i : i + self.max_batch])).float().numpy())
+                x = to_tensor(arr[i : i + self.max_batch]).to(dtype).contiguous(memory_format=layout)
+                outs.append(fn(x).float().numpy())
         return np.concatenate(outs) if outs else np.empty((0, 0), np.float32)
 
     def predict_processed(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
@@ -113,7 +149,7 @@ class Predictor:
         arr = self._batch(images)
         if len(arr) == 0:
             return np.empty((0, len(self.target_names)), np.float32)
-        return self.spec.denormalise(self._run(self.model, arr, self.precision))
+        return self.spec.denormalise(self._run(self._serve_model, arr, self.precision))
 
     def predict(self, frames: list[np.ndarray], overrides: dict | None = None) -> np.ndarray:
         return self.predict_processed([self.preprocess(f, overrides) for f in frames])

@@ -1,0 +1,479 @@
+"""Shared pieces of the benchmark suite: machine facts, frames, checkpoints, server processes and the load drivers.
+
+Everything here talks to loopback only and every loop is bounded by a duration and a count.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_DATA = Path(os.environ.get("TACTILE_REAL_DATA", REPO.parent / "shared" / "data" / "tactip_real"))
+
+
+# ---- machine facts --------------------------------------------------------------------------------------------
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def machine_facts() -> dict:
+    """What every number depends on; recorded beside each result (the box is shared, so the load average too)."""
+    import torch
+
+    flags = cpu_flags()
+    return {
+        "cpu_model": cpu_model(),
+        "cpus": os.cpu_count(),
+        "amx_bf16": "amx_bf16" in flags,
+        "avx512_bf16": "avx512_bf16" in flags,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "torch_interop_threads": torch.get_num_interop_threads(),
+        "python": platform.python_version(),
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "host": platform.node(),
+    }
+
+
+def loadavg() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def pct_ms(values, q) -> float | None:
+    if not len(values):
+        return None
+    return round(float(np.percentile(np.asarray(values, dtype=np.float64) * 1000.0, q)), 2)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---- frames and checkpoints -----------------------------------------------------------------------------------
+
+def bench_frames(n: int = 64, seed: int = 0) -> tuple[list[bytes], str]:
+    """PNG frames to send: real TacTip processed images when the data folder is there, else synthetic raw frames."""
+    folder = REAL_DATA / "cr_tactip" / "processed_images"
+    if folder.is_dir():
+        files = sorted(folder.glob("*.png"))
+        if files:
+            rng = np.random.default_rng(seed)
+            pick = rng.choice(len(files), size=min(n, len(files)), replace=False)
+            return [files[i].read_bytes() for i in pick], f"real: {folder} ({len(pick)} processed 420x420 binary PNGs)"
+    from service.testing import frames
+
+    return frames(n, side=240, seed=seed), "synthetic: service.testing.frames, 240x240 grey raw frames"
+
+
+def b64(frames: list[bytes]) -> list[str]:
+    return [base64.b64encode(f).decode() for f in frames]
+
+
+def make_bench_checkpoint(out_dir: Path, arch: str, size: int, seed: int = 0) -> Path:
+    """An untrained checkpoint of ``arch`` (LoRA merged, as ``tactile-train`` writes them) plus ``sensors.json``
+    listing five fingertips ``sim_tip_0..4``, so ``tactile-serve`` seeds a store from it."""
+    import torch
+
+    from tactile.checkpoint import CheckpointMeta, save_checkpoint
+    from tactile.models import create_model
+    from tactile.preprocess import PreprocessParams
+    from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec
+    from service.testing import RANGES
+
+    torch.manual_seed(seed)
+    config = {"image_size": size}
+    if arch == "simple_cnn":
+        config.update(filters=32, fc_units=512)
+    model = create_model(arch, num_targets=len(DEFAULT_TARGET_NAMES), **config).eval()
+    if hasattr(model, "merge_lora"):
+        model.merge_lora()
+    meta = CheckpointMeta(
+        arch=arch,
+        config=dict(model.config),
+        preprocess=PreprocessParams(size=size, thresh=(11, -5), circle_mask_radius=size * 0.48),
+        targets=TargetSpec(names=DEFAULT_TARGET_NAMES, ranges=RANGES),
+        provenance={"data": [], "note": "untrained benchmark checkpoint (random weights)", "seed": seed},
+    )
+    folder = save_checkpoint(model, meta, out_dir)
+    (folder / "sensors.json").write_text(json.dumps([{"id": f"sim_tip_{i}", "model": "default"} for i in range(5)]))
+    return folder
+
+
+# ---- server processes -----------------------------------------------------------------------------------------
+
+@dataclass
+class Server:
+    """A server subprocess on 127.0.0.1 with a psutil handle for CPU and RSS sampling."""
+
+    name: str
+    cmd: list[str]
+    env: dict
+    port: int
+    ready_path: str
+    proc: subprocess.Popen | None = None
+    ready_s: float | None = None
+    log_path: Path | None = None
+    _ps: object = None
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout_s: float = 300.0) -> None:
+        import httpx
+        import psutil
+
+        log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
+        t0 = time.perf_counter()
+        self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+        self._ps = psutil.Process(self.proc.pid)
+        while True:
+            try:
+                if httpx.get(self.base + self.ready_path, timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"{self.name} exited with {self.proc.returncode} before it was ready (log: {self.log_path})")
+            if time.perf_counter() - t0 > timeout_s:
+                self.stop()
+                raise RuntimeError(f"{self.name} not ready after {timeout_s:.0f} s (log: {self.log_path})")
+            time.sleep(0.1)
+        self.ready_s = round(time.perf_counter() - t0, 2)
+
+    def processes(self):
+        """The server and its children (LitServe runs its model in worker processes)."""
+        import psutil
+
+        try:
+            return [self._ps, *self._ps.children(recursive=True)]
+        except psutil.NoSuchProcess:
+            return []
+
+    def stop(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        import psutil
+
+        kids = []
+        try:
+            kids = self._ps.children(recursive=True)
+        except psutil.NoSuchProcess:
+            pass
+        self.proc.terminate()
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+        for k in kids:  # only the children of the server we started
+            try:
+                k.kill()
+            except psutil.NoSuchProcess:
+                pass
+
+
+class ResourceMeter:
+    """Samples CPU% (100 = one core) and RSS of a server and its children while a load runs."""
+
+    def __init__(self, server: Server, interval_s: float = 0.25):
+        self.server = server
+        self.interval = interval_s
+        self.cpu: list[float] = []
+        self.rss: list[int] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = 0.0
+        self._cpu0 = 0.0
+
+    def _cpu_seconds(self) -> float:
+        total = 0.0
+        for p in self.server.processes():
+            try:
+                t = p.cpu_times()
+                total += t.user + t.system
+            except Exception:
+                pass
+        return total
+
+    def _loop(self):
+        while not self._stop.wait(self.interval):
+            rss = 0
+            for p in self.server.processes():
+                try:
+                    rss += p.memory_info().rss
+                except Exception:
+                    pass
+            self.rss.append(rss)
+
+    def __enter__(self):
+        self._t0 = time.perf_counter()
+        self._cpu0 = self._cpu_seconds()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(5)
+        wall = time.perf_counter() - self._t0
+        self.cpu_pct = round(100.0 * (self._cpu_seconds() - self._cpu0) / max(wall, 1e-9), 1)
+        self.rss_mb = round(max(self.rss) / 2**20, 1) if self.rss else None
+
+
+# ---- load drivers ---------------------------------------------------------------------------------------------
+
+@dataclass
+class HttpClientSpec:
+    """How to post a batch of frames to one server: a URL and a function frames -> (json body)."""
+
+    url: str
+    body: object  # callable(list[str] b64 frames) -> dict
+    count: object  # callable(response json) -> number of predictions answered
+
+
+def http_load(spec: HttpClientSpec, payloads: list[str], *, clients: int, batch: int, duration_s: float,
+              max_requests: int, timeout_s: float = 120.0, seed: int = 0) -> dict:
+    """``clients`` threads each posting ``batch`` frames per request, closed loop, until ``duration_s`` or
+    ``max_requests`` in all. A request started before the deadline is waited for (bounded by ``timeout_s``)."""
+    import httpx
+
+    lat: list[float] = []
+    errors: list[str] = []
+    frames_done = [0]
+    lock = threading.Lock()
+    issued = [0]
+    deadline = time.perf_counter() + duration_s
+
+    def client(i: int):
+        rng = np.random.default_rng(seed + i)
+        with httpx.Client(timeout=timeout_s) as c:
+            while time.perf_counter() < deadline:
+                with lock:
+                    if issued[0] >= max_requests:
+                        return
+                    issued[0] += 1
+                idx = rng.integers(0, len(payloads), batch)
+                t = time.perf_counter()
+                try:
+                    r = c.post(spec.url, json=spec.body([payloads[j] for j in idx]))
+                except httpx.HTTPError as e:
+                    with lock:
+                        errors.append(type(e).__name__)
+                    continue
+                dt = time.perf_counter() - t
+                with lock:
+                    if r.status_code == 200:
+                        n = spec.count(r.json())
+                        if n != batch:
+                            errors.append(f"answered {n} of {batch}")
+                        lat.append(dt)
+                        frames_done[0] += n
+                    else:
+                        errors.append(f"HTTP {r.status_code}")
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t0
+    return {
+        "shape": "http", "clients": clients, "batch": batch, "requests": len(lat), "frames": frames_done[0],
+        "wall_s": round(wall, 2), "frames_per_s": round(frames_done[0] / wall, 2) if wall else None,
+        "p50_ms": pct_ms(lat, 50), "p99_ms": pct_ms(lat, 99), "errors": len(errors),
+        "error_kinds": sorted(set(errors))[:5],
+    }
+
+
+def http_streams(spec: HttpClientSpec, payloads: list[str], *, streams: int, rate_hz: float, duration_s: float,
+                 timeout_s: float = 10.0) -> dict:
+    """Fingertip streams for servers without WebSockets: each stream posts one frame per tick (closed loop, one
+    request in flight); a tick that comes while the previous frame is still in flight is dropped, as a rig would."""
+    import httpx
+
+    period = 1.0 / rate_hz
+    ticks = int(round(duration_s * rate_hz))
+    sent = [0] * streams
+    dropped = [0] * streams
+    lat: list[float] = []
+    lock = threading.Lock()
+    start = time.perf_counter() + 0.2
+
+    def stream(k: int):
+        with httpx.Client(timeout=timeout_s) as c:
+            i = 0
+            while i < ticks:
+                t_tick = start + i * period + k * period / streams  # stagger the fingertips within a tick
+                now = time.perf_counter()
+                if now < t_tick:
+                    time.sleep(t_tick - now)
+                t = time.perf_counter()
+                try:
+                    r = c.post(spec.url, json=spec.body([payloads[(k * 7 + i) % len(payloads)]]))
+                    ok = r.status_code == 200
+                except httpx.HTTPError:
+                    ok = False
+                done = time.perf_counter()
+                with lock:
+                    sent[k] += 1
+                    if ok:
+                        lat.append(done - t)
+                    else:
+                        dropped[k] += 1
+                # Ticks that passed while this frame was in flight never got sent: the rig lost them.
+                nxt = int(np.floor((done - start - k * period / streams) / period)) + 1
+                skipped = max(0, min(ticks, nxt) - (i + 1))
+                with lock:
+                    dropped[k] += skipped
+                i = max(i + 1, nxt)
+
+    threads = [threading.Thread(target=stream, args=(k,)) for k in range(streams)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    total = streams * ticks
+    answered = len(lat)
+    return {
+        "shape": "streams", "transport": "http", "streams": streams, "rate_hz": rate_hz, "duration_s": duration_s,
+        "offered": total, "sent": sum(sent), "answered": answered, "dropped": total - answered,
+        "answered_per_s": round(answered / duration_s, 2), "p50_ms": pct_ms(lat, 50), "p99_ms": pct_ms(lat, 99),
+    }
+
+
+def ws_streams(port: int, sensors: list[str], payloads: list[bytes], *, streams: int, rate_hz: float,
+               duration_s: float, hand_socket: bool = False) -> dict:
+    """``streams`` fingertips at ``rate_hz`` on ``WS /v1/stream``: one socket per fingertip (or one hand socket),
+    a sender paced by the clock and a reader per socket; end-to-end latency from client-side timestamps.
+    Every frame sent is answered or counted in the server's ``dropped``."""
+    from websockets.sync.client import connect
+
+    period = 1.0 / rate_hz
+    ticks = int(round(duration_s * rate_hz))
+    lat: list[float] = []
+    server_lat: list[float] = []
+    lock = threading.Lock()
+    answered = [0]
+    dropped: dict[str, int] = {}
+    late_sends = [0]
+    errors: list[str] = []
+    start = time.perf_counter() + 0.3
+
+    def tip_id(k: int) -> str:
+        return sensors[k % len(sensors)]
+
+    def run_socket(tips: list[int]):
+        url = f"ws://127.0.0.1:{port}/v1/stream" + ("" if hand_socket else f"?sensor={tip_id(tips[0])}")
+        sent_at: dict[tuple[str, int], float] = {}
+        expected = len(tips) * ticks
+        # Socket-local seq per fingertip: with several streams on one sensor id over a hand socket the server
+        # keys its seq by sensor, so stream k uses its own sensor id (sensors are reused only across sockets).
+        with connect(url, max_size=None, open_timeout=30) as ws:
+            def reader():
+                seen = 0
+                while True:
+                    total_dropped = sum(dropped.get(f"{id(ws)}:{s}", 0) for s in {tip_id(k) for k in tips})
+                    if seen + total_dropped >= expected:
+                        return
+                    try:
+                        a = json.loads(ws.recv(timeout=15))
+                    except TimeoutError:
+                        with lock:
+                            errors.append("answer timeout")
+                        return
+                    now = time.perf_counter()
+                    if "error" in a:
+                        with lock:
+                            errors.append(a.get("code", "error"))
+                        if "seq" not in a:
+                            continue
+                        seen += 1
+                        continue
+                    s = a["sensor"]
+                    t = sent_at.pop((s, a["seq"]), None)
+                    seen += 1
+                    with lock:
+                        dropped[f"{id(ws)}:{s}"] = a.get("dropped", 0)
+                        answered[0] += 1
+                        if t is not None:
+                            lat.append(now - t)
+                        server_lat.append(a.get("latency_ms", float("nan")) / 1000.0)
+
+            rd = threading.Thread(target=reader, daemon=True)
+            rd.start()
+            seq = {tip_id(k): 0 for k in tips}
+            for i in range(ticks):
+                for j, k in enumerate(tips):
+                    t_tick = start + i * period + k * period / max(streams, 1)
+                    now = time.perf_counter()
+                    if now < t_tick:
+                        time.sleep(t_tick - now)
+                    elif now - t_tick > period:
+                        late_sends[0] += 1
+                    s = tip_id(k)
+                    frame = payloads[(k * 7 + i) % len(payloads)]
+                    msg = bytes([len(s)]) + s.encode() + frame if hand_socket else frame
+                    sent_at[(s, seq[s])] = time.perf_counter()
+                    seq[s] += 1
+                    ws.send(msg)
+            rd.join(30)
+
+    if hand_socket:
+        if streams > len(sensors):
+            raise ValueError("a hand socket carries each sensor once")
+        groups = [list(range(streams))]
+    else:
+        groups = [[k] for k in range(streams)]
+    threads = [threading.Thread(target=run_socket, args=(g,)) for g in groups]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(duration_s + 60)
+    total = streams * ticks
+    n_dropped = sum(dropped.values())
+    return {
+        "shape": "streams", "transport": "ws-hand" if hand_socket else "ws", "streams": streams, "rate_hz": rate_hz,
+        "duration_s": duration_s, "offered": total, "sent": total, "answered": answered[0], "dropped": n_dropped,
+        "lost": total - answered[0] - n_dropped, "late_sends": late_sends[0],
+        "answered_per_s": round(answered[0] / duration_s, 2), "p50_ms": pct_ms(lat, 50), "p99_ms": pct_ms(lat, 99),
+        "max_ms": pct_ms(lat, 100), "server_p50_ms": pct_ms([x for x in server_lat if x == x], 50),
+        "errors": len(errors), "error_kinds": sorted(set(errors))[:5],
+    }
+
+
+def python_cmd(*args: str) -> list[str]:
+    return [sys.executable, *args]
