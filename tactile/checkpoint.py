@@ -30,6 +30,10 @@ WEIGHTS_FILE = "model.safetensors"
 MANIFEST_FILE = "manifest.json"
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used, naming the file or tensor at fault."""
 
@@ -63,6 +67,7 @@ def _fsync_write(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; a checkpoint is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -175,10 +180,29 @@ def load_model(weights_path: str | Path, meta: CheckpointMeta):
         raise CheckpointError(
             f"{p}: manifest says lora_merged={meta.lora_merged} but the config says {config['lora_merged']}"
         )
+    # Shapes first, on the meta device (no memory): a manifest whose config asks for a giant model is refused
+    # before anything is allocated, instead of the service building it only to find the weights disagree.
+    try:
+        with torch.device("meta"):
+            probe = create_model(meta.arch, **config)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{p}: cannot build architecture {meta.arch!r} from the manifest's config ({e})") from None
+    except Exception:  # an architecture that cannot be built on the meta device: checked after the real build
+        probe = None
+    if probe is not None:
+        _check_model_against(p, meta, probe, tensors, torch)
     try:
         model = create_model(meta.arch, **config)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{p}: cannot build architecture {meta.arch!r} from the manifest's config ({e})") from None
+    _check_model_against(p, meta, model, tensors, torch)
+    model.load_state_dict(tensors, strict=True)
+    model.pretrained_from = meta.pretrained  # provenance only; nothing is read from it
+    return model.eval()
+
+
+def _check_model_against(p: Path, meta: CheckpointMeta, model, tensors: dict, torch) -> None:
+    """The built (or meta-device) model matches the manifest and every tensor of the file, name and shape."""
     if model.num_targets != len(meta.targets.names):
         raise CheckpointError(
             f"{p}: the model has {model.num_targets} outputs but the manifest names {len(meta.targets.names)} targets"
@@ -206,9 +230,6 @@ def load_model(weights_path: str | Path, meta: CheckpointMeta):
             raise CheckpointError(f"{p}: tensor {name!r} has dtype {t.dtype}, expected {ref.dtype}")
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise CheckpointError(f"{p}: tensor {name!r} holds NaN or infinite values")
-    model.load_state_dict(tensors, strict=True)
-    model.pretrained_from = meta.pretrained  # provenance only; nothing is read from it
-    return model.eval()
 
 
 def validate_checkpoint(weights_path: str | Path, manifest_dict: dict) -> None:
