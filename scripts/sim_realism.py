@@ -85,6 +85,25 @@ def calm_pairs(poses: np.ndarray, max_pairs: int = 40) -> tuple[int, np.ndarray]
     return ref, others[np.linspace(0, len(others) - 1, min(max_pairs, len(others))).astype(int)] if len(others) else others
 
 
+def slide_pairs(poses: np.ndarray, max_pairs: int = 40) -> np.ndarray:
+    """Pairs of frames that differ in slide by 0.3..1.5 mm and hardly in anything else."""
+    pairs = []
+    for i in range(len(poses)):
+        d = poses - poses[i]
+        ok = ((np.abs(d[:, 0]) < 0.2) & (np.hypot(d[:, 1], d[:, 2]) < 4) & (np.abs(d[:, 5]) < 1.5)
+              & (np.hypot(d[:, 3], d[:, 4]) > 0.3) & (np.hypot(d[:, 3], d[:, 4]) < 1.5))
+        pairs += [(i, j) for j in np.flatnonzero(ok) if j > i]
+        if len(pairs) >= max_pairs:
+            break
+    return np.array(pairs[:max_pairs], dtype=int).reshape(-1, 2)
+
+
+def pair_slope(frames_a, frames_b, delta) -> float:
+    """Median pin shift per unit of ``delta`` between paired frames (256-px view pixels per mm)."""
+    s = np.array([pin_shift(a, b) for a, b in zip(frames_a, frames_b)])
+    return float(np.nanmedian(s / delta))
+
+
 def shift_slope(ref_frame, frames, dz) -> float:
     """Median pin shift per mm of extra depth (256-px view pixels / mm)."""
     s = np.array([pin_shift(ref_frame, f) for f in frames])
@@ -100,21 +119,47 @@ def ridge_r2(x_tr, y_tr, x_te, y_te, lam: float) -> np.ndarray:
     return 1 - ((pred - y_te) ** 2).sum(0) / ((y_te - y_te.mean(0)) ** 2).sum(0)
 
 
-def learnability(tips, seed: int, per_sensor: int) -> tuple[np.ndarray, np.ndarray]:
-    """R^2 of ridge regression from 32x32 views to (z, Rx, Ry, Fx, Fy, Fz): random split, and leave-one-fingertip-out."""
-    xs, ys = [], []
+def _polar_labels() -> np.ndarray:
+    yy, xx = np.mgrid[0:STAT_SIZE, 0:STAT_SIZE]
+    c = (STAT_SIZE - 1) / 2.0
+    radius = np.minimum((np.hypot(xx - c, yy - c) / (STAT_SIZE / 2) * 12).astype(int), 11)
+    sector = ((np.arctan2(yy - c, xx - c) + np.pi) / (2 * np.pi) * 8).astype(int) % 8
+    return (radius * 8 + sector).ravel()
+
+
+def view_features(frames) -> dict[str, np.ndarray]:
+    """Two feature sets: the 32x32 view's pixels, and the white fraction on a 12-radius x 8-sector polar grid
+    (blind to where exactly the pins of a lattice sit, so it can transfer across fingertips)."""
+    labels = _polar_labels()
+    counts = np.maximum(np.bincount(labels, minlength=96), 1)
+    pix, polar = [], []
+    for f in frames:
+        v = normalised_view(f)
+        pix.append(cv2.resize(v.astype(np.float32), (32, 32), interpolation=cv2.INTER_AREA).ravel())
+        polar.append(np.bincount(labels, v.ravel().astype(np.float64), minlength=96) / counts)
+    return {"32×32 pixels": np.stack(pix), "polar white profile (12×8)": np.stack(polar)}
+
+
+def learnability(tips, seed: int, per_sensor: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """R^2 of ridge regression to (z, Rx, Ry, Fx, Fy, Fz), per feature set: on a random 80/20 split, and with each
+    fingertip held out (median over the held-out fingertips: a linear model extrapolating to a new fingertip can
+    be wildly off)."""
+    feats, ys = [], []
     for i, tip in enumerate(tips):
         poses = sample_poses(np.random.default_rng([seed, i, 11]), per_sensor)
-        frames = render_frames(tip, poses, np.random.default_rng([seed, i, 12]))
-        xs.append(np.stack([cv2.resize(normalised_view(f).astype(np.float32), (32, 32), interpolation=cv2.INTER_AREA).ravel() for f in frames]))
+        feats.append(view_features(render_frames(tip, poses, np.random.default_rng([seed, i, 12]))))
         ys.append(np.concatenate([poses[:, :3], contact_forces(tip, poses)], 1))
-    x, y, g = np.concatenate(xs), np.concatenate(ys), np.repeat(np.arange(len(tips)), per_sensor)
-    lam = 0.1 * len(x)
-    perm = np.random.default_rng(seed).permutation(len(x))
-    cut = int(0.8 * len(x))
-    within = ridge_r2(x[perm[:cut]], y[perm[:cut]], x[perm[cut:]], y[perm[cut:]], lam)
-    held = np.mean([ridge_r2(x[g != k], y[g != k], x[g == k], y[g == k], lam) for k in range(len(tips))], 0)
-    return within, held
+    y, g = np.concatenate(ys), np.repeat(np.arange(len(tips)), per_sensor)
+    perm = np.random.default_rng(seed).permutation(len(y))
+    cut = int(0.8 * len(y))
+    out = []
+    for name in feats[0]:
+        x = np.concatenate([f[name] for f in feats])
+        lam = 0.1 * len(x)
+        within = ridge_r2(x[perm[:cut]], y[perm[:cut]], x[perm[cut:]], y[perm[cut:]], lam)
+        held = np.median([ridge_r2(x[g != k], y[g != k], x[g == k], y[g == k], lam) for k in range(len(tips))], 0)
+        out.append((name, within, held))
+    return out
 
 
 def band(real_rows: list[dict], key: str) -> tuple[float, float]:
@@ -133,34 +178,35 @@ def markdown_table(rows: list[dict], bands: dict, r2: tuple | None, meta: str) -
     lines = [
         meta,
         "",
-        "| sensor | kind | frames | blobs (median) | blobs p5–p95 | median pin area (px) | white fraction | pin shift (px/mm) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| sensor | kind | frames | blobs (median) | blobs p5–p95 | median pin area (px) | white fraction | pin shift per mm depth | per mm slide |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['name']} | {r['kind']} | {r['frames']} | {mark(r, 'blobs', '.0f')} | {r['blobs_p5']:.0f}–{r['blobs_p95']:.0f} "
-            f"| {mark(r, 'pin_area', '.1f')} | {mark(r, 'white', '.3f')} | {r['shift']:.2f} |"
+            f"| {mark(r, 'pin_area', '.1f')} | {mark(r, 'white', '.3f')} | {r['shift']:.2f} | {r['slide_shift']:.2f} |"
         )
     lines.append("")
     lines.append(
         "Band (✓/✗): the two real sensors' span widened by 5% each way — blobs "
         f"{bands['blobs'][0]:.0f}–{bands['blobs'][1]:.0f}, pin area {bands['pin_area'][0]:.1f}–{bands['pin_area'][1]:.1f} px, "
-        f"white {bands['white'][0]:.3f}–{bands['white'][1]:.3f}. Pin shift: median nearest-neighbour pin motion per mm of "
-        "extra depth between a light calm frame and calm frames 0.25–1.75 mm deeper; the simulated rows are rendered at "
-        "the real sets' own calm poses, so the numbers compare like with like."
+        f"white {bands['white'][0]:.3f}–{bands['white'][1]:.3f}. Pin shift (256-px view pixels): median nearest-neighbour pin "
+        "motion per mm of extra depth between a light calm frame and calm frames 0.25–1.75 mm deeper, and per mm of slide "
+        "between frames that differ by a 0.3–1.5 mm slide and hardly otherwise; the simulated rows are rendered at the real "
+        "sets' own poses, so the numbers compare like with like."
     )
-    if r2 is not None:
-        within, held = r2
+    if r2:
         names = ("z", "Rx", "Ry", "Fx", "Fy", "Fz")
         lines += [
             "",
-            "Learnability (ridge regression on 32×32 views of the simulated frames, R²):",
+            "Learnability: ridge regression (λ = 0.1·N, standardised features) from simulated frames to the targets, R²:",
             "",
-            "| split | " + " | ".join(names) + " |",
-            "|---|" + "---:|" * len(names),
-            "| random 80/20 over all fingertips | " + " | ".join(f"{v:.2f}" for v in within) + " |",
-            "| train 4 fingertips, test the 5th (mean) | " + " | ".join(f"{v:.2f}" for v in held) + " |",
+            "| features | split | " + " | ".join(names) + " |",
+            "|---|---|" + "---:|" * len(names),
         ]
+        for feature, within, held in r2:
+            lines.append(f"| {feature} | random 80/20 over all fingertips | " + " | ".join(f"{v:.2f}" for v in within) + " |")
+            lines.append(f"| {feature} | train on 4, test the 5th (median over the 5) | " + " | ".join(f"{v:.2f}" for v in held) + " |")
     return "\n".join(lines)
 
 
@@ -186,7 +232,7 @@ def draw_figure(path: Path, real: dict, tips, seed: int) -> None:
 
     rows = [(name, "real") for name in real] + [(t.id, "sim") for t in tips]
     ncol = len(FIGURE_STATES)
-    fig, axes = plt.subplots(len(rows), ncol, figsize=(2.1 * ncol, 2.3 * len(rows)), dpi=72)
+    fig, axes = plt.subplots(len(rows), ncol, figsize=(2.1 * ncol, 2.3 * len(rows)), dpi=64)
     axes = np.atleast_2d(axes)
     for r, (name, kind) in enumerate(rows):
         for c, (label, pose) in enumerate(FIGURE_STATES):
@@ -206,13 +252,11 @@ def draw_figure(path: Path, real: dict, tips, seed: int) -> None:
             ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="antialiased")
             ax.set_xticks([])
             ax.set_yticks([])
-            ax.set_title(title, fontsize=7)
+            ax.set_title(f"[{label}]\n{title}" if r == 0 else title, fontsize=7)
             if c == 0:
                 ax.set_ylabel(f"{name}\n({kind})", fontsize=8)
-            if r == 0:
-                ax.text(0.5, 1.32, label, transform=ax.transAxes, ha="center", fontsize=9, weight="bold")
-    fig.suptitle("Real (top rows, nearest real frame to each state) vs simulated fingertips", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle("Real sensors (rows 1-2: nearest real frame to each state) vs the five simulated fingertips", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.98))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
@@ -269,13 +313,19 @@ def main() -> None:
     tips = hand_fingertips(args.sensors, args.seed)
 
     rows = []
-    calm = {}
+    calm, slides = {}, {}
     for name, (folder, idx, frames) in real.items():
         row = {"name": name, "kind": "real", **summarise(frames)}
         ref, others = calm_pairs(folder.values)
         calm[name] = (folder.values[ref], folder.values[others])
         row["shift"] = shift_slope(read_frame_file(folder.frame_paths[ref]), [read_frame_file(folder.frame_paths[k]) for k in others],
                                    folder.values[others, 0] - folder.values[ref, 0])
+        pairs = slide_pairs(folder.values)
+        pa, pb = folder.values[pairs[:, 0]], folder.values[pairs[:, 1]]
+        slides[name] = (pa, pb)
+        row["slide_shift"] = pair_slope([read_frame_file(folder.frame_paths[k]) for k in pairs[:, 0]],
+                                        [read_frame_file(folder.frame_paths[k]) for k in pairs[:, 1]],
+                                        np.hypot(*(pa[:, 3:5] - pb[:, 3:5]).T))
         rows.append(row)
     sim_all = []
     for i, tip in enumerate(tips):
@@ -288,9 +338,15 @@ def main() -> None:
             f = render_frames(tip, np.vstack([ref_pose, other_poses]), np.random.default_rng([args.seed, i, 4]))
             slopes.append(shift_slope(f[0], f[1:], other_poses[:, 0] - ref_pose[0]))
         row["shift"] = float(np.mean(slopes))
+        slopes = []
+        for pa, pb in slides.values():
+            f = render_frames(tip, np.vstack([pa, pb]), np.random.default_rng([args.seed, i, 5]))
+            slopes.append(pair_slope(f[: len(pa)], f[len(pa):], np.hypot(*(pa[:, 3:5] - pb[:, 3:5]).T)))
+        row["slide_shift"] = float(np.mean(slopes))
         rows.append(row)
     sim_row = {"name": f"all {len(tips)} simulated", "kind": "sim", **summarise(sim_all),
-               "shift": float(np.mean([r["shift"] for r in rows if r["kind"] == "sim"]))}
+               "shift": float(np.mean([r["shift"] for r in rows if r["kind"] == "sim"])),
+               "slide_shift": float(np.mean([r["slide_shift"] for r in rows if r["kind"] == "sim"]))}
     rows.append(sim_row)
     real_rows = [r for r in rows if r["kind"] == "real"]
     bands = {k: band(real_rows, k) for k in ("blobs", "pin_area", "white")}

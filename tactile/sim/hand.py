@@ -57,7 +57,7 @@ def random_fingertip(
     cam_d = u(17.0, 3.0)
     distortion = (u(-0.03, 0.02), u(0.0, 0.01), 0.0, 0.0)
     # Focal length that puts the outermost ring where the real sets have it (~0.9 of the half-width).
-    outer_px = 0.5 * width * u(0.895, 0.01)
+    outer_px = 0.5 * width * u(0.895, 0.02)
     theta_r = math.radians(dome)
     ray = math.atan2(tip_r * math.sin(theta_r), tip_r * math.cos(theta_r) + cam_d)
     focal = outer_px / (ray * (1 + distortion[0] * ray**2 + distortion[1] * ray**4))
@@ -86,8 +86,8 @@ def random_fingertip(
         missing_pins=tuple(sorted(int(i) for i in chosen[:n_missing])),
         dead_pins=tuple(sorted(int(i) for i in chosen[n_missing:])),
         contact_modulus_mpa=u(0.105, 0.02),
-        shear_modulus_mpa=u(0.0085, 0.0025),
-        friction=u(0.7, 0.15),
+        shear_modulus_mpa=u(0.0125, 0.0035),
+        friction=u(0.4, 0.08),
         contact_offset_mm=u(0.0, 0.15),
         bulge=u(0.45, 0.15),
         strain_spread=u(1.0, 0.2),
