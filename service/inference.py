@@ -40,6 +40,8 @@ class Inference:
         self.settings = settings
         self.metrics = metrics
         self._pool = ThreadPoolExecutor(max_workers=settings.preprocess_threads, thread_name_prefix="preprocess")
+        # Frames of HTTP requests being decoded/preprocessed, per model batcher: they count against its queue.
+        self._preparing: dict[object, int] = {}
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
@@ -68,7 +70,28 @@ class Inference:
         ``wait`` is for streams (wait for queue room); HTTP gets 503 + Retry-After at once when the queue is full.
         """
         t0 = time.perf_counter()
-        processed = await self.prepare_frames(route.model.predictor, route.overrides, frames)
+        if wait:
+            processed = await self.prepare_frames(route.model.predictor, route.overrides, frames)
+        else:
+            # Admission before decoding: an HTTP request enters the bounded pipeline (frames being prepared + queued
+            # <= TACTILE_QUEUE_SIZE) or gets 503 at once, instead of waiting, unbounded, in front of the queue.
+            batcher = route.model.batcher
+            n = len(frames)
+            preparing = self._preparing.get(batcher, 0)
+            if batcher.depth + preparing + n > batcher.capacity:
+                if self.metrics is not None:
+                    self.metrics.queue_full.labels(route.model.label).inc()
+                full = QueueFull(route.model.label, batcher.depth + preparing, batcher.capacity, n)
+                raise unavailable(str(full), self.settings.retry_after_s, code="queue_full")
+            self._preparing[batcher] = preparing + n
+            try:
+                processed = await self.prepare_frames(route.model.predictor, route.overrides, frames)
+            finally:
+                left = self._preparing.get(batcher, n) - n
+                if left > 0:
+                    self._preparing[batcher] = left
+                else:
+                    self._preparing.pop(batcher, None)
         return await self.infer_processed(route, processed, wait=wait, t0=t0, transport=transport)
 
     async def infer_processed(

@@ -1,0 +1,71 @@
+"""Reliability: under overload an HTTP request is admitted into a bounded pipeline or refused at once.
+
+Frames still being decoded and preprocessed count against their model's queue (``TACTILE_QUEUE_SIZE``), so when
+decoding is the bottleneck (big raw frames, a starved CPU) requests do not pile up, unbounded, in front of the
+queue: the excess gets 503 + ``Retry-After`` immediately, and what was admitted is answered.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import pytest
+from test_service_support import b64, build_default_model, make_settings, running
+
+from service.inference import Inference
+from service.testing import frames
+
+FR = frames(1, seed=3)
+
+
+@pytest.fixture(autouse=True)
+def _no_tactile_env(monkeypatch):
+    for k in list(os.environ):
+        if k.startswith("TACTILE_"):
+            monkeypatch.delenv(k)
+
+
+def test_requests_beyond_the_queue_are_refused_before_decoding(tmp_path, monkeypatch):
+    original = Inference._prepare
+    preparing = {"now": 0, "max": 0}
+    lock = threading.Lock()
+
+    def slow_prepare(self, predictor, overrides, data):  # decoding is the bottleneck
+        with lock:
+            preparing["now"] += 1
+            preparing["max"] = max(preparing["max"], preparing["now"])
+        try:
+            time.sleep(0.15)
+            return original(self, predictor, overrides, data)
+        finally:
+            with lock:
+                preparing["now"] -= 1
+
+    monkeypatch.setattr(Inference, "_prepare", slow_prepare)
+    settings = make_settings(
+        tmp_path, build_default_model(tmp_path / "default_model"), queue_size=8, max_frames_per_request=4, preprocess_threads=1
+    )
+    with running(settings) as c:
+        results: list = []
+
+        def post():
+            t0 = time.perf_counter()
+            r = c.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR * 4)})
+            results.append((r.status_code, time.perf_counter() - t0, r.headers.get("Retry-After"), r.json()))
+
+        threads = [threading.Thread(target=post) for _ in range(8)]  # 32 frames for a queue of 8
+        for t in threads:
+            t.start()
+            time.sleep(0.01)
+        for t in threads:
+            t.join(60)
+    ok = [r for r in results if r[0] == 200]
+    refused = [r for r in results if r[0] == 503]
+    assert len(ok) + len(refused) == 8, [r[:2] for r in results]
+    assert 1 <= len(ok) <= 2 and len(refused) >= 6, [r[:2] for r in results]
+    for status, seconds, retry_after, body in refused:
+        assert retry_after == "1" and body["code"] == "queue_full" and "overloaded" in body["error"]
+        assert seconds < 1.0, f"a refusal took {seconds:.2f} s: the request waited in front of the queue"
+    assert all(len(r[3]["predictions"]) == 4 for r in ok)
