@@ -238,6 +238,8 @@ def test_bad_inputs_raise_clear_errors(hand):
         contact_forces(hand[0], np.array([[np.nan, 0, 0, 0, 0, 0]]))
     with pytest.raises(SimError):
         generate("/tmp/unused-sim-out", 1, 0, progress=False)
+    with pytest.raises(SimError, match="prefix"):
+        generate("/tmp/unused-sim-out", 1, 1, prefix="../escape", progress=False)
 
 
 def test_camera_model_is_opencv_fisheye(hand):

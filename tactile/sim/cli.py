@@ -57,6 +57,9 @@ def generate(
     except SimError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
+    except OSError as e:  # unwritable or full output folder
+        typer.echo(f"error: cannot write under {out}: {e}", err=True)
+        raise typer.Exit(2) from None
     elapsed = time.perf_counter() - _T_START
     typer.echo(f"wrote {len(result.folders)} fingertips x {per_sensor} frames = {result.frames} frames to {out}")
     typer.echo(

@@ -15,6 +15,7 @@ import csv
 import io
 import json
 import os
+import re
 import shutil
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -174,6 +175,8 @@ def generate(
         raise SimError(f"--per-sensor must be >= 1, got {per_sensor}")
     if tips is None and n_sensors < 1:
         raise SimError(f"--sensors must be >= 1, got {n_sensors}")
+    if tips is None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", prefix):
+        raise SimError(f"--prefix {prefix!r} must be a plain folder name (letters, digits, '_', '.', '-')")
     ids = [t.id for t in tips] if tips is not None else [f"{prefix}_{i}" for i in range(n_sensors)]
     if len(set(ids)) != len(ids):
         raise SimError("fingertip ids must be unique")

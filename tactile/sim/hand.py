@@ -19,10 +19,7 @@ from tactile.sim.model import Fingertip, SimError
 # 42 (franka_tactip_1) and 46 (cr_tactip).
 PIN_AREA_RANGE = (41.0, 45.5)
 # Contact states the calibration renders (pose rows): light to deep, straight and tilted.
-_CALIBRATION_POSES = np.array([
-    [0.5, 0, 0, 0, 0, 0], [1.5, 10, 0, 0, 0, 0], [2.5, 0, -15, 2, 0, 0],
-    [3.5, -12, 12, 0, -2, 2], [4.5, 20, 0, 0, 0, 0], [5.5, 0, 0, 0, 3, -3],
-])
+_CALIBRATION_POSES = np.array([[0.8, 0, 0, 0, 0, 0], [2.2, 10, -8, 2, 0, 0], [3.6, -12, 12, 0, -2, 2], [5.0, 15, 5, 0, 3, -3]])
 
 
 def _spread(rng: np.random.Generator, centre: float, half: float, spread: float) -> float:

@@ -64,7 +64,7 @@ class Fingertip(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    id: str = Field(min_length=1)
+    id: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # a folder name
     seed: int | None = None  # the generation seed it was drawn from (provenance only)
     model_version: str = SIM_MODEL_VERSION
 
@@ -155,7 +155,7 @@ class Fingertip(BaseModel):
 # The pin lattice.
 
 
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=16)
 def pin_lattice(tip: Fingertip) -> dict[str, np.ndarray]:
     """Rest geometry of the pins, the missing ones removed: unit directions, radii, brightness factors."""
     rings = tip.pin_rings

@@ -59,7 +59,7 @@ class _Camera:
         return np.stack([u, v], -1)
 
 
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=16)
 def _assets(tip: Fingertip) -> dict:
     """Per-fingertip constants: camera, static background, illumination, noise bank, circle mask."""
     cam = _Camera(tip)
