@@ -132,6 +132,28 @@ def test_rerun_skips_finished_runs_and_force_redoes_them(smoke):
     assert not list(run_dir.parent.glob(".*tmp*"))
 
 
+def test_a_failing_run_is_reported_and_keeps_the_previous_result(smoke, monkeypatch):
+    import training.experiments.runner as runner
+
+    out, _ = smoke
+    run_id = f"sim/{TR4_TEU}/cnn/heldout=sim_tip_1"
+    metrics = out / "runs" / run_id / "metrics.json"
+    before = metrics.read_bytes()
+
+    def broken(**kw):
+        raise RuntimeError("simulated training failure")
+
+    monkeypatch.setattr(runner, "train_family", broken)
+    opts = StudyOptions(out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1, force=True,
+                        only=f"{run_id},sim/{TR4_TEU}/cnn/heldout=sim_tip_2")
+    run_study(SMOKE, opts)  # does not raise: the other selected run is still attempted
+    info = json.loads((out / "study.json").read_text())["run_info"]
+    assert [f["id"] for f in info["failed"]] == [run_id, f"sim/{TR4_TEU}/cnn/heldout=sim_tip_2"]
+    assert "simulated training failure" in info["failed"][0]["error"]
+    assert metrics.read_bytes() == before  # the finished run from before is untouched
+    assert "failed in this invocation" in (out / "report.md").read_text()
+
+
 def replace_opts(opts: StudyOptions, **kw) -> StudyOptions:
     from dataclasses import replace as dc_replace
 

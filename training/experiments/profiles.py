@@ -135,22 +135,24 @@ SMOKE = Profile(
 
 CPU = Profile(
     name="cpu",
-    description="the committed run on the 2-core development machine (about 45 min while other jobs share it)",
+    description="the committed run on the 2-core development machine (about an hour while other jobs share it)",
     size=64,
     # 5 x 250 frames: 187 test-free frames per fingertip (169 train + 18 val); Tr4 trains on ~675.
     # Measured here with --threads 1 while other jobs held the cores: the CPU TacViT trains at 50-80 img/s,
-    # MAE pretraining at ~180 img/s (2 threads: 10-14 img/s, OpenMP barriers starve under contention;
-    # idle 2 threads: 135 img/s). The sizes are what fits ~45 minutes at those rates.
+    # MAE pretraining at ~90-180 img/s (2 threads: 10-14 img/s, OpenMP barriers starve under contention;
+    # idle 2 threads: 135 img/s), and the CNN at 64 px at only 20-35 img/s (its 9x9 conv on 32x32x32 dominates).
+    # Attempts at 10 and 6 epochs ran at 200-330 s per CNN Tr4 fold (ETA > 2 h) while an un-niced training of
+    # another job held the cores, so the committed run uses 5 epochs.
     sim=SimData(sensors=5, per_sensor=250, seed=0),
-    # 500 of each real sensor's 3000 frames (337 train, 38 val, 125 test): half a Tr4 fold each.
+    # 500 of each real sensor's 3000 frames (337 train, 38 val, 125 test).
     real=RealData(limit=500),
     splits=Splits(test_fraction=0.25, val_fraction=0.1),
     families=(
-        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, {"epochs": 10, "batch_size": 32}, role="cnn"),
-        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), {"epochs": 10, "batch_size": 32}),
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, {"epochs": 5, "batch_size": 32}, role="cnn"),
+        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), {"epochs": 5, "batch_size": 32}),
         # Pretrained TacViT only where the question is asked: the unseen sim fingertip and the unseen real sensor.
         Family("tacvit_pt", "TacViT (tactile-pretrained)", "tacvit_ti16_128", dict(CPU_VIT),
-               {"epochs": 10, "batch_size": 32}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
+               {"epochs": 5, "batch_size": 32}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
     ),
     # 5000 frames of 200 random fingertips (+ ~750 real train/val frames), 8 epochs: ~4-5 min, since the MAE
     # encoder sees only a quarter of the 64 patches.

@@ -177,10 +177,12 @@ def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pret
         lines.append("")
     lines += _pretrain_section(tables, pretrain_meta)
     incomplete = {p: t["missing_runs"] for p, t in tables.items() if t["missing_runs"]}
-    if incomplete:
+    if incomplete or run_info.get("failed"):
         lines += ["## Missing runs", ""]
         for p, ids in incomplete.items():
             lines.append(f"- {p}: {len(ids)} not finished: " + ", ".join(f"`{i}`" for i in ids))
+        for f in run_info.get("failed") or []:
+            lines.append(f"- `{f['id']}` failed in this invocation: {f['error']}")
         lines.append("")
     lines += ["## Tables", ""]
     for t in tables.values():

@@ -150,6 +150,7 @@ def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Pa
 
     target = Path(out) / PRETRAIN_DIR
     if (target / "config.json").is_file() and not force:
+        _check_encoder_matches(profile, target, real_dirs)
         console.print(f"tactile pretraining: reusing {target}")
         return target
     fam = next(f for f in profile.families if f.init == "tactile")
@@ -173,6 +174,32 @@ def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Pa
     console.print(f"tactile pretraining: held-out reconstruction loss {h[0]['heldout_loss']:.4f} → "
                   f"{h[-1]['heldout_loss']:.4f} in {meta['seconds']['total']:.0f} s")
     return target
+
+
+def _check_encoder_matches(profile: Profile, target: Path, real_dirs: Sequence[Path]) -> None:
+    """A reused encoder must have been pretrained on exactly the real train+val frames this study's split leaves:
+    with another frame limit or split its frames could include this study's test frames."""
+    from tactile.dataset import read_sensor_folder
+    from training.pretrain import load_meta
+    from training.experiments.splits import sensor_split
+
+    meta = load_meta(target)
+    split = meta.get("real_split", {})
+    want = {"seed": profile.seed, "test_fraction": profile.splits.test_fraction, "val_fraction": profile.splits.val_fraction}
+    have = {k: split.get(k) for k in want}
+    problems = []
+    if meta.get("real") and have != want:
+        problems.append(f"its real split was {have}, this study's is {want}")
+    for d in real_dirs if profile.pretrain and profile.pretrain.use_real else []:
+        n = len(read_sensor_folder(d, targets=("z",), limit=profile.real.limit))
+        sid = Path(d).name
+        expected = len(sensor_split(n, sid, profile.seed, profile.splits.test_fraction, profile.splits.val_fraction).trainval)
+        got = (meta.get("real") or {}).get(sid, {}).get("frames")
+        if got != expected:
+            problems.append(f"it used {got} frames of {sid}, this study's train+val split has {expected}")
+    if problems:
+        raise StudyError(f"the pretrained encoder in {target} does not match this study ({'; '.join(problems)}): its "
+                         "frames could include test frames. Re-run with --force or delete that folder")
 
 
 def _unit_cost(unit: RunUnit, profile: Profile, data: StudyData) -> float:
@@ -228,24 +255,28 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
 
     console.print(f"[bold]{profile.name}[/bold]: {len(units)} runs planned, {len(selected)} selected, "
                   f"{skipped} already finished, {len(todo)} to run (device {device})")
-    done_now = _run_units(todo, profile, data, out, init_paths, device, opts, console)
+    failed: list[dict] = []
+    done_now = _run_units(todo, profile, data, out, init_paths, device, opts, console, failed)
 
     metrics = read_metrics(out)
     outputs = finish_outputs(profile, units, out, metrics, pretrain_meta, {
         "device": device, "cpu_count": os.cpu_count(), "wall_s": time.time() - t_start, "runs_done_now": done_now,
-        "runs_skipped": skipped, "real_sensors": real_ids,
+        "runs_skipped": skipped, "real_sensors": real_ids, "failed": failed,
     })
     if opts.publish_best:
         outputs["published"] = publish_best(profile, units, out, metrics, opts, console)
     console.print(f"wrote {out / 'report.md'} ({time.time() - t_start:.0f} s)")
+    if failed:
+        console.print(f"[red]{len(failed)} run(s) failed: {', '.join(f['id'] for f in failed)}[/red]")
     return outputs
 
 
-def _run_units(todo, profile, data, out, init_paths, device, opts, console) -> int:
+def _run_units(todo, profile, data, out, init_paths, device, opts, console, failed: list) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     if not todo:
         return 0
+    done = 0
     costs = {u.id: _unit_cost(u, profile, data) for u in todo}
     total_cost = sum(costs.values())
     done_cost, t0 = 0.0, time.time()
@@ -269,8 +300,18 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console) -> i
                     _stash_checkpoint(model, meta, out, u)
                 return model, info
 
-            execute_unit(u, profile, data, out, train_fn, init_paths, device)
+            try:
+                execute_unit(u, profile, data, out, train_fn, init_paths, device)
+            except Exception as e:  # one failed run must not cost the others; it shows up as missing
+                import traceback
+
+                failed.append({"id": u.id, "error": f"{type(e).__name__}: {e}"})
+                console.print(f"[red][{i}/{len(todo)}] {u.id} FAILED: {type(e).__name__}: {e}[/red]")
+                console.print(traceback.format_exc())
+                bar.update(runs_task, advance=1)
+                continue
             _move_checkpoint(out, u)
+            done += 1
             done_cost += costs[u.id]
             bar.update(task, completed=done_cost, count=f"{i}/{len(todo)} runs")
             bar.update(runs_task, advance=1)
@@ -284,7 +325,7 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console) -> i
             console.print(f"[{i}/{len(todo)}] {u.id} done in {time.time() - t_u:.0f} s (best epoch "
                           f"{m['train'].get('best_epoch')}/{m['train'].get('epochs_run')}) — {maes} — elapsed "
                           f"{elapsed / 60:.1f} min, ETA {eta / 60:.1f} min")
-    return len(todo)
+    return done
 
 
 def _staging(out: Path, u: RunUnit) -> Path:
