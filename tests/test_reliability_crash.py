@@ -155,7 +155,8 @@ def test_kill_9_mid_stream_and_mid_upload_then_restart_serves_the_same_versions(
                 assert json.loads(ws.recv(timeout=10))["version"] == prod
             report.append(
                 f"trial {trial}: kill after {delay:.2f} s, {len(answered)} frames answered, "
-                f"{sum(k == 'version' for k, _ in confirmed)} uploads confirmed, versions {on_disk['default']['versions']}, "
+                f"{sum(k == 'version' for k, _ in confirmed)} uploads confirmed, {len(on_disk['default']['versions'])} versions "
+                f"(numbers skipped by a kill: {sorted(set(range(1, int(on_disk['default']['versions'][-1]) + 1)) - set(map(int, on_disk['default']['versions'])))}), "
                 f"leftovers in .tmp {len(store.pending_tmp())}"
             )
     finally:

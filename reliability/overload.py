@@ -1,0 +1,256 @@
+"""Overload: ten times the sustainable rate, then recovery.
+
+    python reliability/overload.py [--measure-s 15] [--load-s 20] [--factor 10]
+
+1. Sustainable rate: closed-loop HTTP (``--clients`` concurrent clients, ``--frames`` frames per request) for
+   ``--measure-s`` seconds gives the frames/s the service keeps up with; single-frame probes give the idle latency.
+2. Overload for ``--load-s`` seconds at ``--factor`` x that rate: open-loop HTTP requests (half the load) and five
+   WebSocket fingertips sending open loop (the other half). Expected: the queue stays bounded
+   (``tactile_queue_depth`` <= ``TACTILE_QUEUE_SIZE``), HTTP gets 503 with ``Retry-After`` instead of waiting,
+   the streams drop their oldest frames and count them (lost = 0).
+3. Recovery: the load stops; a single-frame probe every 100 ms; the recovery time is the time until five probes in
+   a row are back within ``max(2 x idle p50, idle p99)``.
+Writes reliability/results/overload.json and docs/figures/reliability_overload.png. Exit 1 if a check fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from reliability import rig  # noqa: E402
+
+
+def _files(frames, i, n):
+    return [("frames", (f"{j}.png", frames[(i + j) % len(frames)], "image/png")) for j in range(n)]
+
+
+async def probe_once(http, frames, i) -> float:
+    t = time.perf_counter()
+    r = await http.post("/v1/predict", data={"sensor": "sim_tip_0"}, files=_files(frames, i, 1))
+    if r.status_code != 200:
+        return float("nan")
+    return (time.perf_counter() - t) * 1000
+
+
+async def queue_depth(http) -> float:
+    text = (await http.get("/metrics")).text
+    return sum(float(v) for v in re.findall(r"^tactile_queue_depth\{[^}]*\} (\S+)$", text, re.M))
+
+
+async def run(server: rig.Server, args, frames):
+    import httpx
+
+    limits = httpx.Limits(max_connections=400, max_keepalive_connections=400)
+    async with httpx.AsyncClient(base_url=server.http, timeout=120, limits=limits) as http:
+        # -- idle latency and sustainable rate
+        for i in range(5):
+            await probe_once(http, frames, i)  # warm
+        idle = [await probe_once(http, frames, i) for i in range(30)]
+        done = 0
+        t_end = time.monotonic() + args.measure_s
+
+        async def closed_loop(k):
+            nonlocal done
+            i = k
+            while time.monotonic() < t_end:
+                r = await http.post("/v1/predict", data={"sensor": "sim_tip_1"}, files=_files(frames, i, args.frames))
+                if r.status_code == 200:
+                    done += args.frames
+                i += 1
+
+        t0 = time.monotonic()
+        await asyncio.gather(*(closed_loop(k) for k in range(args.clients)))
+        sustainable = done / (time.monotonic() - t0)
+
+        # -- overload
+        target = args.factor * sustainable
+        http_rate = target / 2 / args.frames  # requests/s
+        statuses: dict = {}
+        retry_after = {"with": 0, "without": 0}
+        depth: list[tuple[float, float]] = []
+        stop = asyncio.Event()
+        streams = [rig.Stream(t) for t in rig.TIPS]
+        t_load = time.monotonic()
+        ws_tasks = [asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames, target / 2 / 5, stop))
+                    for s in streams]
+        inflight: set = set()
+
+        async def one(i):
+            try:
+                r = await http.post("/v1/predict", data={"sensor": rig.TIPS[i % 5]}, files=_files(frames, i, args.frames))
+            except httpx.HTTPError as e:
+                statuses[type(e).__name__] = statuses.get(type(e).__name__, 0) + 1
+                return
+            statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+            if r.status_code == 503:
+                retry_after["with" if r.headers.get("retry-after") else "without"] += 1
+
+        async def sampler():
+            async with httpx.AsyncClient(base_url=server.http, timeout=30) as m:
+                while not stop.is_set() or time.monotonic() - t_load < args.load_s + 2:
+                    try:
+                        depth.append((time.monotonic() - t_load, await queue_depth(m)))
+                    except httpx.HTTPError:
+                        pass
+                    await asyncio.sleep(0.25)
+                    if time.monotonic() - t_load > args.load_s + 30:
+                        return
+
+        samp = asyncio.create_task(sampler())
+        i = 0
+        t_next = time.monotonic()
+        while time.monotonic() - t_load < args.load_s:
+            now = time.monotonic()
+            if now < t_next:
+                await asyncio.sleep(t_next - now)
+            if len(inflight) < args.max_inflight:
+                task = asyncio.create_task(one(i))
+                inflight.add(task)
+                task.add_done_callback(inflight.discard)
+            else:
+                statuses["client-side skipped (max in flight)"] = statuses.get("client-side skipped (max in flight)", 0) + 1
+            i += 1
+            t_next += 1.0 / http_rate
+        stop.set()
+        t_stop = time.monotonic()
+        offered_http_frames = i * args.frames
+
+        # -- recovery: probes from the moment the load stops; requests still in flight are part of the load and
+        # finish (or fail) on their own, so their statuses count too
+        outstanding_at_stop = len(inflight)
+        recovery = []
+        threshold = max(2 * float(np.median(idle)), float(np.percentile(idle, 99)))
+        in_a_row = 0
+        recovered_at = None
+        async with httpx.AsyncClient(base_url=server.http, timeout=60) as probe:
+            j = 0
+            while time.monotonic() - t_stop < args.recovery_max_s:
+                t_sent = time.monotonic() - t_stop
+                lat = await probe_once(probe, frames, j)
+                recovery.append((t_sent, lat))
+                in_a_row = in_a_row + 1 if lat <= threshold else 0
+                if in_a_row == 5 and recovered_at is None:
+                    recovered_at = recovery[-5][0]
+                if recovered_at is not None and t_sent > recovered_at + 3:
+                    break
+                j += 1
+                await asyncio.sleep(0.1)
+        await asyncio.gather(*ws_tasks)
+        if inflight:
+            await asyncio.wait(list(inflight), timeout=60)
+        statuses["unfinished after 60 s"] = len(inflight)
+        samp.cancel()
+        fivexx = rig.server_5xx(server.metrics())
+    return {
+        "idle": idle, "sustainable_fps": sustainable, "target_fps": target, "statuses": statuses, "retry_after": retry_after,
+        "depth": depth, "streams": streams, "recovery": recovery, "recovered_at_s": recovered_at, "threshold_ms": threshold,
+        "offered_http_fps": offered_http_frames / args.load_s, "t_load": t_load, "fivexx": fivexx,
+        "http_outstanding_at_stop": outstanding_at_stop,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--measure-s", type=float, default=15)
+    ap.add_argument("--load-s", type=float, default=20)
+    ap.add_argument("--factor", type=float, default=10)
+    ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=8, help="frames per HTTP request")
+    ap.add_argument("--max-inflight", type=int, default=300, help="HTTP requests the load generator keeps open at most")
+    ap.add_argument("--recovery-max-s", type=float, default=60)
+    ap.add_argument("--figure", default=str(rig.FIGURES / "reliability_overload.png"))
+    args = ap.parse_args()
+
+    work = rig.workdir(None)
+    default_dir, model = rig.default_model_dir(work)
+    server = rig.Server(work / "store", default_dir, work / "serve.log")
+    try:
+        server.wait_ready()
+        queue_size = 256  # TACTILE_QUEUE_SIZE default (not overridden here)
+        frames = rig.raw_frames(16, side=240)
+        res = asyncio.run(run(server, args, frames))
+        rss = server.rss_mib()
+    finally:
+        server.stop()
+
+    streams = res["streams"]
+    per = [s.summary() for s in streams]
+    ws_sent = sum(p["sent"] for p in per)
+    max_depth = max((d for _, d in res["depth"]), default=float("nan"))
+    idle = np.array(res["idle"])
+    statuses = res["statuses"]
+    n503 = statuses.get(503, 0)
+    result = {
+        "command": " ".join(sys.argv), "model": model,
+        "idle_latency_ms": {"p50": float(np.median(idle)), "p99": float(np.percentile(idle, 99))},
+        "sustainable_fps": res["sustainable_fps"], "target_fps": res["target_fps"],
+        "offered_http_fps": res["offered_http_fps"], "offered_ws_fps": ws_sent / args.load_s,
+        "http_statuses": {str(k): v for k, v in statuses.items()}, "retry_after_on_503": res["retry_after"],
+        "queue_depth_max": max_depth, "queue_size": queue_size,
+        "streams": per, "ws_lost": sum(p["lost"] for p in per), "ws_dropped": sum(p["dropped"] for p in per),
+        "http_outstanding_at_stop": res["http_outstanding_at_stop"],
+        "recovery_threshold_ms": res["threshold_ms"], "recovery_s": res["recovered_at_s"],
+        "recovery_probes": res["recovery"], "server_5xx": res["fivexx"], "server_rss_mib_end": rss,
+    }
+    plot(res, Path(args.figure), model, args)
+    path = rig.save_json("overload.json", result)
+    checks = {
+        "queue bounded": max_depth <= queue_size,
+        "HTTP overload answered 503": n503 > 0,
+        "every 503 has Retry-After": res["retry_after"]["without"] == 0,
+        "no other 5xx": all(not str(k).startswith("5") or k == 503 for k in statuses),
+        "streams dropped oldest, counted (lost == 0)": result["ws_lost"] == 0 and result["ws_dropped"] > 0,
+        "recovered within 10 s": res["recovered_at_s"] is not None and res["recovered_at_s"] <= 10,
+    }
+    print(f"idle p50 {result['idle_latency_ms']['p50']:.1f} ms, sustainable {res['sustainable_fps']:.0f} frames/s, "
+          f"offered {result['offered_http_fps'] + result['offered_ws_fps']:.0f} frames/s "
+          f"(HTTP {result['offered_http_fps']:.0f}, WS {result['offered_ws_fps']:.0f})")
+    print(f"HTTP statuses {statuses}; Retry-After {res['retry_after']}; max queue depth {max_depth:.0f}/{queue_size}")
+    print(f"WS sent {ws_sent}, answered {sum(p['answered'] for p in per)}, dropped {result['ws_dropped']}, lost {result['ws_lost']}")
+    print(f"recovery to <= {res['threshold_ms']:.0f} ms: {res['recovered_at_s']} s after the load stopped")
+    print(f"results: {path}; figure: {args.figure}")
+    for name, ok in checks.items():
+        print(f"  [{'ok' if ok else 'FAIL'}] {name}")
+    return 0 if all(checks.values()) else 1
+
+
+def plot(res, out: Path, model: str, args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6))
+    d = res["depth"]
+    a1.plot([t for t, _ in d], [v for _, v in d], color="tab:orange")
+    a1.axhline(256, color="k", ls="--", lw=1, label="TACTILE_QUEUE_SIZE")
+    a1.axvspan(0, args.load_s, color="red", alpha=0.08, label=f"{args.factor:g}x sustainable load")
+    a1.set_ylabel("queued frames")
+    a1.set_xlabel("seconds from the start of the overload")
+    a1.legend(fontsize=8)
+    a1.set_title(f"overload ({model}): sustainable {res['sustainable_fps']:.0f} frames/s, offered {args.factor:g}x", fontsize=8)
+    rec = res["recovery"]
+    a2.plot([t for t, _ in rec], [v for _, v in rec], ".-", color="tab:blue", label="single-frame probe latency")
+    a2.axhline(res["threshold_ms"], color="k", ls="--", lw=1, label="recovered threshold")
+    if res["recovered_at_s"] is not None:
+        a2.axvline(res["recovered_at_s"], color="tab:green", label=f"recovered after {res['recovered_at_s']:.1f} s")
+    a2.set_yscale("log")
+    a2.set_xlabel("seconds after the load stopped")
+    a2.set_ylabel("ms")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
