@@ -265,3 +265,35 @@ def test_cli_errors_are_clear(tmp_path):
     assert r.exit_code != 0 and "not a folder" in r.output
     r = CliRunner().invoke(app, ["list", "--profile", "cpu"])
     assert r.exit_code == 0 and "Tr4-TeU" in r.output
+
+
+def test_a_reused_encoder_must_match_the_real_split(tmp_path):
+    from dataclasses import replace as dc_replace
+
+    import cv2
+
+    from training.experiments.runner import _check_encoder_matches
+    from training.experiments.profiles import RealData
+
+    real = tmp_path / "real_a"
+    (real / "processed_images").mkdir(parents=True)
+    rows = ["sensor_image,pose_z,pose_Rx,pose_Ry"]
+    for i in range(40):
+        cv2.imwrite(str(real / "processed_images" / f"image_{i}.png"), np.zeros((16, 16), np.uint8))
+        rows.append(f"image_{i}.png,1,0,0")
+    (real / "targets_images.csv").write_text("\n".join(rows) + "\n")
+    prof = dc_replace(SMOKE, real=RealData(sensors=("real_a",), limit=40))
+    enc = tmp_path / "enc"
+    enc.mkdir()
+    split = sensor_split(40, "real_a", prof.seed, prof.splits.test_fraction, prof.splits.val_fraction)
+    meta = {"real": {"real_a": {"frames": len(split.trainval)}},
+            "real_split": {"seed": prof.seed, "test_fraction": prof.splits.test_fraction, "val_fraction": prof.splits.val_fraction}}
+    (enc / "tactile_pretrain.json").write_text(json.dumps(meta))
+    _check_encoder_matches(prof, enc, [real])  # consistent: accepted
+    # The same encoder for a study that keeps only 30 frames: another split, whose test frames it may have seen.
+    with pytest.raises(StudyError, match="could include test frames"):
+        _check_encoder_matches(dc_replace(prof, real=RealData(sensors=("real_a",), limit=30)), enc, [real])
+    meta["real_split"]["seed"] = 99
+    (enc / "tactile_pretrain.json").write_text(json.dumps(meta))
+    with pytest.raises(StudyError, match="real split"):
+        _check_encoder_matches(prof, enc, [real])
