@@ -34,12 +34,16 @@ VARIANTS = {
     "bf16-weights-1thread": dict(precision="bf16-weights", threads=1),
     "bf16-weights-channels-last": dict(precision="bf16-weights", channels_last=True),
     "fp32-channels-last": dict(precision="fp32", channels_last=True),
+    "fp32-channels-last-1thread": dict(precision="fp32", channels_last=True, threads=1),
     "bf16-weights-compile": dict(precision="bf16-weights", compile=True),
     "fp32-compile": dict(precision="fp32", compile=True),
     "int8-dynamic": dict(precision="fp32", int8=True),
+    "bf16-weights-skip-corners": dict(precision="bf16-weights", skip_corners=True),
+    "openvino-bf16": dict(precision="fp32", openvino="bf16"),
+    "openvino-fp32": dict(precision="fp32", openvino="f32"),
 }
-CNN_ONLY = {"bf16-weights-channels-last", "fp32-channels-last"}
-VIT_ONLY = {"fp32-eager-attn"}
+CNN_ONLY = {"bf16-weights-channels-last", "fp32-channels-last", "fp32-channels-last-1thread"}
+VIT_ONLY = {"fp32-eager-attn", "bf16-weights-skip-corners"}
 
 
 def build_predictor(folder: Path, spec: dict):
@@ -53,11 +57,106 @@ def build_predictor(folder: Path, spec: dict):
     if spec.get("attn"):
         enc = getattr(model.encoder, "model", model.encoder)
         enc.set_attn_implementation(spec["attn"])
+    if spec.get("skip_corners"):
+        model = SkipCorners(model, meta.preprocess)
     if spec.get("int8"):
         # Dynamic int8 quantisation of every Linear (weights int8, activations quantised per batch).
         model = torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
+    if spec.get("openvino"):
+        return OpenVINOPredictor(model, meta, spec["openvino"])
     return Predictor(model, meta, precision=spec["precision"], channels_last=spec.get("channels_last", False),
                      compile=spec.get("compile", False))
+
+
+class OpenVINOPredictor:
+    """The model converted to OpenVINO (``openvino.convert_model`` from the torch module, dynamic batch) and compiled
+    for the CPU at ``bf16`` or ``f32`` inference precision; the same preprocessing and denormalisation as the
+    Predictor. Only here, for measurement: it is not a serving path."""
+
+    def __init__(self, model, meta, precision: str):
+        import openvino as ov
+        import torch
+
+        from tactile.predictor import Predictor
+
+        self._pred = Predictor(model, meta)  # preprocessing, target spec and embeddings
+        self.model = model
+        s = meta.preprocess.size
+        ov_model = ov.convert_model(model, example_input=torch.zeros(1, 1, s, s), input=[(-1, 1, s, s)])
+        self._compiled = ov.Core().compile_model(ov_model, "CPU", {"INFERENCE_PRECISION_HINT": precision,
+                                                                   "PERFORMANCE_HINT": "LATENCY"})
+        self._request = self._compiled.create_infer_request()
+
+    def predict_processed(self, images):
+        x = np.ascontiguousarray(np.asarray(images, np.float32)[:, None] / 255.0)
+        out = self._request.infer({0: x})[0]
+        return self._pred.spec.denormalise(np.asarray(out, np.float32))
+
+
+class SkipCorners:
+    """A TacViT that drops the patch tokens lying wholly outside the circle mask (always black) before the encoder.
+
+    Attention then runs over fewer tokens; the CLS token and the kept patches keep their position embeddings. This
+    changes the function the model computes (the black patches no longer take part in attention), so it is only
+    usable with an accuracy figure from a trained model.
+    """
+
+    def __new__(cls, model, params):
+        import torch
+        from torch import nn
+
+        cfg = model.config
+        size, patch = cfg["image_size"], cfg["patch_size"]
+        radius = size / 2 if params.circle_mask_radius is None else params.circle_mask_radius * size / (
+            (params.bbox[2] - params.bbox[0]) if params.bbox else size)
+        c = (size - 1) / 2.0
+        keep = [0]
+        g = size // patch
+        for i in range(g):
+            for j in range(g):
+                # Nearest point of the patch to the centre: a patch is dropped only if all its pixels are masked.
+                y = min(max(c, i * patch), (i + 1) * patch - 1)
+                x = min(max(c, j * patch), (j + 1) * patch - 1)
+                if (y - c) ** 2 + (x - c) ** 2 <= radius**2:
+                    keep.append(1 + i * g + j)
+
+        class _Skip(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.inner = model
+                self.num_targets = model.num_targets
+                self.config = model.config
+                self.register_buffer("keep", torch.tensor(keep), persistent=False)
+                self.kept_tokens, self.all_tokens = len(keep), 1 + g * g
+
+            def features(self, x):
+                m = self.inner
+                ch = m.config["num_channels"]
+                if x.shape[1] != ch:
+                    x = x.expand(-1, ch, -1, -1)
+                x = (x - m.pixel_mean.to(x.dtype)) / m.pixel_std.to(x.dtype)
+                vit = getattr(m.encoder, "model", m.encoder)
+                h = vit.embeddings(pixel_values=x).index_select(1, self.keep)
+                for layer in vit.layers:  # transformers 5: ViTModel.layers (older: encoder.layer)
+                    h = layer(h)
+                    h = h[0] if isinstance(h, tuple) else h
+                return vit.layernorm(h)[:, 0]
+
+            def forward(self, x):
+                return self.inner.head(self.features(x))
+
+        return _Skip().eval()
+
+
+def held_back_predictions(pred, val) -> np.ndarray:
+    return np.concatenate([pred.predict_processed(val.images[i : i + 64]) for i in range(0, len(val.images), 64)])
+
+
+def held_back_mae(pred, val) -> dict[str, float]:
+    """Per-target MAE in units on the held-back frames (labelled frames only), through ``predict_processed``."""
+    out = held_back_predictions(pred, val)
+    err = np.abs(out - val.values)
+    return {n: float(np.nanmean(err[:, j])) for j, n in enumerate(val.spec.names) if np.isfinite(err[:, j]).any()}
 
 
 def time_variant(pred, images: np.ndarray, batch: int, seconds: float, max_calls: int) -> dict:
@@ -136,9 +235,8 @@ def main() -> None:
     ref = base.predict_processed(images[:256])
     fp32_mae = None
     if val is not None:
-        from training.evaluate import evaluate
-
-        fp32_mae = evaluate(base, val).mae
+        fp32_mae = held_back_mae(base, val)
+        fp32_pred = held_back_predictions(base, val)
 
     facts = machine_facts()
     results = []
@@ -154,16 +252,22 @@ def main() -> None:
             results.append({"variant": name, "error": f"{type(e).__name__}: {e}"[:300]})
             continue
         ready_s = round(time.perf_counter() - t, 2)
-        row = {"variant": name, "ready_s": ready_s, "threads": torch.get_num_threads(), "loadavg": facts["loadavg"],
+        row = {"variant": name, "ready_s": ready_s,
+               **({"tokens": [pred.model.kept_tokens, pred.model.all_tokens]} if spec.get("skip_corners") else {}), "threads": torch.get_num_threads(), "loadavg": facts["loadavg"],
                "max_abs_delta_normalised": None}
         # Output drift relative to fp32, in each target's normalised [-1, 1]-ish units.
         span = np.asarray([meta.targets.ranges[n][1] - meta.targets.ranges[n][0] for n in meta.targets.names])
         row["max_abs_delta_normalised"] = float(np.max(np.abs(out - ref) / span))
         if val is not None:
-            mae = evaluate(pred, val).mae
+            mae = held_back_mae(pred, val)
             row["mae"] = mae
             row["mae_delta_pct_of_fp32"] = {k: round(100.0 * (mae[k] - fp32_mae[k]) / fp32_mae[k], 3) for k in mae}
             row["worst_abs_mae_delta_pct"] = max(abs(v) for v in row["mae_delta_pct_of_fp32"].values())
+            # The issue's bound: how far the variant's predictions move, as a fraction of the fp32 model's MAE.
+            moved = np.abs(held_back_predictions(pred, val) - fp32_pred)
+            row["pred_change_pct_of_fp32_mae"] = {
+                n: round(100.0 * float(np.mean(moved[:, j])) / fp32_mae[n], 3) for j, n in enumerate(val.spec.names) if n in fp32_mae}
+            row["worst_pred_change_pct"] = max(row["pred_change_pct_of_fp32_mae"].values())
         for b in batches:
             row[f"b{b}"] = time_variant(pred, images, b, seconds, max_calls=2000)
         row["loadavg_end"] = [round(x, 2) for x in __import__("os").getloadavg()]
@@ -174,7 +278,7 @@ def main() -> None:
     base_row = next((r for r in results if r["variant"] == "fp32" and "error" not in r), None)
     print(f"\n{meta.arch} ({meta.preprocess.size} px), machine: {facts['cpu_model']}, {facts['cpus']} CPUs, "
           f"torch {facts['torch']}, load average at start {facts['loadavg']}")
-    hdr = ["variant", "ready s"] + [f"b{b} fr/s" for b in batches] + [f"b{b} x fp32" for b in batches] + ["max |d| norm", "MAE d % fp32"]
+    hdr = ["variant", "ready s"] + [f"b{b} fr/s" for b in batches] + [f"b{b} x fp32" for b in batches] + ["max |d| norm", "MAE d % fp32", "pred moved % fp32 MAE"]
     print(" | ".join(hdr))
     for r in results:
         if "error" in r:
@@ -183,7 +287,8 @@ def main() -> None:
         cells = [r["variant"], str(r["ready_s"])]
         cells += [str(r[f"b{b}"]["frames_per_s"]) for b in batches]
         cells += [f"{r[f'b{b}']['frames_per_s'] / base_row[f'b{b}']['frames_per_s']:.2f}" if base_row else "-" for b in batches]
-        cells += [f"{r['max_abs_delta_normalised']:.2e}", str(r.get("worst_abs_mae_delta_pct", "-"))]
+        cells += [f"{r['max_abs_delta_normalised']:.2e}", str(r.get("worst_abs_mae_delta_pct", "-")),
+                  str(r.get("worst_pred_change_pct", "-"))]
         print(" | ".join(cells))
     out = {"machine": facts, "arch": meta.arch, "size": meta.preprocess.size, "checkpoint": str(folder),
            "data": args.data, "fp32_mae": fp32_mae, "held_back_frames": None if val is None else len(val),

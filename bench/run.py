@@ -10,7 +10,7 @@ stopped before the next one starts, so no two servers compete for the cores:
 - (b) ``litserve``: ``bench/litserve_server.py``, LitServe batching requests (max 16, 10 ms) on the eager fp32 model;
 - (c) ``tactile-serve``: the real CLI on a temporary store seeded with the checkpoint, with its default settings
   (fp32), and ``tactile-serve-fast`` with the settings docs/performance.md recommends
-  (``TACTILE_PRECISION=bf16-weights``, ``TACTILE_CHANNELS_LAST=1``).
+  (``TACTILE_TORCH_THREADS=1``, and ``TACTILE_PRECISION=bf16-weights`` for TacViT).
 
 Models: ``vit_b16_224`` (TacViT ViT-B/16 at 224 px, random weights, LoRA merged) and ``default`` (the shipped
 ``service/default_model/`` when it exists, else an untrained ``simple_cnn`` at 128 px). Frames are real TacTip
@@ -48,7 +48,18 @@ from bench.common import (  # noqa: E402
 )
 
 SERVERS = ("naive", "litserve", "tactile-serve", "tactile-serve-fast")
-FAST_ENV = {"TACTILE_PRECISION": "bf16-weights", "TACTILE_CHANNELS_LAST": "true"}
+# The settings docs/performance.md recommends on this box: one torch thread (two OpenMP threads on two shared cores
+# wait on each other), and bf16 weights for TacViT; the CNN stays fp32 (bf16 moved its predictions past the
+# accuracy bound on real held-back frames, see the doc).
+FAST_ENV = {
+    "tacvit": {"TACTILE_PRECISION": "bf16-weights", "TACTILE_TORCH_THREADS": "1"},
+    "simple_cnn": {"TACTILE_PRECISION": "fp32", "TACTILE_TORCH_THREADS": "1"},
+}
+
+
+def fast_env(ckpt: Path) -> dict:
+    arch = json.loads((ckpt / "manifest.json").read_text())["checkpoint"]["arch"]
+    return FAST_ENV["simple_cnn" if arch == "simple_cnn" else "tacvit"]
 SENSORS = [f"sim_tip_{i}" for i in range(5)]
 
 
@@ -66,7 +77,7 @@ def make_server(kind: str, ckpt: Path, work: Path, log_dir: Path) -> Server:
     store = Path(tempfile.mkdtemp(prefix="store-", dir=work))
     env.update(TACTILE_DEFAULT_MODEL_DIR=str(ckpt), TACTILE_LOG_LEVEL="WARNING")
     if kind == "tactile-serve-fast":
-        env.update(FAST_ENV)
+        env.update(fast_env(ckpt))
     exe = Path(sys.executable).with_name("tactile-serve")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-c", "from service.cli import main; main()"]
     cmd += ["--port", str(port), "--store", str(store)]
@@ -83,6 +94,19 @@ def client_spec(kind: str, server: Server) -> HttpClientSpec:
 def in_process(ckpt: Path, frames: list[bytes], env: dict, seconds: float, batch: int = 16) -> dict:
     """The model's own throughput in this process with a server variant's settings: decode + preprocess + model
     sequentially (what calling the Predictor directly gives), and the model alone on preprocessed frames."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(int(env.get("TACTILE_TORCH_THREADS", threads)))
+    try:
+        return _in_process(ckpt, frames, env, seconds, batch)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _in_process(ckpt: Path, frames: list[bytes], env: dict, seconds: float, batch: int) -> dict:
+    import torch
+
     from tactile.frames import decode_frame
     from tactile.predictor import Predictor
 
@@ -91,7 +115,7 @@ def in_process(ckpt: Path, frames: list[bytes], env: dict, seconds: float, batch
                                 channels_last=env.get("TACTILE_CHANNELS_LAST", "false") == "true")
     pred.warmup((1, batch))
     rng = np.random.default_rng(0)
-    out = {"batch": batch, "loadavg": loadavg()}
+    out = {"batch": batch, "loadavg": loadavg(), "settings": env, "threads": torch.get_num_threads()}
     for what in ("end_to_end", "model_only"):
         idx = rng.integers(0, len(frames), batch)
         processed = np.stack([pred.preprocess(decode_frame(frames[i])) for i in idx])
@@ -253,9 +277,9 @@ def main() -> None:
         cfg = dict(cell_s=3.0, grace_s=20.0, max_requests=400, rig_s=4.0, sweep_s=3.0, sweep_streams=[1, 5, 10],
                    http_cells=[(1, 1), (8, 1), (4, 16)], http_cells_tactile=[], inproc_s=3.0, ready_timeout_s=300)
     else:
-        cfg = dict(cell_s=6.0, grace_s=30.0, max_requests=2000, rig_s=10.0, sweep_s=5.0, sweep_streams=[1, 2, 5, 10, 20],
-                   http_cells=[(1, 1), (4, 1), (8, 1), (1, 16), (4, 16), (8, 16)], http_cells_tactile=[(4, 4)],
-                   inproc_s=6.0, ready_timeout_s=400)
+        cfg = dict(cell_s=5.0, grace_s=30.0, max_requests=2000, rig_s=10.0, sweep_s=5.0, sweep_streams=[1, 2, 5, 10, 20],
+                   http_cells=[(1, 1), (4, 1), (8, 1), (1, 16), (4, 16)], http_cells_tactile=[(4, 4)],
+                   inproc_s=5.0, ready_timeout_s=400)
     out = Path(args.out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="tactile-bench-"))
@@ -287,7 +311,7 @@ def main() -> None:
     t_start = time.perf_counter()
     for model, ckpt in ckpts.items():
         inproc[model] = {}
-        for variant, env in (("fp32", {}), ("fast", FAST_ENV)):
+        for variant, env in (("fp32", {}), ("fast", fast_env(ckpt))):
             inproc[model][variant] = in_process(ckpt, frames, env, cfg["inproc_s"])
         for kind in servers:
             print(f"{model}: {kind} ...", flush=True)
@@ -295,7 +319,7 @@ def main() -> None:
     elapsed = round(time.perf_counter() - t_start, 1)
 
     result = {"machine": facts, "loadavg_end": loadavg(), "elapsed_s": elapsed, "quick": args.quick, "config": cfg,
-              "frames": frame_source, "models": model_desc, "fast_settings": FAST_ENV, "in_process": inproc, "rows": rows}
+              "frames": frame_source, "models": model_desc, "fast_settings": {m: fast_env(p) for m, p in ckpts.items()}, "in_process": inproc, "rows": rows}
     (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
     fields = ["model", "server", "shape", "transport", "clients", "batch", "streams", "rate_hz", "frames_per_s",
               "answered_per_s", "offered", "answered", "dropped", "lost", "p50_ms", "p99_ms", "cpu_pct", "rss_mb",
