@@ -115,6 +115,18 @@ def _assets(tip: Fingertip) -> dict:
     }
 
 
+@lru_cache(maxsize=64)
+def _gaussian_kernel(sigma: float) -> np.ndarray:
+    return cv2.getGaussianKernel(2 * max(1, math.ceil(3 * sigma)) + 1, sigma)
+
+
+def gaussian_blur(image: np.ndarray, sigma: float, border: int = cv2.BORDER_REFLECT_101) -> np.ndarray:
+    """Gaussian blur with a +-3 sigma kernel as two 1-D passes (``cv2.GaussianBlur``'s bit-exact 8-bit path
+    is several times slower; results differ by at most one grey level)."""
+    k = _gaussian_kernel(round(float(sigma), 4))
+    return cv2.sepFilter2D(image, -1, k, k, borderType=border)
+
+
 def adaptive_threshold(grey: np.ndarray, block: int, c: int) -> np.ndarray:
     """``cv2.adaptiveThreshold`` (Gaussian, binary) with its local mean computed at quarter resolution.
 
@@ -127,7 +139,7 @@ def adaptive_threshold(grey: np.ndarray, block: int, c: int) -> np.ndarray:
     h, w = grey.shape
     sigma = 0.3 * ((block - 1) * 0.5 - 1) + 0.8  # OpenCV's sigma for a given kernel size
     small = cv2.resize(grey, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
-    mean = cv2.GaussianBlur(small, (0, 0), sigma / 4, borderType=cv2.BORDER_REPLICATE)
+    mean = gaussian_blur(small, sigma / 4, cv2.BORDER_REPLICATE)
     mean = cv2.resize(mean, (w, h), interpolation=cv2.INTER_LINEAR)
     # White where grey > mean - C, i.e. grey + C > mean (saturating; exact except at mean = 255).
     return cv2.compare(cv2.add(grey, c) if c >= 0 else cv2.subtract(grey, -c), mean, cv2.CMP_GT)
@@ -211,7 +223,7 @@ def render_frames(
         ):
             cv2.ellipse(canvas, (x, y), (ma, mi), t, 0, 360, level_i, -1, cv2.LINE_AA, _SHIFT)
         if tip.blur_px > 0:
-            canvas = cv2.GaussianBlur(canvas, (0, 0), tip.blur_px)
+            canvas = gaussian_blur(canvas, tip.blur_px)
         ox, oy = offsets[i]
         grey = cv2.subtract(cv2.add(canvas, noise_pos[bank[i], oy : oy + h, ox : ox + w]), noise_neg[bank[i], oy : oy + h, ox : ox + w])
         if raw:
