@@ -8,12 +8,13 @@ cd "$(dirname "$0")/.."
 DATA=${DATA:-$(mktemp -d)/sim_hand}
 PER_SENSOR=${PER_SENSOR:-1000}
 EPOCHS=${EPOCHS:-40}
+LIMIT=${LIMIT:-$PER_SENSOR}
 OUT=service/default_model
 
 [ -d "$DATA/sim_tip_4" ] || tactile-sim generate --sensors 5 --per-sensor "$PER_SENSOR" --seed 0 --out "$DATA"
 rm -rf "$OUT.new"
 tactile-train --arch simple_cnn --size 64 --data "$DATA"/sim_tip_{0,1,2,3,4} \
-  --epochs "$EPOCHS" --patience 5 --batch-size 64 --lr 1e-3 --max-shift 2 --seed 0 --out "$OUT.new"
+  --epochs "$EPOCHS" --patience 5 --batch-size 64 --lr 1e-3 --max-shift 2 --seed 0 --limit "$LIMIT" --out "$OUT.new"
 # Only what the service needs: the two checkpoint files (no resume state) and the default sensors.
 mkdir -p "$OUT.new/keep"
 mv "$OUT.new/model.safetensors" "$OUT.new/manifest.json" "$OUT.new/keep/"
