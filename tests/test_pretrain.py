@@ -49,6 +49,7 @@ def test_pretrained_encoder_loads_into_tacvit(tmp_path):
     saved = json.loads((out / "tactile_pretrain.json").read_text())
     assert saved["frames"]["sim"] == 12 and saved["frames"]["real"] == 0
     assert len(meta["history"]) == 3 and all(np.isfinite(h["heldout_loss"]) for h in meta["history"])
+    assert 0 < meta["mean_frame_loss"] < 1  # the trivial reconstruction the report compares against
     assert json.loads((out / "config.json").read_text())["num_channels"] == 1
 
     model = create_model("tacvit_test", pretrained=str(out), image_size=32, patch_size=8, num_targets=3, lora_r=0)

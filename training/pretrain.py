@@ -259,6 +259,10 @@ def pretrain(cfg: PretrainConfig) -> dict:
     n_hold = max(1, int(round(len(frames) * cfg.holdout_fraction))) if cfg.holdout_fraction > 0 else 0
     held, train = frames[perm[:n_hold]], frames[perm[n_hold:]]
     t_data = time.time() - t0
+    # The loss of the trivial reconstruction, "every masked pixel is the training frames' mean there": the MAE
+    # has learnt structure only where it gets below this (masks are random, so all pixels estimate it).
+    mean_frame = train.astype(np.float64).mean(0) / 255.0
+    mean_frame_loss = float(np.mean((held.astype(np.float64) / 255.0 - mean_frame) ** 2)) if len(held) else float("nan")
 
     mcfg = mae_config(cfg)
     device = torch.device(cfg.device)
@@ -324,6 +328,7 @@ def pretrain(cfg: PretrainConfig) -> dict:
         "real_split": {"seed": cfg.split_seed, "test_fraction": cfg.test_fraction, "val_fraction": cfg.val_fraction,
                        "note": "each real sensor's test split is excluded; train+val frames used without labels"},
         "history": history,
+        "mean_frame_loss": mean_frame_loss,
         "seconds": {"data": round(t_data, 1), "total": round(time.time() - t0, 1)},
     }
     _write_atomically(out, encoder, meta)
@@ -404,7 +409,8 @@ def _cli(
     h = meta["history"]
     typer.echo(
         f"wrote {out}: {meta['frames']['train']} frames, held-out reconstruction loss "
-        f"{h[0]['heldout_loss']:.4f} -> {h[-1]['heldout_loss']:.4f} in {meta['seconds']['total']:.0f} s"
+        f"{h[0]['heldout_loss']:.4f} -> {h[-1]['heldout_loss']:.4f} (mean-frame baseline {meta['mean_frame_loss']:.4f}) "
+        f"in {meta['seconds']['total']:.0f} s"
     )
 
 

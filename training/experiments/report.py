@@ -113,6 +113,22 @@ def _pretrain_section(tables: dict, pretrain_meta: Optional[dict]) -> list[str]:
         f"hand's; {fr.get('real')} real frames from the real sensors' train+val splits, their test splits excluded), "
         f"{pretrain_meta.get('epochs')} epochs, {pretrain_meta.get('seconds', {}).get('total')} s."
     )
+    if len(h) >= 3 and all(e.get("heldout_loss") is not None for e in h):
+        l0, l1, ln = h[0]["heldout_loss"], h[1]["heldout_loss"], h[-1]["heldout_loss"]
+        if l0 > 0 and l1 > 0:
+            lines += ["", f"Held-out reconstruction loss: {l0:.4f} at initialisation, {l1:.4f} after epoch 1 "
+                      f"({(l0 - l1) / l0:.0%} lower), {ln:.4f} after epoch {h[-1]['epoch']} ({(l1 - ln) / l1:.1%} lower "
+                      f"than after epoch 1)."]
+            base = pretrain_meta.get("mean_frame_loss")
+            if base is not None and math.isfinite(base) and base > 0:
+                lines.append(f"Reconstructing every masked pixel as the training frames' mean there scores {base:.4f}; "
+                             f"the final loss is {ln / base:.0%} of that"
+                             + (" — the encoder has learnt little beyond the frames' mean layout." if ln > 0.9 * base
+                                else "."))
+            if (l1 - ln) / l1 < 0.02:
+                lines.append(f"After the first epoch the loss barely moved ({(l1 - ln) / l1:.1%} over "
+                             f"{h[-1]['epoch'] - 1} more epochs). Longer training, a lower mask ratio or "
+                             "per-patch-normalised targets are the next things to try.")
     if h:
         lines += ["", "| epoch | train loss | held-out reconstruction loss |", "|---|---|---|"]
         for e in h:
