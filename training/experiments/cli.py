@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -73,7 +74,7 @@ def report(
     real = [s for s in prof.real.sensors if (real_root / s).is_dir() or any(s in m["train_sensors"] for m in metrics)]
     units = plan_units(prof, sim, real)
     finish_outputs(prof, units, out, metrics, load_meta(out / PRETRAIN_DIR) or None,
-                   {"device": "n/a (report only)", "cpu_count": None, "wall_s": 0, "runs_done_now": 0,
+                   {"device": "n/a (report only)", "cpu_count": os.cpu_count(), "wall_s": 0, "runs_done_now": 0,
                     "runs_skipped": len(metrics), "real_sensors": real})
     _console().print(f"wrote {out / 'report.md'}")
 

@@ -164,6 +164,16 @@ def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pret
     lines.append(f"- Machine: {platform.machine()}, {run_info.get('cpu_count')} CPU threads, device "
                  f"`{run_info.get('device')}`; wall time of this invocation {run_info.get('wall_s', 0) / 60:.1f} min "
                  f"({run_info.get('runs_done_now', 0)} runs trained now, {run_info.get('runs_skipped', 0)} reused).")
+    from training.experiments.protocols import read_metrics
+
+    finished = read_metrics(out)
+    if finished:
+        train_s = sum(float(m.get("train_seconds") or 0) for m in finished)
+        lines.append(f"- {len(finished)} finished runs in `runs/`; their training took {train_s / 60:.1f} min in total "
+                     f"(sum of the runs' own `train_seconds`, whichever invocation ran them).")
+    if pretrain_meta and pretrain_meta.get("seconds"):
+        lines.append(f"- Tactile pretraining took {pretrain_meta['seconds'].get('total', 0) / 60:.1f} min "
+                     f"(of which rendering and reading frames {pretrain_meta['seconds'].get('data', 0) / 60:.1f} min).")
     lines.append(f"- Simulated hand: {profile.sim.sensors} fingertips × {profile.sim.per_sensor} frames (seed "
                  f"{profile.sim.seed}); real sensors: {', '.join(run_info.get('real_sensors') or []) or 'absent (skipped)'}"
                  + (f", first {profile.real.limit} frames each" if profile.real.limit else "") + ".")
