@@ -141,13 +141,16 @@ def _check_safetensors_header(p: Path) -> None:
     size = p.stat().st_size
     with p.open("rb") as f:
         head = f.read(9)
+    # Structure first: a valid safetensors file may itself start with 0x80 or "PK" (its header length is
+    # little-endian), so the pickle/zip magic only words the refusal of a file that is not safetensors.
+    valid = len(head) >= 9 and struct.unpack("<Q", head[:8])[0] + 8 <= size and head[8:9] == b"{"
+    if valid:
+        return
     if head[:2] == b"PK" or head[:1] == b"\x80":
         raise CheckpointError(f"{p}: is a pickle / torch.save file; only safetensors weights are loaded (pickles never are)")
     if len(head) < 9:
         raise CheckpointError(f"{p}: truncated ({size} bytes); not a safetensors file")
-    (n,) = struct.unpack("<Q", head[:8])
-    if n + 8 > size or head[8:9] != b"{":
-        raise CheckpointError(f"{p}: not a safetensors file (bad or truncated header)")
+    raise CheckpointError(f"{p}: not a safetensors file (bad or truncated header)")
 
 
 def read_weights(weights_path: str | Path) -> dict:

@@ -261,3 +261,20 @@ def test_real_folders_read(real_data):
         f = read_sensor_folder(real_data / name)
         assert len(f) == 3000 and f.present == ("z", "Rx", "Ry") and f.ranges["z"] == z
         assert f.preprocess.bbox is not None and f.preprocess.thresh == (61, 5)
+
+
+def test_safetensors_whose_header_length_looks_like_pickle_magic_loads(tmp_path):
+    """A valid file can start with 0x80 (header length 128 mod 256): it must not be mistaken for a pickle."""
+    from safetensors.torch import save
+
+    from tactile.checkpoint import read_weights
+
+    for name_len in range(1, 400):
+        blob = save({"w" * name_len: torch.zeros(2)})
+        if blob[:1] == b"\x80":
+            break
+    else:
+        pytest.fail("no header of length 128 mod 256 found")
+    p = tmp_path / "model.safetensors"
+    p.write_bytes(blob)
+    assert torch.equal(read_weights(p)["w" * name_len], torch.zeros(2))
