@@ -51,6 +51,11 @@ _STD_FLOOR = 0.1  # fraction of the median per-dimension std below which a std i
 _BOOTSTRAP = 2000
 
 
+def _compact(values) -> list[float]:
+    """Seven significant digits: float32 precision, without float64 digits bloating the manifest."""
+    return [float(f"{float(v):.7g}") for v in values]
+
+
 def white_fraction(images: np.ndarray) -> np.ndarray:
     """Per image, the fraction of pixels that are white (> 127): a cheap model-free image statistic."""
     imgs = np.asarray(images)
@@ -197,8 +202,8 @@ class Predictor:
         resid = max(float(var[k:].sum()) / (dim - k), floor)
         ref = {
             "kind": REFERENCE_KIND, "dim": int(dim),
-            "mean": [float(x) for x in mean], "std": [float(x) for x in std],
-            "components": [[float(np.float32(x)) for x in row] for row in vt[:k]],
+            "mean": _compact(mean), "std": _compact(std),
+            "components": [_compact(row) for row in vt[:k]],
             "variances": [float(max(v, floor)) for v in var[:k]],
             "residual_variance": resid,
         }

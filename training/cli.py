@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--unfreeze", metavar="SCHEDULE", help="gradual unfreezing schedule, e.g. head:0,lora:2,blocks4:5,all:8")
     p.add_argument("--precision", choices=["fp32", "bf16"], help="fp32, or bf16 autocast on CPU (default fp32)")
     p.add_argument("--patience", type=int, help="early-stopping patience in epochs (default 8)")
+    p.add_argument("--lr-schedule", choices=["plateau", "cosine"], help="plateau (default) or cosine annealing over --epochs")
+    p.add_argument("--lr-patience", type=int, help="halve the LR after this many epochs without improvement (default 3)")
+    p.add_argument("--time-limit", type=float, metavar="MINUTES", help="stop after the epoch that would overrun this budget")
     p.add_argument("--max-shift", type=int, help="random translation augmentation in px (default 0 = off)")
     p.add_argument("--dropout", type=float, help="dropout of the CNN's FC layers / the TacViT head")
     p.add_argument("--lora-r", type=int, help="LoRA rank (TacViT; 0 = no adapters)")
@@ -76,6 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
 def _fail(msg: str) -> int:
     print(f"tactile-train: error: {msg}", file=sys.stderr)
     return EXIT_USAGE
+
+
+def _epoch_line(epochs: int, spec):
+    """Without progress bars (logs, CI), one line per epoch on stderr."""
+
+    def line(rec: dict) -> None:
+        maes = " ".join(f"{n} {v:.4g} {spec.units[n]}" for n, v in rec["val_mae"].items())
+        print(f"epoch {rec['epoch']}/{epochs} loss {rec['train_loss']:.4f} val score {rec['val_score']:.4f} {maes} "
+              f"({rec['seconds']:.0f} s, {rec['img_per_s']:.0f} img/s)", file=sys.stderr, flush=True)
+
+    return line
 
 
 def run(args) -> int:
@@ -154,10 +168,12 @@ def run(args) -> int:
         cfg.model = model_cfg
     for name, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
                         ("weight_decay", args.weight_decay), ("unfreeze", args.unfreeze), ("precision", args.precision),
-                        ("patience", args.patience), ("max_shift", args.max_shift), ("threads", args.threads)):
+                        ("patience", args.patience), ("max_shift", args.max_shift), ("threads", args.threads),
+                        ("lr_patience", args.lr_patience), ("lr_schedule", args.lr_schedule),
+                        ("time_limit_s", args.time_limit * 60 if args.time_limit is not None else None)):
         if value is not None:
-            if resume_info is not None and name not in ("epochs", "patience", "threads"):
-                raise TrainError(f"--{name.replace('_', '-')} cannot change when resuming (only --epochs, --patience, --threads)")
+            if resume_info is not None and name not in ("epochs", "patience", "threads", "time_limit_s"):
+                raise TrainError(f"--{name.replace('_', '-')} cannot change when resuming (only --epochs, --patience, --threads, --time-limit)")
             setattr(cfg, name, value)
     cfg.workers = args.workers
     cfg.merge_lora = not args.no_merge
@@ -173,7 +189,8 @@ def run(args) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     parent = args.parent or (resume_info.get("parent") if resume_info else None)
     try:
-        result = fit(cfg, train_parts, val_parts, spec, params, resume_from=args.resume, parent=parent)
+        result = fit(cfg, train_parts, val_parts, spec, params, resume_from=args.resume, parent=parent,
+                     on_epoch=None if cfg.progress else _epoch_line(cfg.epochs, spec))
     except KeyboardInterrupt:
         print(f"tactile-train: interrupted; continue with: tactile-train --resume {out_dir}", file=sys.stderr)
         return 130

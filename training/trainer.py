@@ -12,7 +12,8 @@ What training does, and why:
 - the loss is MSE on targets normalised to [-1, 1] by the data's declared ranges, masked so a target a
   folder does not label (e.g. forces on the real sets) contributes neither loss nor gradient;
 - AdamW; early stopping on the validation mean normalised MAE (every target weighs the same whatever its
-  unit) with patience, keeping the best epoch's weights; the learning rate halves when validation stalls;
+  unit) with patience, keeping the best epoch's weights; the learning rate halves when validation stalls
+  (or anneals on a cosine over the epoch budget);
 - gradual unfreezing (pretrained encoders): head first, then LoRA, then the last encoder blocks, then
   everything, on an epoch schedule; patience restarts whenever a new group is unfrozen, so early stopping
   cannot end a run in a frozen phase. From scratch everything trains from epoch 0 (a frozen random
@@ -77,7 +78,9 @@ class TrainConfig:
     precision: Literal["fp32", "bf16"] = "fp32"
     # Epochs without a better validation score before stopping; 8 lets the halved LR have an effect.
     patience: int = 8
-    # Halve the LR after this many epochs without improvement (ReduceLROnPlateau).
+    # "plateau": halve the LR after lr_patience epochs without improvement (open-ended runs); "cosine":
+    # anneal it per step to 1% over `epochs` (a fixed epoch budget, e.g. a time-boxed CPU run, ends annealed).
+    lr_schedule: Literal["plateau", "cosine"] = "plateau"
     lr_patience: int = 3
     seed: int = 0
     # Recorded in the checkpoint; the split itself is made by make_parts.
@@ -92,6 +95,8 @@ class TrainConfig:
     merge_lora: bool = True
     # Frames used for the distribution-shift reference statistics (more = slower for big ViTs).
     reference_frames: int = 1000
+    # Stop after the epoch at which another epoch would exceed this many seconds of training; None = no limit.
+    time_limit_s: float | None = None
     # Where the resume state goes after each epoch; None = no resume state.
     out_dir: str | None = None
     progress: bool = True
@@ -366,9 +371,16 @@ def fit(
             model.load_state_dict({k[6:]: v for k, v in state_tensors.items() if k.startswith("model.")}, strict=True)
         else:
             extra = dict(cfg.model)
+            for key, value in (("num_targets", len(spec.names)), ("image_size", params.size)):
+                if extra.get(key, value) != value:
+                    raise TrainError(f"model config {key}={extra[key]} contradicts the data ({key} {value})")
+                extra[key] = value
             if cfg.pretrained is not None:
                 extra["pretrained"] = cfg.pretrained
-            model = create_model(cfg.arch, num_targets=len(spec.names), image_size=params.size, **extra)
+            try:
+                model = create_model(cfg.arch, **extra)
+            except TypeError as e:
+                raise TrainError(f"bad model config for {cfg.arch}: {e}") from None
             if not hasattr(model, "pretrained_from"):
                 model.pretrained_from = None
         pretrained = model.pretrained_from
@@ -382,7 +394,13 @@ def fit(
         enc_mult = cfg.encoder_lr_mult if cfg.encoder_lr_mult is not None else (0.1 if pretrained is not None else 1.0)
 
         opt = torch.optim.AdamW(_param_groups(model, lr, enc_mult, cfg.weight_decay), lr=lr)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
+        if cfg.lr_schedule not in ("plateau", "cosine"):
+            raise TrainError(f"lr schedule must be plateau or cosine, got {cfg.lr_schedule!r}")
+        steps_per_epoch = -(-len(train_ds) // cfg.batch_size)
+        if cfg.lr_schedule == "cosine":
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch, eta_min=lr * 0.01)
+        else:
+            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
         history: list[dict] = []
         best_score, best_epoch, bad, start = float("inf"), -1, 0, 0
         best_state = None
@@ -406,6 +424,7 @@ def fit(
         bar = tqdm(range(start, cfg.epochs), desc=f"train {cfg.arch}", unit="epoch", initial=start, total=cfg.epochs,
                    disable=not cfg.progress, dynamic_ncols=True)
         stopped_early = False
+        stop_reason = "epochs"
         for epoch in bar:
             t0 = time.monotonic()
             active = _apply_unfreeze(model, schedule, epoch, groups)
@@ -430,6 +449,8 @@ def fit(
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
+                if cfg.lr_schedule == "cosine":
+                    sched.step()
                 loss_sum += loss.item() * len(x)
                 n_seen += len(x)
                 batches.set_postfix(loss=f"{loss.item():.4f}")
@@ -448,7 +469,8 @@ def fit(
                 best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             else:
                 bad += 1
-            sched.step(score)
+            if cfg.lr_schedule == "plateau":
+                sched.step(score)
             rec = {
                 "epoch": epoch + 1, "train_loss": train_loss, "val_score": score, "val_mae": val_mae,
                 "lr": opt.param_groups[0]["lr"], "groups": active, "seconds": round(time.monotonic() - t0, 3),
@@ -474,8 +496,15 @@ def fit(
                 })
             if on_epoch is not None:
                 on_epoch(rec)
+            elapsed = time.monotonic() - t_start
+            if cfg.time_limit_s is not None and elapsed + rec["seconds"] > cfg.time_limit_s and epoch + 1 < cfg.epochs:
+                stop_reason = "time_limit"
+                if cfg.progress:
+                    tqdm.write(f"time limit: another epoch would pass {cfg.time_limit_s:.0f} s; best epoch {best_epoch + 1}")
+                break
             if bad >= cfg.patience:
                 stopped_early = True
+                stop_reason = "early_stop"
                 if cfg.progress:
                     tqdm.write(f"early stop: no better validation score for {cfg.patience} epochs; best epoch {best_epoch + 1}")
                 break
@@ -489,10 +518,11 @@ def fit(
         model.eval()
         wall = wall_before + time.monotonic() - t_start
         training = {
-            "epochs_max": cfg.epochs, "epochs_run": len(history), "best_epoch": best_epoch + 1, "stopped_early": stopped_early,
+            "epochs_max": cfg.epochs, "epochs_run": len(history), "best_epoch": best_epoch + 1, "stopped_early": stopped_early, "stop_reason": stop_reason,
+            "time_limit_s": cfg.time_limit_s,
             "batch_size": cfg.batch_size, "lr": lr, "weight_decay": cfg.weight_decay, "encoder_lr_mult": enc_mult,
             "unfreeze": [[g, e] for g, e in schedule], "unfreeze_text": schedule_text, "precision": cfg.precision,
-            "patience": cfg.patience, "lr_patience": cfg.lr_patience, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
+            "patience": cfg.patience, "lr_schedule": cfg.lr_schedule, "lr_patience": cfg.lr_patience, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
             "max_shift": cfg.max_shift, "threads": torch.get_num_threads(), "wall_s": round(wall, 1),
             "torch": torch.__version__, "history": history, "model_overrides": cfg.model,
         }
