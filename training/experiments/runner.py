@@ -287,6 +287,12 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console, fail
         task = bar.add_task("study", total=total_cost, count=f"0/{len(todo)} runs")
         runs_task = bar.add_task("runs", total=len(todo), count="", visible=True)
         for i, u in enumerate(todo, 1):
+            if not opts.force and u.done(out):  # finished meanwhile by another invocation on the same folder
+                console.print(f"[{i}/{len(todo)}] {u.id} finished meanwhile elsewhere; skipped")
+                done_cost += costs[u.id]
+                bar.update(task, completed=done_cost, count=f"{i}/{len(todo)} runs")
+                bar.update(runs_task, advance=1)
+                continue
             bar.update(task, description=f"{u.id}")
             t_u = time.time()
 
