@@ -155,10 +155,14 @@ def test_resume_continues_exactly(sensors, tmp_path):
 def test_cli_resume(sensors, tmp_path):
     tip_a, _ = sensors
     out = tmp_path / "run"
-    assert train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(out), "--epochs", "1", "--no-progress"]) == 0
-    assert train_main(["--resume", str(out), "--epochs", "2", "--no-progress"]) == 0
+    assert train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(out), "--epochs", "3",
+                       "--lr-schedule", "cosine", "--time-limit", "0", "--no-progress"]) == 0
+    assert read_manifest(out).training["stop_reason"] == "time_limit" and read_manifest(out).training["epochs_run"] == 1
+    assert train_main(["--resume", str(out), "--epochs", "3", "--no-progress"]) == 0
     meta = read_manifest(out)
-    assert meta.training["epochs_run"] == 2 and meta.provenance["resumed_from"] == str(out.resolve())
+    assert meta.training["epochs_run"] == 3 and meta.provenance["resumed_from"] == str(out.resolve())
+    lrs = [h["lr"] for h in meta.training["history"]]
+    assert lrs[0] > lrs[1] > lrs[2] > 0  # the cosine annealing carried on across the resume
 
 
 # ---------------------------------------------------------------- loss, schedule
@@ -237,6 +241,8 @@ def test_cli_errors_are_one_line_and_exit_2(sensors, tmp_path, capsys):
     assert "unfreeze" in _cli_error(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(tmp_path / "o"),
                                      "--unfreeze", "lora:0", "--no-progress"], capsys)
     assert "resume" in _cli_error(["--resume", str(tmp_path / "never")], capsys)
+    assert "patch size" in _cli_error(["--arch", "tacvit_test", "--size", "40", "--data", str(tip_a), "--out", str(tmp_path / "o"),
+                                       "--no-progress"], capsys)
 
 
 def test_help_lists_the_architectures(capsys):

@@ -109,6 +109,7 @@ def run(args) -> int:
     if args.resume:
         resume_info, _ = read_resume_state(args.resume)
         cfg = TrainConfig(**{f.name: resume_info["cfg"][f.name] for f in fields(TrainConfig) if f.name in resume_info["cfg"]})
+        cfg.time_limit_s = cfg.threads = None  # budgets of the earlier invocation, not of the run
         for flag, value in (("arch", args.arch), ("pretrained", args.pretrained), ("size", args.size)):
             stored = {"arch": cfg.arch, "pretrained": cfg.pretrained, "size": resume_info["params"]["size"]}[flag]
             if value is not None and value != stored:

@@ -339,6 +339,7 @@ def fit(
     from tqdm.auto import tqdm
 
     from tactile.models import create_model, merge_lora
+    from tactile.models.tacvit import PretrainedError
     from tactile.predictor import Predictor
     from training.evaluate import evaluate
 
@@ -379,7 +380,9 @@ def fit(
                 extra["pretrained"] = cfg.pretrained
             try:
                 model = create_model(cfg.arch, **extra)
-            except TypeError as e:
+            except PretrainedError:
+                raise
+            except (TypeError, ValueError) as e:
                 raise TrainError(f"bad model config for {cfg.arch}: {e}") from None
             if not hasattr(model, "pretrained_from"):
                 model.pretrained_from = None
