@@ -16,6 +16,7 @@ from model_store.store import (
     check_alias,
     check_name,
     check_version,
+    default_root,
     parse_ref,
 )
 
@@ -23,5 +24,5 @@ __all__ = [
     "ENV_ROOT", "MANIFEST_FILE", "WEIGHTS_FILE",
     "ModelStore", "SensorRecord", "VersionInfo", "VerifyResult",
     "StoreError", "InvalidReferenceError", "NotFoundError", "IntegrityError", "ConflictError",
-    "read_safetensors_header", "check_name", "check_alias", "check_version", "parse_ref",
+    "read_safetensors_header", "check_name", "check_alias", "check_version", "parse_ref", "default_root",
 ]

@@ -20,6 +20,7 @@ from rich.table import Table
 from model_store.errors import StoreError
 from model_store.store import (
     ENV_ROOT,
+    default_root,
     MANIFEST_FILE,
     MAX_JSON_BYTES,
     WEIGHTS_FILE,
@@ -42,7 +43,7 @@ err = Console(stderr=True, highlight=False)
 
 StoreOpt = Annotated[
     Optional[Path],
-    typer.Option("--store", envvar=ENV_ROOT, help=f"store directory (default: ${ENV_ROOT})", show_default=False),
+    typer.Option("--store", envvar=ENV_ROOT, help=f"store directory (default: ${ENV_ROOT}, else ~/.local/share/tactile/store)", show_default=False),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON document for scripts")]
 
@@ -65,9 +66,7 @@ def _errors(as_json: bool) -> Iterator[None]:
 
 
 def _open(store: Path | None, create: bool = False) -> ModelStore:
-    if store is None:
-        raise _Fail(f"no model store: pass --store DIR or set {ENV_ROOT}")
-    return ModelStore(store, create=create)
+    return ModelStore(store if store is not None else default_root(), create=create)
 
 
 def _emit(data: Any) -> None:

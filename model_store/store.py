@@ -53,6 +53,17 @@ from model_store.safetensors_check import read_safetensors_header
 log = logging.getLogger(__name__)
 
 ENV_ROOT = "TACTILE_STORE"
+
+
+def default_root() -> Path:
+    """The store used when none is given: ``$TACTILE_STORE``, else per user outside any checkout
+    (``$XDG_DATA_HOME/tactile/store``, i.e. ``~/.local/share/tactile/store``), so ``tactile-train --publish``,
+    ``tactile-store`` and ``tactile-serve`` find the same one wherever they are started."""
+    env = os.environ.get(ENV_ROOT)
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "tactile" / "store"
 # Test hook: a publish calls os._exit at the named step (see _crash_point); unset in normal use.
 ENV_CRASH_AT = "TACTILE_STORE_CRASH_AT"
 CRASH_STEPS = ("copied", "validated", "locked", "manifest", "renamed", "aliased")
@@ -249,9 +260,7 @@ class ModelStore:
     def __init__(self, root: str | os.PathLike | None = None, *, create: bool = True,
                  lock_timeout: float = LOCK_TIMEOUT_SECONDS):
         if root is None:
-            root = os.environ.get(ENV_ROOT)
-            if not root:
-                raise StoreError(f"no model store given: pass a directory or set {ENV_ROOT}")
+            root = default_root()
         self.root = Path(root).expanduser().absolute()
         self.lock_timeout = lock_timeout
         self._models = self.root / "models"

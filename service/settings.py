@@ -17,10 +17,11 @@ MiB = 1024 * 1024
 
 
 def default_store_dir() -> Path:
-    """The store used when neither ``--store`` nor ``TACTILE_STORE`` is given: per user, outside any checkout, so
-    ``tactile-train`` and ``tactile-serve`` find the same one wherever they are started."""
-    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return Path(base) / "tactile" / "store"
+    """The store used when neither ``--store`` nor ``TACTILE_STORE`` is given: the store library's default, so
+    ``tactile-train``, ``tactile-store`` and ``tactile-serve`` find the same one wherever they are started."""
+    from model_store import default_root
+
+    return default_root()
 
 
 class Settings(BaseSettings):

@@ -121,8 +121,9 @@ def test_latest_without_alias_is_the_highest_version_and_root_from_env(tmp_path,
     s.publish("m", weights(2), MANIFEST, aliases=())
     assert s.aliases("m") == {} and s.resolve("m").version == "2" and s.resolve("m:latest").version == "2"
     monkeypatch.delenv("TACTILE_STORE")
-    with pytest.raises(StoreError, match="TACTILE_STORE"):
-        ModelStore()
+    # Without the variable: the per-user default that tactile-serve and tactile-train share.
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert ModelStore().root == tmp_path / "xdg" / "tactile" / "store"
     with pytest.raises(NotFoundError, match="not a model store"):
         ModelStore(tmp_path / "missing", create=False)
 

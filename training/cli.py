@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", nargs="+", metavar="DIR", help="sensor folders (targets*.csv + processed_images/)")
     p.add_argument("--out", metavar="CKPT_DIR", help="checkpoint folder (default runs/<arch>-<time> when publishing)")
     p.add_argument("--publish", metavar="NAME", help="publish the checkpoint to the model store under NAME")
-    p.add_argument("--store", metavar="DIR", help="model store root (default $TACTILE_STORE)")
+    p.add_argument("--store", metavar="DIR", help="model store root (default $TACTILE_STORE, else ~/.local/share/tactile/store)")
     p.add_argument("--alias", action="append", metavar="ALIAS", help="aliases to point at the published version (default: latest)")
     p.add_argument("--parent", metavar="REF", help="the store version this model derives from (provenance)")
     p.add_argument("--epochs", type=int, help="maximum epochs (default 40)")
@@ -102,9 +102,9 @@ def run(args) -> int:
 
     root = None
     if args.publish:
-        root = args.store or os.environ.get("TACTILE_STORE")
-        if not root:  # say so before training, not after it
-            raise TrainError("--publish needs --store DIR or $TACTILE_STORE")
+        from model_store import default_root
+
+        root = args.store or str(default_root())
     resume_info = None
     if args.resume:
         resume_info, _ = read_resume_state(args.resume)
