@@ -232,7 +232,7 @@ def draw_figure(path: Path, real: dict, tips, seed: int) -> None:
 
     rows = [(name, "real") for name in real] + [(t.id, "sim") for t in tips]
     ncol = len(FIGURE_STATES)
-    fig, axes = plt.subplots(len(rows), ncol, figsize=(2.1 * ncol, 2.3 * len(rows)), dpi=64)
+    fig, axes = plt.subplots(len(rows), ncol, figsize=(2.1 * ncol, 2.35 * len(rows)), dpi=72)
     axes = np.atleast_2d(axes)
     for r, (name, kind) in enumerate(rows):
         for c, (label, pose) in enumerate(FIGURE_STATES):
@@ -252,7 +252,7 @@ def draw_figure(path: Path, real: dict, tips, seed: int) -> None:
             ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="antialiased")
             ax.set_xticks([])
             ax.set_yticks([])
-            ax.set_title(f"[{label}]\n{title}" if r == 0 else title, fontsize=7)
+            ax.set_title(f"[{label}]\n{title}" if r == 0 else title, fontsize=8)
             if c == 0:
                 ax.set_ylabel(f"{name}\n({kind})", fontsize=8)
     fig.suptitle("Real sensors (rows 1-2: nearest real frame to each state) vs the five simulated fingertips", fontsize=10)

@@ -183,7 +183,7 @@ def render_frames(
 
     Processed (default): binary 0/255 like the real ``processed_images/``. ``raw=True`` returns the grey
     camera crop before the adaptive threshold and mask. ``rng`` draws the per-frame noise and exposure
-    (a seed or Generator; the same seed gives the same frames).
+    (a seed or Generator; the same seed gives the same frames; None draws fresh entropy).
     """
     poses = _check_poses(poses)
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
