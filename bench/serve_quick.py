@@ -68,6 +68,9 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=4, help="concurrent HTTP clients")
     ap.add_argument("--stream-frames", type=int, default=300, help="frames for each streaming run")
     ap.add_argument("--rate", type=float, default=60.0, help="frame rate of the paced streaming run (Hz)")
+    ap.add_argument("--frames", choices=("sim", "synthetic"), default=None,
+                    help="what to send: frames of the simulated fingertip the sensor is (default for the default model), "
+                         "or synthetic raw camera frames of --frame-side (default with --arch)")
     ap.add_argument("--json", help="write the figures to this file too")
     args = ap.parse_args()
 
@@ -100,7 +103,17 @@ def main() -> None:
         model = httpx.get(base + "/v1/models/default").json()
         out["model"] = {"arch": model["architecture"]["arch"], "input": model["preprocess"]["size"], "version": model["default_version"]}
         sensor = sensors[0]
-        pool = frames(64, side=args.frame_side, seed=3)
+        kind = args.frames or ("synthetic" if args.arch else "sim")
+        if kind == "sim":  # what a hand rig sends: processed frames of that very fingertip
+            from service.rig import contact_loop
+            from tactile.frames import encode_png
+            from tactile.sim import hand_fingertips, render_frames
+
+            tip = {t.id: t for t in hand_fingertips(5, 0)}.get(sensor) or hand_fingertips(1, 0)[0]
+            pool = [encode_png(im) for im in render_frames(tip, contact_loop(64, 0.0), rng=3)]
+        else:
+            pool = frames(64, side=args.frame_side, seed=3)
+        out["frames"] = kind
         payloads = [base64.b64encode(f).decode() for f in pool]
 
         # --- HTTP batches --------------------------------------------------------------------------------
