@@ -22,7 +22,7 @@ Contact model (stated with its constants in docs/sim.md):
   their tips splay apart; outside the contact the turn, slide and twist
   relax as ``exp(-(r - a) / l)`` with ``l = strain_spread * a + skin_thickness``: the skin's bending
   stiffness spreads Hertz's edge singularity, so pins crowd at the contact edge but do not cross;
-* the skin is clamped to the base ring: all motion fades to zero over the 30 deg above it.
+* the skin is glued to the base ring: all motion fades to zero over the 15 deg above it.
 """
 
 from __future__ import annotations
