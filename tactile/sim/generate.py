@@ -207,6 +207,7 @@ def generate(
         for start in range(0, per_sensor, CHUNK):
             plans.append((i, poses[start : start + CHUNK], [seed, i, 3, start], str(part / "processed_images"), start))
 
+    workers = min(workers, len(plans))  # a tiny run does not pay for starting worker processes
     remaining = [sum(1 for p in plans if p[0] == i) for i in range(len(tips))]
     total = len(tips) * per_sensor
     bar = None
