@@ -39,11 +39,12 @@ VARIANTS = {
     "fp32-compile": dict(precision="fp32", compile=True),
     "int8-dynamic": dict(precision="fp32", int8=True),
     "bf16-weights-skip-corners": dict(precision="bf16-weights", skip_corners=True),
+    "bf16-weights-skip-corners-1thread": dict(precision="bf16-weights", skip_corners=True, threads=1),
     "openvino-bf16": dict(precision="fp32", openvino="bf16"),
     "openvino-fp32": dict(precision="fp32", openvino="f32"),
 }
 CNN_ONLY = {"bf16-weights-channels-last", "fp32-channels-last", "fp32-channels-last-1thread"}
-VIT_ONLY = {"fp32-eager-attn", "bf16-weights-skip-corners"}
+VIT_ONLY = {"fp32-eager-attn", "bf16-weights-skip-corners", "bf16-weights-skip-corners-1thread"}
 
 
 def build_predictor(folder: Path, spec: dict):
@@ -230,7 +231,7 @@ def main() -> None:
         val = TactileDataset([(sf, va)], meta.targets, meta.preprocess.with_overrides(size=meta.preprocess.size))
         images = val.images
     else:
-        raw, _ = bench_frames(64)
+        raw, _ = bench_frames(16)  # random weights: output drift on a few frames is enough
         images = np.stack([base.preprocess(decode_frame(f)) for f in raw])
     ref = base.predict_processed(images[:256])
     fp32_mae = None

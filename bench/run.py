@@ -177,6 +177,14 @@ def run_server(kind: str, model: str, ckpt: Path, frames: list[bytes], cfg: dict
     return rows
 
 
+def per_cpu(frames_per_s, cpu_pct):
+    """Frames per CPU-second of the server: on a shared box a process's share of the cores varies with its number
+    of runnable threads, so this is the fairer efficiency figure between servers."""
+    if not frames_per_s or not cpu_pct:
+        return "-"
+    return round(frames_per_s / (cpu_pct / 100.0), 1)
+
+
 def table(rows: list[dict], inproc: dict) -> str:
     """The side-by-side table: one line per model and load shape, one column group per server."""
     servers = [s for s in SERVERS if any(r["server"] == s for r in rows)]
@@ -208,11 +216,13 @@ def table(rows: list[dict], inproc: dict) -> str:
                 if r is None:
                     cells.append("-")
                 elif shape == "http":
-                    cells.append(f"{r['frames_per_s']} fr/s, p50 {r['p50_ms']} / p99 {r['p99_ms']} ms, CPU {r['cpu_pct']}%, "
+                    cells.append(f"{r['frames_per_s']} fr/s ({per_cpu(r['frames_per_s'], r['cpu_pct'])} per CPU-s), "
+                                 f"p50 {r['p50_ms']} / p99 {r['p99_ms']} ms, CPU {r['cpu_pct']}%, "
                                  f"{r['rss_mb']} MB" + (f", {r['errors']} err" if r["errors"] else ""))
                 else:
+                    # "unanswered": the client stopped waiting (no answer for 15 s), not a frame the server lost.
                     cells.append(f"{r['answered']}/{r['offered']} answered, {r['dropped']} dropped"
-                                 + (f", {r['lost']} lost" if r.get("lost") else "")
+                                 + (f", {r['lost']} unanswered" if r.get("lost") else "")
                                  + f", p50 {r['p50_ms']} / p99 {r['p99_ms']} ms, CPU {r['cpu_pct']}%, {r['rss_mb']} MB")
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -268,7 +278,21 @@ def main() -> None:
     ap.add_argument("--models", default="vit_b16_224,default", help="vit_b16_224 and/or default")
     ap.add_argument("--servers", default=",".join(SERVERS), help="subset of " + ",".join(SERVERS))
     ap.add_argument("--default-model", help="checkpoint folder for 'default' (default: service/default_model/ or an untrained simple_cnn 128)")
+    ap.add_argument("--from-json", help="only render table.md and sweep.png again from an earlier results.json")
     args = ap.parse_args()
+    if args.from_json:
+        res = json.loads(Path(args.from_json).read_text())
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        plot(res["rows"], out / "sweep.png")
+        text = table(res["rows"], res["in_process"])
+        facts = res["machine"]
+        (out / "table.md").write_text(
+            f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs, torch {facts['torch']}, load average at start "
+            f"{facts['loadavg']}, at end {res['loadavg_end']}; {res['elapsed_s']} s; frames: {res['frames']}\n"
+            f"models: {json.dumps(res['models'])}\nfast settings: {json.dumps(res['fast_settings'])}\n{text}\n")
+        print(text)
+        return
     servers = args.servers.split(",")
     bad = [s for s in servers if s not in SERVERS]
     if bad:
@@ -334,7 +358,7 @@ def main() -> None:
     (out / "table.md").write_text(
         f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs, torch {facts['torch']}, load average at start "
         f"{facts['loadavg']}, at end {result['loadavg_end']}; {elapsed} s; frames: {frame_source}\n"
-        f"models: {json.dumps(model_desc)}\n{text}\n")
+        f"models: {json.dumps(model_desc)}\nfast settings: {json.dumps(result['fast_settings'])}\n{text}\n")
     print(text)
     print(f"\nwrote {out / 'results.json'}, {out / 'results.csv'}, {out / 'table.md'}, {out / 'sweep.png'} ({elapsed} s; "
           f"load average at end {result['loadavg_end']})")
