@@ -4,7 +4,6 @@ through the Predictor and through the service's settings."""
 
 from __future__ import annotations
 
-import os
 import threading
 
 import numpy as np
@@ -24,11 +23,8 @@ BF16_TOL = 0.02
 FP32_TOL = 1e-5  # a layout change only reorders float32 sums
 
 
-@pytest.fixture(autouse=True)
-def _no_tactile_env(monkeypatch):
-    for k in list(os.environ):
-        if k.startswith("TACTILE_"):
-            monkeypatch.delenv(k)
+# The settings must come from the test, not from the shell that runs it.
+pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
 @pytest.fixture(scope="module", params=[("simple_cnn", 32, {"filters": 8, "fc_units": 32}), ("tacvit_test", 32, {})],

@@ -11,13 +11,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import pickle
 import time
 from pathlib import Path
 
 import pytest
-from test_service_support import AUTH, b64, build_default_model, make_settings, running, wait_for
+from test_service_support import AUTH, b64, make_settings, running, wait_for
 
 from model_store import ModelStore, SensorRecord
 from service.testing import frames, make_checkpoint
@@ -47,16 +46,8 @@ def pickles(marker: Path) -> dict[str, bytes]:
     }
 
 
-@pytest.fixture(autouse=True)
-def _no_tactile_env(monkeypatch):
-    for k in list(os.environ):
-        if k.startswith("TACTILE_"):
-            monkeypatch.delenv(k)
-
-
-@pytest.fixture(scope="module")
-def default_dir(tmp_path_factory):
-    return build_default_model(tmp_path_factory.mktemp("default_model"))
+# The settings must come from the test, not from the shell that runs it.
+pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
 def _peak_rss_mib() -> float:

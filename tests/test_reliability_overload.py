@@ -7,7 +7,6 @@ queue: the excess gets 503 + ``Retry-After`` immediately, and what was admitted 
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 
@@ -20,11 +19,8 @@ from service.testing import frames
 FR = frames(1, seed=3)
 
 
-@pytest.fixture(autouse=True)
-def _no_tactile_env(monkeypatch):
-    for k in list(os.environ):
-        if k.startswith("TACTILE_"):
-            monkeypatch.delenv(k)
+# The settings must come from the test, not from the shell that runs it.
+pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
 def test_requests_beyond_the_queue_are_refused_before_decoding(tmp_path, monkeypatch):

@@ -14,7 +14,7 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from test_service_support import AUTH, KEY, SENSORS, b64, build_default_model, make_settings, running, wait_for
+from test_service_support import AUTH, KEY, SENSORS, b64, make_settings, running, wait_for
 
 from service.registry import Registry
 from service.testing import frames, make_checkpoint
@@ -22,16 +22,8 @@ from tactile.frames import encode_png
 from tactile.predictor import Predictor
 
 
-@pytest.fixture(autouse=True)
-def _no_tactile_env(monkeypatch):
-    for k in list(os.environ):
-        if k.startswith("TACTILE_"):
-            monkeypatch.delenv(k)
-
-
-@pytest.fixture(scope="module")
-def default_dir(tmp_path_factory):
-    return build_default_model(tmp_path_factory.mktemp("default_model"))
+# The settings must come from the test, not from the shell that runs it.
+pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import os
 import stat
 
 import pytest
-from test_service_support import SENSORS, b64, build_default_model, make_settings, running, served_version, wait_for
+from test_service_support import SENSORS, b64, make_settings, running, served_version, wait_for
 
 from model_store import ModelStore, SensorRecord
 from service.testing import frames, make_checkpoint
@@ -17,16 +17,8 @@ from tactile.checkpoint import validate_checkpoint
 FR = frames(2, seed=4)
 
 
-@pytest.fixture(autouse=True)
-def _no_tactile_env(monkeypatch):
-    for k in list(os.environ):
-        if k.startswith("TACTILE_"):
-            monkeypatch.delenv(k)
-
-
-@pytest.fixture(scope="module")
-def default_dir(tmp_path_factory):
-    return build_default_model(tmp_path_factory.mktemp("default_model"))
+# The settings must come from the test, not from the shell that runs it.
+pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import time
 
 import httpx
 import pytest
-from test_service_support import KEY, LiveServer, b64, build_default_model, make_settings, wait_for
+from test_service_support import KEY, LiveServer, b64, make_settings, wait_for
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -23,16 +23,8 @@ from tactile.predictor import Predictor
 FR = frames(6, seed=9)
 
 
-@pytest.fixture(autouse=True)
-def _no_tactile_env(monkeypatch):
-    for k in list(os.environ):
-        if k.startswith("TACTILE_"):
-            monkeypatch.delenv(k)
-
-
-@pytest.fixture(scope="module")
-def default_dir(tmp_path_factory):
-    return build_default_model(tmp_path_factory.mktemp("default_model"))
+# The settings must come from the test, not from the shell that runs it.
+pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
 def hand_message(sensor: str, frame: bytes) -> bytes:
