@@ -151,6 +151,55 @@ def _pretrain_section(tables: dict, pretrain_meta: Optional[dict]) -> list[str]:
     return lines
 
 
+def _constant_section(tables: dict, out: Path) -> list[str]:
+    """Each family's mean MAE against predicting one constant (the test frames' own mean) for every frame:
+    a ratio near 1 means the model has learnt next to nothing about that target."""
+    import numpy as np
+
+    from training.experiments.protocols import read_metrics
+
+    truths: dict[tuple[str, str], dict[str, np.ndarray]] = {}
+    for m in read_metrics(out):
+        path = Path(out) / "runs" / m["id"] / "errors.npz"
+        if not path.is_file():
+            continue
+        z = np.load(path)
+        for e in m["evaluations"]:
+            key = (e["protocol"], e["test_sensor"])
+            if key in truths or f"{e['test_sensor']}__true" not in z:
+                continue
+            true = z[f"{e['test_sensor']}__true"]
+            truths[key] = {t: true[:, j] for j, t in enumerate(m["targets"])}
+    lines: list[str] = []
+    for proto in (TR4_TEU, REAL_CROSS):
+        t = tables.get(proto)
+        if not t:
+            continue
+        base = {}
+        for tg in t["targets"]:
+            vals = []
+            for s in t["sensors"]:
+                y = truths.get((proto, s), {}).get(tg)
+                if y is not None and np.isfinite(y).any():
+                    y = y[np.isfinite(y)]
+                    vals.append(float(np.mean(np.abs(y - y.mean()))))
+            base[tg] = float(np.mean(vals)) if vals else None
+        if not any(v for v in base.values()):
+            continue
+        if not lines:
+            lines += ["## Against a constant prediction", "",
+                      "Mean MAE divided by the MAE of predicting, for every test frame, the mean of that fingertip's "
+                      "test labels (an oracle constant): near 1 = the model has learnt next to nothing about the "
+                      "target; the lower the better.", ""]
+        lines += [f"{proto}:", "", "| family | " + " | ".join(t["targets"]) + " |", "|---|" + "---|" * len(t["targets"])]
+        lines.append("| constant MAE | " + " | ".join(_fmt(base[tg]) for tg in t["targets"]) + " |")
+        for f in t["families"]:
+            lines.append(f"| {t['family_labels'][f]} | " +
+                         " | ".join(_fmt(_ratio(t["mean"][f][tg], base[tg])) for tg in t["targets"]) + " |")
+        lines.append("")
+    return lines
+
+
 MISSING_ = "—"
 
 
@@ -191,6 +240,7 @@ def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pret
         lines.append("Caveat: the paper's fingertips are physical TacTips; ours are simulated, so absolute numbers "
                      "are not like for like — the ratios are the comparable part.")
         lines.append("")
+    lines += _constant_section(tables, out)
     lines += _gap_section(tables)
     if REAL_CROSS in tables and REAL_OWN in tables:
         a, b = tables[REAL_CROSS], tables[REAL_OWN]
