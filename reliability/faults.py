@@ -111,7 +111,27 @@ async def flooder(url: str, frames: list[bytes], stop: asyncio.Event, stats: dic
         rx.cancel()
 
 
-async def run(server: rig.Server, ckpts: list[Path], args, frames: list[bytes]):
+def _bad_client(kind: str, url: str, frames: list[bytes], seconds: float, out) -> None:
+    """A misbehaving client in its own process (so it cannot starve the rig's event loop): "flood" or "slow"."""
+
+    async def main():
+        stop = asyncio.Event()
+        asyncio.get_running_loop().call_later(seconds, stop.set)
+        if kind == "flood":
+            stats = {"sent": 0, "answered": 0, "errors": 0, "dropped": 0}
+            try:
+                await flooder(url, frames, stop, stats)
+            except Exception as e:  # noqa: BLE001 - report how the flooder's socket ended
+                stats["ended"] = type(e).__name__
+            return stats
+        slow = rig.Stream("slow_tip")
+        await rig.run_stream(url, slow, frames, 30, stop, read=False, drain_s=0)
+        return {"sent": slow.sent, "disconnects": [r for _, r in slow.disconnects]}
+
+    out.put(asyncio.run(main()))
+
+
+async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, list[bytes]]):
     import httpx
 
     async with httpx.AsyncClient(base_url=server.http, timeout=60, headers={"X-API-Key": rig.KEY}) as http:
@@ -127,7 +147,7 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: list[bytes]):
     t0 = time.monotonic()
     stop_all, stop_faults = asyncio.Event(), asyncio.Event()
     streams = [rig.Stream(t) for t in rig.TIPS]
-    tips = [asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames, args.rate / 5, stop_all))
+    tips = [asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], args.rate / 5, stop_all))
             for s in streams]
     rss = []
     events: list = []
@@ -142,15 +162,28 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: list[bytes]):
     sampler = asyncio.create_task(sample())
     await asyncio.sleep(args.baseline_s)
     t_faults = time.monotonic() - t0
-    faults = [
-        asyncio.create_task(engineer(server, ckpts, args.every_s, stop_faults, events, t0)),
-        asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor=slow_tip", slow, frames, 30, stop_faults, read=False, drain_s=0)),
-        asyncio.create_task(flooder(f"{server.ws}/v1/stream?sensor=flood_tip", frames, stop_faults, flood)),
-    ]
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    results = {k: ctx.Queue() for k in ("slow", "flood")}
+    procs = {
+        "slow": ctx.Process(target=_bad_client, args=("slow", f"{server.ws}/v1/stream?sensor=slow_tip", frames["sim_tip_0"], args.fault_s, results["slow"])),
+        "flood": ctx.Process(target=_bad_client, args=("flood", f"{server.ws}/v1/stream?sensor=flood_tip", frames["sim_tip_0"], args.fault_s, results["flood"])),
+    }
+    for p in procs.values():
+        p.start()
+    faults = [asyncio.create_task(engineer(server, ckpts, args.every_s, stop_faults, events, t0))]
     await asyncio.sleep(args.fault_s)
     stop_faults.set()
     t_end_faults = time.monotonic() - t0
     await asyncio.gather(*faults, return_exceptions=True)
+    for k, p in procs.items():
+        try:
+            got = await asyncio.to_thread(results[k].get, True, 60)
+        except Exception as e:  # noqa: BLE001
+            got = {"error": f"no result ({type(e).__name__})"}
+        (slow.__dict__.update(sent=got.get("sent", 0), disconnects=got.get("disconnects", [])) if k == "slow" else flood.update(got))
+        await asyncio.to_thread(p.join, 30)
     stop_all.set()
     await asyncio.gather(*tips, sampler)
     async with httpx.AsyncClient(base_url=server.http, timeout=30) as http:
@@ -185,7 +218,7 @@ def main() -> int:
     server = rig.Server(work / "store", default_dir, work / "serve.log", TACTILE_RELOAD_POLL_S="0.5", TACTILE_UNLOAD_GRACE_S="2")
     try:
         server.wait_ready()
-        frames = rig.raw_frames(16, side=240)
+        frames = {t: rig.tip_frames(t, model_desc.startswith("service/default_model")) for t in rig.TIPS}
         (streams, rss, events, slow, flood, t0, t_f, t_e, model, ready) = asyncio.run(run(server, ckpts, args, frames))
         fivexx = rig.server_5xx(server.metrics())
         log_lines = [json.loads(x) for x in server.log.read_text().splitlines() if x.startswith("{")]
@@ -215,7 +248,7 @@ def main() -> int:
         "events": events,
         "refused_loads": [{"version": x.get("version"), "error": str(x.get("error"))[:200]} for x in refused],
         "versions_served_to_fingertips": served,
-        "slow_consumer": {"sent": slow.sent},
+        "slow_consumer": {"sent": slow.sent, "socket_end": slow.disconnects},
         "flooder": flood,
         "rss_mib": {"min": float(rss_arr.min()), "max": float(rss_arr.max()), "baseline_end": float(np.median([r for t, r in rss if t < t_f][-5:])),
                     "end": float(np.median(rss_arr[-5:]))},

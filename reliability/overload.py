@@ -176,7 +176,7 @@ def main() -> int:
     try:
         server.wait_ready()
         queue_size = 256  # TACTILE_QUEUE_SIZE default (not overridden here)
-        frames = rig.raw_frames(16, side=240)
+        frames = rig.tip_frames("sim_tip_0", model.startswith("service/default_model"))
         res = asyncio.run(run(server, args, frames))
         rss = server.rss_mib()
     finally:

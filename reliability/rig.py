@@ -32,7 +32,8 @@ FIGURES = REPO / "docs" / "figures"
 
 
 def default_model_dir(workdir: Path) -> tuple[Path, str]:
-    """The default model folder (checkpoint + sensors.json) and a description of it."""
+    """The default model folder (checkpoint + sensors.json) and a description of it (starting with
+    "service/default_model" when it is the shipped one)."""
     shipped = REPO / "service" / "default_model"
     if (shipped / "model.safetensors").is_file() and (shipped / "manifest.json").is_file():
         manifest = json.loads((shipped / "manifest.json").read_text())
@@ -145,6 +146,19 @@ def raw_frames(n: int = 16, side: int = 240, seed: int = 0) -> list[bytes]:
     return frames(n, side=side, seed=seed)
 
 
+def tip_frames(sensor: str, shipped_model: bool, n: int = 64) -> list[bytes]:
+    """What a fingertip of the rig sends: for the shipped default model (trained on the simulated hand), frames of
+    that very simulated fingertip through a contact loop; for the stand-in model, synthetic raw 240x240 frames."""
+    if not shipped_model:
+        return raw_frames(16, side=240, seed=sum(map(ord, sensor)))
+    from service.rig import contact_loop
+    from tactile.frames import encode_png
+    from tactile.sim import hand_fingertips, render_frames
+
+    tip = {t.id: t for t in hand_fingertips(5, 0)}.get(sensor) or hand_fingertips(1, 0)[0]
+    return [encode_png(im) for im in render_frames(tip, contact_loop(n, 0.0), rng=3)]
+
+
 @dataclass
 class Stream:
     """One fingertip's socket(s): what was sent when, what came back. Counts are summed over connections (the
@@ -158,6 +172,7 @@ class Stream:
     latencies: list = field(default_factory=list)  # (answer time, client latency s, server latency ms)
     versions: dict = field(default_factory=dict)
     disconnects: list = field(default_factory=list)  # (monotonic time, reason)
+    error_examples: dict = field(default_factory=dict)  # code -> the first message with that code
     unanswered_at_disconnect: int = 0
 
     @property
@@ -170,7 +185,7 @@ class Stream:
             "sensor": self.sensor, "sent": self.sent, "answered": self.answered, "errors": dict(self.errors),
             "dropped": self.dropped, "lost": self.lost, "p50_ms": float(np.nanpercentile(lat, 50)),
             "p99_ms": float(np.nanpercentile(lat, 99)), "versions": dict(self.versions),
-            "disconnects": [r for _, r in self.disconnects], "unanswered_at_disconnect": self.unanswered_at_disconnect,
+            "error_examples": dict(self.error_examples), "disconnects": [r for _, r in self.disconnects], "unanswered_at_disconnect": self.unanswered_at_disconnect,
         }
 
 
@@ -205,6 +220,7 @@ async def run_stream(url: str, stream: Stream, frames: list[bytes], rate_hz: flo
                         if "error" in a:
                             conn["errors"] += 1
                             stream.errors[a.get("code", "?")] = stream.errors.get(a.get("code", "?"), 0) + 1
+                            stream.error_examples.setdefault(a.get("code", "?"), str(a.get("error"))[:300])
                             send_times.pop(a.get("seq"), None)
                             continue
                         conn["answered"] += 1

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from reliability import rig  # noqa: E402
 
 
-async def soak(server: rig.Server, minutes: float, rate: float, sample_s: float, frames: list[bytes]):
+async def soak(server: rig.Server, minutes: float, rate: float, sample_s: float, frames: dict[str, list[bytes]]):
     import httpx
     from tqdm import tqdm
 
@@ -35,7 +35,7 @@ async def soak(server: rig.Server, minutes: float, rate: float, sample_s: float,
     http_status: dict[int, int] = {}
     t0 = time.monotonic()
     tasks = [
-        asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames, per_tip, stop))
+        asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], per_tip, stop))
         for s in streams
     ]
 
@@ -43,9 +43,10 @@ async def soak(server: rig.Server, minutes: float, rate: float, sample_s: float,
         async with httpx.AsyncClient(base_url=server.http, timeout=30) as http:
             i = 0
             while not stop.is_set():
-                files = [("frames", ("f.png", frames[i % len(frames)], "image/png"))]
+                tip = rig.TIPS[i % 5]
+                files = [("frames", ("f.png", frames[tip][i % len(frames[tip])], "image/png"))]
                 try:
-                    r = await http.post("/v1/predict", data={"sensor": rig.TIPS[i % 5]}, files=files)
+                    r = await http.post("/v1/predict", data={"sensor": tip}, files=files)
                     http_status[r.status_code] = http_status.get(r.status_code, 0) + 1
                 except httpx.HTTPError as e:
                     http_status[type(e).__name__] = http_status.get(type(e).__name__, 0) + 1
@@ -112,7 +113,7 @@ def main() -> int:
     try:
         ready_s = server.wait_ready()
         print(f"tactile-serve ready in {ready_s:.1f} s on port {server.port}; model: {model}", file=sys.stderr)
-        frames = rig.raw_frames(16, side=240)
+        frames = {t: rig.tip_frames(t, model.startswith("service/default_model")) for t in rig.TIPS}
         streams, rss, http_status, t0 = asyncio.run(soak(server, args.minutes, args.rate, args.sample_s, frames))
         fivexx = rig.server_5xx(server.metrics())
     finally:
@@ -131,6 +132,9 @@ def main() -> int:
         for code, n in p["errors"].items():
             totals["errors"][code] = totals["errors"].get(code, 0) + n
     all_lat = np.array([x[1] for s in streams for x in s.latencies]) * 1000
+    # Server-side latency (frame read by the service -> answer): the gap to the client's figure is time the frames
+    # spent in the sockets before the service read them, or answers spent before the client read them.
+    srv_lat = np.array([x[2] for s in streams for x in s.latencies if x[2] is not None])
     w = rig.windows([x for s in streams for x in s.latencies], t0, 10.0)
     result = {
         "command": " ".join(sys.argv),
@@ -143,7 +147,8 @@ def main() -> int:
         "answered_fps": totals["answered"] / rss[-1][0],
         "per_fingertip": per,
         "latency_ms": {"p50": float(np.percentile(all_lat, 50)), "p99": float(np.percentile(all_lat, 99)),
-                        "max": float(all_lat.max()), "p99_of_10s_windows_max": max(x[2] for x in w)},
+                        "max": float(all_lat.max()), "p99_of_10s_windows_max": max(x[2] for x in w),
+                        "server_side_p50": float(np.percentile(srv_lat, 50)), "server_side_p99": float(np.percentile(srv_lat, 99))},
         "http_probe_status": {str(k2): v for k2, v in http_status.items()},
         "server_5xx": fivexx,
         "rss_mib": {"warmup_min": warm, "start_after_warmup": start_rss, "end": end_rss, "max": float(max(r for _, r in rss)),
