@@ -120,7 +120,9 @@ def test_kill_9_mid_stream_and_mid_upload_then_restart_serves_the_same_versions(
             ]
             for t in threads:
                 t.start()
-            delay = rng.uniform(0.3, 2.5)
+            # The random moment counts from the first answer, so a slow box still kills mid-activity.
+            wait_for(lambda: any("Fz" in a for a in seen), 60, what="the stream answering")
+            delay = rng.uniform(0.0, 2.2)
             time.sleep(delay)
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
