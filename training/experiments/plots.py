@@ -89,12 +89,13 @@ def strip_plot(profile: Profile, frames: dict, protocol: str, path: Path, seed: 
         ax.set_xticklabels(sensors, rotation=30, ha="right", fontsize=7)
         ax.set_ylabel(f"|error| {tg} ({target(tg).unit})")
         ax.set_yscale("symlog", linthresh=max(1e-3, _robust_floor(data, fams, tg)))
+        ax.set_ylim(bottom=0)  # errors are >= 0: no negative half of the symlog axis
     for j in range(len(targets), nrow * ncol):
         axes[j // ncol][j % ncol].axis("off")
     handles, lbls = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, lbls, loc="upper center", ncol=len(fams), markerscale=4, frameon=False)
+    fig.legend(handles, lbls, loc="upper center", bbox_to_anchor=(0.5, 0.965), ncol=len(fams), markerscale=4, frameon=False)
     fig.suptitle(f"{protocol}: per-frame absolute error (bar: median)", y=0.995, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
     fig.savefig(path, dpi=getattr(profile, "plot_dpi", 110))
     plt.close(fig)
     return path
