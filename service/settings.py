@@ -74,7 +74,9 @@ class Settings(BaseSettings):
     # Serving speed (docs/performance.md): fp32, bf16 (autocast) or bf16-weights (a bf16 copy of the model, the
     # fastest on AMX CPUs); channels_last for CNNs; torch.compile of the serving copy (slower start, see the doc).
     precision: Literal["fp32", "bf16", "bf16-weights"] = "fp32"
-    channels_last: bool = False
+    # On by default: exact to float32 rounding (it only reorders sums) and 1.6x the default CNN's answers/s with
+    # the five-fingertip rig (161 -> 255 frames/s on an idle 2-core box); a no-op for TacViT.
+    channels_last: bool = True
     compile: bool = False
     # torch intra-op threads for the model (None: torch's default, one per core).
     torch_threads: int | None = Field(None, ge=1)

@@ -100,11 +100,11 @@ def test_settings_read_the_fast_path_from_the_environment(monkeypatch):
     monkeypatch.setenv("TACTILE_TORCH_THREADS", "0")
     with pytest.raises(ValueError):
         Settings()
-    # Defaults stay the safe, exact path.
+    # Defaults stay the exact path: fp32 weights, channels-last layout (only reorders float32 sums), no compile.
     monkeypatch.delenv("TACTILE_TORCH_THREADS")
     monkeypatch.delenv("TACTILE_CHANNELS_LAST")
     s = Settings()
-    assert (s.precision, s.channels_last, s.compile, s.torch_threads) == ("fp32", False, False, None)
+    assert (s.precision, s.channels_last, s.compile, s.torch_threads) == ("fp32", True, False, None)
 
 
 def test_service_with_fast_settings_answers_like_fp32(tmp_path):
