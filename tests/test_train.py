@@ -277,3 +277,18 @@ def test_shift_score_flags_frames_unlike_the_training_sensor(tmp_path):
     assert inv["details"]["white_fraction"]["z"] > 5
     # calibration: thresholds come from held-out batches of the same size, so they tighten with more frames
     assert p.shift_score(fresh[:1])["details"]["thresholds"]["shifted"] > same["details"]["thresholds"]["shifted"]
+
+
+def test_device_option_refuses_what_this_machine_lacks_and_cpu_is_the_default(tmp_path):
+    """The paper profile trains on a GPU via cfg.device; asking for one that is not there is a clear error."""
+    import torch
+
+    from training.trainer import TrainConfig, TrainError, fit
+
+    assert TrainConfig(arch="simple_cnn").device == "cpu"
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU; the refusal cannot be checked here")
+    with pytest.raises(TrainError, match="no CUDA GPU"):
+        fit(TrainConfig(arch="simple_cnn", device="cuda"), [], [], None, None)
+    with pytest.raises(TrainError, match="device"):
+        fit(TrainConfig(arch="simple_cnn", device="tpu"), [], [], None, None)

@@ -71,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, metavar="N", help="use only the first N frames of each folder")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0: frames are cached in memory)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: all cores)")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N] on a GPU machine; the checkpoint is CPU-side either way")
     p.add_argument("--no-merge", action="store_true", help="keep LoRA adapters unmerged in the checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -177,6 +178,7 @@ def run(args) -> int:
                 raise TrainError(f"--{name.replace('_', '-')} cannot change when resuming (only --epochs, --patience, --threads, --time-limit)")
             setattr(cfg, name, value)
     cfg.workers = args.workers
+    cfg.device = args.device  # may change on resume: the resume state is device-free
     cfg.merge_lora = not args.no_merge
     cfg.progress = not args.no_progress
     cfg.out_dir = str(out_dir)

@@ -89,6 +89,9 @@ class TrainConfig:
     max_shift: int = 0
     # Torch CPU threads; None = all cores.
     threads: int | None = None
+    # "cpu" (every test and the cpu profile), "cuda"/"cuda:N" for the paper profile on a GPU machine. The returned
+    # model is always on the CPU: checkpoints, reference statistics and serving are CPU-side.
+    device: str = "cpu"
     # DataLoader workers; 0 is right here: frames are cached in memory, and it keeps runs deterministic.
     workers: int = 0
     # Fold LoRA into the encoder for the returned (served) model; the resume state keeps the adapters.
@@ -299,7 +302,7 @@ def _masked_mse(pred, y, mask):
     return err.sum() / mask.sum().clamp_min(1.0)
 
 
-def _validate(model, dataset: TactileDataset, precision: str, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+def _validate(model, dataset: TactileDataset, precision: str, batch: int = 256, device=None) -> tuple[np.ndarray, np.ndarray]:
     """Per-target normalised MAE over labelled val frames, and the number of labelled frames per target."""
     import torch
 
@@ -308,9 +311,10 @@ def _validate(model, dataset: TactileDataset, precision: str, batch: int = 256) 
     model.eval()
     abs_sum = np.zeros(len(dataset.spec.names))
     count = np.zeros(len(dataset.spec.names))
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+    device = torch.device(device or "cpu")
+    with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
         for i in range(0, len(dataset), batch):
-            out = model(to_tensor(dataset.images[i : i + batch])).float().numpy()
+            out = model(to_tensor(dataset.images[i : i + batch]).to(device)).float().cpu().numpy()
             m = dataset.mask[i : i + batch]
             abs_sum += (np.abs(out - dataset.targets[i : i + batch]) * m).sum(0)
             count += m.sum(0)
@@ -347,6 +351,14 @@ def fit(
         raise TrainError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
     if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.patience < 1:
         raise TrainError("epochs, batch size and patience must be >= 1")
+    try:
+        device = torch.device(cfg.device)
+    except RuntimeError as e:
+        raise TrainError(f"device {cfg.device!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrainError(f"device {cfg.device!r} asked for, but torch sees no CUDA GPU here")
+    if device.type not in ("cpu", "cuda"):
+        raise TrainError(f"device must be cpu or cuda[:N], got {cfg.device!r}")
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     deterministic_before = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True, warn_only=True)
@@ -387,6 +399,7 @@ def fit(
             if not hasattr(model, "pretrained_from"):
                 model.pretrained_from = None
         pretrained = model.pretrained_from
+        model.to(device)  # before the optimizer is built, so its state lives beside the weights
         schedule_text = cfg.unfreeze or default_unfreeze(model)
         schedule = parse_unfreeze(schedule_text)
         try:
@@ -444,7 +457,8 @@ def fit(
             loss_sum, n_seen = 0.0, 0
             batches = tqdm(loader, desc=f"epoch {epoch + 1}", unit="batch", leave=False, disable=not cfg.progress, dynamic_ncols=True)
             for x, y, mask, _ in batches:
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+                x, y, mask = x.to(device), y.to(device), mask.to(device)
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
                     out = model(x)
                 loss = _masked_mse(out.float(), y, mask)
                 if not torch.isfinite(loss):
@@ -460,7 +474,7 @@ def fit(
             train_loss = loss_sum / max(n_seen, 1)
 
             if len(val_ds):
-                mae_norm, counts = _validate(model, val_ds, cfg.precision)
+                mae_norm, counts = _validate(model, val_ds, cfg.precision, device=device)
                 labelled = counts > 0
                 score = float(np.mean(mae_norm[labelled]))
                 val_mae = {n: float(mae_norm[j] * scale[j]) for j, n in enumerate(names) if labelled[j]}
@@ -489,6 +503,7 @@ def fit(
                 tensors.update({f"best.{k}": v for k, v in best_state.items()})
                 opt_tensors, opt_info = _flatten_optimizer(opt)
                 tensors.update(opt_tensors)
+                tensors = {k: v.detach().cpu() for k, v in tensors.items()}
                 write_resume_state(Path(cfg.out_dir), tensors, {
                     "format": RESUME_FORMAT, "epoch": epoch + 1, "best_score": best_score, "best_epoch": best_epoch,
                     "bad_epochs": bad, "history": history, "arch": cfg.arch, "model_config": model.config,
@@ -516,6 +531,7 @@ def fit(
             raise TrainError(f"resume state already covers {start} epochs; ask for more than {start} with --epochs")
 
         model.load_state_dict(best_state)
+        model.to("cpu")
         if cfg.merge_lora:
             merge_lora(model)
         model.eval()

@@ -141,11 +141,13 @@ def predict_units(model, folder, indices, spec, size: int, device: str, batch_si
 
     ds = TactileDataset([(folder, indices)], spec, PreprocessParams(size=size))
     model.eval()
+    model.to(device)  # the trainer returns models on the CPU
     preds = []
     with torch.no_grad():
         for i in range(0, len(ds), batch_size):
             x = torch.from_numpy(ds.images[i : i + batch_size]).to(device, torch.float32).div_(255.0).unsqueeze(1)
             preds.append(model(x).float().cpu().numpy())
+    model.to("cpu")
     pred = spec.denormalise(np.concatenate(preds)) if preds else np.empty((0, len(spec.names)), np.float32)
     return pred.astype(np.float32), ds.values.astype(np.float32)
 

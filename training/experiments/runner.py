@@ -104,16 +104,13 @@ def train_family(*, family: Family, train_parts, val_parts, spec, size: int, ini
     staging folder and returns ``(model, info)``."""
     from training.trainer import TrainConfig, fit
 
-    if device != "cpu":
-        # The trainer runs on the CPU only; say so rather than silently ignoring a GPU.
-        raise StudyError(f"device {device!r} asked for, but training.trainer.fit trains on the CPU only")
     model_cfg = {k: v for k, v in family.config.items() if k not in {"image_size", "num_targets"}}
     known = set(TrainConfig.__dataclass_fields__)
     unknown = set(family.train) - known
     if unknown:
         raise StudyError(f"family {family.key!r}: unknown training settings {sorted(unknown)}")
     cfg = TrainConfig(arch=family.arch, model=model_cfg, pretrained=str(init) if init else None, seed=seed,
-                      progress=False, reference_frames=200, threads=threads, **family.train)
+                      progress=False, reference_frames=200, threads=threads, device=device, **family.train)
     params = train_parts[0][0].preprocess.with_overrides(size=size)
     result = fit(cfg, train_parts, val_parts, spec, params, on_epoch=on_epoch)
     h = result.history
