@@ -376,7 +376,9 @@ class Registry:
             import torch
 
             torch.set_num_threads(self.settings.torch_threads)  # process-wide; the same value for every model
-        weights = self.store.weights_path(name, version, verify=True)  # hashes checked on every load
+        # The bytes are read once and verified in memory (sha256 + header): what is loaded is what was checked,
+        # even if the file were swapped between the check and the load.
+        weights = self.store.weights_bytes(name, version)
         manifest = self.store.manifest(name, version)
         predictor = Predictor.from_files(weights, manifest, precision=self.settings.precision,
                                          channels_last=self.settings.channels_last, compile=self.settings.compile)

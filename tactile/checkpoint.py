@@ -129,18 +129,23 @@ def read_manifest(path_or_dict: str | Path | dict) -> CheckpointMeta:
         raise CheckpointError(f"{where}: invalid checkpoint section ({problems})") from None
 
 
-def _weights_file(weights_path: str | Path) -> Path:
+def _weights_file(weights_path: str | Path | bytes) -> Path | str:
+    if isinstance(weights_path, (bytes, bytearray, memoryview)):
+        return "weights in memory"  # only names the source in errors
     p = Path(weights_path)
     return p / WEIGHTS_FILE if p.is_dir() else p
 
 
-def _check_safetensors_header(p: Path) -> None:
+def _check_safetensors_header(p: Path, data: bytes | None = None) -> None:
     """Refuse anything that is not a safetensors file before a byte of it is parsed as tensors."""
-    if not p.is_file():
-        raise CheckpointError(f"{p}: no such weights file")
-    size = p.stat().st_size
-    with p.open("rb") as f:
-        head = f.read(9)
+    if data is not None:
+        size, head = len(data), bytes(data[:9])
+    else:
+        if not p.is_file():
+            raise CheckpointError(f"{p}: no such weights file")
+        size = p.stat().st_size
+        with p.open("rb") as f:
+            head = f.read(9)
     # Structure first: a valid safetensors file may itself start with 0x80 or "PK" (its header length is
     # little-endian), so the pickle/zip magic only words the refusal of a file that is not safetensors.
     valid = len(head) >= 9 and struct.unpack("<Q", head[:8])[0] + 8 <= size and head[8:9] == b"{"
@@ -153,15 +158,17 @@ def _check_safetensors_header(p: Path) -> None:
     raise CheckpointError(f"{p}: not a safetensors file (bad or truncated header)")
 
 
-def read_weights(weights_path: str | Path) -> dict:
-    """The tensors of a safetensors file, refusing anything else."""
+def read_weights(weights_path: str | Path | bytes) -> dict:
+    """The tensors of a safetensors file (or of its bytes, e.g. the exact bytes the store verified), refusing
+    anything else."""
     from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from safetensors.torch import load, load_file
 
     p = _weights_file(weights_path)
-    _check_safetensors_header(p)
+    data = bytes(weights_path) if isinstance(weights_path, (bytes, bytearray, memoryview)) else None
+    _check_safetensors_header(p, data)
     try:
-        return load_file(str(p), device="cpu")
+        return load(data) if data is not None else load_file(str(p), device="cpu")
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{p}: unreadable safetensors file ({e})") from None
 
@@ -176,7 +183,7 @@ def load_model(weights_path: str | Path, meta: CheckpointMeta):
     from tactile.models import create_model
 
     p = _weights_file(weights_path)
-    tensors = read_weights(p)
+    tensors = read_weights(weights_path if isinstance(weights_path, (bytes, bytearray, memoryview)) else p)
     config = dict(meta.config)
     config.pop("pretrained", None)
     if "lora_merged" in config and bool(config["lora_merged"]) != meta.lora_merged:

@@ -103,7 +103,8 @@ class Predictor:
         return serve, dtype
 
     @classmethod
-    def from_files(cls, weights_path: str | Path, manifest: str | Path | dict, **kw) -> "Predictor":
+    def from_files(cls, weights_path: str | Path | bytes, manifest: str | Path | dict, **kw) -> "Predictor":
+        """``weights_path``: a model.safetensors path, its checkpoint folder, or the file's bytes."""
         meta = read_manifest(manifest)
         return cls(load_model(weights_path, meta), meta, **kw)
 

@@ -278,3 +278,27 @@ def test_safetensors_whose_header_length_looks_like_pickle_magic_loads(tmp_path)
     p = tmp_path / "model.safetensors"
     p.write_bytes(blob)
     assert torch.equal(read_weights(p)["w" * name_len], torch.zeros(2))
+
+
+def test_weights_load_from_the_verified_bytes_and_refuse_pickles_there_too(tmp_path):
+    """The service loads the exact bytes the store verified; the in-memory path has the same refusals."""
+    import pickle
+
+    from tactile.checkpoint import CheckpointError, load_model, read_manifest, save_checkpoint
+    from tactile.models import create_model
+
+    model = create_model("simple_cnn", image_size=32, num_targets=3, filters=4, fc_units=8)
+    from tactile.checkpoint import CheckpointMeta
+
+    meta = CheckpointMeta(arch="simple_cnn", config=model.config, preprocess=PreprocessParams(size=32),
+                          targets=TargetSpec(names=("z", "Rx", "Ry"), ranges={"z": (0, 6), "Rx": (-25, 25), "Ry": (-25, 25)}))
+    out = save_checkpoint(model, meta, tmp_path / "ckpt")
+    data = (out / "model.safetensors").read_bytes()
+    from_bytes = load_model(data, read_manifest(out))
+    from_file = load_model(out / "model.safetensors", read_manifest(out))
+    x = torch.rand(2, 1, 32, 32)
+    assert torch.equal(from_bytes(x), from_file(x))
+    with pytest.raises(CheckpointError, match="pickle"):
+        load_model(pickle.dumps({"w": 1}, protocol=2), read_manifest(out))
+    with pytest.raises(CheckpointError, match="truncated|not a safetensors"):
+        load_model(data[:5], read_manifest(out))
