@@ -30,6 +30,10 @@ class Metrics:
         self.dropped = Counter(
             "tactile_dropped_frames", "Stream frames dropped because the client outpaced the model", ["sensor"], registry=r
         )
+        self.ws_paced = Counter(
+            "tactile_stream_paced", "Times a stream's reading was held because a sensor sent over its frame-rate limit",
+            ["sensor"], registry=r,
+        )
         self.loaded = Gauge(
             "tactile_model_loaded_info", "1 for each model version loaded and serving", ["model", "version"], registry=r
         )

@@ -70,6 +70,10 @@ class Settings(BaseSettings):
     # Outgoing answers buffered per socket before the socket stops taking frames (then frames are dropped).
     ws_send_buffer: int = Field(64, ge=1)
     ws_max_sensors_per_socket: int = Field(16, ge=1)
+    # Frames per second one sensor of a socket may send (0 = no limit). Beyond it the service stops reading that
+    # socket for a moment: TCP back-pressure slows the sender, nothing is dropped or lost, and a flooding client
+    # costs neither its own CPU nor the event loop's. 250 is 4x a 60 Hz rig; a burst of a quarter second is free.
+    ws_max_fps_per_sensor: float = Field(250.0, ge=0)
 
     # Serving speed (docs/performance.md): fp32, bf16 (autocast) or bf16-weights (a bf16 copy of the model, the
     # fastest on AMX CPUs); channels_last for CNNs; torch.compile of the serving copy (slower start, see the doc).

@@ -222,3 +222,27 @@ def test_a_client_that_never_reads_does_not_stall_the_others(tmp_path, default_d
             return float(re.search(r"^tactile_ws_connections (\S+)$", text, re.M).group(1))
 
         wait_for(lambda: sockets_open() == 0, what="both sockets cleaned up")
+
+
+def test_a_flooding_sensor_is_slowed_at_the_source_and_nothing_is_lost(tmp_path, default_dir):
+    """Over ``ws_max_fps_per_sensor`` the service stops reading the socket for a moment (TCP back-pressure) instead
+    of reading and dropping: the flood takes as long as the limit says, and answered + dropped still equals sent."""
+    sent, rate = 60, 40.0
+    burst = rate / 4
+    with LiveServer(make_settings(tmp_path, default_dir, ws_max_fps_per_sensor=rate)) as server:
+        with connect(server.ws + "/v1/stream?sensor=sim_tip_0", open_timeout=10) as ws:
+            t0 = time.monotonic()
+            for i in range(sent):
+                ws.send(FR[i % len(FR)])
+            answered, dropped = 0, 0
+            while answered + dropped < sent:
+                a = json.loads(ws.recv(timeout=20))
+                assert "error" not in a, a
+                answered += 1
+                dropped = a["dropped"]
+            elapsed = time.monotonic() - t0
+        text = httpx.get(server.http + "/metrics").text
+    assert answered + dropped == sent
+    assert elapsed >= 0.9 * (sent - burst) / rate, f"{sent} frames were taken in {elapsed:.2f} s, faster than {rate}/s"
+    paced = re.search(r'^tactile_stream_paced_total\{sensor="sim_tip_0"\} (\S+)$', text, re.M)
+    assert paced and float(paced.group(1)) > 0

@@ -48,6 +48,8 @@ class Lane:
     dropped: int = 0
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task | None = None
+    tokens: float = 0.0  # the frame-rate budget (a token bucket), see StreamSession._pace
+    refilled: float = 0.0
 
 
 class StreamSession:
@@ -107,6 +109,7 @@ class StreamSession:
                     await self._drain_and_close(sender, CLOSE_TOO_BIG)
                     return
                 if self.single is not None:
+                    await self._pace(self.lanes[self.single])
                     self._push(self.lanes[self.single], data)
                     continue
                 parsed = self._split_hand_message(data)
@@ -128,6 +131,7 @@ class StreamSession:
                     if not await self._open_lane(sensor):
                         continue
                     lane = self.lanes[sensor]
+                await self._pace(lane)
                 self._push(lane, frame)
         except WebSocketDisconnect:
             pass
@@ -181,6 +185,25 @@ class StreamSession:
         lane.task = asyncio.get_running_loop().create_task(self._drain_lane(lane), name=f"lane-{sensor}")
         self.lanes[sensor] = lane
         return True
+
+    async def _pace(self, lane: Lane) -> None:
+        """Hold the receive loop while ``lane`` is over ``ws_max_fps_per_sensor``: the frames wait in the
+        client's socket (back-pressure), so a flood is slowed at its source instead of read and dropped here."""
+        rate = self.settings.ws_max_fps_per_sensor
+        if rate <= 0:
+            return
+        burst = max(1.0, rate / 4)
+        now = time.monotonic()
+        if lane.refilled == 0.0:
+            lane.tokens, lane.refilled = burst, now
+        lane.tokens = min(burst, lane.tokens + (now - lane.refilled) * rate)
+        lane.refilled = now
+        if lane.tokens < 1.0:
+            wait = (1.0 - lane.tokens) / rate
+            self.metrics.ws_paced.labels(lane.sensor).inc()
+            await asyncio.sleep(wait)
+            lane.tokens, lane.refilled = 1.0, time.monotonic()
+        lane.tokens -= 1.0
 
     def _push(self, lane: Lane, frame: bytes) -> None:
         if len(lane.pending) >= lane.capacity:
