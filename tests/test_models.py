@@ -158,6 +158,25 @@ def test_checkpoint_round_trip_is_exact(tmp_path, arch, size):
     validate_checkpoint(out / "model.safetensors", manifest)
 
 
+def test_mean_pooling_reads_the_patch_tokens_and_survives_a_checkpoint(tmp_path):
+    torch.manual_seed(2)
+    cls = create_model("tacvit_test", num_targets=3, image_size=32, lora_r=0).eval()
+    mean = create_model("tacvit_test", num_targets=3, image_size=32, lora_r=0, pooling="mean").eval()
+    mean.load_state_dict(cls.state_dict())  # same weights: only the read-out differs
+    x = torch.rand(2, 1, 32, 32)
+    with torch.inference_mode():
+        tokens = cls.encoder(pixel_values=(x - 0.5) / 0.5).last_hidden_state
+        assert torch.allclose(cls.features(x), tokens[:, 0]) and torch.allclose(mean.features(x), tokens[:, 1:].mean(1))
+        assert not torch.allclose(cls(x), mean(x))
+    out = save_checkpoint(mean, _meta(mean, "tacvit_test", 32), tmp_path)
+    loaded = load_model(out / "model.safetensors", read_manifest(out))
+    assert loaded.config["pooling"] == "mean"
+    with torch.inference_mode():
+        assert torch.equal(loaded(x), mean(x))
+    with pytest.raises(ValueError, match="pooling"):
+        create_model("tacvit_test", pooling="max")
+
+
 def _saved_cnn(tmp_path):
     m = create_model("simple_cnn", num_targets=3, image_size=32)
     out = save_checkpoint(m, _meta(m, "simple_cnn", 32), tmp_path / "ck")

@@ -125,3 +125,42 @@ def test_cli_rejects_bad_arch_config_and_existing_out(tmp_path, monkeypatch, cap
         main()
     assert exc.value.code == 2
     assert "--force" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("norm_pix", [False, True])
+def test_baseline_targets_match_vitmae_loss(norm_pix):
+    """The report's trivial baseline is computed on the very targets ViTMAE's loss uses: a decoder that outputs
+    them exactly scores 0, and one that outputs 0 scores their mean square over the masked patches."""
+    from transformers import ViTMAEConfig, ViTMAEForPreTraining
+    from transformers.models.vit_mae.modeling_vit_mae import ViTMAEDecoderOutput
+
+    from training.pretrain import _patch_targets
+
+    rng = np.random.default_rng(0)
+    frames = ((rng.random((3, 32, 32)) > 0.8) * 255).astype(np.uint8)
+    frames[0, :16, :16] = 0  # all-black patches must stay finite when normalised
+    cfg = ViTMAEConfig(image_size=32, patch_size=8, num_channels=1, hidden_size=32, num_hidden_layers=1,
+                       num_attention_heads=2, intermediate_size=64, decoder_hidden_size=32, decoder_num_hidden_layers=1,
+                       decoder_num_attention_heads=2, decoder_intermediate_size=64, norm_pix_loss=norm_pix, mask_ratio=0.5)
+    model = ViTMAEForPreTraining(cfg).eval()
+    ours = torch.from_numpy(_patch_targets(frames, 8, norm_pix)).float()
+    assert np.isfinite(ours.numpy()).all()
+
+    class Oracle(torch.nn.Module):
+        def __init__(self, logits):
+            super().__init__()
+            self.logits = logits
+
+        def forward(self, latent, ids_restore, interpolate_pos_encoding=False):
+            return ViTMAEDecoderOutput(logits=self.logits)
+
+    x = torch.from_numpy(frames).float().div(255).unsqueeze(1)
+    noise = torch.rand(3, 16, generator=torch.Generator().manual_seed(0))
+    model.decoder = Oracle(ours)
+    exact = model(pixel_values=x, noise=noise)
+    assert float(exact.loss) == pytest.approx(0.0, abs=1e-6)
+    model.decoder = Oracle(torch.zeros_like(ours))
+    zero = model(pixel_values=x, noise=noise)
+    m = zero.mask.bool()
+    assert float(zero.loss) == pytest.approx(float((ours ** 2).mean(-1)[m].mean()), rel=1e-5)
+    assert float(zero.loss) > 0.1

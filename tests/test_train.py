@@ -152,6 +152,38 @@ def test_resume_continues_exactly(sensors, tmp_path):
     assert [h["val_score"] for h in resumed.history] == [h["val_score"] for h in straight.history]
 
 
+def test_warmup_then_cosine_schedule_and_its_exact_resume(sensors, tmp_path):
+    """Warm-up ramps the LR from 1% to the base over its epochs, the cosine then anneals it to 1%; a resumed run
+    (the composite scheduler's state, gradient clipping) ends bit-identical to the straight one."""
+    fs = load_folders(list(sensors), size=32)
+    tr, va = make_parts(fs, 0.25, 0)
+    spec = merged_target_spec(fs)
+
+    def cfg(epochs, out=None):
+        return TrainConfig(arch="tacvit_test", epochs=epochs, batch_size=8, progress=False, out_dir=out, lr=1e-3,
+                           lr_schedule="cosine", warmup_epochs=1, grad_clip=0.5, patience=10, merge_lora=False)
+
+    straight = fit(cfg(4), tr, va, spec, fs[0].preprocess)
+    lrs = [h["lr"] for h in straight.history]
+    assert lrs[0] == pytest.approx(1e-3, rel=1e-6)  # the ramp ends with the first epoch
+    assert lrs[1] < lrs[0] and lrs[-1] == pytest.approx(1e-5, rel=1e-3)  # annealed to 1 % by the last step
+
+    class Crash(Exception):
+        pass
+
+    def crash_after_two(rec):
+        if rec["epoch"] == 2:
+            raise Crash
+
+    with pytest.raises(Crash):  # the same 4-epoch run, killed after its second epoch's state was written
+        fit(cfg(4, str(tmp_path)), tr, va, spec, fs[0].preprocess, on_epoch=crash_after_two)
+    resumed = fit(cfg(4, str(tmp_path)), tr, va, spec, fs[0].preprocess, resume_from=tmp_path)
+    assert _state_equal(straight.model, resumed.model)
+    assert [h["lr"] for h in resumed.history] == lrs
+    with pytest.raises(TrainError, match="cosine"):
+        fit(TrainConfig(arch="tacvit_test", epochs=1, warmup_epochs=1, progress=False), tr, va, spec, fs[0].preprocess)
+
+
 def test_cli_resume(sensors, tmp_path):
     tip_a, _ = sensors
     out = tmp_path / "run"

@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=["fp32", "bf16"], help="fp32, or bf16 autocast on CPU (default fp32)")
     p.add_argument("--patience", type=int, help="early-stopping patience in epochs (default 8)")
     p.add_argument("--lr-schedule", choices=["plateau", "cosine"], help="plateau (default) or cosine annealing over --epochs")
+    p.add_argument("--warmup-epochs", type=float, help="linear LR warm-up before the cosine schedule (default 0)")
+    p.add_argument("--grad-clip", type=float, help="clip the gradient norm to this (default off)")
     p.add_argument("--lr-patience", type=int, help="halve the LR after this many epochs without improvement (default 3)")
     p.add_argument("--time-limit", type=float, metavar="MINUTES", help="stop after the epoch that would overrun this budget")
     p.add_argument("--max-shift", type=int, help="random translation augmentation in px (default 0 = off)")
@@ -172,6 +174,7 @@ def run(args) -> int:
                         ("weight_decay", args.weight_decay), ("unfreeze", args.unfreeze), ("precision", args.precision),
                         ("patience", args.patience), ("max_shift", args.max_shift), ("threads", args.threads),
                         ("lr_patience", args.lr_patience), ("lr_schedule", args.lr_schedule),
+                        ("warmup_epochs", args.warmup_epochs), ("grad_clip", args.grad_clip),
                         ("time_limit_s", args.time_limit * 60 if args.time_limit is not None else None)):
         if value is not None:
             if resume_info is not None and name not in ("epochs", "patience", "threads", "time_limit_s"):

@@ -76,7 +76,10 @@ class PretrainConfig:
     weight_decay: float = 0.05
     warmup_fraction: float = 0.05
     mask_ratio: float = 0.75
-    norm_pix_loss: bool = False  # binary frames: per-patch normalisation would blow up the many all-black patches
+    # Per-patch normalised targets (the MAE paper's better setting). With raw binary pixels the loss sits at "grey
+    # where unsure" and stalled at the mean frame's loss; normalised, an all-black patch is simply 0 (torch's
+    # var + 1e-6 keeps it finite) and every patch with pins counts the same, so only the pins' layout pays.
+    norm_pix_loss: bool = True
     arch: dict = field(default_factory=lambda: dict(DEFAULT_ARCH))
     decoder: dict = field(default_factory=lambda: dict(DEFAULT_DECODER))
     holdout_fraction: float = 0.05  # frames kept out of pretraining to report an honest reconstruction loss
@@ -217,6 +220,29 @@ def _lr_at(step: int, total: int, warmup: int, base: float) -> float:
     return base * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
+def _patch_targets(frames: np.ndarray, patch: int, norm_pix: bool) -> np.ndarray:
+    """(N, H, W) uint8 frames -> (N, patches, patch*patch) reconstruction targets, as ViTMAE computes them."""
+    n, h, w = frames.shape
+    x = frames.astype(np.float32).reshape(n, h // patch, patch, w // patch, patch).transpose(0, 1, 3, 2, 4)
+    x = x.reshape(n, (h // patch) * (w // patch), patch * patch) / 255.0
+    if norm_pix:
+        x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, ddof=1, keepdims=True) + 1e-6)
+    return x
+
+
+def _mean_frame_loss(train: np.ndarray, held: np.ndarray, patch: int, norm_pix: bool) -> float:
+    """The loss of the trivial reconstruction "every masked patch is the training frames' mean target there", in
+    the loss's own units: the MAE has learnt structure only where it gets below this (masks are random, so every
+    patch position estimates it)."""
+    if len(held) == 0:
+        return float("nan")
+    mean = np.zeros(_patch_targets(train[:1], patch, norm_pix).shape[1:], np.float64)
+    for i in range(0, len(train), 1024):  # chunked: the float targets of every frame at once would be large
+        mean += _patch_targets(train[i : i + 1024], patch, norm_pix).sum(0)
+    mean /= len(train)
+    return float(np.mean((_patch_targets(held, patch, norm_pix) - mean) ** 2))
+
+
 def _heldout_loss(model, frames, batch_size: int, seed: int, device) -> float:
     """Mean reconstruction loss on held-out frames with a fixed masking noise (comparable across epochs)."""
     import torch
@@ -261,8 +287,7 @@ def pretrain(cfg: PretrainConfig) -> dict:
     t_data = time.time() - t0
     # The loss of the trivial reconstruction, "every masked pixel is the training frames' mean there": the MAE
     # has learnt structure only where it gets below this (masks are random, so all pixels estimate it).
-    mean_frame = train.astype(np.float64).mean(0) / 255.0
-    mean_frame_loss = float(np.mean((held.astype(np.float64) / 255.0 - mean_frame) ** 2)) if len(held) else float("nan")
+    mean_frame_loss = _mean_frame_loss(train, held, int(cfg.arch.get("patch_size", 16)), cfg.norm_pix_loss)
 
     mcfg = mae_config(cfg)
     device = torch.device(cfg.device)
@@ -329,6 +354,7 @@ def pretrain(cfg: PretrainConfig) -> dict:
                        "note": "each real sensor's test split is excluded; train+val frames used without labels"},
         "history": history,
         "mean_frame_loss": mean_frame_loss,
+        "norm_pix_loss": cfg.norm_pix_loss,
         "seconds": {"data": round(t_data, 1), "total": round(time.time() - t0, 1)},
     }
     _write_atomically(out, encoder, meta)
@@ -372,6 +398,7 @@ def _cli(
     batch_size: int,
     lr: float,
     mask_ratio: float,
+    norm_pix_loss: bool,
     arch_config: Optional[str],
     split_seed: int,
     test_fraction: float,
@@ -399,7 +426,7 @@ def _cli(
         out=out, size=size, sim_fingertips=sim_fingertips, frames_per_fingertip=frames_per_fingertip, sim_spread=spread,
         real=list(real),
         real_limit=real_limit, exclude=list(exclude), epochs=epochs, batch_size=batch_size, lr=lr, mask_ratio=mask_ratio,
-        arch=arch, split_seed=split_seed, test_fraction=test_fraction, seed=seed,
+        norm_pix_loss=norm_pix_loss, arch=arch, split_seed=split_seed, test_fraction=test_fraction, seed=seed,
     )
     try:
         meta = pretrain(cfg)
@@ -433,6 +460,8 @@ def main() -> None:
         batch_size: int = typer.Option(64),
         lr: float = typer.Option(1e-3),
         mask_ratio: float = typer.Option(0.75, help="fraction of patches hidden from the encoder"),
+        norm_pix_loss: bool = typer.Option(True, "--norm-pix-loss/--raw-pix-loss",
+                                           help="reconstruct per-patch normalised pixels (default) or raw ones"),
         arch_config: Optional[str] = typer.Option(None, help="JSON object (or file) of ViT encoder fields, e.g. '{\"patch_size\": 8}'"),
         split_seed: int = typer.Option(0, help="the experiments' seed, so the same real test split is excluded"),
         test_fraction: float = typer.Option(0.25, help="the experiments' test fraction per real sensor"),
@@ -441,7 +470,7 @@ def main() -> None:
     ) -> None:
         """Masked-image-model pretraining of a TacViT encoder on unlabelled tactile frames."""
         _cli(out, sim_fingertips, frames_per_fingertip, spread, real, real_limit, exclude, size, epochs, batch_size, lr,
-             mask_ratio, arch_config, split_seed, test_fraction, seed, force)
+             mask_ratio, norm_pix_loss, arch_config, split_seed, test_fraction, seed, force)
 
     app()
 

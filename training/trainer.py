@@ -82,6 +82,11 @@ class TrainConfig:
     # anneal it per step to 1% over `epochs` (a fixed epoch budget, e.g. a time-boxed CPU run, ends annealed).
     lr_schedule: Literal["plateau", "cosine"] = "plateau"
     lr_patience: int = 3
+    # Linear warm-up from 1% of the LR over this many epochs, then the cosine (cosine schedule only). A ViT from
+    # scratch sits on a plateau for several epochs at 1e-3 without it.
+    warmup_epochs: float = 0.0
+    # Clip the gradient norm to this (None = off); the usual guard for transformers trained from scratch.
+    grad_clip: float | None = None
     seed: int = 0
     # Recorded in the checkpoint; the split itself is made by make_parts.
     val_fraction: float = 0.2
@@ -413,8 +418,17 @@ def fit(
         if cfg.lr_schedule not in ("plateau", "cosine"):
             raise TrainError(f"lr schedule must be plateau or cosine, got {cfg.lr_schedule!r}")
         steps_per_epoch = -(-len(train_ds) // cfg.batch_size)
+        if cfg.warmup_epochs < 0 or (cfg.warmup_epochs > 0 and cfg.lr_schedule != "cosine"):
+            raise TrainError(f"warm-up ({cfg.warmup_epochs} epochs) needs the cosine schedule and must be >= 0")
+        if cfg.grad_clip is not None and not cfg.grad_clip > 0:
+            raise TrainError(f"grad clip must be > 0, got {cfg.grad_clip}")
         if cfg.lr_schedule == "cosine":
-            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch, eta_min=lr * 0.01)
+            total_steps = cfg.epochs * steps_per_epoch
+            warm = min(int(round(cfg.warmup_epochs * steps_per_epoch)), total_steps - 1)
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps - warm, eta_min=lr * 0.01)
+            if warm > 0:
+                ramp = torch.optim.lr_scheduler.LinearLR(opt, start_factor=0.01, total_iters=warm)
+                sched = torch.optim.lr_scheduler.SequentialLR(opt, [ramp, sched], milestones=[warm])
         else:
             sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
         history: list[dict] = []
@@ -465,6 +479,8 @@ def fit(
                     raise TrainError(f"training diverged at epoch {epoch + 1} (loss {loss.item()}); lower --lr")
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                if cfg.grad_clip is not None:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
                 opt.step()
                 if cfg.lr_schedule == "cosine":
                     sched.step()
@@ -541,7 +557,8 @@ def fit(
             "time_limit_s": cfg.time_limit_s,
             "batch_size": cfg.batch_size, "lr": lr, "weight_decay": cfg.weight_decay, "encoder_lr_mult": enc_mult,
             "unfreeze": [[g, e] for g, e in schedule], "unfreeze_text": schedule_text, "precision": cfg.precision,
-            "patience": cfg.patience, "lr_schedule": cfg.lr_schedule, "lr_patience": cfg.lr_patience, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
+            "patience": cfg.patience, "lr_schedule": cfg.lr_schedule, "lr_patience": cfg.lr_patience,
+            "warmup_epochs": cfg.warmup_epochs, "grad_clip": cfg.grad_clip, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
             "max_shift": cfg.max_shift, "threads": torch.get_num_threads(), "wall_s": round(wall, 1),
             "torch": torch.__version__, "history": history, "model_overrides": cfg.model,
         }

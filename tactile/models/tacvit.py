@@ -204,6 +204,9 @@ class TacViT(nn.Module):
         lora_merged: bool = False,
         head_hidden: list[int] | tuple[int, ...] = (512, 256, 128),
         head_dropout: float = 0.0,
+        # What the head reads: "cls" (the paper, and what ImageNet ViTs were trained to fill) or "mean" of the
+        # patch tokens, which a ViT trained from scratch on a few thousand frames learns from much sooner.
+        pooling: str = "cls",
         pretrained: str | Path | None = None,
     ):
         super().__init__()
@@ -228,6 +231,8 @@ class TacViT(nn.Module):
             if "pixel_mean" in snap:
                 pixel_mean, pixel_std = snap["pixel_mean"], snap["pixel_std"]
             self.pretrained_from = str(Path(pretrained).resolve())
+        if pooling not in ("cls", "mean"):
+            raise ValueError(f"pooling must be 'cls' or 'mean', got {pooling!r}")
         if image_size % patch_size:
             raise ValueError(f"image size {image_size} is not a multiple of the patch size {patch_size}")
         if hidden_size % num_heads:
@@ -250,6 +255,7 @@ class TacViT(nn.Module):
             "lora_r": int(lora_r), "lora_alpha": int(lora_alpha), "lora_dropout": float(lora_dropout),
             "lora_targets": list(lora_targets), "lora_merged": bool(lora_merged),
             "head_hidden": [int(h) for h in head_hidden], "head_dropout": float(head_dropout),
+            "pooling": str(pooling),
         }
         vit_cfg = ViTConfig(
             hidden_size=hidden_size, num_hidden_layers=num_layers, num_attention_heads=num_heads,
@@ -286,12 +292,13 @@ class TacViT(nn.Module):
         return self.config["lora_r"] > 0 and not self.config["lora_merged"]
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        """The final-layer-normed CLS token: what the regression head reads."""
+        """What the regression head reads: the final-layer-normed CLS token, or the mean of the patch tokens."""
         c = self.config["num_channels"]
         if x.shape[1] != c:
             x = x.expand(-1, c, -1, -1)
         x = (x - self.pixel_mean) / self.pixel_std
-        return self.encoder(pixel_values=x).last_hidden_state[:, 0]
+        h = self.encoder(pixel_values=x).last_hidden_state
+        return h[:, 1:].mean(1) if self.config["pooling"] == "mean" else h[:, 0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.features(x))

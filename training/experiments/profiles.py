@@ -68,6 +68,7 @@ class Pretrain:
     batch_size: int = 64
     lr: float = 1e-3
     mask_ratio: float = 0.75
+    norm_pix_loss: bool = True  # see training.pretrain.PretrainConfig
 
 
 @dataclass(frozen=True)
@@ -113,7 +114,20 @@ CPU_VIT = {
     # Full fine-tuning, no LoRA: adapters help when a big pretrained encoder must stay put; a 2.7M-parameter
     # encoder trained from scratch or from our own MAE weights is cheap to train whole, and trains better so.
     "lora_r": 0,
+    # Mean of the patch tokens: from scratch on ~700 frames the CLS read-out sat at the constant predictor for
+    # 6 epochs (session 2, Tr4 fold sim_tip_0); mean pooling left that plateau after 2.
+    "pooling": "mean",
 }
+
+# How the CPU TacViT trains. Measured on the Tr4-TeU fold sim_tip_0 (676 frames): the first study's 5 epochs at
+# 3e-4 (plateau schedule) ended at the constant predictor (val score 0.33, constant 0.36); 30 epochs at 1e-3 with
+# cosine annealing reached 0.306 at epoch 10 and then only fitted the training set; 20 epochs with a 2-epoch
+# warm-up, gradient clipping, weight decay 0.05 and mean pooling reached 0.301. The CNN reaches 0.12 in 5.
+CPU_VIT_TRAIN = {"epochs": 20, "batch_size": 32, "lr": 1e-3, "lr_schedule": "cosine", "warmup_epochs": 2,
+                 "grad_clip": 1.0, "weight_decay": 0.05, "patience": 20, "max_shift": 2}
+# The CNN: 10 epochs, cosine (its validation score was still falling at epoch 5 in the first study), the same
+# shift augmentation (pins move across fingertips' slightly different optics).
+CPU_CNN_TRAIN = {"epochs": 10, "batch_size": 32, "lr_schedule": "cosine", "patience": 10, "max_shift": 2}
 
 SMOKE = Profile(
     name="smoke",
@@ -148,11 +162,11 @@ CPU = Profile(
     real=RealData(limit=500),
     splits=Splits(test_fraction=0.25, val_fraction=0.1),
     families=(
-        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, {"epochs": 5, "batch_size": 32}, role="cnn"),
-        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), {"epochs": 5, "batch_size": 32}),
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, dict(CPU_CNN_TRAIN), role="cnn"),
+        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), dict(CPU_VIT_TRAIN)),
         # Pretrained TacViT only where the question is asked: the unseen sim fingertip and the unseen real sensor.
         Family("tacvit_pt", "TacViT (tactile-pretrained)", "tacvit_ti16_128", dict(CPU_VIT),
-               {"epochs": 5, "batch_size": 32}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
+               dict(CPU_VIT_TRAIN), init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
     ),
     # 5000 frames of 200 random fingertips (+ ~750 real train/val frames), 8 epochs: ~4-5 min, since the MAE
     # encoder sees only a quarter of the 64 patches.

@@ -82,7 +82,11 @@ def ensure_sim_hand(profile: Profile, out: Path, console) -> list[Path]:
 
 
 def find_real_sensors(profile: Profile, real_root: Optional[Path], console) -> list[Path]:
-    if real_root is None or not Path(real_root).is_dir():
+    if real_root is None:
+        console.print(f"[yellow]real sensors: no real-data folder given — skipping the real-sensor protocols "
+                      f"({', '.join(REAL_PROTOCOLS)})[/yellow]")
+        return []
+    if not Path(real_root).is_dir():
         console.print(f"[yellow]real sensors: {real_root} is absent — skipping the real-sensor protocols "
                       f"({', '.join(REAL_PROTOCOLS)})[/yellow]")
         return []
@@ -161,7 +165,7 @@ def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Pa
         out=target, size=profile.size_of(fam), sim_fingertips=p.sim_fingertips, frames_per_fingertip=p.frames_per_fingertip,
         real=list(real_dirs) if p.use_real else [], real_limit=profile.real.limit, split_seed=profile.seed,
         test_fraction=profile.splits.test_fraction, val_fraction=profile.splits.val_fraction, exclude=list(sim_dirs),
-        epochs=p.epochs, batch_size=p.batch_size, lr=p.lr, mask_ratio=p.mask_ratio, arch=arch, seed=profile.seed,
+        epochs=p.epochs, batch_size=p.batch_size, lr=p.lr, mask_ratio=p.mask_ratio, norm_pix_loss=p.norm_pix_loss, arch=arch, seed=profile.seed,
         progress=True, threads=threads,
     )
     console.print(f"tactile pretraining: MAE on {p.sim_fingertips} random fingertips × {p.frames_per_fingertip} frames"
