@@ -184,6 +184,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", help="a checkpoint folder (model.safetensors + manifest.json)")
     ap.add_argument("--data", help="the sensor folder it was trained on: MAE of each variant on its held-back split")
     ap.add_argument("--val-fraction", type=float, default=0.2)
+    ap.add_argument("--frames", metavar="A:B", help="held-back frames by index instead of the seeded split, e.g. 500:1100 "
+                    "for a model the experiments trained on the first 500 frames (it never saw these)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--variants", help="comma-separated subset of: " + ", ".join(VARIANTS))
     ap.add_argument("--batches", default="1,16", help="batch sizes to time (default 1,16)")
@@ -210,7 +212,7 @@ def main() -> None:
     else:
         folder = Path(args.checkpoint)
     meta = read_manifest(folder / "manifest.json")
-    is_cnn = meta.arch == "simple_cnn"
+    is_cnn = meta.arch.startswith("simple_cnn")
     names = args.variants.split(",") if args.variants else [
         v for v in VARIANTS if not (v in CNN_ONLY and not is_cnn) and not (v in VIT_ONLY and is_cnn)
     ]
@@ -227,7 +229,13 @@ def main() -> None:
         from tactile.dataset import TactileDataset, read_sensor_folder, split_indices
 
         sf = read_sensor_folder(args.data, targets=list(meta.targets.names), size=meta.preprocess.size)
-        _, va = split_indices(len(sf), args.val_fraction, args.seed)
+        if args.frames:
+            a, b = (int(x) for x in args.frames.split(":"))
+            if not 0 <= a < b <= len(sf):
+                raise SystemExit(f"--frames {args.frames}: {args.data} has {len(sf)} frames")
+            va = np.arange(a, b)
+        else:
+            _, va = split_indices(len(sf), args.val_fraction, args.seed)
         val = TactileDataset([(sf, va)], meta.targets, meta.preprocess.with_overrides(size=meta.preprocess.size))
         images = val.images
     else:
@@ -292,7 +300,7 @@ def main() -> None:
                   str(r.get("worst_pred_change_pct", "-"))]
         print(" | ".join(cells))
     out = {"machine": facts, "arch": meta.arch, "size": meta.preprocess.size, "checkpoint": str(folder),
-           "data": args.data, "fp32_mae": fp32_mae, "held_back_frames": None if val is None else len(val),
+           "data": args.data, "frames": args.frames, "fp32_mae": fp32_mae, "held_back_frames": None if val is None else len(val),
            "results": results}
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

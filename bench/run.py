@@ -59,7 +59,7 @@ FAST_ENV = {
 
 def fast_env(ckpt: Path) -> dict:
     arch = json.loads((ckpt / "manifest.json").read_text())["checkpoint"]["arch"]
-    return FAST_ENV["simple_cnn" if arch == "simple_cnn" else "tacvit"]
+    return FAST_ENV["simple_cnn" if arch.startswith("simple_cnn") else "tacvit"]
 SENSORS = [f"sim_tip_{i}" for i in range(5)]
 
 

@@ -58,6 +58,7 @@ def uvicorn_config(app, settings):
         log_config=None,
         # Above our own limit, so a moderately oversized message gets our JSON error before uvicorn's 1009 close.
         ws_max_size=2 * settings.ws_max_message_bytes,
+        ws_per_message_deflate=settings.ws_per_message_deflate,
         timeout_graceful_shutdown=10,
     )
 

@@ -70,6 +70,9 @@ class Settings(BaseSettings):
     # Outgoing answers buffered per socket before the socket stops taking frames (then frames are dropped).
     ws_send_buffer: int = Field(64, ge=1)
     ws_max_sensors_per_socket: int = Field(16, ge=1)
+    # permessage-deflate on stream sockets. Off: frames are PNG/JPEG (already compressed) and answers are ~200 bytes,
+    # so zlib on every message only costs the event loop CPU (profiled: a few % of it at 300 frames/s).
+    ws_per_message_deflate: bool = False
     # Frames per second one sensor of a socket may send (0 = no limit). Beyond it the service stops reading that
     # socket for a moment: TCP back-pressure slows the sender, nothing is dropped or lost, and a flooding client
     # costs neither its own CPU nor the event loop's. 250 is 4x a 60 Hz rig; a burst of a quarter second is free.

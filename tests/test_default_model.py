@@ -15,7 +15,7 @@ def test_empty_store_serves_the_default_model_and_its_sensors(tmp_path):
     settings = Settings(store=tmp_path / "store", reload_poll_s=0.2, log_json=True)
     assert (settings.default_model_dir / "model.safetensors").is_file()
     manifest = json.loads((settings.default_model_dir / "manifest.json").read_text())["checkpoint"]
-    assert manifest["arch"] == "simple_cnn" and manifest["provenance"]["data"], "provenance of the default model"
+    assert manifest["arch"].startswith("simple_cnn") and manifest["provenance"]["data"], "provenance of the default model"
     with running(settings) as client:
         sensors = {s["id"]: s for s in client.get("/v1/sensors").json()}
         assert sorted(sensors) == [f"sim_tip_{k}" for k in range(5)]

@@ -50,8 +50,11 @@ def _vit_config(**kw):
 # ---------------------------------------------------------------- registry
 def test_registry_lists_the_paper_models_and_the_baseline():
     names = list_models()
-    for n in ("simple_cnn", "tacvit_b16_224", "tacvit_s16_128", "tacvit_ti16_128", "tacvit_test"):
+    for n in ("simple_cnn", "simple_cnn_lite", "tacvit_b16_224", "tacvit_s16_128", "tacvit_ti16_128", "tacvit_test"):
         assert n in names
+    lite, full = create_model("simple_cnn_lite"), create_model("simple_cnn", image_size=64)
+    assert lite.config["filters"] == 16 and lite.config["kernels"] == [7, 5, 5, 3] and lite.config["image_size"] == 64
+    assert sum(p.numel() for p in lite.parameters()) < sum(p.numel() for p in full.parameters()) / 2
     info = model_info("tacvit_b16_224")
     assert info["default_size"] == 224 and info["config"]["hidden_size"] == 768 and info["config"]["num_heads"] == 12
     assert info["description"]

@@ -93,3 +93,25 @@ def simple_cnn(
     dropout: float = 0.0,
 ) -> SimpleCNN:
     return SimpleCNN(num_targets, image_size, filters, kernels, fc_units, dropout)
+
+
+# The serving CNN: the same blocks at half the width with smaller kernels, sized for a hand rig on 2 CPU cores.
+# At 64 px the Bristol CNN costs ~0.23 GFLOP a frame, 80% of it in the 9x9 conv on 32 channels; this one costs
+# ~0.02. Measured here (one thread, channels-last, batch 5, session 2): 2.5 ms a batch against 12.3 ms.
+LITE_KERNELS = (7, 5, 5, 3)
+
+
+@register_model(
+    "simple_cnn_lite",
+    description="serving CNN: 4x conv16 (k 7/5/5/3) + BN + ReLU + pool, 2x FC256, 64 px grey (~10x cheaper)",
+    default_size=64,
+)
+def simple_cnn_lite(
+    num_targets: int = 6,
+    image_size: int = 64,
+    filters: int = 16,
+    kernels: tuple[int, ...] | list[int] = LITE_KERNELS,
+    fc_units: int = 256,
+    dropout: float = 0.0,
+) -> SimpleCNN:
+    return SimpleCNN(num_targets, image_size, filters, kernels, fc_units, dropout)
