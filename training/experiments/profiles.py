@@ -149,7 +149,7 @@ SMOKE = Profile(
 
 CPU = Profile(
     name="cpu",
-    description="the committed run on the 2-core development machine (about an hour while other jobs share it)",
+    description="the committed run on the 2-core development machine (46 min with --threads 2 on an idle box)",
     size=64,
     # 5 x 250 frames: 187 test-free frames per fingertip (169 train + 18 val); Tr4 trains on ~675.
     # Measured here with --threads 1 while other jobs held the cores: the CPU TacViT trains at 50-80 img/s,

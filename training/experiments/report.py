@@ -120,15 +120,18 @@ def _pretrain_section(tables: dict, pretrain_meta: Optional[dict]) -> list[str]:
                       f"({(l0 - l1) / l0:.0%} lower), {ln:.4f} after epoch {h[-1]['epoch']} ({(l1 - ln) / l1:.1%} lower "
                       f"than after epoch 1)."]
             base = pretrain_meta.get("mean_frame_loss")
+            norm = bool(pretrain_meta.get("norm_pix_loss"))
+            target = "per-patch normalised pixels" if norm else "raw pixels"
             if base is not None and math.isfinite(base) and base > 0:
-                lines.append(f"Reconstructing every masked pixel as the training frames' mean there scores {base:.4f}; "
-                             f"the final loss is {ln / base:.0%} of that"
+                lines.append(f"The targets are {target}. Reconstructing every masked patch as the training frames' "
+                             f"mean target there scores {base:.4f}; the final loss is {ln / base:.0%} of that"
                              + (" — the encoder has learnt little beyond the frames' mean layout." if ln > 0.9 * base
                                 else "."))
             if (l1 - ln) / l1 < 0.02:
+                nxt = ("a lower mask ratio, larger frames (at 64 px a pin is 1–2 pixels) or a feature target"
+                       if norm else "per-patch-normalised targets, longer training or a lower mask ratio")
                 lines.append(f"After the first epoch the loss barely moved ({(l1 - ln) / l1:.1%} over "
-                             f"{h[-1]['epoch'] - 1} more epochs). Longer training, a lower mask ratio or "
-                             "per-patch-normalised targets are the next things to try.")
+                             f"{h[-1]['epoch'] - 1} more epochs). Next things to try: {nxt}.")
     if h:
         lines += ["", "| epoch | train loss | held-out reconstruction loss |", "|---|---|---|"]
         for e in h:
