@@ -111,8 +111,12 @@ async def flooder(url: str, frames: list[bytes], stop: asyncio.Event, stats: dic
         rx.cancel()
 
 
-def _bad_client(kind: str, url: str, frames: list[bytes], seconds: float, out) -> None:
-    """A misbehaving client in its own process (so it cannot starve the rig's event loop): "flood" or "slow"."""
+def _bad_client(kind: str, url: str, frames: list[bytes], seconds: float, out, go) -> None:
+    """A misbehaving client in its own process (so it cannot starve the rig's event loop): "flood" or "slow".
+
+    It is started before the baseline and waits for ``go``: a spawned interpreter's start-up (imports on the
+    2 shared cores) is the harness's cost, not the fault being measured, and must not land in the fault phase."""
+    go.wait()
 
     async def main():
         stop = asyncio.Event()
@@ -159,19 +163,23 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
             rss.append((time.monotonic() - t0, server.rss_mib()))
             await asyncio.sleep(1.0)
 
-    sampler = asyncio.create_task(sample())
-    await asyncio.sleep(args.baseline_s)
-    t_faults = time.monotonic() - t0
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")
+    go = ctx.Event()
     results = {k: ctx.Queue() for k in ("slow", "flood")}
     procs = {
-        "slow": ctx.Process(target=_bad_client, args=("slow", f"{server.ws}/v1/stream?sensor=slow_tip", frames["sim_tip_0"], args.fault_s, results["slow"])),
-        "flood": ctx.Process(target=_bad_client, args=("flood", f"{server.ws}/v1/stream?sensor=flood_tip", frames["sim_tip_0"], args.fault_s, results["flood"])),
+        "slow": ctx.Process(target=_bad_client, args=("slow", f"{server.ws}/v1/stream?sensor=slow_tip", frames["sim_tip_0"], args.fault_s, results["slow"], go)),
+        "flood": ctx.Process(target=_bad_client, args=("flood", f"{server.ws}/v1/stream?sensor=flood_tip", frames["sim_tip_0"], args.fault_s, results["flood"], go)),
     }
     for p in procs.values():
-        p.start()
+        p.start()  # they import during the warm-up below and then wait for `go`
+    await asyncio.sleep(args.warmup_s)
+    t0 = time.monotonic()  # the baseline starts only now: streams warm, helper processes idle
+    sampler = asyncio.create_task(sample())
+    await asyncio.sleep(args.baseline_s)
+    t_faults = time.monotonic() - t0
+    go.set()
     faults = [asyncio.create_task(engineer(server, ckpts, args.every_s, stop_faults, events, t0))]
     await asyncio.sleep(args.fault_s)
     stop_faults.set()
@@ -194,6 +202,7 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--warmup-s", type=float, default=10, help="streams run and helper processes start before the baseline")
     ap.add_argument("--baseline-s", type=float, default=30)
     ap.add_argument("--fault-s", type=float, default=90)
     ap.add_argument("--rate", type=float, default=150, help="frames/s over the five fingertips")

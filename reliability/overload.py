@@ -73,7 +73,9 @@ async def run(server: rig.Server, args, frames):
 
         # -- overload
         target = args.factor * sustainable
-        http_rate = target / 2 / args.frames  # requests/s
+        # Big overload requests: the same frames/s with fewer requests, so the load generator (on the same 2 cores)
+        # can offer the full factor without hundreds of requests open at once.
+        http_rate = target / 2 / args.load_frames  # requests/s
         statuses: dict = {}
         retry_after = {"with": 0, "without": 0}
         depth: list[tuple[float, float]] = []
@@ -86,7 +88,7 @@ async def run(server: rig.Server, args, frames):
 
         async def one(i):
             try:
-                r = await http.post("/v1/predict", data={"sensor": rig.TIPS[i % 5]}, files=_files(frames, i, args.frames))
+                r = await http.post("/v1/predict", data={"sensor": rig.TIPS[i % 5]}, files=_files(frames, i, args.load_frames))
             except httpx.HTTPError as e:
                 statuses[type(e).__name__] = statuses.get(type(e).__name__, 0) + 1
                 return
@@ -107,6 +109,7 @@ async def run(server: rig.Server, args, frames):
 
         samp = asyncio.create_task(sampler())
         i = 0
+        sent_requests = 0
         t_next = time.monotonic()
         while time.monotonic() - t_load < args.load_s:
             now = time.monotonic()
@@ -116,13 +119,14 @@ async def run(server: rig.Server, args, frames):
                 task = asyncio.create_task(one(i))
                 inflight.add(task)
                 task.add_done_callback(inflight.discard)
+                sent_requests += 1
             else:
                 statuses["client-side skipped (max in flight)"] = statuses.get("client-side skipped (max in flight)", 0) + 1
             i += 1
             t_next += 1.0 / http_rate
         stop.set()
         t_stop = time.monotonic()
-        offered_http_frames = i * args.frames
+        offered_http_frames = sent_requests * args.load_frames  # skipped sends were not offered
 
         # -- recovery: probes from the moment the load stops; requests still in flight are part of the load and
         # finish (or fail) on their own, so their statuses count too
@@ -165,6 +169,9 @@ def main() -> int:
     ap.add_argument("--factor", type=float, default=10)
     ap.add_argument("--clients", type=int, default=4)
     ap.add_argument("--frames", type=int, default=8, help="frames per HTTP request")
+    # 8 and 300: with 32-frame requests and 600 open (session 2) the generator offered only 6x, the server's event
+    # loop drowned in multipart parsing and recovery took 25 s (reliability/results/overload_session2_*.json).
+    ap.add_argument("--load-frames", type=int, default=8, help="frames per HTTP request during the overload")
     ap.add_argument("--max-inflight", type=int, default=300, help="HTTP requests the load generator keeps open at most")
     ap.add_argument("--recovery-max-s", type=float, default=60)
     ap.add_argument("--figure", default=str(rig.FIGURES / "reliability_overload.png"))
