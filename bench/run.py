@@ -59,7 +59,11 @@ FAST_ENV = {
 
 def fast_env(ckpt: Path) -> dict:
     arch = json.loads((ckpt / "manifest.json").read_text())["checkpoint"]["arch"]
-    return FAST_ENV["simple_cnn" if arch.startswith("simple_cnn") else "tacvit"]
+    env = dict(FAST_ENV["simple_cnn" if arch.startswith("simple_cnn") else "tacvit"])
+    # BENCH_FAST_THREADS=N overrides the fast variant's torch threads (e.g. 2 on an idle box).
+    if os.environ.get("BENCH_FAST_THREADS"):
+        env["TACTILE_TORCH_THREADS"] = os.environ["BENCH_FAST_THREADS"]
+    return env
 SENSORS = [f"sim_tip_{i}" for i in range(5)]
 
 
