@@ -73,9 +73,7 @@ async def run(server: rig.Server, args, frames):
 
         # -- overload
         target = args.factor * sustainable
-        # Big overload requests: the same frames/s with fewer requests, so the load generator (on the same 2 cores)
-        # can offer the full factor without hundreds of requests open at once.
-        http_rate = target / 2 / args.load_frames  # requests/s
+        http_rate = target / 2 / args.load_frames  # requests/s (--load-frames per request; see its default's note)
         statuses: dict = {}
         retry_after = {"with": 0, "without": 0}
         depth: list[tuple[float, float]] = []

@@ -356,6 +356,13 @@ def fit(
         raise TrainError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
     if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.patience < 1:
         raise TrainError("epochs, batch size and patience must be >= 1")
+    # Schedule settings are checked before any data is read or model built.
+    if cfg.lr_schedule not in ("plateau", "cosine"):
+        raise TrainError(f"lr schedule must be plateau or cosine, got {cfg.lr_schedule!r}")
+    if cfg.warmup_epochs < 0 or (cfg.warmup_epochs > 0 and cfg.lr_schedule != "cosine"):
+        raise TrainError(f"warm-up ({cfg.warmup_epochs} epochs) needs the cosine schedule and must be >= 0")
+    if cfg.grad_clip is not None and not cfg.grad_clip > 0:
+        raise TrainError(f"grad clip must be > 0, got {cfg.grad_clip}")
     try:
         device = torch.device(cfg.device)
     except RuntimeError as e:
@@ -415,13 +422,7 @@ def fit(
         enc_mult = cfg.encoder_lr_mult if cfg.encoder_lr_mult is not None else (0.1 if pretrained is not None else 1.0)
 
         opt = torch.optim.AdamW(_param_groups(model, lr, enc_mult, cfg.weight_decay), lr=lr)
-        if cfg.lr_schedule not in ("plateau", "cosine"):
-            raise TrainError(f"lr schedule must be plateau or cosine, got {cfg.lr_schedule!r}")
         steps_per_epoch = -(-len(train_ds) // cfg.batch_size)
-        if cfg.warmup_epochs < 0 or (cfg.warmup_epochs > 0 and cfg.lr_schedule != "cosine"):
-            raise TrainError(f"warm-up ({cfg.warmup_epochs} epochs) needs the cosine schedule and must be >= 0")
-        if cfg.grad_clip is not None and not cfg.grad_clip > 0:
-            raise TrainError(f"grad clip must be > 0, got {cfg.grad_clip}")
         if cfg.lr_schedule == "cosine":
             total_steps = cfg.epochs * steps_per_epoch
             warm = min(int(round(cfg.warmup_epochs * steps_per_epoch)), total_steps - 1)
