@@ -199,7 +199,10 @@ def _raw_http(port: int, head: bytes, body_chunks=(), read_timeout: float = 10) 
             pass
         elapsed = time.perf_counter() - t0
         answered.set()
-        s.shutdown(socket.SHUT_RDWR)
+        try:
+            s.shutdown(socket.SHUT_RDWR)  # stops a sender blocked in sendall
+        except OSError:
+            pass  # the server already hung up, which is what a body limit should do
         sender.join(10)
     status = int(got.split(b" ", 2)[1]) if got.startswith(b"HTTP/") else 0
     return status, got.partition(b"\r\n\r\n")[2], elapsed
