@@ -81,6 +81,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_port(port: int, timeout_s: float) -> None:
+    """Until something accepts TCP connections on loopback ``port``."""
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1):
+                return
+        except OSError:
+            if time.monotonic() > end:
+                raise RuntimeError(f"nothing listening on port {port} after {timeout_s:.0f} s") from None
+            time.sleep(0.1)
+
+
 # ---- frames and checkpoints -----------------------------------------------------------------------------------
 
 def bench_frames(n: int = 64, seed: int = 0) -> tuple[list[bytes], str]:

@@ -21,7 +21,8 @@ at 60 Hz: WebSocket hand socket for tactile-serve, one HTTP request per frame fo
 streaming input) with sent / answered / dropped counts and client-side end-to-end latency; a sweep of WebSocket
 streams at 60 Hz up to saturation (tactile-serve); and each model's in-process throughput (decode + preprocess +
 model, and the model alone) for the HTTP-overhead ratio. Server CPU% (100 = one core) and RSS (with children)
-are sampled with psutil during every load.
+are sampled with psutil during every load. Before any server, ``bench/jitter.py`` measures the machine's own latency
+floor (CPU gaps on every core, and a no-work echo server under the same rig client), printed above the table.
 
 Writes ``results.json`` (machine facts, every cell with its load average), ``results.csv`` and ``sweep.png`` under
 ``--out``, and prints the side-by-side table. The machine may be shared: compare ratios within one run.
@@ -46,6 +47,7 @@ from bench.common import (  # noqa: E402
     REPO, HttpClientSpec, ResourceMeter, Server, b64, bench_frames, free_port, http_load, http_streams, loadavg,
     machine_facts, make_bench_checkpoint, ws_streams,
 )
+from bench import jitter  # noqa: E402
 
 SERVERS = ("naive", "litserve", "tactile-serve", "tactile-serve-fast")
 # The settings docs/performance.md recommends on this box: one torch thread (two OpenMP threads on two shared cores
@@ -294,7 +296,8 @@ def main() -> None:
         (out / "table.md").write_text(
             f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs, torch {facts['torch']}, load average at start "
             f"{facts['loadavg']}, at end {res['loadavg_end']}; {res['elapsed_s']} s; frames: {res['frames']}\n"
-            f"models: {json.dumps(res['models'])}\nfast settings: {json.dumps(res['fast_settings'])}\n{text}\n")
+            f"models: {json.dumps(res['models'])}\nfast settings: {json.dumps(res['fast_settings'])}\n"
+        + (jitter.describe(res["noise_floor"]) + "\n" if res.get("noise_floor") else "") + f"{text}\n")
         print(text)
         return
     servers = args.servers.split(",")
@@ -337,6 +340,9 @@ def main() -> None:
     rows: list[dict] = []
     inproc: dict = {}
     t_start = time.perf_counter()
+    # The machine's own latency floor first, with the same rig client: every p99 below sits on top of it.
+    floor = jitter.measure(*((4.0, 5.0) if args.quick else (8.0, 10.0)), payloads=frames)
+    print(jitter.describe(floor), flush=True)
     for model, ckpt in ckpts.items():
         inproc[model] = {}
         for variant, env in (("fp32", {}), ("fast", fast_env(ckpt))):
@@ -347,7 +353,8 @@ def main() -> None:
     elapsed = round(time.perf_counter() - t_start, 1)
 
     result = {"machine": facts, "loadavg_end": loadavg(), "elapsed_s": elapsed, "quick": args.quick, "config": cfg,
-              "frames": frame_source, "models": model_desc, "fast_settings": {m: fast_env(p) for m, p in ckpts.items()}, "in_process": inproc, "rows": rows}
+              "frames": frame_source, "models": model_desc, "fast_settings": {m: fast_env(p) for m, p in ckpts.items()}, "noise_floor": floor, "in_process": inproc,
+              "rows": rows}
     (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
     fields = ["model", "server", "shape", "transport", "clients", "batch", "streams", "rate_hz", "frames_per_s",
               "answered_per_s", "offered", "answered", "dropped", "lost", "p50_ms", "p99_ms", "cpu_pct", "rss_mb",
@@ -362,7 +369,8 @@ def main() -> None:
     (out / "table.md").write_text(
         f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs, torch {facts['torch']}, load average at start "
         f"{facts['loadavg']}, at end {result['loadavg_end']}; {elapsed} s; frames: {frame_source}\n"
-        f"models: {json.dumps(model_desc)}\nfast settings: {json.dumps(result['fast_settings'])}\n{text}\n")
+        f"models: {json.dumps(model_desc)}\nfast settings: {json.dumps(result['fast_settings'])}\n"
+        f"{jitter.describe(floor)}\n{text}\n")
     print(text)
     print(f"\nwrote {out / 'results.json'}, {out / 'results.csv'}, {out / 'table.md'}, {out / 'sweep.png'} ({elapsed} s; "
           f"load average at end {result['loadavg_end']})")
