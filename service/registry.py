@@ -372,10 +372,9 @@ class Registry:
 
         name, version = key
         t0 = time.perf_counter()
-        if self.settings.torch_threads is not None:
-            import torch
+        import torch
 
-            torch.set_num_threads(self.settings.torch_threads)  # process-wide; the same value for every model
+        torch.set_num_threads(self.settings.torch_threads)  # process-wide; the same value for every model
         # The bytes are read once and verified in memory (sha256 + header): what is loaded is what was checked,
         # even if the file were swapped between the check and the load.
         weights = self.store.weights_bytes(name, version)

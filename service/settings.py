@@ -16,6 +16,14 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 MiB = 1024 * 1024
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (a container's or taskset's limit, not the host's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def default_store_dir() -> Path:
     """The store used when neither ``--store`` nor ``TACTILE_STORE`` is given: the store library's default, so
     ``tactile-train``, ``tactile-store`` and ``tactile-serve`` find the same one wherever they are started."""
@@ -57,7 +65,7 @@ class Settings(BaseSettings):
     # Seconds a client is told to wait (Retry-After) when a queue is full or a model is still loading.
     retry_after_s: int = Field(1, ge=1)
     # Threads for decoding and preprocessing frames (off the event loop).
-    preprocess_threads: int = Field(default_factory=lambda: max(1, min(4, os.cpu_count() or 1)), ge=1)
+    preprocess_threads: int = Field(default_factory=lambda: max(1, min(4, usable_cpus())), ge=1)
 
     # How often the registry polls the store for changes (hot reload), in seconds.
     reload_poll_s: float = Field(1.0, gt=0)
@@ -85,8 +93,11 @@ class Settings(BaseSettings):
     # the five-fingertip rig (161 -> 255 frames/s on an idle 2-core box); a no-op for TacViT.
     channels_last: bool = True
     compile: bool = False
-    # torch intra-op threads for the model (None: torch's default, one per core).
-    torch_threads: int | None = Field(None, ge=1)
+    # torch intra-op threads for the model. Default: one core fewer than the process may use (at least one), so the
+    # event loop, frame decoding and the clients on the same box keep a core: on the 2-core box one thread gave the
+    # default model 1.2-1.3x the HTTP frames/s and a third of the rig's p50 of torch's one-per-core default, whose
+    # OpenMP threads wait on each other at every op when another thread holds a core (docs/performance.md).
+    torch_threads: int = Field(default_factory=lambda: max(1, usable_cpus() - 1), ge=1)
 
     log_level: str = "INFO"
     log_json: bool = True

@@ -4,6 +4,7 @@ through the Predictor and through the service's settings."""
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -104,7 +105,14 @@ def test_settings_read_the_fast_path_from_the_environment(monkeypatch):
     monkeypatch.delenv("TACTILE_TORCH_THREADS")
     monkeypatch.delenv("TACTILE_CHANNELS_LAST")
     s = Settings()
-    assert (s.precision, s.channels_last, s.compile, s.torch_threads) == ("fp32", True, False, None)
+    assert (s.precision, s.channels_last, s.compile) == ("fp32", True, False)
+    # One core is left to the event loop, decoding and clients; never fewer than one thread.
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert Settings().torch_threads == 1
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert Settings().torch_threads == 1
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
+    assert Settings().torch_threads == 15
 
 
 def test_service_with_fast_settings_answers_like_fp32(tmp_path):
