@@ -16,7 +16,7 @@ from service.errors import install_error_handlers
 from service.inference import Inference
 from service.logs import get_logger
 from service.metrics import Metrics
-from service.middleware import BodyLimitMiddleware, MetricsMiddleware
+from service.middleware import AdmissionMiddleware, BodyLimitMiddleware, MetricsMiddleware
 from service.registry import Registry
 from service.routers import health, metrics, models, oip, predict, sensors, stream
 from service.seed import seed_store_if_empty
@@ -61,7 +61,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     for r in (health.router, oip.router, models.router, sensors.router, predict.router, stream.router, metrics.router):
         app.include_router(r)
-    # Outermost last: metrics + last-resort 500 wrap the body limit, which wraps the routes.
+    # Outermost last: metrics + last-resort 500 wrap the door's load shedding, then the body limit, then the routes.
     app.add_middleware(BodyLimitMiddleware, settings=settings)
+    app.add_middleware(AdmissionMiddleware, settings=settings, metrics=app_metrics)
     app.add_middleware(MetricsMiddleware, metrics=app_metrics)
     return app

@@ -27,6 +27,10 @@ class Metrics:
         )
         self.queue_depth = Gauge("tactile_queue_depth", "Frames waiting in a model's batch queue", ["model"], registry=r)
         self.queue_full = Counter("tactile_queue_full", "Requests refused because a batch queue was full", ["model"], registry=r)
+        self.shed = Counter(
+            "tactile_shed_requests", "Inference requests refused at the door (503) because too many were in flight",
+            ["endpoint"], registry=r,
+        )
         self.dropped = Counter(
             "tactile_dropped_frames", "Stream frames dropped because the client outpaced the model", ["sensor"], registry=r
         )

@@ -1,4 +1,4 @@
-"""Pure-ASGI middleware: request body limits, request metrics, and the last-resort JSON 500.
+"""Pure-ASGI middleware: request body limits, load shedding at the door, request metrics, and the last-resort JSON 500.
 
 Body limits are enforced before the body is read: a ``Content-Length`` over the limit is answered 413 at once, and a
 body without one (chunked) is counted as it streams and cut off at the limit, so an oversized upload never sits in
@@ -23,6 +23,12 @@ from service.settings import Settings
 log = get_logger("http")
 
 _UPLOAD_PATH = re.compile(r"^/v1/models/[^/]+/versions/?$")
+# Inference endpoints and the route templates their metrics are labelled with.
+_INFERENCE_PATHS = (
+    (re.compile(r"^/v1/predict/?$"), "/v1/predict"),
+    (re.compile(r"^/v2/models/[^/]+/infer/?$"), "/v2/models/{name}/infer"),
+    (re.compile(r"^/v2/models/[^/]+/versions/[^/]+/infer/?$"), "/v2/models/{name}/versions/{version}/infer"),
+)
 
 
 class BodyTooLarge(HTTPException):
@@ -85,6 +91,48 @@ class BodyLimitMiddleware:
         await self.app(scope, limited_receive, send)
 
 
+class AdmissionMiddleware:
+    """Sheds inference requests before their bodies are read once ``max_inflight_requests`` are in flight.
+
+    The batch queue already bounds the frames waiting for a model, but a request only reaches it after its body
+    was received, parsed and decoded; under a flood that work, spent on requests the queue then refuses, is what
+    keeps the event loop busy long after the flood stops. Refusing at the door costs only the headers: 503 with
+    ``Retry-After``, and uvicorn discards the unread body without keeping it.
+    """
+
+    def __init__(self, app: ASGIApp, settings: Settings, metrics: Metrics):
+        self.app = app
+        self.settings = settings
+        self.metrics = metrics
+        self.inflight = 0
+
+    @staticmethod
+    def endpoint(scope: Scope) -> str | None:
+        if scope["type"] != "http" or scope.get("method") != "POST":
+            return None
+        path = scope.get("path", "")
+        return next((template for pattern, template in _INFERENCE_PATHS if pattern.match(path)), None)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        endpoint = self.endpoint(scope)
+        if endpoint is None:
+            await self.app(scope, receive, send)
+            return
+        limit = self.settings.max_inflight_requests
+        if self.inflight >= limit:
+            scope["tactile.endpoint"] = endpoint
+            self.metrics.shed.labels(endpoint).inc()
+            retry = self.settings.retry_after_s
+            message = f"the service is overloaded: {self.inflight} inference requests in flight, the limit; retry in {retry} s"
+            await _send_json(send, 503, error_body(503, message, "overloaded"), [(b"retry-after", str(retry).encode())])
+            return
+        self.inflight += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.inflight -= 1
+
+
 class MetricsMiddleware:
     """Counts and times every HTTP request per endpoint template and model; turns a crash into a JSON 500."""
 
@@ -121,7 +169,7 @@ class MetricsMiddleware:
                 )
         finally:
             route = scope.get("route")
-            endpoint = getattr(route, "path", None) or "unmatched"
+            endpoint = getattr(route, "path", None) or scope.get("tactile.endpoint") or "unmatched"
             model = scope.get("tactile.model", "")
             if endpoint != "/metrics":
                 self.metrics.requests.labels(endpoint, model, str(status["code"])).inc()

@@ -62,6 +62,10 @@ class Settings(BaseSettings):
     max_batch_size: int = Field(32, ge=1)
     max_batch_wait_ms: float = Field(2.0, ge=0)
     queue_size: int = Field(256, ge=1)
+    # Inference requests being received, decoded or queued at once; more get 503 before their body is read.
+    # 64 is 8x the closed-loop clients that saturate the 2-core box, so ordinary load never meets it, while a
+    # flood's extra requests cost the event loop only their headers.
+    max_inflight_requests: int = Field(64, ge=1)
     # Seconds a client is told to wait (Retry-After) when a queue is full or a model is still loading.
     retry_after_s: int = Field(1, ge=1)
     # Threads for decoding and preprocessing frames (off the event loop).

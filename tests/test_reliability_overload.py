@@ -65,3 +65,58 @@ def test_requests_beyond_the_queue_are_refused_before_decoding(tmp_path, monkeyp
         assert retry_after == "1" and body["code"] == "queue_full" and "overloaded" in body["error"]
         assert seconds < 1.0, f"a refusal took {seconds:.2f} s: the request waited in front of the queue"
     assert all(len(r[3]["predictions"]) == 4 for r in ok)
+
+
+def test_requests_beyond_the_in_flight_limit_are_shed_at_the_door_without_reading_their_bodies(tmp_path):
+    import socket
+
+    import httpx
+    from test_service_support import LiveServer, wait_for
+
+    settings = make_settings(tmp_path, build_default_model(tmp_path / "default_model"), max_inflight_requests=2)
+    body = b'{"sensor": "sim_tip_0", "frames": ["' + b"A" * 4000
+    with LiveServer(settings) as server:
+        held = []
+        try:
+            # Two requests stay in flight: their headers promise a body that never finishes arriving.
+            for _ in range(2):
+                s = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+                s.sendall(
+                    b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                    b"Content-Length: %d\r\n\r\n" % (len(body) + 10) + body
+                )
+                held.append(s)
+            with httpx.Client(base_url=server.http, timeout=10) as http:
+                wait_for(lambda: _inflight(server) == 2, 10, what="two requests in flight")
+                t0 = time.perf_counter()
+                # A third, 2 MB request: refused from its headers, quickly, with Retry-After.
+                r = http.post("/v1/predict", content=b"x" * (2 << 20), headers={"content-type": "application/json"})
+                assert r.status_code == 503 and r.headers["retry-after"] == str(settings.retry_after_s), r.text
+                assert r.json()["code"] == "overloaded" and "2 inference requests in flight" in r.json()["error"]
+                assert time.perf_counter() - t0 < 2
+                # Requests other than inference still pass.
+                assert http.get("/v2/health/ready").status_code == 200
+                metrics = http.get("/metrics").text
+                assert 'tactile_shed_requests_total{endpoint="/v1/predict"} 1.0' in metrics
+                assert 'tactile_requests_total{endpoint="/v1/predict",model="",status="503"} 1.0' in metrics
+                # The held clients go away: their slots free, the next request is served.
+                for s in held:
+                    s.close()
+                held.clear()
+                wait_for(lambda: _inflight(server) == 0, 10, what="held requests to end")
+                r = http.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR)})
+                assert r.status_code == 200, r.text
+        finally:
+            for s in held:
+                s.close()
+
+
+def _inflight(server) -> int:
+    """The admission middleware's count of inference requests in flight."""
+    from service.middleware import AdmissionMiddleware
+
+    app = server.app.middleware_stack
+    while app is not None and not isinstance(app, AdmissionMiddleware):
+        app = getattr(app, "app", None)
+    assert app is not None, "AdmissionMiddleware is not in the app's middleware stack"
+    return app.inflight
