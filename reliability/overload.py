@@ -4,8 +4,9 @@
 
 1. Sustainable rate: closed-loop HTTP (``--clients`` concurrent clients, ``--frames`` frames per request) for
    ``--measure-s`` seconds gives the frames/s the service keeps up with; single-frame probes give the idle latency.
-2. Overload for ``--load-s`` seconds at ``--factor`` x that rate: open-loop HTTP requests (half the load) and five
-   WebSocket fingertips sending open loop (the other half). Expected: the queue stays bounded
+2. Overload for ``--load-s`` seconds at ``--factor`` x that rate: open-loop HTTP requests (half the load, bodies
+   built once beforehand so the generator keeps up) and ``--ws-sockets`` WebSocket fingertip streams over the five
+   fingertips sending open loop (the other half). Expected: the queue stays bounded
    (``tactile_queue_depth`` <= ``TACTILE_QUEUE_SIZE``), HTTP gets 503 with ``Retry-After`` instead of waiting,
    the streams drop their oldest frames and count them (lost = 0).
 3. Recovery: the load stops; a single-frame probe every 100 ms; the recovery time is the time until five probes in
@@ -33,6 +34,23 @@ def _files(frames, i, n):
     return [("frames", (f"{j}.png", frames[(i + j) % len(frames)], "image/png")) for j in range(n)]
 
 
+_BOUNDARY = "tactile-overload-7d1c"
+
+
+def multipart_bodies(frames, sensors, n_frames, count) -> list[bytes]:
+    """``count`` ready-made ``/v1/predict`` multipart bodies of ``n_frames`` frames each (sensor ``sensors[i % 5]``):
+    building a body per request would make the generator, not the service, the bottleneck of the overload."""
+    out = []
+    for i in range(count):
+        parts = [f'--{_BOUNDARY}\r\nContent-Disposition: form-data; name="sensor"\r\n\r\n{sensors[i % len(sensors)]}\r\n'.encode()]
+        for j in range(n_frames):
+            parts.append(f'--{_BOUNDARY}\r\nContent-Disposition: form-data; name="frames"; filename="{j}.png"\r\n'
+                         "Content-Type: image/png\r\n\r\n".encode() + frames[(i + j) % len(frames)] + b"\r\n")
+        parts.append(f"--{_BOUNDARY}--\r\n".encode())
+        out.append(b"".join(parts))
+    return out
+
+
 async def probe_once(http, frames, i) -> float:
     t = time.perf_counter()
     r = await http.post("/v1/predict", data={"sensor": "sim_tip_0"}, files=_files(frames, i, 1))
@@ -58,11 +76,14 @@ async def run(server: rig.Server, args, frames):
         done = 0
         t_end = time.monotonic() + args.measure_s
 
+        measure_bodies = multipart_bodies(frames, ["sim_tip_1"], args.frames, 64)
+        body_headers = {"content-type": f"multipart/form-data; boundary={_BOUNDARY}"}
+
         async def closed_loop(k):
             nonlocal done
             i = k
             while time.monotonic() < t_end:
-                r = await http.post("/v1/predict", data={"sensor": "sim_tip_1"}, files=_files(frames, i, args.frames))
+                r = await http.post("/v1/predict", content=measure_bodies[i % len(measure_bodies)], headers=body_headers)
                 if r.status_code == 200:
                     done += args.frames
                 i += 1
@@ -78,15 +99,18 @@ async def run(server: rig.Server, args, frames):
         retry_after = {"with": 0, "without": 0}
         depth: list[tuple[float, float]] = []
         stop = asyncio.Event()
-        streams = [rig.Stream(t) for t in rig.TIPS]
+        # --ws-sockets sockets over the five fingertips, so that no one socket's sensor has to go over the service's
+        # per-sensor frame-rate limit to offer its share (that limit answers with back-pressure, not drops).
+        streams = [rig.Stream(rig.TIPS[k % len(rig.TIPS)]) for k in range(args.ws_sockets)]
+        bodies = multipart_bodies(frames, rig.TIPS, args.load_frames, 64)
         t_load = time.monotonic()
-        ws_tasks = [asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames, target / 2 / 5, stop))
-                    for s in streams]
+        ws_tasks = [asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames,
+                                                       target / 2 / len(streams), stop)) for s in streams]
         inflight: set = set()
 
         async def one(i):
             try:
-                r = await http.post("/v1/predict", data={"sensor": rig.TIPS[i % 5]}, files=_files(frames, i, args.load_frames))
+                r = await http.post("/v1/predict", content=bodies[i % len(bodies)], headers=body_headers)
             except httpx.HTTPError as e:
                 statuses[type(e).__name__] = statuses.get(type(e).__name__, 0) + 1
                 return
@@ -167,13 +191,18 @@ def main() -> int:
     ap.add_argument("--factor", type=float, default=10)
     ap.add_argument("--clients", type=int, default=4)
     ap.add_argument("--frames", type=int, default=8, help="frames per HTTP request")
-    # 8 and 300: with 32-frame requests and 600 open (session 2) the generator offered only 6x, the server's event
-    # loop drowned in multipart parsing and recovery took 25 s (reliability/results/overload_session2_*.json).
-    ap.add_argument("--load-frames", type=int, default=8, help="frames per HTTP request during the overload")
+    # 64 (the request limit): the generator's cost is per request, so big requests let one Python process on the
+    # same two cores offer 10x. Session 2's 32-frame attempt (6x offered, 25 s recovery: the server parsed hundreds
+    # of bodies it then refused) predates the door's in-flight limit (reliability/results/overload_session2_*.json).
+    ap.add_argument("--load-frames", type=int, default=64, help="frames per HTTP request during the overload")
     ap.add_argument("--max-inflight", type=int, default=300, help="HTTP requests the load generator keeps open at most")
+    # 20: each socket's share of 10x stays under the service's 250 frames/s per-sensor limit.
+    ap.add_argument("--ws-sockets", type=int, default=20, help="WebSocket fingertip streams (over the five fingertip ids)")
     ap.add_argument("--recovery-max-s", type=float, default=60)
     ap.add_argument("--figure", default=str(rig.FIGURES / "reliability_overload.png"))
     args = ap.parse_args()
+    if min(args.clients, args.frames, args.load_frames, args.max_inflight, args.ws_sockets) < 1 or args.factor <= 0:
+        ap.error("--clients, --frames, --load-frames, --max-inflight and --ws-sockets must be >= 1, --factor > 0")
 
     work = rig.workdir(None)
     default_dir, model = rig.default_model_dir(work)
@@ -206,6 +235,8 @@ def main() -> int:
         "recovery_threshold_ms": res["threshold_ms"], "recovery_s": res["recovered_at_s"],
         "recovery_probes": res["recovery"], "server_5xx": res["fivexx"], "server_rss_mib_end": rss,
     }
+    offered = result["offered_http_fps"] + result["offered_ws_fps"]
+    result["offered_factor"] = offered / res["sustainable_fps"]
     plot(res, Path(args.figure), model, args)
     path = rig.save_json("overload.json", result)
     checks = {
@@ -215,9 +246,10 @@ def main() -> int:
         "no other 5xx": all(not str(k).startswith("5") or k == 503 for k in statuses),
         "streams dropped oldest, counted (lost == 0)": result["ws_lost"] == 0 and result["ws_dropped"] > 0,
         "recovered within 10 s": res["recovered_at_s"] is not None and res["recovered_at_s"] <= 10,
+        f"offered >= 90 % of {args.factor:g} x the sustainable rate": offered >= 0.9 * res["target_fps"],
     }
     print(f"idle p50 {result['idle_latency_ms']['p50']:.1f} ms, sustainable {res['sustainable_fps']:.0f} frames/s, "
-          f"offered {result['offered_http_fps'] + result['offered_ws_fps']:.0f} frames/s "
+          f"offered {offered:.0f} frames/s = {offered / res['sustainable_fps']:.1f} x "
           f"(HTTP {result['offered_http_fps']:.0f}, WS {result['offered_ws_fps']:.0f})")
     print(f"HTTP statuses {statuses}; Retry-After {res['retry_after']}; max queue depth {max_depth:.0f}/{queue_size}")
     print(f"WS sent {ws_sent}, answered {sum(p['answered'] for p in per)}, dropped {result['ws_dropped']}, lost {result['ws_lost']}")
