@@ -3,13 +3,15 @@
 Frames (already preprocessed) wait in a bounded queue. The batcher takes the first waiting frame, gathers more
 until it has ``max_batch_size`` or ``max_wait`` has passed, and runs the model once on the stack in the model's own
 worker thread (torch releases the GIL, so the event loop keeps serving). While the model runs, new frames queue up
-and form the next batch, so under load batches fill by themselves and the wait costs nothing.
+and form the next batch, so under load batches fill by themselves and the wait costs nothing. Stream frames are
+taken before HTTP frames, so a lab's batch job does not hold up a hand's control loop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -34,9 +36,6 @@ class BatcherClosed(Exception):
     """The model version was unloaded (replaced by a reload) before the frames were queued."""
 
 
-_STOP = object()
-
-
 class Batcher:
     def __init__(
         self,
@@ -54,7 +53,12 @@ class Batcher:
         self.max_wait_s = max_wait_s
         self.capacity = queue_size
         self._metrics = metrics
-        self._queue: asyncio.Queue | None = None
+        # Two lines, one capacity: stream frames (a control loop waits on each) go before HTTP batch frames (a lab
+        # waits on the whole batch). Streams cannot starve HTTP: each stream has one frame in flight at a time, so
+        # a batch of ``max_batch_size`` has room for HTTP frames unless that many streams are open.
+        self._urgent: deque = deque()
+        self._bulk: deque = deque()
+        self._changed: asyncio.Condition | None = None  # frames queued, or room freed, or closing
         self._task: asyncio.Task | None = None
         self._closed = False
         # One thread per model: batches of one model run one after another, different models run side by side.
@@ -62,35 +66,45 @@ class Batcher:
 
     @property
     def depth(self) -> int:
-        return self._queue.qsize() if self._queue is not None else 0
+        return len(self._urgent) + len(self._bulk)
 
     def start(self) -> None:
-        self._queue = asyncio.Queue(maxsize=self.capacity)
+        self._changed = asyncio.Condition()
         self._task = asyncio.get_running_loop().create_task(self._run(), name=f"batcher-{self.label}")
+
+    async def _notify(self) -> None:
+        async with self._changed:
+            self._changed.notify_all()
 
     async def submit(self, images: np.ndarray, *, wait: bool = False) -> np.ndarray:
         """Queue ``(N, S, S)`` uint8 images; return the model's ``(N, T)`` outputs in the same order.
 
         ``wait=False`` (HTTP): all or nothing, :class:`QueueFull` at once when the queue cannot take all N.
-        ``wait=True`` (streams): wait for room; the stream's own drop-oldest buffer bounds what piles up behind.
+        ``wait=True`` (streams): wait for room, and go ahead of HTTP frames; the stream's own drop-oldest buffer
+        bounds what piles up behind.
         """
-        if self._closed or self._queue is None:
+        if self._closed or self._changed is None:
             raise BatcherClosed(self.label)
         n = len(images)
         loop = asyncio.get_running_loop()
         futures = [loop.create_future() for _ in range(n)]
-        q = self._queue
         if not wait:
-            # No await between the check and the puts, so the check holds.
-            if q.qsize() + n > q.maxsize:
+            # No await between the check and the appends, so the check holds.
+            if self.depth + n > self.capacity:
                 if self._metrics:
                     self._metrics.queue_full.labels(self.label).inc()
-                raise QueueFull(self.label, q.qsize(), q.maxsize, n)
-            for img, fut in zip(images, futures):
-                q.put_nowait((img, fut))
+                raise QueueFull(self.label, self.depth, self.capacity, n)
+            self._bulk.extend(zip(images, futures))
         else:
             for img, fut in zip(images, futures):
-                await q.put((img, fut))
+                async with self._changed:
+                    await self._changed.wait_for(lambda: self._closed or self.depth < self.capacity)
+                if self._closed:
+                    for f in futures:
+                        f.cancel()  # whatever of this call was already queued is skipped
+                    raise BatcherClosed(self.label)
+                self._urgent.append((img, fut))
+        await self._notify()
         self._observe_depth()
         try:
             results = await asyncio.gather(*futures)
@@ -104,29 +118,31 @@ class Batcher:
         if self._metrics:
             self._metrics.queue_depth.labels(self.label).set(self.depth)
 
+    def _take(self, batch: list) -> None:
+        while len(batch) < self.max_batch_size and (self._urgent or self._bulk):
+            batch.append((self._urgent or self._bulk).popleft())
+
     async def _collect(self) -> list | None:
-        q = self._queue
-        first = await q.get()
-        if first is _STOP:
+        """The next batch: stream frames first, then HTTP frames; None once closed and empty."""
+        async with self._changed:
+            await self._changed.wait_for(lambda: self.depth > 0 or self._closed)
+        if self.depth == 0:
             return None
-        batch = [first]
+        batch: list = []
+        self._take(batch)
         deadline = time.perf_counter() + self.max_wait_s
-        while len(batch) < self.max_batch_size:
-            try:
-                item = q.get_nowait()
-            except asyncio.QueueEmpty:
-                remaining = deadline - time.perf_counter()
-                if remaining <= 0:
-                    break
-                try:
-                    async with asyncio.timeout(remaining):
-                        item = await q.get()
-                except TimeoutError:
-                    break
-            if item is _STOP:
-                q.put_nowait(_STOP)  # finish this batch, stop after it
+        while len(batch) < self.max_batch_size and not self._closed:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
                 break
-            batch.append(item)
+            try:
+                async with self._changed:
+                    async with asyncio.timeout(remaining):
+                        await self._changed.wait_for(lambda: self.depth > 0 or self._closed)
+            except TimeoutError:
+                break
+            self._take(batch)
+        await self._notify()  # room freed for waiting streams
         return batch
 
     async def _run(self) -> None:
@@ -155,21 +171,17 @@ class Batcher:
                     fut.set_result(out[i])
 
     async def close(self) -> None:
-        """Stop taking frames, answer the ones already queued, then stop."""
+        """Stop taking frames, answer the ones already queued, then stop. Streams still waiting for room are told
+        (:class:`BatcherClosed`), never left waiting."""
         if self._closed:
             return
         self._closed = True
-        if self._queue is not None and self._task is not None:
-            await self._queue.put(_STOP)
+        if self._changed is not None and self._task is not None:
+            await self._notify()
             try:
                 await self._task
             except asyncio.CancelledError:
                 pass
-            # Frames a waiting stream queued behind the stop marker: tell their callers, never leave them hanging.
-            while not self._queue.empty():
-                item = self._queue.get_nowait()
-                if item is not _STOP and not item[1].done():
-                    item[1].set_exception(BatcherClosed(self.label))
         self._executor.shutdown(wait=False)
         if self._metrics:
             try:

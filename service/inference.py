@@ -2,7 +2,8 @@
 
 ``POST /v1/predict``, ``POST /v2/models/{name}/infer`` and ``WS /v1/stream`` all call :meth:`Inference.infer_frames`:
 decode (header checks first) and preprocess with the route's sensor overrides in a thread pool, queue the processed
-images on the model's batcher, and turn the model's outputs into physical units. Nothing transport-specific happens
+images on the model's batcher, and turn the model's outputs into physical units. Stream frames go ahead of HTTP
+frames in both the pool and the batcher: a hand's control loop is not held up by a lab's batch. Nothing transport-specific happens
 in between, so the transports cannot disagree about a frame.
 """
 
@@ -10,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +20,7 @@ from service.errors import ApiError, frame_error, unavailable
 from service.registry import Route
 from service.metrics import Metrics
 from service.settings import Settings
+from service.workers import BATCH, STREAM, PriorityPool
 from tactile.frames import FrameError, decode_frame
 
 
@@ -39,23 +40,23 @@ class Inference:
     def __init__(self, settings: Settings, metrics: Metrics | None = None):
         self.settings = settings
         self.metrics = metrics
-        self._pool = ThreadPoolExecutor(max_workers=settings.preprocess_threads, thread_name_prefix="preprocess")
+        # Stream frames are decoded before HTTP frames waiting in the same pool (service/workers.py).
+        self._pool = PriorityPool(settings.preprocess_threads, "preprocess")
         # Frames of HTTP requests being decoded/preprocessed, per model batcher: they count against its queue.
         self._preparing: dict[object, int] = {}
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool.shutdown()
 
     def _prepare(self, predictor, overrides: dict | None, data: bytes) -> np.ndarray:
         image = decode_frame(data, max_side=self.settings.max_frame_side, max_bytes=self.settings.max_frame_bytes)
         return predictor.preprocess(image, overrides)
 
-    async def prepare_frames(self, predictor, overrides: dict | None, frames: list[bytes]) -> np.ndarray:
+    async def prepare_frames(self, predictor, overrides: dict | None, frames: list[bytes], *, priority: int = BATCH) -> np.ndarray:
         """Decode and preprocess off the event loop; ``(N, S, S)`` uint8. 422 naming the first bad frame."""
         if not frames:
             raise ApiError(422, "no frames given", code="no_frames")
-        loop = asyncio.get_running_loop()
-        jobs = [loop.run_in_executor(self._pool, self._prepare, predictor, overrides, f) for f in frames]
+        jobs = [asyncio.wrap_future(self._pool.submit(priority, self._prepare, predictor, overrides, f)) for f in frames]
         results = await asyncio.gather(*jobs, return_exceptions=True)
         for i, r in enumerate(results):
             if isinstance(r, FrameError):
@@ -71,7 +72,7 @@ class Inference:
         """
         t0 = time.perf_counter()
         if wait:
-            processed = await self.prepare_frames(route.model.predictor, route.overrides, frames)
+            processed = await self.prepare_frames(route.model.predictor, route.overrides, frames, priority=STREAM)
         else:
             # Admission before decoding: an HTTP request enters the bounded pipeline (frames being prepared + queued
             # <= TACTILE_QUEUE_SIZE) or gets 503 at once, instead of waiting, unbounded, in front of the queue.

@@ -104,7 +104,7 @@ def test_close_answers_queued_frames_and_refuses_the_rest():
         await asyncio.sleep(0.01)
         behind = asyncio.create_task(b.submit(_images([4, 5]), wait=True))  # a stream waiting for room
         await asyncio.sleep(0.01)
-        closing = asyncio.create_task(b.close())  # its stop marker queues between frames 4 and 5
+        closing = asyncio.create_task(b.close())  # while frames 4 and 5 wait for room
         await asyncio.sleep(0.01)
         model.gate.set()
         await closing
@@ -114,6 +114,34 @@ def test_close_answers_queued_frames_and_refuses_the_rest():
 
     (held, queued, behind), model = run(main())
     assert int(held[0, 0]) == 1 and [int(x) for x in queued[:, 0]] == [2, 3]
-    # Frame 5 landed behind the stop marker: its caller is told, not left waiting forever.
+    # Frames still waiting for room when the close began: their caller is told, not left waiting forever.
     assert isinstance(behind, BatcherClosed)
-    assert sum(model.batches) == 4  # frames 1-4 ran, 5 did not
+    assert sum(model.batches) == 3  # the queued frames 1-3 ran, 4 and 5 did not
+
+
+def test_stream_frames_go_before_queued_http_frames_without_starving_them():
+    async def main():
+        model = Model()
+        b = Batcher("m:1", model, max_batch_size=4, max_wait_s=0.0, queue_size=64)
+        b.start()
+        model.gate.clear()
+        held = asyncio.create_task(b.submit(_images([0])))
+        await asyncio.sleep(0.05)  # the model is busy with frame 0
+        lab = asyncio.create_task(b.submit(_images(list(range(10, 22)))))  # a 12-frame HTTP batch queues first
+        await asyncio.sleep(0.01)
+        hand = [asyncio.create_task(b.submit(_images([v]), wait=True)) for v in (1, 2)]  # then two stream frames
+        await asyncio.sleep(0.01)
+        order = []
+        model.gate.set()
+        for coro in asyncio.as_completed([lab, *hand]):
+            out = await coro
+            order.append(int(out[0, 0]))
+        await held
+        await b.close()
+        return order, model.batches
+
+    order, batches = run(main())
+    # The two stream frames ran in the first batch after the busy one, filled up with HTTP frames; the HTTP
+    # request's 12 frames were spread over the following batches and it was answered last.
+    assert batches == [1, 4, 4, 4, 2], batches
+    assert order[-1] == 10 and sorted(order[:2]) == [1, 2], order
