@@ -45,6 +45,7 @@ class Batcher:
         max_batch_size: int,
         max_wait_s: float,
         queue_size: int,
+        stream_budget_s: float | None = None,
         metrics: Metrics | None = None,
     ):
         self.label = label  # "name:version", the metrics label
@@ -52,10 +53,15 @@ class Batcher:
         self.max_batch_size = max_batch_size
         self.max_wait_s = max_wait_s
         self.capacity = queue_size
+        # While streams are active, an HTTP batch is cut to what the model runs in this time, so a fingertip frame
+        # arriving during it waits at most about this long for the model (None: no cut).
+        self.stream_budget_s = stream_budget_s
+        self._seconds_per_frame: float | None = None  # running estimate from the model's last calls
+        self._last_stream_frame = -1e9  # monotonic time a stream frame was last queued
         self._metrics = metrics
         # Two lines, one capacity: stream frames (a control loop waits on each) go before HTTP batch frames (a lab
-        # waits on the whole batch). Streams cannot starve HTTP: each stream has one frame in flight at a time, so
-        # a batch of ``max_batch_size`` has room for HTTP frames unless that many streams are open.
+        # waits on the whole batch). Each stream has one frame in flight at a time, so HTTP frames get every batch
+        # that starts while no stream frame waits; only streams that alone saturate the model would starve them.
         self._urgent: deque = deque()
         self._bulk: deque = deque()
         self._changed: asyncio.Condition | None = None  # frames queued, or room freed, or closing
@@ -104,6 +110,7 @@ class Batcher:
                         f.cancel()  # whatever of this call was already queued is skipped
                     raise BatcherClosed(self.label)
                 self._urgent.append((img, fut))
+                self._last_stream_frame = time.monotonic()
         await self._notify()
         self._observe_depth()
         try:
@@ -118,9 +125,20 @@ class Batcher:
         if self._metrics:
             self._metrics.queue_depth.labels(self.label).set(self.depth)
 
-    def _take(self, batch: list) -> None:
-        while len(batch) < self.max_batch_size and (self._urgent or self._bulk):
+    def _take(self, batch: list, urgent_only: bool, limit: int) -> None:
+        while len(batch) < limit and (self._urgent or (self._bulk and not urgent_only)):
             batch.append((self._urgent or self._bulk).popleft())
+
+    def _batch_limit(self, urgent_only: bool) -> int:
+        streaming = time.monotonic() - self._last_stream_frame < 1.0
+        if urgent_only or not streaming or self.stream_budget_s is None or self._seconds_per_frame is None:
+            return self.max_batch_size
+        return max(1, min(self.max_batch_size, int(self.stream_budget_s / self._seconds_per_frame)))
+
+    def _observe_call(self, frames: int, seconds: float) -> None:
+        per_frame = seconds / frames
+        old = self._seconds_per_frame
+        self._seconds_per_frame = per_frame if old is None else 0.8 * old + 0.2 * per_frame
 
     async def _collect(self) -> list | None:
         """The next batch: stream frames first, then HTTP frames; None once closed and empty."""
@@ -128,20 +146,24 @@ class Batcher:
             await self._changed.wait_for(lambda: self.depth > 0 or self._closed)
         if self.depth == 0:
             return None
+        # A batch that starts with stream frames holds only stream frames: a model call's time grows with its batch,
+        # so HTTP frames in it would delay the fingertips' answers; they go in the next batch instead.
+        urgent_only = bool(self._urgent)
+        limit = self._batch_limit(urgent_only)
         batch: list = []
-        self._take(batch)
+        self._take(batch, urgent_only, limit)
         deadline = time.perf_counter() + self.max_wait_s
-        while len(batch) < self.max_batch_size and not self._closed:
+        while len(batch) < limit and not self._closed:
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 break
             try:
                 async with self._changed:
                     async with asyncio.timeout(remaining):
-                        await self._changed.wait_for(lambda: self.depth > 0 or self._closed)
+                        await self._changed.wait_for(lambda: self._urgent or (self._bulk and not urgent_only) or self._closed)
             except TimeoutError:
                 break
-            self._take(batch)
+            self._take(batch, urgent_only, limit)
         await self._notify()  # room freed for waiting streams
         return batch
 
@@ -156,6 +178,7 @@ class Batcher:
             if not live:
                 continue
             images = np.stack([img for img, _ in live])
+            t0 = time.perf_counter()
             try:
                 out = await loop.run_in_executor(self._executor, self._predict, images)
             except Exception as e:  # the model failed: every waiting request hears it, the batcher lives on
@@ -164,6 +187,7 @@ class Batcher:
                     if not fut.done():
                         fut.set_exception(e)
                 continue
+            self._observe_call(len(live), time.perf_counter() - t0)
             if self._metrics:
                 self._metrics.batch_size.labels(self.label).observe(len(live))
             for i, (_, fut) in enumerate(live):

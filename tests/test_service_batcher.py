@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -119,7 +120,7 @@ def test_close_answers_queued_frames_and_refuses_the_rest():
     assert sum(model.batches) == 3  # the queued frames 1-3 ran, 4 and 5 did not
 
 
-def test_stream_frames_go_before_queued_http_frames_without_starving_them():
+def test_stream_frames_go_before_queued_http_frames_in_batches_of_their_own():
     async def main():
         model = Model()
         b = Batcher("m:1", model, max_batch_size=4, max_wait_s=0.0, queue_size=64)
@@ -141,7 +142,31 @@ def test_stream_frames_go_before_queued_http_frames_without_starving_them():
         return order, model.batches
 
     order, batches = run(main())
-    # The two stream frames ran in the first batch after the busy one, filled up with HTTP frames; the HTTP
-    # request's 12 frames were spread over the following batches and it was answered last.
-    assert batches == [1, 4, 4, 4, 2], batches
+    # The two stream frames ran first, on their own (HTTP frames in their batch would only delay them); the HTTP
+    # request's 12 frames then filled the following batches.
+    assert batches == [1, 2, 4, 4, 4], batches
     assert order[-1] == 10 and sorted(order[:2]) == [1, 2], order
+
+
+def test_while_streams_are_active_http_batches_are_cut_to_the_stream_budget():
+    class TimedModel(Model):
+        def __call__(self, images):
+            time.sleep(0.004 * len(images))  # 4 ms a frame
+            return super().__call__(images)
+
+    async def main():
+        model = TimedModel()
+        b = Batcher("m:1", model, max_batch_size=8, max_wait_s=0.0, queue_size=64, stream_budget_s=0.010)
+        b.start()
+        await b.submit(_images([1]), wait=True)  # a fingertip streams: the model's time per frame is now known
+        await b.submit(_images(list(range(10, 18))))  # an 8-frame HTTP request: cut to 10 ms / 4 ms = 2 frames a call
+        cut = list(model.batches)
+        b._last_stream_frame = time.monotonic() - 5  # no stream frame for a while: whole batches again
+        await b.submit(_images(list(range(20, 28))))
+        await b.close()
+        return cut, model.batches[len(cut):]
+
+    cut, whole = run(main())
+    # A frame takes at least 4 ms, so no cut call holds more than 2 (a stall on a busy machine only lowers it).
+    assert cut[0] == 1 and sum(cut[1:]) == 8 and max(cut[1:]) <= 2, cut
+    assert whole == [8], whole
