@@ -21,6 +21,7 @@ from service.errors import ApiError, not_found, unavailable
 from service.logs import get_logger
 from service.metrics import Metrics
 from service.settings import Settings
+from service.workers import background_executor
 
 log = get_logger("registry")
 
@@ -100,6 +101,9 @@ class Registry:
         self._poke = asyncio.Event()
         self._task: asyncio.Task | None = None
         self._retiring: set[asyncio.Task] = set()
+        # Loading a new version (read, sha256, deserialise, warm up) runs at a lower OS priority, so streams keep
+        # their latency while the store changes under them.
+        self._loader = background_executor(2, "model-loader")
         self.started_at = time.perf_counter()
         self.ready_after_s: float | None = None
 
@@ -156,6 +160,7 @@ class Registry:
         for m in self._snapshot.models.values():
             await m.batcher.close()
         self._snapshot = Snapshot()
+        self._loader.shutdown(wait=False, cancel_futures=True)
 
     # ---- state ----------------------------------------------------------------------------------------------
 
@@ -387,7 +392,7 @@ class Registry:
     async def _load(self, key: Key) -> LoadedModel:
         self._loading.add(key)
         try:
-            predictor, manifest, seconds = await asyncio.to_thread(self._load_blocking, key)
+            predictor, manifest, seconds = await asyncio.get_running_loop().run_in_executor(self._loader, self._load_blocking, key)
         finally:
             self._loading.discard(key)
         batcher = Batcher(
@@ -422,7 +427,7 @@ class Registry:
         m = self._snapshot.models.get((name, version))
         if m is not None:
             return m.predictor
-        predictor, _, _ = await asyncio.to_thread(self._load_blocking, (name, version))
+        predictor, _, _ = await asyncio.get_running_loop().run_in_executor(self._loader, self._load_blocking, (name, version))
         return predictor
 
     def model_state(self, name: str) -> dict:

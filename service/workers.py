@@ -1,4 +1,4 @@
-"""A thread pool whose waiting jobs run in priority order.
+"""Worker threads: a pool whose waiting jobs run in priority order, and background threads at a lower OS priority.
 
 Frame decoding runs in a pool shared by every transport. With a plain FIFO pool, one 64-frame HTTP request puts 64
 jobs in front of the next fingertip frame, and a lab's batches hold up a hand's control loop. Here stream frames
@@ -8,9 +8,11 @@ jobs in front of the next fingertip frame, and a lab's batches hold up a hand's 
 from __future__ import annotations
 
 import itertools
+import os
 import queue
+import sys
 import threading
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 
 STREAM = 0
 BATCH = 1
@@ -67,3 +69,23 @@ class PriorityPool:
                 job[4].cancel()
         for _ in self._threads:
             self._jobs.put(_STOP)
+
+
+# How much lower than the serving threads background work runs (added to the nice value; 19 is the lowest).
+BACKGROUND_NICENESS = 10
+
+
+def _lower_this_threads_priority() -> None:
+    # On Linux a thread is a task with its own nice value; elsewhere this would re-nice the whole process.
+    if sys.platform.startswith("linux") and hasattr(os, "setpriority"):
+        tid = threading.get_native_id()
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICENESS))
+        except OSError:
+            pass  # not permitted: background work then competes as an equal, as before
+
+
+def background_executor(threads: int, name: str) -> ThreadPoolExecutor:
+    """Threads for work nobody is waiting on in real time (verifying, loading and warming a new model version):
+    the OS runs them when the serving threads (event loop, decoding, model calls) leave a core free."""
+    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix=name, initializer=_lower_this_threads_priority)
