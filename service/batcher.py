@@ -36,6 +36,10 @@ class BatcherClosed(Exception):
     """The model version was unloaded (replaced by a reload) before the frames were queued."""
 
 
+# While both lines wait, stream-only batches in a row before HTTP frames get one.
+STREAM_TURNS = 3
+
+
 class Batcher:
     def __init__(
         self,
@@ -58,10 +62,10 @@ class Batcher:
         self.stream_budget_s = stream_budget_s
         self._seconds_per_frame: float | None = None  # running estimate from the model's last calls
         self._last_stream_frame = -1e9  # monotonic time a stream frame was last queued
+        self._urgent_turns = 0  # stream-only batches in a row
         self._metrics = metrics
         # Two lines, one capacity: stream frames (a control loop waits on each) go before HTTP batch frames (a lab
-        # waits on the whole batch). Each stream has one frame in flight at a time, so HTTP frames get every batch
-        # that starts while no stream frame waits; only streams that alone saturate the model would starve them.
+        # waits on the whole batch); see _collect for the turns.
         self._urgent: deque = deque()
         self._bulk: deque = deque()
         self._changed: asyncio.Condition | None = None  # frames queued, or room freed, or closing
@@ -126,8 +130,10 @@ class Batcher:
             self._metrics.queue_depth.labels(self.label).set(self.depth)
 
     def _take(self, batch: list, urgent_only: bool, limit: int) -> None:
-        while len(batch) < limit and (self._urgent or (self._bulk and not urgent_only)):
-            batch.append((self._urgent or self._bulk).popleft())
+        """Stream frames only, or (an HTTP turn) HTTP frames first and stream frames in what room is left."""
+        first, then = (self._urgent, None) if urgent_only else (self._bulk, self._urgent)
+        while len(batch) < limit and (first or then):
+            batch.append((first or then).popleft())
 
     def _batch_limit(self, urgent_only: bool) -> int:
         streaming = time.monotonic() - self._last_stream_frame < 1.0
@@ -141,14 +147,17 @@ class Batcher:
         self._seconds_per_frame = per_frame if old is None else 0.8 * old + 0.2 * per_frame
 
     async def _collect(self) -> list | None:
-        """The next batch: stream frames first, then HTTP frames; None once closed and empty."""
+        """The next batch (stream frames first, HTTP frames at least every other batch); None once closed and empty."""
         async with self._changed:
             await self._changed.wait_for(lambda: self.depth > 0 or self._closed)
         if self.depth == 0:
             return None
-        # A batch that starts with stream frames holds only stream frames: a model call's time grows with its batch,
-        # so HTTP frames in it would delay the fingertips' answers; they go in the next batch instead.
-        urgent_only = bool(self._urgent)
+        # Stream frames get batches of their own (a model call's time grows with its batch, so HTTP frames in it
+        # would delay the fingertips' answers). When both wait, HTTP gets every STREAM_TURNS-th batch (cut to the
+        # stream budget): streams that alone could keep the model busy cannot starve HTTP requests already
+        # admitted to the queue, and a stream frame waits at most one such HTTP batch.
+        urgent_only = bool(self._urgent) and not (self._bulk and self._urgent_turns >= STREAM_TURNS)
+        self._urgent_turns = self._urgent_turns + 1 if urgent_only else 0
         limit = self._batch_limit(urgent_only)
         batch: list = []
         self._take(batch, urgent_only, limit)
@@ -161,6 +170,7 @@ class Batcher:
                 async with self._changed:
                     async with asyncio.timeout(remaining):
                         await self._changed.wait_for(lambda: self._urgent or (self._bulk and not urgent_only) or self._closed)
+                        # (on an HTTP turn, stream frames arriving in the wait join the batch)
             except TimeoutError:
                 break
             self._take(batch, urgent_only, limit)

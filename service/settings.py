@@ -64,7 +64,8 @@ class Settings(BaseSettings):
     queue_size: int = Field(256, ge=1)
     # While fingertips stream, an HTTP batch is cut to what the model runs in this many ms (0: never cut). With the
     # default model a 32-frame batch takes ~40 ms, and a fingertip frame waited behind it; 10 ms took the rig beside
-    # two 64-frame HTTP clients from 40-52 % of its frames answered to 85-95 % (docs/performance.md).
+    # two 64-frame HTTP clients from 40-52 % of its frames answered to 78-95 % (runs at different times; see
+    # docs/performance.md).
     stream_batch_budget_ms: float = Field(10.0, ge=0)
     # Inference requests being received, decoded or queued at once; more get 503 before their body is read.
     # 64 is 8x the closed-loop clients that saturate the 2-core box, so ordinary load never meets it, while a

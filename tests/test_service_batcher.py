@@ -170,3 +170,40 @@ def test_while_streams_are_active_http_batches_are_cut_to_the_stream_budget():
     # A frame takes at least 4 ms, so no cut call holds more than 2 (a stall on a busy machine only lowers it).
     assert cut[0] == 1 and sum(cut[1:]) == 8 and max(cut[1:]) <= 2, cut
     assert whole == [8], whole
+
+
+def test_streams_that_keep_the_model_busy_do_not_starve_an_admitted_http_request():
+    class TimedModel(Model):
+        def __call__(self, images):
+            time.sleep(0.002 * len(images))
+            return super().__call__(images)
+
+    async def main():
+        model = TimedModel()
+        b = Batcher("m:1", model, max_batch_size=8, max_wait_s=0.0, queue_size=64, stream_budget_s=0.004)
+        b.start()
+        stop = asyncio.Event()
+        answered = [0]
+
+        async def fingertip(v):  # always a frame waiting: on its own enough to keep the model busy
+            while not stop.is_set():
+                await b.submit(_images([v]), wait=True)
+                answered[0] += 1
+
+        tips = [asyncio.create_task(fingertip(v)) for v in range(1, 7) for _ in range(2)]  # two in flight each
+        await asyncio.sleep(0.05)
+        t0 = time.perf_counter()
+        out = await asyncio.wait_for(b.submit(_images(list(range(10, 26)))), 5)  # a 16-frame HTTP request
+        http_s = time.perf_counter() - t0
+        before = answered[0]
+        await asyncio.sleep(0.05)
+        stop.set()
+        await asyncio.gather(*tips)
+        await b.close()
+        return out, http_s, before, answered[0]
+
+    out, http_s, before, after = run(main())
+    assert [int(v) for v in out[:, 0]] == list(range(10, 26))
+    # 16 frames at 2 ms, in cut batches alternating with the fingertips' own: well under a second, not "never".
+    assert http_s < 1.0, http_s
+    assert after > before > 0  # and the fingertips kept being answered throughout
