@@ -9,8 +9,8 @@ stopped before the next one starts, so no two servers compete for the cores:
 - (a) ``naive``: ``bench/naive_server.py``, FastAPI calling the eager fp32 model once per request;
 - (b) ``litserve``: ``bench/litserve_server.py``, LitServe batching requests (max 16, 10 ms) on the eager fp32 model;
 - (c) ``tactile-serve``: the real CLI on a temporary store seeded with the checkpoint, with its default settings
-  (fp32), and ``tactile-serve-fast`` with the settings docs/performance.md recommends
-  (``TACTILE_TORCH_THREADS=1``, and ``TACTILE_PRECISION=bf16-weights`` for TacViT).
+  (fp32, torch threads = cores - 1), and ``tactile-serve-fast`` with the settings docs/performance.md recommends
+  (``TACTILE_TORCH_THREADS=1`` for the CNN; ``TACTILE_PRECISION=bf16-weights`` with every core for TacViT).
 
 Models: ``vit_b16_224`` (TacViT ViT-B/16 at 224 px, random weights, LoRA merged) and ``default`` (the shipped
 ``service/default_model/`` when it exists, else an untrained ``simple_cnn`` at 128 px). Frames are real TacTip
@@ -50,11 +50,13 @@ from bench.common import (  # noqa: E402
 from bench import jitter  # noqa: E402
 
 SERVERS = ("naive", "litserve", "tactile-serve", "tactile-serve-fast")
-# The settings docs/performance.md recommends on this box: one torch thread (two OpenMP threads on two shared cores
-# wait on each other), and bf16 weights for TacViT; the CNN stays fp32 (bf16 moved its predictions past the
-# accuracy bound on real held-back frames, see the doc).
+# The settings docs/performance.md recommends: bf16 weights and every core for TacViT (compute-bound: the second
+# thread gave ViT-B/16 1.7-1.9x on the idle 2-core box), one thread for the CNN (now also the service's default
+# there: two OpenMP threads on two shared cores wait on each other); the CNN stays fp32 (bf16 moved its predictions
+# past the accuracy bound on real held-back frames, see the doc).
+_ALL_CORES = str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 FAST_ENV = {
-    "tacvit": {"TACTILE_PRECISION": "bf16-weights", "TACTILE_TORCH_THREADS": "1"},
+    "tacvit": {"TACTILE_PRECISION": "bf16-weights", "TACTILE_TORCH_THREADS": _ALL_CORES},
     "simple_cnn": {"TACTILE_PRECISION": "fp32", "TACTILE_TORCH_THREADS": "1"},
 }
 
@@ -62,7 +64,7 @@ FAST_ENV = {
 def fast_env(ckpt: Path) -> dict:
     arch = json.loads((ckpt / "manifest.json").read_text())["checkpoint"]["arch"]
     env = dict(FAST_ENV["simple_cnn" if arch.startswith("simple_cnn") else "tacvit"])
-    # BENCH_FAST_THREADS=N overrides the fast variant's torch threads (e.g. 2 on an idle box).
+    # BENCH_FAST_THREADS=N overrides the fast variant's torch threads (e.g. 1 on a box shared with other jobs).
     if os.environ.get("BENCH_FAST_THREADS"):
         env["TACTILE_TORCH_THREADS"] = os.environ["BENCH_FAST_THREADS"]
     return env

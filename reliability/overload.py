@@ -97,6 +97,7 @@ async def run(server: rig.Server, args, frames):
         http_rate = target / 2 / args.load_frames  # requests/s (--load-frames per request; see its default's note)
         statuses: dict = {}
         retry_after = {"with": 0, "without": 0}
+        refusals: dict[str, int] = {}
         depth: list[tuple[float, float]] = []
         stop = asyncio.Event()
         # --ws-sockets sockets over the five fingertips, so that no one socket's sensor has to go over the service's
@@ -117,6 +118,11 @@ async def run(server: rig.Server, args, frames):
             statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
             if r.status_code == 503:
                 retry_after["with" if r.headers.get("retry-after") else "without"] += 1
+                try:
+                    code = r.json().get("code", "?")
+                except ValueError:
+                    code = "not JSON"
+                refusals[code] = refusals.get(code, 0) + 1  # overloaded (at the door) or queue_full
 
         async def sampler():
             async with httpx.AsyncClient(base_url=server.http, timeout=30) as m:
@@ -180,7 +186,7 @@ async def run(server: rig.Server, args, frames):
         "idle": idle, "sustainable_fps": sustainable, "target_fps": target, "statuses": statuses, "retry_after": retry_after,
         "depth": depth, "streams": streams, "recovery": recovery, "recovered_at_s": recovered_at, "threshold_ms": threshold,
         "offered_http_fps": offered_http_frames / args.load_s, "t_load": t_load, "fivexx": fivexx,
-        "http_outstanding_at_stop": outstanding_at_stop,
+        "http_outstanding_at_stop": outstanding_at_stop, "refusals": refusals,
     }
 
 
@@ -229,6 +235,7 @@ def main() -> int:
         "sustainable_fps": res["sustainable_fps"], "target_fps": res["target_fps"],
         "offered_http_fps": res["offered_http_fps"], "offered_ws_fps": ws_sent / args.load_s,
         "http_statuses": {str(k): v for k, v in statuses.items()}, "retry_after_on_503": res["retry_after"],
+        "http_503_codes": res["refusals"],
         "queue_depth_max": max_depth, "queue_size": queue_size,
         "streams": per, "ws_lost": sum(p["lost"] for p in per), "ws_dropped": sum(p["dropped"] for p in per),
         "http_outstanding_at_stop": res["http_outstanding_at_stop"],
@@ -251,7 +258,8 @@ def main() -> int:
     print(f"idle p50 {result['idle_latency_ms']['p50']:.1f} ms, sustainable {res['sustainable_fps']:.0f} frames/s, "
           f"offered {offered:.0f} frames/s = {offered / res['sustainable_fps']:.1f} x "
           f"(HTTP {result['offered_http_fps']:.0f}, WS {result['offered_ws_fps']:.0f})")
-    print(f"HTTP statuses {statuses}; Retry-After {res['retry_after']}; max queue depth {max_depth:.0f}/{queue_size}")
+    print(f"HTTP statuses {statuses} (503 codes {res['refusals']}); Retry-After {res['retry_after']}; "
+          f"max queue depth {max_depth:.0f}/{queue_size}")
     print(f"WS sent {ws_sent}, answered {sum(p['answered'] for p in per)}, dropped {result['ws_dropped']}, lost {result['ws_lost']}")
     print(f"recovery to <= {res['threshold_ms']:.0f} ms: {res['recovered_at_s']} s after the load stopped")
     print(f"results: {path}; figure: {args.figure}")

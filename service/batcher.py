@@ -36,7 +36,7 @@ class BatcherClosed(Exception):
     """The model version was unloaded (replaced by a reload) before the frames were queued."""
 
 
-# While both lines wait, stream-only batches in a row before HTTP frames get one.
+# While both lines wait, stream-only batches in a row before HTTP frames get one (HTTP gets every 4th batch).
 STREAM_TURNS = 3
 
 
@@ -147,14 +147,14 @@ class Batcher:
         self._seconds_per_frame = per_frame if old is None else 0.8 * old + 0.2 * per_frame
 
     async def _collect(self) -> list | None:
-        """The next batch (stream frames first, HTTP frames at least every other batch); None once closed and empty."""
+        """The next batch (stream frames first, see below); None once closed and empty."""
         async with self._changed:
             await self._changed.wait_for(lambda: self.depth > 0 or self._closed)
         if self.depth == 0:
             return None
         # Stream frames get batches of their own (a model call's time grows with its batch, so HTTP frames in it
-        # would delay the fingertips' answers). When both wait, HTTP gets every STREAM_TURNS-th batch (cut to the
-        # stream budget): streams that alone could keep the model busy cannot starve HTTP requests already
+        # would delay the fingertips' answers). When both wait, HTTP gets every (STREAM_TURNS + 1)-th batch (cut to
+        # the stream budget): streams that alone could keep the model busy cannot starve HTTP requests already
         # admitted to the queue, and a stream frame waits at most one such HTTP batch.
         urgent_only = bool(self._urgent) and not (self._bulk and self._urgent_turns >= STREAM_TURNS)
         self._urgent_turns = self._urgent_turns + 1 if urgent_only else 0

@@ -104,7 +104,7 @@ class Settings(BaseSettings):
     compile: bool = False
     # torch intra-op threads for the model. Default: one core fewer than the process may use (at least one), so the
     # event loop, frame decoding and the clients on the same box keep a core: on the 2-core box one thread gave the
-    # default model 1.2-1.3x the HTTP frames/s and a third of the rig's p50 of torch's one-per-core default, whose
+    # default model 1.0-1.35x the HTTP frames/s and 25-43 % of the rig's p50 of torch's one-per-core default, whose
     # OpenMP threads wait on each other at every op when another thread holds a core (docs/performance.md).
     torch_threads: int = Field(default_factory=lambda: max(1, usable_cpus() - 1), ge=1)
 
