@@ -97,7 +97,9 @@ def wait_port(port: int, timeout_s: float) -> None:
 # ---- frames and checkpoints -----------------------------------------------------------------------------------
 
 def bench_frames(n: int = 64, seed: int = 0) -> tuple[list[bytes], str]:
-    """PNG frames to send: real TacTip processed images when the data folder is there, else synthetic raw frames."""
+    """PNG frames to send: real TacTip processed images when the data folder is there, else the simulated hand's
+    raw camera frames (fingertip ``sim_tip_0`` through the rig's contact loop), which the shipped default model
+    was trained on: its crop box needs the simulated camera's frame size, so arbitrary synthetic frames are refused."""
     folder = REAL_DATA / "cr_tactip" / "processed_images"
     if folder.is_dir():
         files = sorted(folder.glob("*.png"))
@@ -105,9 +107,14 @@ def bench_frames(n: int = 64, seed: int = 0) -> tuple[list[bytes], str]:
             rng = np.random.default_rng(seed)
             pick = rng.choice(len(files), size=min(n, len(files)), replace=False)
             return [files[i].read_bytes() for i in pick], f"real: {folder} ({len(pick)} processed 420x420 binary PNGs)"
-    from service.testing import frames
+    from service.rig import contact_loop
+    from tactile.frames import encode_png
+    from tactile.sim import hand_fingertips, render_frames
 
-    return frames(n, side=240, seed=seed), "synthetic: service.testing.frames, 240x240 grey raw frames"
+    tip = hand_fingertips(5, 0)[0]
+    images = render_frames(tip, contact_loop(n, 0.0), rng=seed)
+    h, w = images[0].shape[:2]
+    return [encode_png(im) for im in images], f"simulated: fingertip {tip.id} of the simulated hand, {n} raw {w}x{h} frames"
 
 
 def b64(frames: list[bytes]) -> list[str]:
