@@ -2,9 +2,9 @@
 
 ``POST /v1/predict``, ``POST /v2/models/{name}/infer`` and ``WS /v1/stream`` all call :meth:`Inference.infer_frames`:
 decode (header checks first) and preprocess with the route's sensor overrides in a thread pool, queue the processed
-images on the model's batcher, and turn the model's outputs into physical units. Stream frames go ahead of HTTP
-frames in both the pool and the batcher: a hand's control loop is not held up by a lab's batch. Nothing transport-specific happens
-in between, so the transports cannot disagree about a frame.
+images on the model's batcher, and turn the model's outputs into physical units. Nothing transport-specific happens
+in between, so the transports cannot disagree about a frame; only their priority differs: stream frames go ahead of
+HTTP frames in both the pool and the batcher, so a hand's control loop is not held up by a lab's batch.
 """
 
 from __future__ import annotations

@@ -95,9 +95,10 @@ class AdmissionMiddleware:
     """Sheds inference requests before their bodies are read once ``max_inflight_requests`` are in flight.
 
     The batch queue already bounds the frames waiting for a model, but a request only reaches it after its body
-    was received, parsed and decoded; under a flood that work, spent on requests the queue then refuses, is what
-    keeps the event loop busy long after the flood stops. Refusing at the door costs only the headers: 503 with
-    ``Retry-After``, and uvicorn discards the unread body without keeping it.
+    was received, parsed and decoded; under a flood of concurrent requests that work, spent on requests the queue
+    then refuses, keeps the event loop busy. Refusing at the door costs only the headers: 503 with ``Retry-After``,
+    and uvicorn discards the unread body without keeping it. (Requests the event loop has not read yet still wait
+    their turn: see docs/reliability.md, overload.)
     """
 
     def __init__(self, app: ASGIApp, settings: Settings, metrics: Metrics):
