@@ -107,14 +107,10 @@ def bench_frames(n: int = 64, seed: int = 0) -> tuple[list[bytes], str]:
             rng = np.random.default_rng(seed)
             pick = rng.choice(len(files), size=min(n, len(files)), replace=False)
             return [files[i].read_bytes() for i in pick], f"real: {folder} ({len(pick)} processed 420x420 binary PNGs)"
-    from service.rig import contact_loop
-    from tactile.frames import encode_png
-    from tactile.sim import hand_fingertips, render_frames
+    from service.rig import build_fingertips
 
-    tip = hand_fingertips(5, 0)[0]
-    images = render_frames(tip, contact_loop(n, 0.0), rng=seed)
-    h, w = images[0].shape[:2]
-    return [encode_png(im) for im in images], f"simulated: fingertip {tip.id} of the simulated hand, {n} raw {w}x{h} frames"
+    tip = build_fingertips(["sim_tip_0"], n, 0, 5)[0]  # hand seed 0: the hand the default model was trained on
+    return tip.frames, f"simulated: fingertip {tip.sensor} of the simulated hand (tactile-rig's frames), {n} raw frames"
 
 
 def b64(frames: list[bytes]) -> list[str]:

@@ -48,15 +48,15 @@ from bench.common import (  # noqa: E402
     machine_facts, make_bench_checkpoint, ws_streams,
 )
 from bench import jitter  # noqa: E402
+from service.settings import usable_cpus  # noqa: E402
 
 SERVERS = ("naive", "litserve", "tactile-serve", "tactile-serve-fast")
 # The settings docs/performance.md recommends: bf16 weights and every core for TacViT (compute-bound: the second
 # thread gave ViT-B/16 1.7-1.9x on the idle 2-core box), one thread for the CNN (now also the service's default
 # there: two OpenMP threads on two shared cores wait on each other); the CNN stays fp32 (bf16 moved its predictions
 # past the accuracy bound on real held-back frames, see the doc).
-_ALL_CORES = str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 FAST_ENV = {
-    "tacvit": {"TACTILE_PRECISION": "bf16-weights", "TACTILE_TORCH_THREADS": _ALL_CORES},
+    "tacvit": {"TACTILE_PRECISION": "bf16-weights", "TACTILE_TORCH_THREADS": str(usable_cpus())},
     "simple_cnn": {"TACTILE_PRECISION": "fp32", "TACTILE_TORCH_THREADS": "1"},
 }
 

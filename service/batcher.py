@@ -49,7 +49,7 @@ class Batcher:
         max_batch_size: int,
         max_wait_s: float,
         queue_size: int,
-        stream_budget_s: float | None = None,
+        stream_budget_s: float = 0.0,
         metrics: Metrics | None = None,
     ):
         self.label = label  # "name:version", the metrics label
@@ -58,7 +58,7 @@ class Batcher:
         self.max_wait_s = max_wait_s
         self.capacity = queue_size
         # While streams are active, an HTTP batch is cut to what the model runs in this time, so a fingertip frame
-        # arriving during it waits at most about this long for the model (None: no cut).
+        # arriving during it waits at most about this long for the model (0: no cut).
         self.stream_budget_s = stream_budget_s
         self._seconds_per_frame: float | None = None  # running estimate from the model's last calls
         self._last_stream_frame = -1e9  # monotonic time a stream frame was last queued
@@ -137,7 +137,7 @@ class Batcher:
 
     def _batch_limit(self, urgent_only: bool) -> int:
         streaming = time.monotonic() - self._last_stream_frame < 1.0
-        if urgent_only or not streaming or self.stream_budget_s is None or self._seconds_per_frame is None:
+        if urgent_only or not streaming or not self.stream_budget_s or self._seconds_per_frame is None:
             return self.max_batch_size
         return max(1, min(self.max_batch_size, int(self.stream_budget_s / self._seconds_per_frame)))
 

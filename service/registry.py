@@ -401,7 +401,7 @@ class Registry:
             max_batch_size=self.settings.max_batch_size,
             max_wait_s=self.settings.max_batch_wait_ms / 1000.0,
             queue_size=self.settings.queue_size,
-            stream_budget_s=self.settings.stream_batch_budget_ms / 1000.0 if self.settings.stream_batch_budget_ms else None,
+            stream_budget_s=self.settings.stream_batch_budget_ms / 1000.0,
             metrics=self.metrics,
         )
         batcher.start()

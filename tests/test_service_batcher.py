@@ -35,6 +35,18 @@ class Model:
         return np.stack([[float(img[0, 0]), float(len(images))] for img in images]).astype(np.float32)
 
 
+class TimedModel(Model):
+    """A model whose call takes a fixed time per frame."""
+
+    def __init__(self, seconds_per_frame: float):
+        super().__init__()
+        self.seconds_per_frame = seconds_per_frame
+
+    def __call__(self, images):
+        time.sleep(self.seconds_per_frame * len(images))
+        return super().__call__(images)
+
+
 def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 20))
 
@@ -149,13 +161,8 @@ def test_stream_frames_go_before_queued_http_frames_in_batches_of_their_own():
 
 
 def test_while_streams_are_active_http_batches_are_cut_to_the_stream_budget():
-    class TimedModel(Model):
-        def __call__(self, images):
-            time.sleep(0.004 * len(images))  # 4 ms a frame
-            return super().__call__(images)
-
     async def main():
-        model = TimedModel()
+        model = TimedModel(0.004)  # 4 ms a frame
         b = Batcher("m:1", model, max_batch_size=8, max_wait_s=0.0, queue_size=64, stream_budget_s=0.010)
         b.start()
         await b.submit(_images([1]), wait=True)  # a fingertip streams: the model's time per frame is now known
@@ -173,13 +180,8 @@ def test_while_streams_are_active_http_batches_are_cut_to_the_stream_budget():
 
 
 def test_streams_that_keep_the_model_busy_do_not_starve_an_admitted_http_request():
-    class TimedModel(Model):
-        def __call__(self, images):
-            time.sleep(0.002 * len(images))
-            return super().__call__(images)
-
     async def main():
-        model = TimedModel()
+        model = TimedModel(0.002)
         b = Batcher("m:1", model, max_batch_size=8, max_wait_s=0.0, queue_size=64, stream_budget_s=0.004)
         b.start()
         stop = asyncio.Event()

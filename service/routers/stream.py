@@ -48,8 +48,8 @@ class Lane:
     dropped: int = 0
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task | None = None
-    tokens: float = 0.0  # the frame-rate budget (a token bucket), see StreamSession._pace
-    refilled: float = 0.0
+    tokens: float = 0.0  # the frame-rate budget (a token bucket, full when the lane opens), see StreamSession._pace
+    refilled: float = 0.0  # monotonic time the bucket was last topped up
 
 
 class StreamSession:
@@ -181,10 +181,14 @@ class StreamSession:
                 await self.emit({"sensor": sensor, "error": e.message, "code": e.code})
                 return False
             # 503 (its model is loading): open the lane; its frames get an error answer until the model is ready.
-        lane = Lane(sensor=sensor, capacity=self.settings.ws_pending_frames)
+        lane = Lane(sensor=sensor, capacity=self.settings.ws_pending_frames, tokens=self._burst(), refilled=time.monotonic())
         lane.task = asyncio.get_running_loop().create_task(self._drain_lane(lane), name=f"lane-{sensor}")
         self.lanes[sensor] = lane
         return True
+
+    def _burst(self) -> float:
+        """Frames a sensor may send at once before its rate limit applies: a quarter second's worth."""
+        return max(1.0, self.settings.ws_max_fps_per_sensor / 4)
 
     async def _pace(self, lane: Lane) -> None:
         """Hold the receive loop while ``lane`` is over ``ws_max_fps_per_sensor``: the frames wait in the
@@ -192,11 +196,8 @@ class StreamSession:
         rate = self.settings.ws_max_fps_per_sensor
         if rate <= 0:
             return
-        burst = max(1.0, rate / 4)
         now = time.monotonic()
-        if lane.refilled == 0.0:
-            lane.tokens, lane.refilled = burst, now
-        lane.tokens = min(burst, lane.tokens + (now - lane.refilled) * rate)
+        lane.tokens = min(self._burst(), lane.tokens + (now - lane.refilled) * rate)
         lane.refilled = now
         if lane.tokens < 1.0:
             wait = (1.0 - lane.tokens) / rate
