@@ -26,6 +26,9 @@ from service.workers import background_executor
 log = get_logger("registry")
 
 Key = tuple[str, str]  # (model name, version)
+# A read of every reference is a few dozen small files; a writer would have to change the store this many times
+# within consecutive reads to make the service accept a mixed one (and then only until the next poll).
+_CONSISTENT_READ_TRIES = 5
 
 
 def label(key: Key) -> str:
@@ -270,8 +273,23 @@ class Registry:
 
     # ---- reload ---------------------------------------------------------------------------------------------
 
-    def _desired(self) -> tuple[dict[str, Key], list[tuple[Any, Key | None, str | None]]]:
-        """Resolve, in the store as it is now, every reference the service should serve (blocking)."""
+    def _desired(self) -> tuple[str, dict[str, Key], list[tuple[Any, Key | None, str | None]]]:
+        """Resolve every reference the service should serve in one state of the store (blocking).
+
+        The references are read one file at a time, so a writer moving an alias in between would give a mix of
+        two states (one reference on the old version, one on the new). The read is repeated until the store's
+        generation is the same before and after it; the generation returned is the state that was read.
+        """
+        for _ in range(_CONSISTENT_READ_TRIES):
+            before = self.store.generation()
+            refs, sensors = self._resolve_all()
+            if self.store.generation() == before:
+                break
+        # After the tries (a writer changing the store non-stop) the last, possibly mixed, read is used: it is
+        # labelled with the generation read before it, which has since changed, so the next poll reads again.
+        return before, refs, sensors
+
+    def _resolve_all(self) -> tuple[dict[str, Key], list[tuple[Any, Key | None, str | None]]]:
         store = self.store
         refs: dict[str, Key] = {}
         for name in _model_names(store.list_models()):
@@ -301,7 +319,7 @@ class Registry:
             old = self._snapshot
             if not force and generation == old.generation:
                 return False
-            wanted_refs, sensor_rows = await asyncio.to_thread(self._desired)
+            generation, wanted_refs, sensor_rows = await asyncio.to_thread(self._desired)
             needed: list[Key] = list(dict.fromkeys([*wanted_refs.values(), *(k for _, k, _ in sensor_rows if k)]))
 
             models: dict[Key, LoadedModel] = {}

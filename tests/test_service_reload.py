@@ -125,3 +125,41 @@ def test_a_broken_model_at_start_does_not_hold_back_the_others(tmp_path, default
         r = c.post("/v2/models/broken/infer", json=body)
         assert r.status_code == 503 and r.json()["code"] == "model_failed" and "Retry-After" in r.headers
         assert c.post("/v2/models/default/infer", json=body).status_code == 200
+
+
+class _AliasMovedMidRead:
+    """A store through which the registry reads while another writer moves ``default:latest`` once, between the
+    registry's read of the model aliases and its read of the sensors (the window of the CI race this guards)."""
+
+    def __init__(self, store: ModelStore, writer: ModelStore, to: str):
+        self._store, self._writer, self._to, self.moved = store, writer, to, False
+
+    def __getattr__(self, name):
+        return getattr(self._store, name)
+
+    def list_sensors(self):
+        if not self.moved:
+            self.moved = True
+            self._writer.set_alias("default", "latest", self._to)
+        return self._store.list_sensors()
+
+
+def test_references_are_read_from_one_state_of_the_store(tmp_path, default_dir, v2_dir):
+    from service.metrics import Metrics
+    from service.registry import Registry
+
+    settings = make_settings(tmp_path, default_dir)
+    store = ModelStore(settings.store)
+    v1 = _publish(store, default_dir, aliases=("production", "latest"))
+    _publish(store, v2_dir, aliases=())  # version 2, no alias yet
+    store.put_sensor(SensorRecord(id="tip_on_latest", model="default:latest"))
+    moving = _AliasMovedMidRead(store, ModelStore(settings.store), to="2")
+    registry = Registry(moving, settings, Metrics())
+
+    generation, refs, sensors = registry._desired()
+    assert moving.moved
+    (rec, sensor_key, err), = sensors
+    # One state: the alias reference and the sensor following it agree (before the fix: latest -> 1, sensor -> 2).
+    assert refs["default:latest"] == sensor_key == ("default", "2"), (refs, sensor_key)
+    assert refs["default"] == ("default", str(v1.version))
+    assert generation == store.generation()
