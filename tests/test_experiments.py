@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -130,6 +131,29 @@ def test_rerun_skips_finished_runs_and_force_redoes_them(smoke):
     after = (run_dir / "metrics.json").stat().st_ino, (run_dir / "metrics.json").stat().st_mtime_ns
     assert after != before  # rewritten, by replacing the whole run folder: no temp folders left behind
     assert not list(run_dir.parent.glob(".*tmp*"))
+
+
+def test_report_rerenders_from_the_runs_and_keeps_the_last_runs_setup_facts(smoke, tmp_path):
+    out, _ = smoke
+    copy = tmp_path / "study"
+    shutil.copytree(out, copy)
+    run_info = json.loads((copy / "study.json").read_text())["run_info"]
+    (copy / "report.md").unlink()
+    r = CliRunner().invoke(app, ["report", "--profile", "smoke", "--out", str(copy),
+                                 "--real-data", str(REAL if HAS_REAL else copy / "no-real")])
+    assert r.exit_code == 0, r.output
+    report = (copy / "report.md").read_text()
+    # The wall time and device of the run that trained, not the zeros of the invocation that only re-rendered.
+    assert f"wall time of the last `tactile-experiments run` {run_info['wall_s'] / 60:.1f} min" in report
+    assert f"device `{run_info['device']}`" in report and "re-rendered by `tactile-experiments report`" in report
+    assert "paper TacViT" in report and "strip_Tr4-TeU.png" in report
+    # Without a study.json the report says it does not know, rather than writing 0.0 min.
+    (copy / "study.json").unlink()
+    r = CliRunner().invoke(app, ["report", "--profile", "smoke", "--out", str(copy),
+                                 "--real-data", str(REAL if HAS_REAL else copy / "no-real")])
+    assert r.exit_code == 0, r.output
+    report = (copy / "report.md").read_text()
+    assert "left no record of its device or wall time" in report and "wall time of" not in report
 
 
 def test_a_failing_run_is_reported_and_keeps_the_previous_result(smoke, monkeypatch):

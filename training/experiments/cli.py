@@ -73,10 +73,27 @@ def report(
     real_root = real_data or default_real_root()
     real = [s for s in prof.real.sensors if (real_root / s).is_dir() or any(s in m["train_sensors"] for m in metrics)]
     units = plan_units(prof, sim, real)
-    finish_outputs(prof, units, out, metrics, load_meta(out / PRETRAIN_DIR) or None,
-                   {"device": "n/a (report only)", "cpu_count": os.cpu_count(), "wall_s": 0, "runs_done_now": 0,
-                    "runs_skipped": len(metrics), "real_sensors": real})
+    # The setup facts (device, wall time, runs trained) belong to the `run` that trained the runs: keep what its
+    # study.json recorded rather than the zeros of an invocation that trained nothing.
+    last_run = _last_run_info(out)
+    run_info = {**(last_run or {"device": None, "cpu_count": None, "wall_s": None, "runs_done_now": None,
+                                "runs_skipped": None}),
+                "real_sensors": real, "rerendered": True}
+    finish_outputs(prof, units, out, metrics, load_meta(out / PRETRAIN_DIR) or None, run_info)
     _console().print(f"wrote {out / 'report.md'}")
+
+
+def _last_run_info(out: Path) -> Optional[dict]:
+    import json
+
+    try:
+        info = json.loads((Path(out) / "study.json").read_text()).get("run_info")
+    except (OSError, ValueError, AttributeError):
+        return None
+    # A report-only invocation of an older version recorded zeros here; those are no facts about the run.
+    if not isinstance(info, dict) or info.get("device") == "n/a (report only)":
+        return None
+    return {k: v for k, v in info.items() if k != "rerendered"}
 
 
 @app.command("list")
