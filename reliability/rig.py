@@ -151,12 +151,9 @@ def tip_frames(sensor: str, shipped_model: bool, n: int = 64) -> list[bytes]:
     that very simulated fingertip through a contact loop; for the stand-in model, synthetic raw 240x240 frames."""
     if not shipped_model:
         return raw_frames(16, side=240, seed=sum(map(ord, sensor)))
-    from service.rig import contact_loop
-    from tactile.frames import encode_png
-    from tactile.sim import hand_fingertips, render_frames
+    from service.rig import build_fingertips  # tactile-rig's fingertips: the same hand, loop and rendering
 
-    tip = {t.id: t for t in hand_fingertips(5, 0)}.get(sensor) or hand_fingertips(1, 0)[0]
-    return [encode_png(im) for im in render_frames(tip, contact_loop(n, 0.0), rng=3)]
+    return build_fingertips([sensor], frames_per_loop=n, sim_seed=0, n_hand=len(TIPS))[0].frames
 
 
 @dataclass
