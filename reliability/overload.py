@@ -96,6 +96,7 @@ async def run(server: rig.Server, args, frames):
         target = args.factor * sustainable
         http_rate = target / 2 / args.load_frames  # requests/s (--load-frames per request; see its default's note)
         statuses: dict = {}
+        client_errors: list[dict] = []
         retry_after = {"with": 0, "without": 0}
         refusals: dict[str, int] = {}
         depth: list[tuple[float, float]] = []
@@ -114,6 +115,9 @@ async def run(server: rig.Server, args, frames):
                 r = await http.post("/v1/predict", content=bodies[i % len(bodies)], headers=body_headers)
             except httpx.HTTPError as e:
                 statuses[type(e).__name__] = statuses.get(type(e).__name__, 0) + 1
+                # When and how, to tell a keep-alive race or a refused body from a server fault.
+                client_errors.append({"t_s": round(time.monotonic() - t_load, 3), "type": type(e).__name__,
+                                      "message": str(e) or repr(e.__cause__ or e.__context__)})
                 return
             statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
             if r.status_code == 503:
@@ -186,7 +190,7 @@ async def run(server: rig.Server, args, frames):
         "idle": idle, "sustainable_fps": sustainable, "target_fps": target, "statuses": statuses, "retry_after": retry_after,
         "depth": depth, "streams": streams, "recovery": recovery, "recovered_at_s": recovered_at, "threshold_ms": threshold,
         "offered_http_fps": offered_http_frames / args.load_s, "t_load": t_load, "fivexx": fivexx,
-        "http_outstanding_at_stop": outstanding_at_stop, "refusals": refusals,
+        "http_outstanding_at_stop": outstanding_at_stop, "refusals": refusals, "client_errors": client_errors,
     }
 
 
@@ -235,7 +239,7 @@ def main() -> int:
         "sustainable_fps": res["sustainable_fps"], "target_fps": res["target_fps"],
         "offered_http_fps": res["offered_http_fps"], "offered_ws_fps": ws_sent / args.load_s,
         "http_statuses": {str(k): v for k, v in statuses.items()}, "retry_after_on_503": res["retry_after"],
-        "http_503_codes": res["refusals"],
+        "http_503_codes": res["refusals"], "http_client_errors": res["client_errors"],
         "queue_depth_max": max_depth, "queue_size": queue_size,
         "streams": per, "ws_lost": sum(p["lost"] for p in per), "ws_dropped": sum(p["dropped"] for p in per),
         "http_outstanding_at_stop": res["http_outstanding_at_stop"],
