@@ -74,10 +74,7 @@ def report(
     units = plan_units(prof, sim, real)
     # The setup facts (device, wall time, runs trained) belong to the `run` that trained the runs: keep what its
     # study.json recorded rather than the zeros of an invocation that trained nothing.
-    last_run = _last_run_info(out)
-    run_info = {**(last_run or {"device": None, "cpu_count": None, "wall_s": None, "runs_done_now": None,
-                                "runs_skipped": None}),
-                "real_sensors": real, "rerendered": True}
+    run_info = {**(_last_run_info(out) or {}), "real_sensors": real, "rerendered": True}
     finish_outputs(prof, units, out, metrics, load_meta(out / PRETRAIN_DIR) or None, run_info)
     _console().print(f"wrote {out / 'report.md'}")
 

@@ -215,7 +215,7 @@ def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pret
     lines += ["## Setup", ""]
     if run_info.get("wall_s") is None:
         lines.append(f"- Machine: {platform.machine()}; the `run` that trained these runs left no record of its "
-                     f"device or wall time (no `study.json`).")
+                     f"device or wall time in `study.json`.")
     else:
         lines.append(f"- Machine: {platform.machine()}, {run_info.get('cpu_count')} CPU threads, device "
                      f"`{run_info.get('device')}`; wall time of the last `tactile-experiments run` "
