@@ -241,6 +241,12 @@ class SensorRecord(BaseModel):
     preprocess_overrides: dict[str, Any] = Field(default_factory=dict)
     notes: str = ""
     created: str = Field(default_factory=_utcnow)
+    # The model reference this sensor was bound to before its last re-binding (a calibration, or a
+    # registration with replace), so a rollback is one call; None = never re-bound.
+    previous_model: str | None = None
+    # The sensor's no-contact frame, processed and PNG-encoded, base64 (a few hundred bytes at model size):
+    # the contact flag and reference-aware models compare against it. None = not captured.
+    reference_frame: str | None = None
 
 
 class VerifyResult(BaseModel):
