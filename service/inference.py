@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,6 +22,7 @@ from service.metrics import Metrics
 from service.settings import Settings
 from service.workers import BATCH, STREAM, PriorityPool
 from tactile.frames import FrameError, decode_frame
+from tactile.trust import assess, decode_reference_frame
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class InferenceResult:
     values: np.ndarray  # (N, T) float32, physical units
     predictions: list[dict[str, float]]  # one {target: value} per frame, input order
     latency_ms: float
+    trust: list[dict] = field(default_factory=list)  # one tactile.trust.FrameTrust dict per frame, input order
 
 
 class Inference:
@@ -44,6 +46,8 @@ class Inference:
         self._pool = PriorityPool(settings.preprocess_threads, "preprocess")
         # Frames of HTTP requests being decoded/preprocessed, per model batcher: they count against its queue.
         self._preparing: dict[object, int] = {}
+        # Decoded sensor reference frames, by (base64 text, model input size): a stream decodes its sensor's once.
+        self._references: dict[tuple[str, int], tuple[np.ndarray | None, str | None]] = {}
 
     def close(self) -> None:
         self._pool.shutdown()
@@ -111,6 +115,10 @@ class Inference:
         if self.metrics is not None:
             self.metrics.frames.labels(model.label, transport).inc(len(processed))
         predictor = model.predictor
+        t = len(predictor.target_names)
+        values, distances = values[:, :t], values[:, t]  # Predictor.serve_processed: targets, then the distance
+        reference, why = self._reference(route, predictor.params.size)
+        trust = assess(predictor, processed, values, distances, reference, why)
         return InferenceResult(
             model=model.name,
             version=model.version,
@@ -120,4 +128,18 @@ class Inference:
             values=values,
             predictions=predictor.to_dicts(values),
             latency_ms=(time.perf_counter() - t0) * 1000.0,
+            trust=[x.to_dict() for x in trust],
         )
+
+    def _reference(self, route: Route, size: int) -> tuple[np.ndarray | None, str | None]:
+        text = route.reference_frame
+        if not text:
+            return None, None
+        key = (text, size)
+        hit = self._references.get(key)
+        if hit is None:
+            hit = decode_reference_frame(text, size)
+            if len(self._references) >= 256:  # a handful of sensors; bounded anyway
+                self._references.clear()
+            self._references[key] = hit
+        return hit

@@ -61,6 +61,7 @@ class Route:
     model: LoadedModel
     sensor: str | None = None
     overrides: dict | None = None
+    reference_frame: str | None = None  # the sensor's no-contact frame (base64 PNG, processed), for the contact flag
 
 
 @dataclass(frozen=True)
@@ -202,7 +203,8 @@ class Registry:
         if state is None or state.serving is None:
             await self._explain_missing_sensor(sensor_id, state)
         model = snap.models[state.serving]
-        return Route(model=model, sensor=sensor_id, overrides=dict(state.record.preprocess_overrides or {}) or None)
+        return Route(model=model, sensor=sensor_id, overrides=dict(state.record.preprocess_overrides or {}) or None,
+                     reference_frame=getattr(state.record, "reference_frame", None))
 
     async def _explain_missing_sensor(self, sensor_id: str, state: SensorState | None):
         retry = self.settings.retry_after_s
@@ -415,7 +417,7 @@ class Registry:
             self._loading.discard(key)
         batcher = Batcher(
             label(key),
-            predictor.predict_processed,
+            predictor.serve_processed,  # targets and each frame's embedding distance, in one model call
             max_batch_size=self.settings.max_batch_size,
             max_wait_s=self.settings.max_batch_wait_ms / 1000.0,
             queue_size=self.settings.queue_size,

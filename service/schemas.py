@@ -80,9 +80,9 @@ class InferRequest(BaseModel):
 class InferOutputTensor(BaseModel):
     name: str
     shape: list[int]
-    datatype: Literal["FP32"] = "FP32"
+    datatype: Literal["FP32", "BYTES", "BOOL"] = "FP32"
     parameters: dict[str, Any] | None = None
-    data: list[float]
+    data: list[Any] = Field(description="FP32: numbers; BYTES: strings; BOOL: true/false")
 
 
 class InferResponse(BaseModel):
@@ -197,6 +197,9 @@ class SensorCreate(BaseModel):
     preprocess_overrides: dict[str, Any] = Field(default_factory=dict)
     notes: str = ""
     sample_frames: list[str] | None = Field(None, description="base64 PNG/JPEG frames for a distribution-shift score")
+    reference_frame: str | None = Field(
+        None, description="base64 PNG/JPEG frame of the fingertip touching nothing: stored processed, the basis of the contact flag"
+    )
     replace: bool = Field(False, description="replace an existing sensor with this id instead of refusing (409)")
 
 
@@ -217,6 +220,7 @@ class SensorInfo(BaseModel):
     preprocess_overrides: dict[str, Any]
     notes: str
     created: str
+    has_reference_frame: bool = Field(False, description="A no-contact frame is stored: contact is judged against it")
 
 
 class SensorCreated(SensorInfo):
@@ -234,10 +238,33 @@ class PredictRequest(BaseModel):
     frames: list[str] = Field(description="base64 PNG/JPEG frames (raw camera frames or processed images)")
 
 
+class FrameTrust(BaseModel):
+    """Whether to believe one prediction (tactile.trust; docs/service.md, "Trust in every answer")."""
+
+    ood_score: float | None = Field(
+        None, description="Embedding distance from the training data / the held-out frames' median (about 1 in distribution)"
+    )
+    ood_level: Literal["in-distribution", "shifted", "far"] | None = Field(
+        None, description="shifted: above the 99th percentile of held-out frames; far: above every held-out frame"
+    )
+    ood_reason: str | None = Field(None, description="Why ood_score is null (e.g. a checkpoint without a reference)")
+    white_fraction_z: float | None = Field(
+        None, description="The frame's white fraction in training standard deviations from the training mean; beyond 10 the level is at least shifted"
+    )
+    out_of_range: list[str] = Field(description="Targets predicted outside the model's declared ranges")
+    contact: bool | None = Field(None, description="Is the fingertip touching anything")
+    contact_basis: Literal["reference_frame", "predicted_depth"] | None = None
+    contact_score: float | None = Field(
+        None, description="reference_frame: mean change from the no-contact frame (0..1); predicted_depth: z minus the low end of its range (mm)"
+    )
+    contact_reason: str | None = Field(None, description="Why contact is null, or why the weaker basis was used")
+
+
 class PredictResponse(BaseModel):
     sensor: str
     model: str
     version: str
     units: dict[str, str]
     predictions: list[dict[str, float]]
+    trust: list[FrameTrust] = Field(description="One per prediction, same order")
     latency_ms: float

@@ -63,3 +63,22 @@ def make_checkpoint(out_dir: str | Path, arch: str = "simple_cnn", size: int = 3
     reference = Predictor(model, meta).build_reference(imgs[:16], imgs[16:])
     meta = meta.model_copy(update={"reference": reference})
     return save_checkpoint(model, meta, out_dir)
+
+
+def bad_frames(height: int = 480, width: int = 640, seed: int = 0) -> dict[str, bytes]:
+    """Frames no tactile model should answer with confidence, as PNG bytes at a camera's size: all black, all white,
+    uniform noise and a phone-like colour photo (a smooth gradient with shapes and text)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:height, :width]
+    photo = np.stack([xx * 255.0 / width, yy * 255.0 / height, np.full((height, width), 128.0)], -1).astype(np.uint8)
+    cv2.circle(photo, (width // 3, height // 2 - 40), height // 6, (20, 200, 40), -1)
+    cv2.rectangle(photo, (width * 3 // 5, height // 5), (width * 7 // 8, height * 3 // 5), (230, 30, 30), -1)
+    cv2.putText(photo, "HELLO", (width // 6, height * 7 // 8), cv2.FONT_HERSHEY_SIMPLEX, 3, (255, 255, 255), 6)
+    return {
+        "black": encode_png(np.zeros((height, width), np.uint8)),
+        "white": encode_png(np.full((height, width), 255, np.uint8)),
+        "noise": encode_png(rng.integers(0, 256, (height, width), dtype=np.uint8)),
+        "photo": encode_png(photo),
+    }

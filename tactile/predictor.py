@@ -56,6 +56,39 @@ def _compact(values) -> list[float]:
     return [float(f"{float(v):.7g}") for v in values]
 
 
+def _joint_module(features, head):
+    from torch import cat, nn
+
+    class Joint(nn.Module):
+        def __init__(self):
+            super().__init__()
+            # The bound methods' modules, registered so .eval()/.to() reach them (they are the same modules).
+            self.parts = nn.ModuleList([m for m in (getattr(features, "__self__", None), getattr(head, "__self__", head))
+                                        if isinstance(m, nn.Module)])
+
+        def forward(self, x):
+            f = features(x)
+            y = head(f)
+            return cat([y, f.to(y.dtype)], 1)
+
+    return Joint()
+
+
+def _split(model):
+    """``(features, head)`` of a model whose forward is ``head(features(x))``, or None.
+
+    A model may say so itself (``head_from_features``); the CNNs' head is their output layer behind dropout and
+    TacViT's is ``head``; tests/test_models.py checks ``head(features(x)) == forward(x)`` for every registered
+    architecture."""
+    features = getattr(model, "features", None)
+    if features is None:
+        return None
+    head = getattr(model, "head_from_features", None)
+    if head is None and hasattr(model, "head"):
+        head = model.head
+    return None if head is None else (features, head)
+
+
 def white_fraction(images: np.ndarray) -> np.ndarray:
     """Per image, the fraction of pixels that are white (> 127): a cheap model-free image statistic."""
     imgs = np.asarray(images)
@@ -81,7 +114,11 @@ class Predictor:
         self._thresholds: dict[int, tuple[float, float]] = {}
         self.channels_last = bool(channels_last)
         self.compiled = bool(compile)
+        self._frame_levels: tuple[float, float, float] | None = None
+        self._emb_dim: int | None = None  # the model's embedding width, seen on the first serving call
         self._serve_model, self._input_dtype = self._serving_model()
+        # The serving forward that also returns the embedding (None: the model cannot be split, see _split).
+        self._joint = self._joint_model()
 
     def _serving_model(self):
         """The module predictions run through, and the dtype its input gets (see the module docstring)."""
@@ -101,6 +138,29 @@ class Predictor:
             # batcher, so the batch dimension is compiled dynamic after the first recompile.
             serve = torch.compile(serve, options={"freezing": True})
         return serve, dtype
+
+    def _joint_model(self):
+        """``x -> cat([outputs, features], 1)`` on the serving copy: the per-frame embedding distance then costs
+        no second model call (the head reads the features anyway)."""
+        import torch
+
+        # The reference was fitted on fp32 embeddings, and bf16 ones move a frame's distance by up to 25 % (a test
+        # model, tests/test_trust.py): under a bf16 precision the serving call runs the fp32 model instead, since
+        # one fp32 call costs less than a bf16 call for the targets plus an fp32 one for the embedding.
+        if self.precision == "fp32":
+            parts = _split(self._serve_model if not self.compiled else self._uncompiled_serving())
+        else:
+            parts = _split(self.model)
+        if parts is None:
+            return None
+        joint = _joint_module(*parts).eval()
+        if self.compiled:
+            joint = torch.compile(joint, options={"freezing": True})
+        return joint
+
+    def _uncompiled_serving(self):
+        serve = self._serve_model
+        return getattr(serve, "_orig_mod", serve)
 
     @classmethod
     def from_files(cls, weights_path: str | Path | bytes, manifest: str | Path | dict, **kw) -> "Predictor":
@@ -141,7 +201,7 @@ class Predictor:
         import torch
 
         outs = []
-        serving = fn is self._serve_model
+        serving = fn is self._serve_model or (fn is not None and fn is getattr(self, "_joint", None) and self.precision == "fp32")
         dtype = self._input_dtype if serving else torch.float32
         layout = torch.channels_last if serving and self.channels_last else torch.contiguous_format
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
@@ -157,6 +217,63 @@ class Predictor:
             return np.empty((0, len(self.target_names)), np.float32)
         return self.spec.denormalise(self._run(self._serve_model, arr, self.precision))
 
+    def serve_processed(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+        """``(B, S, S)`` uint8 -> ``(B, T + 1)`` float32: the targets in units, then each frame's embedding distance
+        (:meth:`_distances`; NaN when the checkpoint has no usable reference). One model call where the model
+        splits into features and head (every registered architecture does); otherwise a second call for the
+        embedding."""
+        arr = self._batch(images)
+        t = len(self.target_names)
+        if len(arr) == 0:
+            return np.empty((0, t + 1), np.float32)
+        ref = self.reference
+        if self._joint is not None:
+            both = self._run(self._joint, arr, "fp32")
+            out, emb = both[:, :t], both[:, t:]
+        else:
+            out = self._run(self._serve_model, arr, self.precision)
+            emb = self.embed_processed(arr) if ref is not None else None
+        if emb is not None:
+            self._emb_dim = int(emb.shape[1])
+        if ref is not None and emb is not None and emb.shape[1] == ref["dim"]:
+            dist = self._distances(emb, ref).astype(np.float32)
+        else:
+            dist = np.full(len(arr), np.nan, np.float32)
+        return np.concatenate([self.spec.denormalise(out), dist[:, None]], 1)
+
+    @property
+    def reference(self) -> dict | None:
+        """The checkpoint's distribution-shift reference, or None when it has none this code understands."""
+        ref = self.meta.reference
+        return ref if ref and ref.get("kind") == REFERENCE_KIND else None
+
+    def reference_problem(self) -> str | None:
+        """Why per-frame distribution-shift scores are unavailable, or None when they are available."""
+        ref = self.meta.reference
+        if not ref:
+            return "this checkpoint carries no distribution-shift reference (meta.reference); retrain or re-export it"
+        if ref.get("kind") != REFERENCE_KIND:
+            return f"this checkpoint's reference is of kind {ref.get('kind')!r}; this service reads {REFERENCE_KIND!r}"
+        if self._reference_dim_mismatch():
+            return f"the reference has {ref['dim']} embedding dims but the model gives another number"
+        return None
+
+    def _reference_dim_mismatch(self) -> bool:
+        ref = self.reference
+        return ref is not None and self._emb_dim is not None and self._emb_dim != int(ref["dim"])
+
+    def frame_levels(self) -> tuple[float, float, float]:
+        """(held-out median distance, shifted-above, far-above) for one frame's score (its distance / that median).
+
+        ``shifted``: above the 99th percentile of held-out frames' scores (1 % of held-out frames score higher);
+        ``far``: above every held-out frame's score."""
+        if self._frame_levels is None:
+            held = np.asarray(self.reference["heldout_distances"], np.float64)
+            med = float(np.median(held))
+            rel = held / med
+            self._frame_levels = (med, float(np.quantile(rel, 0.99)), float(rel.max()))
+        return self._frame_levels
+
     def predict(self, frames: list[np.ndarray], overrides: dict | None = None) -> np.ndarray:
         return self.predict_processed([self.preprocess(f, overrides) for f in frames])
 
@@ -166,7 +283,7 @@ class Predictor:
     def warmup(self, batch_sizes=(1, 8)) -> None:
         s = self.params.size
         for b in batch_sizes:
-            self.predict_processed(np.zeros((b, s, s), np.uint8))
+            self.serve_processed(np.zeros((b, s, s), np.uint8))  # the path the service calls
 
     def embed_processed(self, images) -> np.ndarray:
         """``model.features`` of processed images, ``(B, D)`` float32 (fp32, to match the reference)."""

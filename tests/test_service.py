@@ -130,13 +130,19 @@ def test_http_predict_oip_infer_and_websocket_give_identical_numbers(client):
             "/v2/models/default/infer",
             json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64([frame])}], "parameters": {"sensor": "sim_tip_0"}},
         ).json()
-        oip_values = {o["name"]: o["data"][0] for o in oip["outputs"]}
+        oip_values = {o["name"]: o["data"][0] for o in oip["outputs"] if o["name"] in http}
         with client.websocket_connect("/v1/stream?sensor=sim_tip_0") as ws:
             ws.send_bytes(frame)
             answer = ws.receive_json()
         assert answer["seq"] == 0 and answer["dropped"] == 0 and answer["sensor"] == "sim_tip_0"
         ws_values = {t: answer[t] for t in http}
         assert http == oip_values == ws_values
+        # The trust fields agree too (the same frame, batch and model output).
+        trust = client.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64([frame])}).json()["trust"][0]
+        oip_trust = {o["name"]: o["data"][0] for o in oip["outputs"] if o["name"] not in http}
+        assert answer["trust"] == trust
+        assert oip_trust == {"ood_score": trust["ood_score"], "ood_level": trust["ood_level"],
+                             "out_of_range": ",".join(trust["out_of_range"]), "contact": trust["contact"]}
 
 
 # ------------------------------------------------------------------------------------------------ OIP
@@ -148,16 +154,18 @@ def test_oip_infer_metadata_and_model_ready(client):
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["model_name"] == "default" and out["model_version"] == "1" and out["id"] == "req-7"
-    assert [o["name"] for o in out["outputs"]] == ["z", "Rx", "Ry", "Fx", "Fy", "Fz"]
-    assert all(o["datatype"] == "FP32" and o["shape"] == [2] and len(o["data"]) == 2 for o in out["outputs"])
+    assert [o["name"] for o in out["outputs"]] == ["z", "Rx", "Ry", "Fx", "Fy", "Fz", "ood_score", "ood_level", "out_of_range", "contact"]
+    assert all(o["shape"] == [2] and len(o["data"]) == 2 for o in out["outputs"])
+    assert [o["datatype"] for o in out["outputs"]] == ["FP32"] * 7 + ["BYTES", "BYTES", "BOOL"]
     assert out["outputs"][5]["parameters"] == {"unit": "N"}
+    assert out["outputs"][9]["parameters"] == {"basis": "predicted_depth"}  # no sensor: no reference frame
     # Requested outputs only; explicit version path.
     body["outputs"] = [{"name": "Fz"}]
     r = client.post("/v2/models/default/versions/1/infer", json=body)
     assert [o["name"] for o in r.json()["outputs"]] == ["Fz"]
     meta = client.get("/v2/models/default").json()
     assert meta["versions"] == ["1"] and meta["inputs"][0]["datatype"] == "BYTES"
-    assert [o["name"] for o in meta["outputs"]] == ["z", "Rx", "Ry", "Fx", "Fy", "Fz"]
+    assert [o["name"] for o in meta["outputs"]] == ["z", "Rx", "Ry", "Fx", "Fy", "Fz", "ood_score", "ood_level", "out_of_range", "contact"]
     assert client.get("/v2/models/default/ready").status_code == 200
     assert client.get("/v2").json()["name"] == "tactile-serve"
 
@@ -461,13 +469,13 @@ def test_oversized_bodies_refused_before_reading(tmp_path, default_dir):
 def test_queue_full_gets_503_with_retry_after(tmp_path, default_dir, monkeypatch):
     gate = threading.Event()
     gate.set()
-    original = Predictor.predict_processed
+    original = Predictor.serve_processed
 
     def gated(self, images):
         gate.wait(20)
         return original(self, images)
 
-    monkeypatch.setattr(Predictor, "predict_processed", gated)
+    monkeypatch.setattr(Predictor, "serve_processed", gated)
     settings = make_settings(tmp_path, default_dir, queue_size=4, max_frames_per_request=4, max_batch_size=1)
     with running(settings) as c:
         gate.clear()

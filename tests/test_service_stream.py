@@ -41,13 +41,13 @@ def dropped_so_far(server: LiveServer, sensor: str) -> float:
 def test_stream_answers_in_order_and_drops_oldest_when_outpaced(tmp_path, default_dir, monkeypatch):
     gate = threading.Event()
     gate.set()
-    original = Predictor.predict_processed
+    original = Predictor.serve_processed
 
     def gated(self, images):  # a model that stalls while the gate is closed: the client outpaces it
         gate.wait(30)
         return original(self, images)
 
-    monkeypatch.setattr(Predictor, "predict_processed", gated)
+    monkeypatch.setattr(Predictor, "serve_processed", gated)
     sent = 50
     with LiveServer(make_settings(tmp_path, default_dir, ws_pending_frames=2)) as server:
         with connect(server.ws + "/v1/stream?sensor=sim_tip_0", open_timeout=10) as ws:

@@ -66,11 +66,12 @@ async def _infer(name: str, version: str | None, body: InferRequest, request: Re
     frames = _frames_of(body, settings)
     route = await _route(registry, name, version, body.parameters)
     tag_model(request, route.model.label)
-    result = await inference.infer_frames(route, frames, transport="oip")
-    wanted = [o.name for o in body.outputs] if body.outputs else list(result.target_names)
-    unknown = [w for w in wanted if w not in result.target_names]
+    known = [*route.model.predictor.target_names, *TRUST_OUTPUTS]
+    wanted = [o.name for o in body.outputs] if body.outputs else known
+    unknown = [w for w in wanted if w not in known]
     if unknown:
-        raise bad_request(f"unknown outputs {unknown}; this model has {list(result.target_names)}")
+        raise bad_request(f"unknown outputs {unknown}; this model has {known}")
+    result = await inference.infer_frames(route, frames, transport="oip")
     n = len(frames)
     outputs = [
         InferOutputTensor(
@@ -80,9 +81,42 @@ async def _infer(name: str, version: str | None, body: InferRequest, request: Re
             data=result.values[:, result.target_names.index(t)].tolist(),
         )
         for t in wanted
+        if t in result.target_names
     ]
-    params = {"sensor": route.sensor} if route.sensor else None
-    return InferResponse(model_name=result.model, model_version=result.version, id=body.id, parameters=params, outputs=outputs)
+    params: dict = {"sensor": route.sensor} if route.sensor else {}
+    trust_tensors, trust_params = _trust_outputs(result.trust, n)
+    outputs += [trust_tensors[t] for t in wanted if t in trust_tensors]
+    params.update(trust_params)
+    return InferResponse(model_name=result.model, model_version=result.version, id=body.id, parameters=params or None, outputs=outputs)
+
+
+# Per-frame trust (tactile.trust) as extra output tensors; a tensor that cannot be computed is left out and the
+# response's parameters say why (ood_unavailable, contact_unavailable), so old checkpoints still answer.
+TRUST_OUTPUTS = ("ood_score", "ood_level", "out_of_range", "contact")
+
+
+def _trust_outputs(trust: list[dict], n: int) -> tuple[dict[str, InferOutputTensor], dict]:
+    tensors: dict[str, InferOutputTensor] = {}
+    params: dict = {}
+    first = trust[0] if trust else {}
+    if first.get("ood_score") is not None:
+        tensors["ood_score"] = InferOutputTensor(name="ood_score", shape=[n], data=[t["ood_score"] for t in trust])
+        tensors["ood_level"] = InferOutputTensor(name="ood_level", shape=[n], datatype="BYTES", data=[t["ood_level"] for t in trust])
+    else:
+        params["ood_unavailable"] = first.get("ood_reason") or "no frames"
+    tensors["out_of_range"] = InferOutputTensor(
+        name="out_of_range", shape=[n], datatype="BYTES", parameters={"format": "comma-separated target names; empty: none"},
+        data=[",".join(t["out_of_range"]) for t in trust],
+    )
+    if first.get("contact") is not None:
+        tensors["contact"] = InferOutputTensor(
+            name="contact", shape=[n], datatype="BOOL", parameters={"basis": first["contact_basis"]}, data=[t["contact"] for t in trust]
+        )
+        if first.get("contact_reason"):
+            params["contact_note"] = first["contact_reason"]
+    else:
+        params["contact_unavailable"] = first.get("contact_reason") or "no frames"
+    return tensors, params
 
 
 @router.post("/v2/models/{name}/infer", response_model=InferResponse, responses=ERRORS)
@@ -112,7 +146,11 @@ async def model_metadata(name: str, registry: RegistryDep, store: StoreDep) -> M
         platform="pytorch_safetensors",
         inputs=[TensorMetadata(name="frames", datatype="BYTES", shape=[-1], parameters={"encoding": "base64 PNG/JPEG"})],
         outputs=[
-            TensorMetadata(name=t, datatype="FP32", shape=[-1], parameters={"unit": predictor.units[t]})
-            for t in predictor.target_names
+            *(TensorMetadata(name=t, datatype="FP32", shape=[-1], parameters={"unit": predictor.units[t]})
+              for t in predictor.target_names),
+            TensorMetadata(name="ood_score", datatype="FP32", shape=[-1], parameters={"optional": True}),
+            TensorMetadata(name="ood_level", datatype="BYTES", shape=[-1], parameters={"optional": True}),
+            TensorMetadata(name="out_of_range", datatype="BYTES", shape=[-1]),
+            TensorMetadata(name="contact", datatype="BOOL", shape=[-1], parameters={"optional": True}),
         ],
     )

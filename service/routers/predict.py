@@ -48,5 +48,6 @@ async def predict(request: Request, registry: RegistryDep, inference: InferenceD
         version=result.version,
         units=result.units,
         predictions=result.predictions,
+        trust=result.trust,
         latency_ms=round(result.latency_ms, 3),
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import json
 
 from fastapi import APIRouter, Request, Response
@@ -17,7 +18,7 @@ from service.errors import ApiError, frame_error, store_error
 from service.registry import Registry, SensorState
 from service.schemas import AUTH_ERRORS, ERRORS, SensorCreate, SensorCreated, SensorInfo, ShiftScore
 from tactile.checkpoint import CheckpointError
-from tactile.frames import FrameError
+from tactile.frames import FrameError, encode_png
 from tactile.preprocess import PreprocessParams
 
 router = APIRouter(tags=["sensors"])
@@ -42,6 +43,7 @@ def _info(record: SensorRecord, state: SensorState | None) -> SensorInfo:
         preprocess_overrides=record.preprocess_overrides,
         notes=record.notes,
         created=record.created,
+        has_reference_frame=bool(getattr(record, "reference_frame", None)),
     )
 
 
@@ -75,19 +77,23 @@ _SENSOR_MULTIPART = {
         "notes": {"type": "string"},
         "replace": {"type": "boolean"},
         "frames": {"type": "array", "items": {"type": "string", "format": "binary"}},
+        "reference_frame": {"type": "string", "format": "binary", "description": "the fingertip touching nothing"},
     },
 }
 
 
-async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[bytes]]:
+async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[bytes], bytes | None]:
     kind = content_kind(request)
     if kind == "json":
         body = await read_json(request, SensorCreate)
         samples = body.sample_frames or []
         if len(samples) > settings.max_sample_frames:
             raise ApiError(413, f"{len(samples)} sample frames; the limit is {settings.max_sample_frames}", code="too_large")
-        return body, decode_base64_frames(samples, settings, where="sample_frames")
-    form = await read_form(request, max_files=settings.max_sample_frames, max_fields=16)
+        reference = None
+        if body.reference_frame is not None:
+            reference = decode_base64_frames([body.reference_frame], settings, where="reference_frame")[0]
+        return body, decode_base64_frames(samples, settings, where="sample_frames"), reference
+    form = await read_form(request, max_files=settings.max_sample_frames + 1, max_fields=16)
     try:
         overrides_text = form_text(form, "preprocess_overrides")
         try:
@@ -106,9 +112,14 @@ async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[
         except ValidationError as e:
             raise validation_error(e) from None
         frames = await form_files(form, "frames", settings.max_frame_bytes)
+        references = await form_files(form, "reference_frame", settings.max_frame_bytes)
+        if len(references) > 1:
+            raise ApiError(422, f"{len(references)} reference_frame parts; send one", code="validation_error")
+        if len(frames) > settings.max_sample_frames:
+            raise ApiError(413, f"{len(frames)} sample frames; the limit is {settings.max_sample_frames}", code="too_large")
     finally:
         await form.close()
-    return body, frames
+    return body, frames, (references[0] if references else None)
 
 
 @router.post(
@@ -123,7 +134,7 @@ async def register_sensor(
 ):
     """Register a fingertip bound to a model reference. With sample frames, the answer carries a
     distribution-shift score of those frames against the model's training data."""
-    body, frames = await _parse_create(request, settings)
+    body, frames, reference = await _parse_create(request, settings)
     if not body.replace:
         try:
             await asyncio.to_thread(store.get_sensor, body.id)
@@ -137,6 +148,15 @@ async def register_sensor(
     _check_overrides(info.checkpoint.get("preprocess") or {}, body.preprocess_overrides)
     shift = None
     shift_error = None
+    reference_text = None
+    if reference is not None:
+        # Stored processed, exactly as the model's input is made for this sensor: the contact flag compares the two.
+        predictor = await _predictor(registry, info.name, info.version)
+        try:
+            processed = await inference.prepare_frames(predictor, body.preprocess_overrides or None, [reference])
+        except ApiError as e:
+            raise ApiError(e.status, f"reference_frame: {e.message}", code=e.code, headers=e.headers) from None
+        reference_text = base64.b64encode(encode_png(processed[0])).decode("ascii")
     if frames:
         predictor = await _predictor(registry, info.name, info.version)
         try:
@@ -153,7 +173,8 @@ async def register_sensor(
             shift = ShiftScore(
                 score=float(result["score"]), level=str(result["level"]), details=result.get("details") or {}, frames=len(frames)
             )
-    record = SensorRecord(id=body.id, model=body.model, preprocess_overrides=body.preprocess_overrides, notes=body.notes)
+    record = SensorRecord(id=body.id, model=body.model, preprocess_overrides=body.preprocess_overrides, notes=body.notes,
+                          reference_frame=reference_text)
     record = await _store_call(store.put_sensor, record)
     registry.poke()
     out = _info(record, None).model_dump()

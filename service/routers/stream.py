@@ -5,7 +5,8 @@ Protocol (also in docs/service.md):
 * One fingertip: every binary message is one frame (PNG/JPEG bytes).
 * A hand: every binary message is ``[1 byte: n][n bytes: sensor id, UTF-8][frame bytes]``.
 * Each frame gets a sequence number ``seq`` (per sensor, per socket, from 0) when it arrives, and one JSON answer
-  ``{"seq", "sensor", "model", "version", <targets...>, "latency_ms", "dropped"}`` or, when that frame cannot be used,
+  ``{"seq", "sensor", "model", "version", <targets...>, "trust", "latency_ms", "dropped"}`` (``trust``: see
+  tactile.trust) or, when that frame cannot be used,
   ``{"seq", "sensor", "error", "code"}``. Answers of one sensor come in ``seq`` order.
 * Each sensor of a socket holds at most ``TACTILE_WS_PENDING_FRAMES`` unprocessed frames; when a new frame arrives and
   the buffer is full the *oldest* is dropped (a controller wants the newest contact state) and ``dropped`` counts the
@@ -257,6 +258,7 @@ class StreamSession:
             "model": result.model,
             "version": result.version,
             **result.predictions[0],
+            "trust": result.trust[0],
             "latency_ms": round(latency * 1000.0, 3),
             "dropped": lane.dropped,
         }

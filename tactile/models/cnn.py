@@ -66,8 +66,12 @@ class SimpleCNN(nn.Module):
         """The last FC layer's activations, before dropout: what the output layer reads."""
         return self.fc(self.conv(x))
 
+    def head_from_features(self, f: torch.Tensor) -> torch.Tensor:
+        """The output layer on :meth:`features` (so a caller that needs both runs the convolutions once)."""
+        return self.out(self.fc_dropout(f))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(self.fc_dropout(self.features(x)))
+        return self.head_from_features(self.features(x))
 
     def param_group(self, group: str) -> list[str]:
         """Parameter names of an unfreezing group: ``head`` (the FC layers) or ``all``."""
