@@ -205,6 +205,7 @@ def verify_cmd(
             try:
                 info = s.resolve(ref)
                 s.verify(info.name, info.version)
+                s.verify_chain(info.name, info.version)
                 results = [{"subject": info.ref, "ok": True, "error": None}]
             except StoreError as exc:
                 results = [{"subject": ref, "ok": False, "error": str(exc)}]

@@ -616,6 +616,45 @@ class ModelStore:
             raise IntegrityError(f"{info.ref}: {WEIGHTS_FILE} changed while being read")
         return data
 
+    def verify_chain(self, name: str, version: str | int) -> None:
+        """An adapter version (manifest with an ``adapter`` section, see docs/store.md) needs its parent: the
+        parent must exist, be a full checkpoint, and have the weights sha256 the adapter was fitted on."""
+        info = self._version_info(name, check_version(version))
+        adapter = info.manifest.get("adapter")
+        if adapter is None:
+            return
+        label = info.ref
+        if not isinstance(adapter, dict) or not info.parent:
+            raise IntegrityError(f"{label}: an adapter version must name its parent (manifest 'parent' and 'adapter')")
+        pname, _, pversion = info.parent.partition(":")
+        try:
+            pinfo = self._version_info(pname, check_version(pversion))
+        except StoreError as exc:
+            raise IntegrityError(f"{label}: its parent {info.parent} is missing: {exc}") from None
+        if isinstance(pinfo.manifest.get("adapter"), dict):
+            raise IntegrityError(f"{label}: its parent {info.parent} is itself an adapter")
+        recorded, actual = adapter.get("parent_sha256"), pinfo.files.get(WEIGHTS_FILE)
+        if recorded != actual:
+            raise IntegrityError(
+                f"{label}: its parent {info.parent} has weights sha256 {str(actual)[:12]}..., but the adapter "
+                f"records {str(recorded)[:12]}...: it was fitted on other weights"
+            )
+
+    def children_of(self, name: str, version: str | int) -> list[str]:
+        """Adapter versions (``name:version``) whose parent is ``name:version``."""
+        ref = f"{check_name(name, 'model name')}:{check_version(version)}"
+        out = []
+        with contextlib.suppress(FileNotFoundError):
+            for d in sorted(p for p in self._models.iterdir() if p.is_dir() and not p.is_symlink()):
+                for v in self._version_numbers(d):
+                    try:
+                        m = self._read_manifest(d / v, f"{d.name}:{v}")
+                    except StoreError:
+                        continue
+                    if m.get("parent") == ref and isinstance(m.get("adapter"), dict):
+                        out.append(f"{d.name}:{v}")
+        return out
+
     def verify_all(self, fix: bool = False) -> list[VerifyResult]:
         """Verify every version of every model, every alias and every sensor record."""
         results: list[VerifyResult] = []
@@ -635,6 +674,7 @@ class ModelStore:
             for v in numbers:
                 try:
                     self.verify(name, v)
+                    self.verify_chain(name, v)
                     results.append(VerifyResult(subject=f"{name}:{v}", ok=True))
                 except StoreError as exc:
                     results.append(VerifyResult(subject=f"{name}:{v}", ok=False, error=str(exc)))
@@ -848,6 +888,12 @@ class ModelStore:
             vdir = d / version
             if not vdir.is_dir():
                 raise NotFoundError(f"model {name!r} has no version {version}")
+            children = self.children_of(name, version)
+            if children:
+                # Not even with force: the adapters would be left with nothing to apply to.
+                raise ConflictError(
+                    f"{name}:{version} is the parent of adapter version(s) {', '.join(children)}; remove them first"
+                )
             aliases, sensors = self.users_of(name, version)
             if (aliases or sensors) and not force:
                 users = [f"alias {a}" for a in aliases] + [f"sensor {s}" for s in sensors]
