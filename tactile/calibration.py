@@ -1,0 +1,816 @@
+"""Calibration: adapting a published model to a new fingertip from a few labelled frames.
+
+A calibration takes a parent version (what the sensor is bound to, or that version's own parent when it is
+itself an adapter), a CSV in the Bristol layout (``sensor_image`` + any of ``pose_z``, ``pose_Rx``, ``pose_Ry``,
+``force_x``, ``force_y``, ``force_z``) and one frame per row, and produces an *adapter*: a few tensors applied
+on top of the parent, never a full copy of it.
+
+- CNN (``simple_cnn``, ``simple_cnn_lite``): candidates that are all closed-form once the frames' features are
+  computed, chosen by k-fold cross-validation on the fitting frames: an affine map of the outputs (per target a
+  row of a T x T matrix plus an offset, ridge-regularised towards the identity: it covers per-target scale and
+  offset and the rotation between two sensors' tilt axes), the same after re-estimating the batch-norm statistics
+  on the new fingertip's frames (AdaBN, no labels used), and a re-fitted output layer (ridge towards the parent's
+  weights) with or without those statistics. The identity (no change) is a candidate too.
+- TacViT: a fresh LoRA adapter (peft) on the attention projections of the parent's (merged) encoder plus the
+  head's last layer, trained by AdamW on the fitting frames within the time budget, then the affine map.
+
+Before/after: a seeded part of the uploaded frames (``holdout``) is held back from everything above. The
+calibration is *better* only when the mean normalised MAE over the labelled targets (each target's MAE divided
+by half its declared range, the units the model regresses in) is lower after than before; "before" is what the
+sensor is served now. Otherwise the result says so and nobody binds it.
+
+Adapter versions are ordinary store versions whose manifest carries an ``adapter`` section (kind, config,
+parent ``name:version`` and the parent's weights sha256) next to the parent's ``checkpoint`` section; their
+``model.safetensors`` holds only the adapter tensors. :func:`load_version` loads either kind of version.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from tactile.checkpoint import CheckpointMeta, load_model, read_manifest, read_weights
+from tactile.frames import FrameError, decode_frame
+from tactile.preprocess import PreprocessParams, preprocess
+from tactile.targets import TargetSpec, target
+
+ADAPTER_FORMAT = 1
+# CSV columns a calibration may label (the Bristol layout's names), and the targets they are.
+CALIBRATION_COLUMNS = {"pose_z": "z", "pose_Rx": "Rx", "pose_Ry": "Ry", "force_x": "Fx", "force_y": "Fy", "force_z": "Fz"}
+# Labels may lie this fraction of a target's declared range beyond either end: a linear output extrapolates a
+# little (the franka fingertip's z reaches 6 mm against a cr-trained model's 1-5 mm), while a label in the wrong
+# unit (m for mm, a force in grams) lands far outside and is refused.
+RANGE_MARGIN = 0.25
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj")
+CNN_ARCHS = ("simple_cnn", "simple_cnn_lite")
+ENV_TEST_HOLD = "TACTILE_CALIBRATION_TEST_HOLD_S"
+
+
+class CalibrationError(ValueError):
+    """Calibration input that cannot be used; the message names the row or file."""
+
+
+class CalibrationCancelled(Exception):
+    """Raised inside a calibration when its caller asked it to stop."""
+
+
+# ----------------------------------------------------------------------------------------------- input
+
+
+@dataclass
+class CalibrationSet:
+    names: list[str]  # frame file names, in CSV row order
+    values: np.ndarray  # (N, T) in units over the parent's targets; NaN where the CSV has no column
+    labelled: tuple[str, ...]  # the parent's targets the CSV labels
+    images: np.ndarray | None = None  # (N, S, S) uint8, preprocessed for the parent
+
+
+def parse_targets_csv(text: str | bytes, spec: TargetSpec, margin: float = RANGE_MARGIN) -> CalibrationSet:
+    """Rows of a Bristol-layout CSV -> names and labels over ``spec``'s targets, every problem naming its row."""
+    if isinstance(text, (bytes, bytearray)):
+        try:
+            text = bytes(text).decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            raise CalibrationError(f"targets CSV is not UTF-8 text ({e})") from None
+    reader = csv.DictReader(io.StringIO(text))
+    columns = [c.strip() for c in (reader.fieldnames or [])]
+    if not columns:
+        raise CalibrationError("targets CSV is empty; expected a header with sensor_image and label columns")
+    reader.fieldnames = columns
+    if "sensor_image" not in columns:
+        raise CalibrationError(f"targets CSV has no 'sensor_image' column (columns: {', '.join(columns)})")
+    present = {CALIBRATION_COLUMNS[c] for c in columns if c in CALIBRATION_COLUMNS}
+    labelled = tuple(t for t in spec.names if t in present)
+    if not labelled:
+        wanted = ", ".join(target(t).column for t in spec.names)
+        raise CalibrationError(f"targets CSV labels none of the model's targets (expected any of: {wanted})")
+    names: list[str] = []
+    seen: dict[str, int] = {}
+    rows = []
+    for i, row in enumerate(reader, start=1):
+        if None in row:
+            raise CalibrationError(f"targets CSV row {i}: more fields than the header has columns")
+        name = (row.get("sensor_image") or "").strip()
+        if not name or "/" in name or "\\" in name or name in (".", ".."):
+            raise CalibrationError(f"targets CSV row {i}: sensor_image {name!r} is not a plain file name")
+        if name in seen:
+            raise CalibrationError(f"targets CSV row {i}: frame {name!r} is already named in row {seen[name]}")
+        seen[name] = i
+        vals = []
+        for t in spec.names:
+            if t not in labelled:
+                vals.append(np.nan)
+                continue
+            col = target(t).column
+            raw = (row.get(col) or "").strip()
+            try:
+                v = float(raw)
+            except ValueError:
+                raise CalibrationError(f"targets CSV row {i} ({name}): {col} = {raw!r} is not a number") from None
+            if not math.isfinite(v):
+                raise CalibrationError(f"targets CSV row {i} ({name}): {col} = {raw!r} is not finite")
+            lo, hi = spec.ranges[t]
+            pad = margin * (hi - lo)
+            if not lo - pad <= v <= hi + pad:
+                raise CalibrationError(
+                    f"targets CSV row {i} ({name}): {col} = {v:g} {target(t).unit} is outside the model's range "
+                    f"[{lo:g}, {hi:g}] (with a margin of {margin:.0%} of it: [{lo - pad:g}, {hi + pad:g}]); "
+                    "check the unit"
+                )
+            vals.append(v)
+        names.append(name)
+        rows.append(vals)
+    if not rows:
+        raise CalibrationError("targets CSV has a header but no rows")
+    return CalibrationSet(names, np.asarray(rows, np.float32).reshape(len(rows), len(spec.names)), labelled)
+
+
+def prepare_set(csv_text: str | bytes, frames: dict[str, bytes], meta: CheckpointMeta, overrides: dict | None = None,
+                *, min_frames: int = 10, max_frames: int = 1000, max_side: int = 4096,
+                max_bytes: int = 8 * 1024 * 1024) -> CalibrationSet:
+    """Validate an upload (CSV + ``{file name: bytes}``) against the parent and preprocess every frame.
+
+    Every row needs its frame and every frame its row; each frame must decode and fit the sensor's preprocessing.
+    """
+    cal = parse_targets_csv(csv_text, meta.targets)
+    missing = [(i, n) for i, n in enumerate(cal.names, start=1) if n not in frames]
+    if missing:
+        i, n = missing[0]
+        more = f" (and {len(missing) - 1} more rows)" if len(missing) > 1 else ""
+        raise CalibrationError(f"targets CSV row {i} names frame {n!r}, which was not uploaded{more}")
+    extra = sorted(set(frames) - set(cal.names))
+    if extra:
+        more = f" (and {len(extra) - 1} more)" if len(extra) > 1 else ""
+        raise CalibrationError(f"frame {extra[0]!r} was uploaded but no row of the targets CSV names it{more}")
+    if len(cal.names) < min_frames:
+        raise CalibrationError(f"{len(cal.names)} labelled frames; a calibration needs at least {min_frames}")
+    if len(cal.names) > max_frames:
+        raise CalibrationError(f"{len(cal.names)} labelled frames; a calibration takes at most {max_frames}")
+    params = meta.preprocess.with_overrides(**overrides) if overrides else meta.preprocess
+    images = np.empty((len(cal.names), params.size, params.size), np.uint8)
+    for k, name in enumerate(cal.names):
+        try:
+            images[k] = preprocess(decode_frame(frames[name], max_side=max_side, max_bytes=max_bytes), params)
+        except FrameError as e:
+            raise CalibrationError(f"frame {name!r} (row {k + 1}): {e}") from None
+    cal.images = images
+    return cal
+
+
+def read_bristol_dir(root: str | Path, n: int | None = None, seed: int | None = None) -> tuple[bytes, dict[str, bytes]]:
+    """A Bristol-layout folder (targets_images.csv + processed_images/) -> (CSV bytes, {file: bytes}).
+
+    ``n`` keeps the first N rows, or a seeded random N when ``seed`` is given; the CSV is rewritten with only those
+    rows, so what is uploaded is exactly what is used."""
+    root = Path(root)
+    csv_path = root / "targets_images.csv"
+    if not csv_path.is_file():
+        found = sorted(root.glob("targets*.csv"))
+        if not found:
+            raise CalibrationError(f"{root}: no targets_images.csv")
+        csv_path = found[0]
+    image_dir = root / "processed_images"
+    if not image_dir.is_dir():
+        image_dir = root / "images"
+    if not image_dir.is_dir():
+        raise CalibrationError(f"{root}: no processed_images/ folder")
+    with csv_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        header = reader.fieldnames or []
+        rows = list(reader)
+    if n is not None and n < len(rows):
+        if seed is None:
+            rows = rows[:n]
+        else:
+            keep = np.sort(np.random.default_rng(seed).choice(len(rows), n, replace=False))
+            rows = [rows[i] for i in keep]
+    out = io.StringIO()
+    w = csv.DictWriter(out, fieldnames=header, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    frames = {}
+    for r in rows:
+        p = image_dir / r.get("sensor_image", "")
+        if p.is_file():  # a missing frame is reported by prepare_set, naming its row
+            frames[p.name] = p.read_bytes()
+    return out.getvalue().encode(), frames
+
+
+# ----------------------------------------------------------------------------------------------- the adapted model
+
+
+def _torch():
+    import torch
+
+    return torch
+
+
+def _bn_names(model) -> list[str]:
+    torch = _torch()
+    return [n for n, m in model.named_modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+
+
+def _last_linear(model, arch: str) -> str:
+    return "out" if arch in CNN_ARCHS else f"head.{len(model.head) - 1}"
+
+
+def adapt_model(base, arch: str, config: dict, tensors: dict | None = None):
+    """Apply an adapter (``config`` + ``tensors``) to a freshly loaded parent model, in place; returns the model.
+
+    The result is still the parent's architecture (adapters are merged), except for an unmerged LoRA adapter,
+    which stays as peft modules until :func:`merge_adapter` (``merge=False`` is what the tests compare against).
+    """
+    torch = _torch()
+    tensors = dict(tensors or {})
+    if config.get("format") != ADAPTER_FORMAT:
+        raise CalibrationError(f"adapter format {config.get('format')!r} is not supported (this code reads {ADAPTER_FORMAT})")
+    sd = base.state_dict()
+    if config.get("bn_stats"):
+        for bn in _bn_names(base):
+            for stat in ("running_mean", "running_var"):
+                k = f"{bn}.{stat}"
+                if k not in tensors:
+                    raise CalibrationError(f"adapter lacks tensor {k!r}")
+                if tuple(tensors[k].shape) != tuple(sd[k].shape):
+                    raise CalibrationError(f"adapter tensor {k!r} has shape {tuple(tensors[k].shape)}, expected {tuple(sd[k].shape)}")
+                sd[k].copy_(tensors.pop(k))
+    if config.get("lora"):
+        _inject_lora(base, config["lora"])
+        lora_sd = {k[len("lora."):]: v for k, v in list(tensors.items()) if k.startswith("lora.")}
+        for k in lora_sd:
+            tensors.pop("lora." + k)
+        own = {n: p for n, p in base.encoder.named_parameters() if "lora_" in n}
+        if set(own) != set(lora_sd):
+            missing = sorted(set(own) - set(lora_sd))[:1]
+            unexpected = sorted(set(lora_sd) - set(own))[:1]
+            raise CalibrationError(f"adapter LoRA tensors do not fit the parent (missing {missing}, unexpected {unexpected})")
+        with torch.no_grad():
+            for n, p in own.items():
+                if tuple(p.shape) != tuple(lora_sd[n].shape):
+                    raise CalibrationError(f"adapter tensor 'lora.{n}' has shape {tuple(lora_sd[n].shape)}, expected {tuple(p.shape)}")
+                p.copy_(lora_sd[n])
+    last = _last_linear(base, arch)
+    if config.get("head"):
+        for part in ("weight", "bias"):
+            k = f"{last}.{part}"
+            if k not in tensors or tuple(tensors[k].shape) != tuple(sd[k].shape):
+                raise CalibrationError(f"adapter tensor {k!r} is missing or has the wrong shape")
+            sd[k].copy_(tensors.pop(k))
+    if config.get("affine"):
+        w, b = tensors.pop("affine.weight", None), tensors.pop("affine.bias", None)
+        t = base.num_targets
+        if w is None or b is None or tuple(w.shape) != (t, t) or tuple(b.shape) != (t,):
+            raise CalibrationError(f"adapter affine map must be affine.weight ({t}, {t}) and affine.bias ({t},)")
+        # y' = W y + b on the normalised outputs folds into the last linear layer: exact, and nothing extra to run.
+        lin = base.get_submodule(last)
+        with torch.no_grad():
+            lin.weight.copy_(w.to(lin.weight.dtype) @ lin.weight)
+            lin.bias.copy_(w.to(lin.bias.dtype) @ lin.bias + b.to(lin.bias.dtype))
+    if tensors:
+        raise CalibrationError(f"adapter has tensors this configuration does not use: {sorted(tensors)[:3]}")
+    return base.eval()
+
+
+def _inject_lora(model, lora: dict) -> None:
+    """A fresh LoRA adapter (peft) on the (merged) TacViT encoder's attention projections."""
+    from peft import LoraConfig, LoraModel
+
+    if getattr(model, "has_lora", False):
+        model.merge_lora()  # the parent's own adapters first: the fresh one goes on the merged encoder
+    cfg = LoraConfig(r=int(lora["r"]), lora_alpha=int(lora["alpha"]), lora_dropout=0.0,
+                     target_modules=list(lora.get("targets", LORA_TARGETS)))
+    model.encoder = LoraModel(model.encoder, cfg, "calibration")
+
+
+def merge_adapter(model):
+    """Fold an injected LoRA adapter into the encoder weights (peft ``merge_and_unload``)."""
+    from peft import LoraModel
+
+    if isinstance(getattr(model, "encoder", None), LoraModel):
+        model.encoder = model.encoder.merge_and_unload()
+        model.config["lora_merged"] = True
+    return model
+
+
+def is_adapter(manifest: dict) -> bool:
+    return isinstance(manifest.get("adapter"), dict)
+
+
+def load_version(store, name: str, version: str, merge: bool = True):
+    """(model, meta, manifest) of a store version: a full checkpoint, or its parent with the adapter applied.
+
+    Every file is read once and verified in memory (sha256), the parent's hash is checked against what the
+    adapter recorded, so an adapter is never applied to a parent other than the one it was fitted on."""
+    from model_store.errors import IntegrityError
+
+    manifest = store.manifest(name, version)
+    weights = store.weights_bytes(name, version)
+    if not is_adapter(manifest):
+        meta = read_manifest(manifest)
+        return load_model(weights, meta), meta, manifest
+    ad = manifest["adapter"]
+    parent = manifest.get("parent") or ad.get("parent")
+    pname, _, pversion = str(parent).partition(":")
+    pmanifest = store.manifest(pname, pversion)
+    if is_adapter(pmanifest):
+        raise IntegrityError(f"{name}:{version}: its parent {parent} is itself an adapter; adapters sit on full checkpoints")
+    psha = pmanifest.get("files", {}).get("model.safetensors")
+    if psha != ad.get("parent_sha256"):
+        raise IntegrityError(
+            f"{name}:{version}: parent {parent} has weights sha256 {str(psha)[:12]}..., but the adapter was fitted on "
+            f"{str(ad.get('parent_sha256'))[:12]}...; refused"
+        )
+    pmeta = read_manifest(pmanifest)
+    base = load_model(store.weights_bytes(pname, pversion), pmeta)
+    model = adapt_model(base, pmeta.arch, ad.get("config") or {}, read_weights(weights))
+    if merge:
+        merge_adapter(model)
+    return model, read_manifest(manifest), manifest
+
+
+def validate_adapter(store) -> Callable[[Path, dict], None]:
+    """A store ``publish(validate=...)`` hook for adapter versions: the adapter applies to its parent and the result
+    gives finite outputs of the right shape for a blank frame."""
+
+    def check(weights_path: Path, manifest: dict) -> None:
+        torch = _torch()
+        ad = manifest["adapter"]
+        pname, _, pversion = str(manifest.get("parent")).partition(":")
+        pmanifest = store.manifest(pname, pversion)
+        if pmanifest.get("files", {}).get("model.safetensors") != ad.get("parent_sha256"):
+            raise CalibrationError(f"parent {manifest.get('parent')} does not have the weights the adapter was fitted on")
+        pmeta = read_manifest(pmanifest)
+        model = adapt_model(load_model(store.weights_path(pname, pversion), pmeta), pmeta.arch, ad.get("config") or {},
+                            read_weights(weights_path))
+        merge_adapter(model)
+        s = pmeta.preprocess.size
+        with torch.inference_mode():
+            out = model(torch.zeros(1, 1, s, s))
+        if tuple(out.shape) != (1, len(pmeta.targets.names)) or not bool(torch.isfinite(out).all()):
+            raise CalibrationError("the adapted model gives no finite output of the right shape for a blank frame")
+
+    return check
+
+
+# ----------------------------------------------------------------------------------------------- fitting
+
+
+@dataclass
+class CalibrationOptions:
+    seed: int = 0
+    holdout: float = 0.25  # fraction of the uploaded frames held back for before/after
+    folds: int = 5  # cross-validation folds choosing among the CNN candidates
+    time_budget_s: float = 300.0
+    lora_rank: int = 4
+    lora_epochs: int = 60
+    lr: float = 1e-3
+    batch_size: int = 16
+
+
+@dataclass
+class CalibrationResult:
+    config: dict  # the adapter's configuration (goes into the manifest)
+    tensors: dict  # the adapter's tensors (go into model.safetensors)
+    before: dict[str, float]  # held-back MAE per labelled target, in units, of what the sensor is served now
+    after: dict[str, float]
+    score_before: float  # mean normalised MAE over the labelled targets
+    score_after: float
+    fit_frames: int
+    heldout_frames: int
+    method: str
+    candidates: dict[str, float] = field(default_factory=dict)  # method -> cross-validated score
+    seconds: float = 0.0
+
+    @property
+    def improved(self) -> bool:
+        return self.score_after < self.score_before
+
+    def metrics(self) -> dict:
+        return {
+            "before": self.before, "after": self.after, "score_before": self.score_before,
+            "score_after": self.score_after, "score": "mean over the labelled targets of MAE / half the target's range",
+            "fit_frames": self.fit_frames, "heldout_frames": self.heldout_frames, "method": self.method,
+            "candidates": self.candidates, "seconds": round(self.seconds, 1),
+        }
+
+
+class _Progress:
+    """Progress in [0, 1] and an ETA from the rate so far; cancellation and the time budget are checked here."""
+
+    def __init__(self, report, should_stop, budget_s):
+        self.report, self.should_stop, self.budget = report, should_stop, budget_s
+        self.t0 = time.monotonic()
+        self.last = -1.0
+
+    def __call__(self, fraction: float, stage: str) -> None:
+        if self.should_stop is not None and self.should_stop():
+            raise CalibrationCancelled("cancelled")
+        elapsed = time.monotonic() - self.t0
+        if elapsed > self.budget:
+            raise TimeoutError(f"the calibration ran past its time budget of {self.budget:.0f} s")
+        fraction = min(1.0, max(0.0, fraction))
+        if self.report is not None and (fraction - self.last >= 0.01 or fraction >= 1.0):
+            eta = elapsed / fraction * (1 - fraction) if fraction > 0.02 else None
+            self.report(fraction, None if eta is None else round(eta, 1), stage)
+            self.last = fraction
+
+    def left(self) -> float:
+        return self.budget - (time.monotonic() - self.t0)
+
+
+def _predict_norm(model, images: np.ndarray, batch: int = 64) -> np.ndarray:
+    torch = _torch()
+    from tactile.preprocess import to_tensor
+
+    outs = []
+    with torch.inference_mode():
+        for i in range(0, len(images), batch):
+            outs.append(model(to_tensor(images[i:i + batch])).float().numpy())
+    return np.concatenate(outs).astype(np.float64)
+
+
+def _features(model, images: np.ndarray, batch: int = 64) -> np.ndarray:
+    torch = _torch()
+    from tactile.preprocess import to_tensor
+
+    outs = []
+    with torch.inference_mode():
+        for i in range(0, len(images), batch):
+            outs.append(model.features(to_tensor(images[i:i + batch])).float().numpy())
+    return np.concatenate(outs).astype(np.float64)
+
+
+def norm_score(pred_units: np.ndarray, values: np.ndarray, spec: TargetSpec, labelled) -> tuple[float, dict[str, float]]:
+    """(mean normalised MAE over ``labelled``, per-target MAE in units)."""
+    scale = spec.scale()
+    per, norm = {}, []
+    for j, t in enumerate(spec.names):
+        if t not in labelled:
+            continue
+        ok = np.isfinite(values[:, j])
+        mae = float(np.mean(np.abs(pred_units[ok, j] - values[ok, j])))
+        per[t] = mae
+        norm.append(mae / float(scale[j]))
+    return float(np.mean(norm)), per
+
+
+def _ridge_towards(X: np.ndarray, y: np.ndarray, prior: np.ndarray, lam: float) -> tuple[np.ndarray, float]:
+    """min ||X w + b - y||^2 + lam ||w - prior||^2 (b free), in the dual when X is wide."""
+    xm, ym = X.mean(0), y.mean()
+    Xc = X - xm
+    r = (y - ym) - Xc @ prior
+    n, d = Xc.shape
+    if d > n:
+        w = prior + Xc.T @ np.linalg.solve(Xc @ Xc.T + lam * np.eye(n), r)
+    else:
+        w = prior + np.linalg.solve(Xc.T @ Xc + lam * np.eye(d), Xc.T @ r)
+    return w, float(ym - xm @ w)
+
+
+def _fit_linear(X: np.ndarray, Y: np.ndarray, prior_w: np.ndarray, prior_b: np.ndarray, lam: float):
+    """Per labelled target column, ridge towards the prior row; unlabelled targets keep the prior."""
+    T = Y.shape[1]
+    W, b = prior_w.copy(), prior_b.copy()
+    for t in range(T):
+        ok = np.isfinite(Y[:, t])
+        if ok.sum() < 2:
+            continue
+        W[t], b[t] = _ridge_towards(X[ok], Y[ok, t], prior_w[t], lam)
+    return W, b
+
+
+def _cv_mae(X, Y, prior_w, prior_b, lam, folds, scale_norm) -> float:
+    """Cross-validated mean normalised MAE of a linear fit of Y (normalised targets) on X."""
+    n = len(X)
+    idx = np.arange(n)
+    errs = np.full(Y.shape, np.nan)
+    for k in range(folds):
+        val = idx[k::folds]
+        tr = np.setdiff1d(idx, val)
+        W, b = _fit_linear(X[tr], Y[tr], prior_w, prior_b, lam)
+        errs[val] = np.abs(X[val] @ W.T + b - Y[val])
+    cols = [t for t in range(Y.shape[1]) if np.isfinite(Y[:, t]).any()]
+    return float(np.mean([np.nanmean(errs[:, t]) for t in cols])) * scale_norm
+
+
+def _adabn(model, images: np.ndarray, batch: int = 64) -> None:
+    """Re-estimate every batch-norm layer's statistics on ``images`` (cumulative average, no labels)."""
+    torch = _torch()
+    from tactile.preprocess import to_tensor
+
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+        m.train()
+    with torch.no_grad():
+        for i in range(0, len(images), batch):
+            model(to_tensor(images[i:i + batch]))
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    model.eval()
+
+
+LAMBDAS_AFFINE = (1e-3, 1e-2, 1e-1, 1.0)
+LAMBDAS_HEAD = (0.003, 0.03, 0.3, 3.0, 30.0)
+
+
+def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
+    """Choose and fit the CNN adapter on the fitting frames (Y normalised, NaN unlabelled)."""
+    import copy
+
+    torch = _torch()
+    T = Y.shape[1]
+    eye, zero = np.eye(T), np.zeros(T)
+    folds = max(2, min(options.folds, len(images) // 2))
+    base = base_loader()
+    last = base.get_submodule(_last_linear(base, meta.arch))
+    w0 = last.weight.detach().double().numpy()
+    b0 = last.bias.detach().double().numpy()
+    variants = {"parent": base}
+    progress(0.05, "features")
+    bn = copy.deepcopy(base)
+    _adabn(bn, images)
+    variants["bn"] = bn
+    cand: dict[str, tuple[float, Any]] = {}
+    for k, (vname, model) in enumerate(variants.items()):
+        F = _features(model, images)
+        P = F @ w0.T + b0
+        progress(0.15 + 0.3 * k, f"candidates ({vname})")
+        prefix = "" if vname == "parent" else "bn+"
+        if vname == "parent":
+            errs = np.abs(P - Y)
+            cand["identity"] = (float(np.mean([np.nanmean(errs[:, t]) for t in range(T) if np.isfinite(Y[:, t]).any()])), None)
+        else:
+            errs = np.abs(P - Y)
+            cand["bn"] = (float(np.mean([np.nanmean(errs[:, t]) for t in range(T) if np.isfinite(Y[:, t]).any()])),
+                          ("bn", None, None))
+        for lam in LAMBDAS_AFFINE:
+            s = _cv_mae(P, Y, eye, zero, lam * len(P), folds, 1.0)
+            cand[f"{prefix}affine(l={lam:g})"] = (s, (vname, "affine", lam))
+        scale = float(np.mean(np.sum((F - F.mean(0)) ** 2, 1)))  # lambda relative to the features' own spread
+        for lam in LAMBDAS_HEAD:
+            s = _cv_mae(F, Y, w0, b0, lam * scale, folds, 1.0)
+            cand[f"{prefix}head(l={lam:g})"] = (s, (vname, "head", lam * scale))
+    best = min(cand, key=lambda k: cand[k][0])
+    scores = {k: round(v[0], 5) for k, v in cand.items()}
+    progress(0.8, "fitting " + best)
+    choice = cand[best][1]
+    tensors: dict = {}
+    config = {"format": ADAPTER_FORMAT, "kind": "cnn", "bn_stats": False, "head": False, "affine": False}
+    if choice is None:
+        return config, tensors, best, scores
+    vname, what, lam = choice
+    model = variants[vname]
+    F = _features(model, images)
+    if vname == "bn":
+        config["bn_stats"] = True
+        sd = model.state_dict()
+        for n in _bn_names(model):
+            for stat in ("running_mean", "running_var"):
+                tensors[f"{n}.{stat}"] = sd[f"{n}.{stat}"].detach().clone().contiguous()
+    if what == "affine":
+        P = F @ w0.T + b0
+        W, b = _fit_linear(P, Y, eye, zero, lam * len(P))
+        config["affine"] = True
+        tensors["affine.weight"] = torch.tensor(W, dtype=torch.float32)
+        tensors["affine.bias"] = torch.tensor(b, dtype=torch.float32)
+    elif what == "head":
+        W, b = _fit_linear(F, Y, w0, b0, lam)
+        config["head"] = True
+        name = _last_linear(model, meta.arch)
+        tensors[f"{name}.weight"] = torch.tensor(W, dtype=torch.float32).contiguous()
+        tensors[f"{name}.bias"] = torch.tensor(b, dtype=torch.float32).contiguous()
+    return config, tensors, best, scores
+
+
+def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
+    """A fresh LoRA adapter plus the head's last layer by AdamW on the fitting frames, then the affine map."""
+    torch = _torch()
+    from tactile.preprocess import to_tensor
+
+    model = base_loader()
+    lora = {"r": options.lora_rank, "alpha": 2 * options.lora_rank, "targets": list(LORA_TARGETS)}
+    _inject_lora(model, lora)
+    last = _last_linear(model, meta.arch)
+    for n, p in model.named_parameters():
+        p.requires_grad_("lora_" in n or n.startswith(last + "."))
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
+    x_all = to_tensor(images)
+    y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
+    mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
+    g = torch.Generator().manual_seed(options.seed)
+    t0 = time.monotonic()
+    epochs = options.lora_epochs
+    for ep in range(epochs):
+        model.train()
+        perm = torch.randperm(len(x_all), generator=g)
+        for i in range(0, len(perm), options.batch_size):
+            b = perm[i:i + options.batch_size]
+            loss = (((model(x_all[b]) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        progress(0.05 + 0.8 * (ep + 1) / epochs, f"LoRA epoch {ep + 1}/{epochs}")
+        per_epoch = (time.monotonic() - t0) / (ep + 1)
+        if progress.left() < 2 * per_epoch + 10:  # leave time for the affine fit and the before/after check
+            break
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    lora_sd = {f"lora.{n}": p.detach().clone().contiguous() for n, p in model.encoder.named_parameters() if "lora_" in n}
+    sd = model.state_dict()
+    tensors = {**lora_sd, f"{last}.weight": sd[f"{last}.weight"].clone(), f"{last}.bias": sd[f"{last}.bias"].clone()}
+    P = _predict_norm(model, images)
+    T = Y.shape[1]
+    W, b = _fit_linear(P, Y, np.eye(T), np.zeros(T), 1e-2 * len(P))
+    tensors["affine.weight"] = torch.tensor(W, dtype=torch.float32)
+    tensors["affine.bias"] = torch.tensor(b, dtype=torch.float32)
+    config = {"format": ADAPTER_FORMAT, "kind": "lora", "bn_stats": False, "head": True, "affine": True, "lora": lora,
+              "epochs": ep + 1}
+    return config, tensors, f"lora(r={options.lora_rank})+head+affine", {}
+
+
+def split_heldout(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded (fit, held-back) indices; at least 3 frames on each side."""
+    perm = np.random.default_rng(seed).permutation(n)
+    k = min(n - 3, max(3, int(round(n * fraction))))
+    return np.sort(perm[k:]), np.sort(perm[:k])
+
+
+def calibrate(base_loader: Callable[[], Any], meta: CheckpointMeta, current, cal: CalibrationSet,
+              options: CalibrationOptions | None = None, report=None, should_stop=None) -> CalibrationResult:
+    """Fit an adapter for ``cal`` on a parent (``base_loader()`` builds a fresh copy of it, with ``meta``).
+
+    ``current`` is the model the sensor is served now (the "before"; the parent itself when the sensor is not
+    calibrated). ``report(progress, eta_s, stage)`` is called as it goes; ``should_stop()`` cancels it.
+    """
+    options = options or CalibrationOptions()
+    progress = _Progress(report, should_stop, options.time_budget_s)
+    t0 = time.monotonic()
+    torch = _torch()
+    torch.manual_seed(options.seed)
+    spec = meta.targets
+    fit, held = split_heldout(len(cal.names), options.holdout, options.seed)
+    Y = np.asarray(spec.normalise(cal.values), np.float64)
+    progress(0.0, "starting")
+    sub = _Progress(lambda f, eta, s: progress(0.02 + 0.83 * f, s) if report else None, should_stop, options.time_budget_s)
+    sub.t0 = progress.t0
+    if meta.arch in CNN_ARCHS:
+        config, tensors, method, cands = _fit_cnn(base_loader, meta, cal.images[fit], Y[fit], options, sub)
+    elif meta.arch.startswith("tacvit"):
+        config, tensors, method, cands = _fit_tacvit(base_loader, meta, cal.images[fit], Y[fit], options, sub)
+    else:
+        raise CalibrationError(f"no calibration method for architecture {meta.arch!r}")
+    progress(0.9, "before/after on the held-back frames")
+    adapted = merge_adapter(adapt_model(base_loader(), meta.arch, config, {k: v.clone() for k, v in tensors.items()}))
+    vals = cal.values[held]
+    before = spec.denormalise(_predict_norm(current, cal.images[held]))
+    after = spec.denormalise(_predict_norm(adapted, cal.images[held]))
+    sb, pb = norm_score(before, vals, spec, cal.labelled)
+    sa, pa = norm_score(after, vals, spec, cal.labelled)
+    progress(1.0, "done")
+    return CalibrationResult(config, tensors, pb, pa, sb, sa, len(fit), len(held), method, cands,
+                             time.monotonic() - t0)
+
+
+# ----------------------------------------------------------------------------------------------- against a store
+
+
+def adapter_name(sensor_id: str) -> str:
+    """The store model a sensor's calibrations are published under (one version per successful calibration)."""
+    import hashlib
+
+    name = f"cal-{sensor_id}"
+    return name if len(name) <= 64 else f"cal-{hashlib.sha256(sensor_id.encode()).hexdigest()[:24]}"
+
+
+def calibration_parent(store, ref: str) -> tuple[str, str]:
+    """The full checkpoint a sensor bound to ``ref`` is calibrated on: the version itself, or its parent when the
+    version is an adapter (so adapters never stack)."""
+    info = store.resolve(ref)
+    if is_adapter(info.manifest):
+        pname, _, pversion = str(info.parent).partition(":")
+        return pname, pversion
+    return info.name, info.version
+
+
+def calibrate_sensor(store, sensor_id: str, csv_text: bytes | str, frames: dict[str, bytes],
+                     options: CalibrationOptions | None = None, report=None, should_stop=None,
+                     on_published=None, min_frames: int = 10, max_frames: int = 1000) -> dict:
+    """Calibrate a registered sensor: validate, fit, and when it helps publish the adapter and bind the sensor.
+
+    Returns ``{"status": "succeeded" | "failed", "metrics", "model", "error"}``. The sensor's record keeps its
+    earlier binding in ``previous_model`` (for a rollback). ``on_published(ref)`` is called between publishing and
+    binding, so a caller that is killed there can tell an unbound adapter from a bound one.
+    """
+    from model_store import SensorRecord
+
+    record = store.get_sensor(sensor_id)
+    pname, pversion = calibration_parent(store, record.model)
+    pinfo = store.resolve(f"{pname}:{pversion}")
+    pmeta = read_manifest(pinfo.manifest)
+    cal = prepare_set(csv_text, frames, pmeta, record.preprocess_overrides or None,
+                      min_frames=min_frames, max_frames=max_frames)
+    parent_bytes = store.weights_bytes(pname, pversion)
+    cur = store.resolve(record.model)
+    current, _, _ = load_version(store, cur.name, cur.version)
+    result = calibrate(lambda: load_model(parent_bytes, pmeta), pmeta, current, cal, options, report, should_stop)
+    out = {"metrics": result.metrics(), "model": None, "error": None}
+    if not result.improved:
+        out.update(status="failed", error=(
+            f"the calibration does not help: held-back score {result.score_after:.4f} after vs "
+            f"{result.score_before:.4f} before (mean normalised MAE); the sensor keeps {record.model}"))
+        return out
+    from safetensors.torch import save
+
+    checkpoint = pmeta.model_dump(mode="json")
+    checkpoint["metrics"] = {"val_mae": result.after, "val_frames": result.heldout_frames, "calibration": result.metrics()}
+    checkpoint["provenance"] = {**checkpoint.get("provenance", {}), "parent": f"{pname}:{pversion}",
+                                "calibration": {"sensor": sensor_id, "frames": len(cal.names),
+                                                "seed": (options or CalibrationOptions()).seed}}
+    manifest = {"checkpoint": checkpoint, "adapter": {
+        "format": ADAPTER_FORMAT, "kind": result.config["kind"], "parent": f"{pname}:{pversion}",
+        "parent_sha256": pinfo.files["model.safetensors"], "sensor": sensor_id, "config": result.config}}
+    fresh = store.get_sensor(sensor_id)
+    if not result.tensors:
+        # The parent alone beats the sensor's current adapter: bind the parent itself, no new version needed.
+        store.put_sensor(SensorRecord(**{**fresh.model_dump(), "model": f"{pname}:{pversion}", "previous_model": fresh.model}))
+        out.update(status="succeeded", model=f"{pname}:{pversion}")
+        return out
+    blob = save({k: v.contiguous() for k, v in result.tensors.items()},
+                metadata={"format": "pt", "adapter": result.config["kind"]})
+    info = store.publish(adapter_name(sensor_id), blob, manifest, parent=f"{pname}:{pversion}",
+                         aliases=("latest",), validate=validate_adapter(store))
+    if on_published is not None:
+        on_published(info.ref)
+    fresh = store.get_sensor(sensor_id)
+    store.put_sensor(SensorRecord(**{**fresh.model_dump(), "model": info.ref, "previous_model": fresh.model}))
+    out.update(status="succeeded", model=info.ref)
+    return out
+
+
+def run_job(store_root: str, job_id: str, time_budget_s: float = 300.0, min_frames: int = 10,
+            max_frames: int = 1000, niceness: int = 10, threads: int = 1) -> None:
+    """Run one stored calibration job to its end (the body of the service's worker process).
+
+    Lowers its own priority and uses ``threads`` torch threads, so a serving process on the same cores keeps its
+    latency. Progress, the result or the error go to the job's record; nothing is left half-done in the store
+    (publishing is atomic, and the sensor is re-bound only after the adapter is published).
+    """
+    import os
+
+    from model_store import ModelStore
+    from model_store.calibrations import CalibrationJobs
+
+    if niceness:
+        try:
+            os.nice(niceness)
+        except OSError:
+            pass
+    torch = _torch()
+    torch.set_num_threads(max(1, threads))
+    jobs = CalibrationJobs(store_root)
+    store = ModelStore(store_root)
+    rec = jobs.update(job_id, status="running", stage="loading", pid=os.getpid())
+    if rec["status"] != "running":
+        return  # cancelled before it started
+    cancelled = [False]
+
+    def report(progress, eta, stage):
+        r = jobs.update(job_id, progress=round(float(progress), 3), eta_s=eta, stage=stage)
+        cancelled[0] = r["status"] == "cancelled"
+
+    try:
+        # Test hook: hold the job in ``running`` for this long (cancellation still works), so a test can act on a
+        # running job without racing it; unset in normal use.
+        hold_until = time.monotonic() + float(os.environ.get(ENV_TEST_HOLD, "0") or 0)
+        while time.monotonic() < hold_until:
+            report(0.0, None, "held (test hook)")
+            if cancelled[0]:
+                raise CalibrationCancelled("cancelled")
+            time.sleep(0.05)
+        csv_bytes, frames = jobs.inputs(job_id)
+        out = calibrate_sensor(
+            store, rec["sensor"], csv_bytes, frames,
+            CalibrationOptions(seed=int(rec.get("seed") or 0), time_budget_s=time_budget_s),
+            report=report, should_stop=lambda: cancelled[0],
+            on_published=lambda ref: jobs.update(job_id, model=ref, stage="binding"),
+            min_frames=min_frames, max_frames=max_frames)
+        jobs.update(job_id, status=out["status"], metrics=out["metrics"], model=out["model"], error=out["error"],
+                    progress=1.0, eta_s=0.0, stage="done")
+    except CalibrationCancelled:
+        jobs.update(job_id, status="cancelled", stage="cancelled")
+    except Exception as e:  # the job's error, for its record; the process itself ends normally
+        jobs.update(job_id, status="failed", error=f"{type(e).__name__}: {e}" if not str(e) else str(e), stage="failed")
+    if jobs.get(job_id)["status"] in ("succeeded", "failed", "cancelled"):
+        jobs.drop_inputs(job_id)
