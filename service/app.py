@@ -18,7 +18,8 @@ from service.logs import get_logger
 from service.metrics import Metrics
 from service.middleware import AdmissionMiddleware, BodyLimitMiddleware, MetricsMiddleware
 from service.registry import Registry
-from service.routers import health, metrics, models, oip, predict, sensors, stream
+from service.calibration import CalibrationManager
+from service.routers import calibrations, health, metrics, models, oip, predict, sensors, stream
 from service.seed import seed_store_if_empty
 from service.settings import Settings
 
@@ -37,6 +38,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.store = store
         app.state.registry = registry
         app.state.inference = inference
+        # Calibration jobs run in a worker process; after one ends the registry reloads the sensor's binding.
+        app.state.calibrations = CalibrationManager(store, settings, on_change=registry.poke)
         log.info(
             "starting",
             extra={"store": str(store.root), "api_key_configured": settings.api_key_configured, "precision": settings.precision},
@@ -44,9 +47,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if not settings.api_key_configured:
             log.warning("no TACTILE_API_KEY set: uploads, alias moves and sensor registration are disabled")
         registry.start(seed=lambda: seed_store_if_empty(store, settings.default_model_dir, settings.default_model_name))
+        app.state.calibrations.start()
         try:
             yield
         finally:
+            await app.state.calibrations.stop()
             await registry.stop()
             inference.close()
 
@@ -59,7 +64,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = app_metrics
     install_error_handlers(app)
-    for r in (health.router, oip.router, models.router, sensors.router, predict.router, stream.router, metrics.router):
+    for r in (health.router, oip.router, models.router, sensors.router, calibrations.router, predict.router, stream.router,
+              metrics.router):
         app.include_router(r)
     # Outermost last: metrics + last-resort 500 wrap the door's load shedding, then the body limit, then the routes.
     app.add_middleware(BodyLimitMiddleware, settings=settings)

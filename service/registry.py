@@ -402,10 +402,12 @@ class Registry:
         torch.set_num_threads(self.settings.torch_threads)  # process-wide; the same value for every model
         # The bytes are read once and verified in memory (sha256 + header): what is loaded is what was checked,
         # even if the file were swapped between the check and the load.
-        weights = self.store.weights_bytes(name, version)
-        manifest = self.store.manifest(name, version)
-        predictor = Predictor.from_files(weights, manifest, precision=self.settings.precision,
-                                         channels_last=self.settings.channels_last, compile=self.settings.compile)
+        # A calibration adapter is its parent with the adapter applied and merged (tactile.calibration).
+        from tactile.calibration import load_version
+
+        model, meta, manifest = load_version(self.store, name, version)
+        predictor = Predictor(model, meta, precision=self.settings.precision,
+                              channels_last=self.settings.channels_last, compile=self.settings.compile)
         predictor.warmup()
         return predictor, manifest, time.perf_counter() - t0
 

@@ -108,6 +108,16 @@ class Settings(BaseSettings):
     # OpenMP threads wait on each other at every op when another thread holds a core (docs/performance.md).
     torch_threads: int = Field(default_factory=lambda: max(1, usable_cpus() - 1), ge=1)
 
+    # Calibration of a new fingertip (POST /v1/sensors/{id}/calibrations): jobs waiting beyond the one running,
+    # frames per upload, the time one job may take, and the worker process's priority and torch threads (one
+    # thread, niced: serving keeps its latency while a job runs).
+    calibration_queue_size: int = Field(4, ge=1)
+    calibration_min_frames: int = Field(10, ge=4)
+    calibration_max_frames: int = Field(1000, ge=4)
+    calibration_time_budget_s: float = Field(300.0, gt=0)
+    calibration_niceness: int = Field(10, ge=0, le=19)
+    calibration_threads: int = Field(1, ge=1)
+
     log_level: str = "INFO"
     log_json: bool = True
 

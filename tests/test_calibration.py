@@ -1,0 +1,359 @@
+"""Calibration of a new fingertip: the core engine and adapter format, the store's adapter chain, the service's jobs
+through the real app (worker processes included) and tactile-calibrate."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_service_support import AUTH, make_settings, running, wait_for
+
+from model_store import ModelStore, SensorRecord
+from model_store.calibrations import CalibrationJobs
+from model_store.errors import ConflictError
+from service.testing import frames as tip_frames
+from service.testing import make_checkpoint
+from tactile.calibration import (
+    ENV_TEST_HOLD,
+    CalibrationError,
+    adapt_model,
+    calibrate_sensor,
+    load_version,
+    merge_adapter,
+    parse_targets_csv,
+    prepare_set,
+)
+from tactile.checkpoint import load_model, read_manifest
+from tactile.frames import decode_frame
+from tactile.predictor import Predictor
+
+pytestmark = pytest.mark.usefixtures("no_tactile_env")
+
+COLUMNS = {"z": "pose_z", "Rx": "pose_Rx", "Ry": "pose_Ry", "Fx": "force_x", "Fy": "force_y", "Fz": "force_z"}
+
+
+def _csv(names, values: np.ndarray, targets=("z", "Rx", "Ry", "Fx", "Fy", "Fz")) -> bytes:
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(["sensor_image", *[COLUMNS[t] for t in targets]])
+    for n, v in zip(names, values):
+        w.writerow([n, *[f"{x:.6f}" for x in v]])
+    return out.getvalue().encode()
+
+
+def _parent_outputs(store: ModelStore, ref: str, frames: list[bytes]) -> np.ndarray:
+    info = store.resolve(ref)
+    p = Predictor.from_files(store.weights_bytes(info.name, info.version), info.manifest)
+    return p.predict([decode_frame(f) for f in frames])
+
+
+def _upload(n: int, store: ModelStore, ref: str = "default", seed: int = 3, kind: str = "learnable"):
+    """n frames + labels. learnable: a linear map of the parent's own outputs (an affine adapter fits it);
+    exact: the parent's outputs themselves (nothing can do better)."""
+    fr = tip_frames(n, seed=seed)
+    names = [f"image_{i}.png" for i in range(n)]
+    pred = _parent_outputs(store, ref, fr)
+    meta = read_manifest(store.resolve(ref).manifest)
+    lo = np.array([meta.targets.ranges[t][0] for t in meta.targets.names])
+    hi = np.array([meta.targets.ranges[t][1] for t in meta.targets.names])
+    if kind == "learnable":
+        norm = meta.targets.normalise(pred)
+        norm = (norm - norm.mean(0)) / (norm.std(0) + 1e-9) * 0.3 + 0.1  # spread the labels over the range
+        labels = meta.targets.denormalise(np.clip(norm, -0.9, 0.9))
+    else:
+        labels = np.clip(pred, lo, hi)
+    return names, fr, labels
+
+
+def _files(csv_bytes: bytes, names, fr):
+    return [("targets", ("targets.csv", csv_bytes, "text/csv"))] + [
+        ("frames", (n, f, "image/png")) for n, f in zip(names, fr)]
+
+
+# ------------------------------------------------------------------------------------------------ core
+
+
+def test_csv_and_frames_are_checked_row_by_row(tmp_path):
+    ckpt = make_checkpoint(tmp_path / "c", size=32)
+    meta = read_manifest(ckpt)
+    names = ["a.png", "b.png", "c.png"]
+    good = np.array([[1.0, 0, 0, 0, 0, 1.0]] * 3)
+    cal = parse_targets_csv(_csv(names, good), meta.targets)
+    assert cal.names == names and cal.labelled == meta.targets.names
+    bad = good.copy()
+    bad[1, 0] = 40.0  # z in [0, 5] mm (+25 %): 40 is a unit error
+    with pytest.raises(CalibrationError, match=r"row 2 \(b.png\): pose_z = 40 mm is outside"):
+        parse_targets_csv(_csv(names, bad), meta.targets)
+    with pytest.raises(CalibrationError, match="row 3 .* not a number"):
+        parse_targets_csv(_csv(names, good).replace(b"c.png,1.000000", b"c.png,x"), meta.targets)
+    with pytest.raises(CalibrationError, match="no 'sensor_image' column"):
+        parse_targets_csv(b"image,pose_z\na.png,1\n", meta.targets)
+    fr = dict(zip(names, tip_frames(3)))
+    with pytest.raises(CalibrationError, match="row 2 names frame 'b.png', which was not uploaded"):
+        prepare_set(_csv(names, good), {k: v for k, v in fr.items() if k != "b.png"}, meta, min_frames=2)
+    with pytest.raises(CalibrationError, match="frame 'd.png' was uploaded but no row"):
+        prepare_set(_csv(names, good), {**fr, "d.png": fr["a.png"]}, meta, min_frames=2)
+    with pytest.raises(CalibrationError, match="3 labelled frames; a calibration needs at least 10"):
+        prepare_set(_csv(names, good), fr, meta, min_frames=10)
+    with pytest.raises(CalibrationError, match="frame 'c.png' .*row 3"):
+        prepare_set(_csv(names, good), {**fr, "c.png": b"not a png"}, meta, min_frames=2)
+    assert prepare_set(_csv(names, good), fr, meta, min_frames=2).images.shape == (3, 32, 32)
+
+
+def test_fresh_lora_adapter_is_a_noop_and_merged_matches_unmerged(tmp_path):
+    ckpt = make_checkpoint(tmp_path / "vit", arch="tacvit_test", size=32)
+    meta = read_manifest(ckpt)
+    x = torch.rand(4, 1, 32, 32)
+    base = load_model(ckpt / "model.safetensors", meta)
+    with torch.no_grad():
+        ref = base(x)
+    cfg = {"format": 1, "kind": "lora", "lora": {"r": 4, "alpha": 8}, "head": False, "affine": False}
+    fresh = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg,
+                        _lora_tensors(meta, ckpt, cfg, zero_b=True))
+    with torch.no_grad():
+        assert torch.equal(fresh(x), ref)  # lora_B = 0: the adapter adds exactly nothing
+    tensors = _lora_tensors(meta, ckpt, cfg, zero_b=False)
+    unmerged = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors)
+    merged = merge_adapter(adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors))
+    with torch.no_grad():
+        a, b = unmerged(x), merged(x)
+    assert (a - ref).abs().max() > 1e-3  # the adapter really changes the output...
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-4)  # ...and merging keeps it
+    assert "lora" not in " ".join(n for n, _ in merged.named_parameters())
+
+
+def _lora_tensors(meta, ckpt, cfg, zero_b: bool) -> dict:
+    from tactile.calibration import _inject_lora
+
+    m = load_model(ckpt / "model.safetensors", meta)
+    _inject_lora(m, cfg["lora"])
+    g = torch.Generator().manual_seed(0)
+    out = {}
+    for n, p in m.encoder.named_parameters():
+        if "lora_" in n:
+            out[f"lora.{n}"] = torch.zeros_like(p) if (zero_b and "lora_B" in n) else torch.randn(p.shape, generator=g) * 0.3
+    return out
+
+
+def test_cnn_affine_adapter_folds_into_the_output_layer(tmp_path):
+    ckpt = make_checkpoint(tmp_path / "cnn", arch="simple_cnn", size=32)
+    meta = read_manifest(ckpt)
+    x = torch.rand(5, 1, 32, 32)
+    base = load_model(ckpt / "model.safetensors", meta)
+    W, b = torch.randn(6, 6), torch.randn(6)
+    cfg = {"format": 1, "kind": "cnn", "affine": True}
+    adapted = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg,
+                          {"affine.weight": W, "affine.bias": b})
+    with torch.no_grad():
+        torch.testing.assert_close(adapted(x), base(x) @ W.T + b, rtol=1e-5, atol=1e-5)
+    with pytest.raises(CalibrationError, match="does not use"):
+        adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg,
+                    {"affine.weight": W, "affine.bias": b, "stray": b})
+
+
+# ------------------------------------------------------------------------------------------------ store chain
+
+
+def _store_with_parent(tmp_path) -> ModelStore:
+    from tactile.checkpoint import validate_checkpoint
+
+    store = ModelStore(tmp_path / "store")
+    ckpt = make_checkpoint(tmp_path / "parent", size=32)
+    store.publish("base", ckpt / "model.safetensors", json.loads((ckpt / "manifest.json").read_text()),
+                  validate=validate_checkpoint)
+    store.put_sensor(SensorRecord(id="tip", model="base"))
+    return store
+
+
+def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):
+    from model_store.cli import app as store_cli
+    from typer.testing import CliRunner
+
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(24, store, "base")
+    out = calibrate_sensor(store, "tip", _csv(names, labels), dict(zip(names, fr)))
+    assert out["status"] == "succeeded", out
+    ref = out["model"]
+    name, _, version = ref.partition(":")
+    info = store.resolve(ref)
+    assert info.parent == "base:1" and info.manifest["adapter"]["parent_sha256"] == store.resolve("base:1").files["model.safetensors"]
+    # Adapter tensors only: far smaller than the parent's weights.
+    assert info.weights.stat().st_size < store.resolve("base:1").weights.stat().st_size / 4
+    assert store.get_sensor("tip").model == ref and store.get_sensor("tip").previous_model == "base"
+    assert all(r.ok for r in store.verify_all()), store.verify_all()
+    with pytest.raises(ConflictError, match=r"parent of adapter version\(s\) " + ref):
+        store.remove("base", "1", force=True)
+    r = CliRunner().invoke(store_cli, ["rm", "base", "1", "--force", "--store", str(store.root)])
+    assert r.exit_code == 1 and "parent of adapter" in r.output
+    # An adapter recorded against other parent weights is caught by verify (and refused at load).
+    manifest = {k: v for k, v in info.manifest.items() if k not in ("name", "version", "created", "files", "parent")}
+    manifest["adapter"] = {**manifest["adapter"], "parent_sha256": "0" * 64}
+    bad = store.publish(name, info.weights.read_bytes(), manifest, parent="base:1", aliases=())
+    failing = [r for r in store.verify_all() if not r.ok]
+    assert [r.subject for r in failing] == [bad.ref] and "fitted on other weights" in failing[0].error
+    r = CliRunner().invoke(store_cli, ["verify", bad.ref, "--store", str(store.root)])
+    assert r.exit_code == 1
+    with pytest.raises(Exception, match="adapter was fitted on"):
+        load_version(store, bad.name, bad.version)
+
+
+def test_calibration_that_cannot_help_is_refused_and_keeps_the_binding(tmp_path):
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(24, store, "base", kind="exact")
+    out = calibrate_sensor(store, "tip", _csv(names, labels), dict(zip(names, fr)))
+    assert out["status"] == "failed" and "does not help" in out["error"]
+    m = out["metrics"]
+    assert m["score_after"] >= m["score_before"] and set(m["before"]) == set(m["after"]) == {"z", "Rx", "Ry", "Fx", "Fy", "Fz"}
+    assert store.get_sensor("tip").model == "base" and store.list_models() == ["base"]
+
+
+# ------------------------------------------------------------------------------------------------ service
+
+
+@pytest.fixture
+def client(tmp_path, default_dir):
+    with running(make_settings(tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0)) as c:
+        yield c
+
+
+def _wait_job(c, job_id, states=("succeeded", "failed", "cancelled"), timeout=90.0):
+    return wait_for(lambda: (j := c.get(f"/v1/calibrations/{job_id}").json())["status"] in states and j,
+                    timeout=timeout, interval=0.2, what=f"calibration {job_id} in {states}")
+
+
+def test_calibration_job_lifecycle_rebinds_the_sensor_and_serves_the_adapter(client, tmp_path):
+    store = ModelStore(tmp_path / "store")
+    names, fr, labels = _upload(30, store)
+    r = client.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=_files(_csv(names, labels), names, fr))
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["status"] == "queued" and job["sensor"] == "sim_tip_0" and job["frames"] == 30
+    assert r.headers["location"] == f"/v1/calibrations/{job['id']}"
+    seen = {job["status"]}
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        j = client.get(f"/v1/calibrations/{job['id']}").json()
+        seen.add(j["status"])
+        assert 0.0 <= j["progress"] <= 1.0
+        if j["status"] in ("succeeded", "failed", "cancelled"):
+            break
+        time.sleep(0.05)
+    assert j["status"] == "succeeded", j
+    assert {"queued", "running", "succeeded"} <= seen
+    assert j["model"] == "cal-sim_tip_0:1" and j["progress"] == 1.0
+    assert j["metrics"]["score_after"] < j["metrics"]["score_before"]
+    assert set(j["metrics"]["before"]) == {"z", "Rx", "Ry", "Fx", "Fy", "Fz"}
+    assert [x["id"] for x in client.get("/v1/sensors/sim_tip_0/calibrations").json()] == [job["id"]]
+    # The sensor is re-bound and served from the adapter version; the others keep the parent.
+    wait_for(lambda: client.get("/v1/sensors/sim_tip_0").json().get("version") == "1"
+             and client.get("/v1/sensors/sim_tip_0").json()["model"] == "cal-sim_tip_0:1", what="re-bound")
+    body = client.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": [__import__("base64").b64encode(fr[0]).decode()]}).json()
+    assert body["model"] == "cal-sim_tip_0" and body["version"] == "1"
+    model, meta, _ = load_version(store, "cal-sim_tip_0", "1")
+    expected = Predictor(model, meta).predict([decode_frame(fr[0])])[0]
+    got = np.array([body["predictions"][0][t] for t in meta.targets.names])
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+    other = client.post("/v1/predict", json={"sensor": "sim_tip_1", "frames": [__import__("base64").b64encode(fr[0]).decode()]}).json()
+    assert other["model"] == "default"
+    # Rollback is one call, and a second one undoes it.
+    r = client.post("/v1/sensors/sim_tip_0/rollback", headers=AUTH)
+    assert r.status_code == 200 and r.json() == {"id": "sim_tip_0", "model": "default", "previous_model": "cal-sim_tip_0:1"}
+    wait_for(lambda: client.get("/v1/sensors/sim_tip_0").json()["model"] == "default", what="rolled back")
+    assert client.post("/v1/sensors/sim_tip_2/rollback", headers=AUTH).status_code == 409
+
+
+def test_bad_uploads_get_4xx_naming_the_problem_and_write_nothing(client, tmp_path):
+    store = ModelStore(tmp_path / "store")
+    names, fr, labels = _upload(12, store)
+    ok_csv = _csv(names, labels)
+
+    def post(files, sensor="sim_tip_0", headers=AUTH):
+        return client.post(f"/v1/sensors/{sensor}/calibrations", headers=headers, files=files)
+
+    bad = labels.copy()
+    bad[4, 1] = 300.0
+    r = post(_files(_csv(names, bad), names, fr))
+    assert r.status_code == 422 and "row 5 (image_4.png): pose_Rx = 300 deg is outside" in r.json()["error"]
+    r = post(_files(ok_csv, names[:-1], fr[:-1]))
+    assert r.status_code == 422 and "row 12 names frame 'image_11.png', which was not uploaded" in r.json()["error"]
+    r = post(_files(ok_csv, names + ["extra.png"], fr + [fr[0]]))
+    assert r.status_code == 422 and "'extra.png' was uploaded but no row" in r.json()["error"]
+    r = post(_files(_csv(names[:5], labels[:5]), names[:5], fr[:5]))
+    assert r.status_code == 422 and "5 labelled frames; a calibration needs at least 10" in r.json()["error"]
+    r = post(_files(ok_csv, names, fr), sensor="no_such_tip")
+    assert r.status_code == 404 and "no_such_tip" in r.json()["error"]
+    assert post(_files(ok_csv, names, fr), headers={}).status_code == 401
+    r = client.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=[("frames", ("a.png", fr[0], "image/png"))])
+    assert r.status_code == 422 and "targets" in r.json()["error"]
+    assert client.get("/v1/calibrations/cal-20990101T000000-00000000").status_code == 404
+    assert client.get("/v1/sensors/sim_tip_0/calibrations").json() == []
+    assert CalibrationJobs(store.root).list() == [] and store.list_models() == ["default"]
+
+
+def test_cancel_queued_and_running_jobs_and_one_job_per_sensor(tmp_path, default_dir, monkeypatch):
+    monkeypatch.setenv(ENV_TEST_HOLD, "60")  # the worker holds its job in "running" until cancelled
+    settings = make_settings(tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0)
+    with running(settings) as c:
+        store = ModelStore(tmp_path / "store")
+        names, fr, labels = _upload(12, store)
+        files = _files(_csv(names, labels), names, fr)
+        first = c.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=files).json()
+        second = c.post("/v1/sensors/sim_tip_1/calibrations", headers=AUTH, files=files).json()
+        r = c.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=files)
+        assert r.status_code == 409 and first["id"] in r.json()["error"]
+        _wait_job(c, first["id"], states=("running",), timeout=60)
+        assert c.get(f"/v1/calibrations/{second['id']}").json()["status"] == "queued"
+        assert c.delete(f"/v1/calibrations/{second['id']}").status_code == 401
+        r = c.delete(f"/v1/calibrations/{second['id']}", headers=AUTH)
+        assert r.status_code == 200 and r.json()["status"] == "cancelled"
+        r = c.delete(f"/v1/calibrations/{first['id']}", headers=AUTH)
+        assert r.status_code == 200 and r.json()["status"] == "cancelled"
+        assert c.delete(f"/v1/calibrations/{first['id']}", headers=AUTH).status_code == 409
+        time.sleep(0.5)  # the queue must not start the cancelled job
+        for j in (first, second):
+            assert c.get(f"/v1/calibrations/{j['id']}").json()["status"] == "cancelled"
+        assert [s["model"] for s in c.get("/v1/sensors").json()] == ["default"] * 3
+        assert store.list_models() == ["default"]
+
+
+def test_a_job_left_running_by_a_crash_is_failed_on_restart(tmp_path, default_dir):
+    settings = make_settings(tmp_path, default_dir)
+    ModelStore(settings.store)
+    jobs = CalibrationJobs(settings.store)
+    rec = jobs.create("sim_tip_0", b"sensor_image,pose_z\n", {})
+    jobs.update(rec["id"], status="running")
+    with running(settings) as c:
+        j = c.get(f"/v1/calibrations/{rec['id']}").json()
+        assert j["status"] == "failed" and "stopped while this calibration was running" in j["error"]
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+
+def test_tactile_calibrate_cli_against_a_store(tmp_path):
+    from typer.testing import CliRunner
+
+    from tactile.calibrate_cli import app as cli
+
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(40, store, "base")
+    data = tmp_path / "tip_data"
+    (data / "processed_images").mkdir(parents=True)
+    (data / "targets_images.csv").write_bytes(_csv(names, labels))
+    for n, f in zip(names, fr):
+        (data / "processed_images" / n).write_bytes(f)
+    r = CliRunner().invoke(cli, ["--sensor", "tip", "--data", str(data), "--frames", "30", "--seed", "1",
+                                 "--store", str(store.root), "--json"])
+    assert r.exit_code == 0, r.output
+    rec = json.loads(r.stdout[r.stdout.index("{"):])
+    assert rec["status"] == "succeeded" and rec["model"] == "cal-tip:1"
+    assert rec["metrics"]["fit_frames"] + rec["metrics"]["heldout_frames"] == 30
+    assert store.get_sensor("tip").model == "cal-tip:1"
+    r = CliRunner().invoke(cli, ["--sensor", "tip", "--data", str(data), "--store", str(store.root), "--server", "x"])
+    assert r.exit_code == 2 and "exactly one" in r.output
