@@ -2,7 +2,7 @@
 
 A sensor folder holds ``targets*.csv`` (a ``sensor_image`` column naming each frame, plus label columns),
 ``processed_images/`` with the frames, and JSON sidecars: ``processed_image_params.json`` (the
-preprocessing), ``collect_params.json`` (the sampling ranges that define normalisation) and, for
+preprocessing; older collections name it ``process_image_params.json``), ``collect_params.json`` (the sampling ranges that define normalisation) and, for
 simulated fingertips, ``sensor.json``. Several folders combine into one :class:`TactileDataset`, one
 sensor id per sample.
 """
@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -25,6 +26,14 @@ from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec, target
 
 class DatasetError(ValueError):
     """A dataset folder that cannot be used, with what is wrong and where."""
+
+
+class DatasetWarning(UserWarning):
+    """A dataset folder that can be read, but perhaps not as its collector meant (e.g. no preprocessing sidecar)."""
+
+
+# The preprocessing sidecar's names: the group's current one, then the name older collections used.
+PREPROCESS_SIDECARS = ("processed_image_params.json", "process_image_params.json")
 
 
 # Where each target's declared range lives in collect_params.json: (key suffix, index).
@@ -130,10 +139,16 @@ def read_sensor_folder(
             a, b = float(np.nanmin(col)), float(np.nanmax(col))
             ranges[t] = (a, b) if b > a else (a - 1.0, a + 1.0)
 
-    params_path = root / "processed_image_params.json"
-    preprocess_params = (
-        PreprocessParams.from_bristol_json(params_path, size=size) if params_path.is_file() else PreprocessParams(size=size)
-    )
+    params_path = next((root / n for n in PREPROCESS_SIDECARS if (root / n).is_file()), None)
+    if params_path is not None:
+        preprocess_params = PreprocessParams.from_bristol_json(params_path, size=size)
+    else:
+        warnings.warn(
+            f"{root}: no preprocessing sidecar ({' or '.join(PREPROCESS_SIDECARS)}); using the default "
+            "preprocessing (no crop, no threshold, no mask), which is right only for already-processed frames",
+            DatasetWarning, stacklevel=2,
+        )
+        preprocess_params = PreprocessParams(size=size)
     info = _read_json(root / "sensor.json")
     sensor_id = str(info.get("id") or root.name)
     return SensorFolder(root, sensor_id, frame_paths, values, tuple(targets), present, ranges, preprocess_params, info)

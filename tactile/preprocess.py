@@ -4,8 +4,9 @@ It is the Bristol group's pipeline, parameterised by the ``processed_image_param
 carry: grey -> crop to ``bbox`` -> resize -> adaptive threshold ``[block, C]`` -> circle mask.
 
 Already-processed frames (what ``processed_images/`` folders hold, and what a rig may send) are
-recognised by content, per frame: a single-channel 8-bit image whose only values are 0 and 255 has
-been thresholded already, so cropping, thresholding and masking are skipped and it is only resized.
+recognised by content, per frame: a single-channel 8-bit image whose only values are 0 and 255 (or, for a
+JPEG copy, nearly all pixels near 0 or 255) has been thresholded already, so cropping, thresholding and
+masking are skipped; it is snapped back to 0/255 and only resized, whatever its size.
 Anything else (grey levels, colour) is a raw camera frame and gets the whole pipeline. The decision is
 a pure function of the pixels, so training and serving make it identically. ``input_mode`` can pin it
 to ``raw`` or ``processed`` instead.
@@ -71,12 +72,31 @@ class PreprocessParams(BaseModel):
         return self.model_validate({**self.model_dump(), **overrides})
 
 
+# A JPEG copy of a processed (binary) frame is no longer exactly 0/255: the codec leaves values near both ends
+# and a little ringing at pin edges. Measured on the real sets' frames: at JPEG quality 50 at most 0.75 % of the
+# pixels lie in (48, 208), at 75 and above none; a raw camera frame (simulated or real) has 25 % or more there.
+_MID_LO, _MID_HI = 48, 208
+_MAX_MID_FRACTION = 0.02
+
+
 def is_processed(image: np.ndarray) -> bool:
-    """A single-channel image holding only 0 and 255 has been thresholded already."""
+    """A single-channel image holding only values near 0 and 255 has been thresholded already (exactly 0/255
+    for a PNG, nearly so for a JPEG copy of one)."""
     if image.ndim != 2 or image.dtype != np.uint8:
         return False
-    # Fast check without np.unique: every pixel is 0 or 255.
-    return bool(np.all((image == 0) | (image == 255)))
+    # Fast path without a histogram: every pixel is 0 or 255.
+    if np.all((image == 0) | (image == 255)):
+        return True
+    mid = np.count_nonzero((image > _MID_LO) & (image < _MID_HI))
+    return mid <= _MAX_MID_FRACTION * image.size
+
+
+def _binarise(grey: np.ndarray) -> np.ndarray:
+    """Snap a nearly binary frame (a JPEG copy of a processed one) back to 0/255, so it gives the model the
+    same input as the PNG it was made from."""
+    if np.all((grey == 0) | (grey == 255)):
+        return grey
+    return np.where(grey >= 128, np.uint8(255), np.uint8(0))
 
 
 def _to_grey(image: np.ndarray) -> np.ndarray:
@@ -108,7 +128,7 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
     grey = _to_grey(image)
     processed = params.input_mode == "processed" or (params.input_mode == "auto" and is_processed(grey))
     if processed:
-        return cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
+        return cv2.resize(_binarise(grey), (params.size, params.size), interpolation=cv2.INTER_AREA)
 
     if params.bbox is not None:
         x0, y0, x1, y1 = params.bbox

@@ -302,3 +302,49 @@ def test_weights_load_from_the_verified_bytes_and_refuse_pickles_there_too(tmp_p
         load_model(pickle.dumps({"w": 1}, protocol=2), read_manifest(out))
     with pytest.raises(CheckpointError, match="truncated|not a safetensors"):
         load_model(data[:5], read_manifest(out))
+
+
+# ---------------------------------------------------------------- JPEG copies and sidecar names
+def _pin_frame(h=445, w=440, seed=0):
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.uint8)
+    for _ in range(300):
+        cv2.circle(img, (int(rng.integers(10, w - 10)), int(rng.integers(10, h - 10))), int(rng.integers(3, 7)), 255, -1)
+    return img
+
+
+@pytest.mark.parametrize("quality", [50, 75, 95])
+def test_a_jpeg_copy_of_a_processed_frame_is_still_processed_and_gives_nearly_the_same_input(quality):
+    png = _pin_frame()
+    ok, buf = cv2.imencode(".jpg", png, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    jpeg = decode_frame(buf.tobytes())
+    assert not np.all((jpeg == 0) | (jpeg == 255))  # the codec did change the pixels
+    assert is_processed(jpeg)
+    params = PreprocessParams(size=128, bbox=(0, 0, 600, 600), thresh=(11, 5), circle_mask_radius=200)
+    a, b = preprocess(png, params), preprocess(jpeg, params)  # bbox/threshold/mask must be skipped for both
+    assert a.shape == b.shape == (128, 128)
+    assert np.abs(a.astype(int) - b.astype(int)).mean() < 2.0
+
+
+def test_a_raw_grey_camera_frame_is_not_mistaken_for_a_processed_one():
+    from tactile.sim import hand_fingertips, render_frames
+
+    tip = hand_fingertips(1, seed=0)[0]
+    raw = render_frames(tip, np.zeros((1, 6)) + [0, 0, 2.0, 0, 0, 0], rng=0, raw=True)[0]
+    assert not is_processed(raw)
+    ok, buf = cv2.imencode(".jpg", raw, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert not is_processed(decode_frame(buf.tobytes()))
+
+
+def test_the_older_sidecar_name_is_read_and_a_folder_without_one_warns(tmp_path):
+    from tactile.dataset import DatasetWarning
+
+    old = _write_folder(tmp_path / "old")
+    (old / "processed_image_params.json").rename(old / "process_image_params.json")
+    f = read_sensor_folder(old, size=32)
+    assert f.preprocess.thresh == (11, 5) and f.preprocess.circle_mask_radius == 30
+    bare = _write_folder(tmp_path / "bare")
+    (bare / "processed_image_params.json").unlink()
+    with pytest.warns(DatasetWarning, match="process_image_params.json"):
+        g = read_sensor_folder(bare, size=32)
+    assert g.preprocess.thresh is None

@@ -380,3 +380,33 @@ def test_predictor_maps_frames_to_named_targets_in_units(tmp_path):
     bf16 = Predictor(m, p.meta, precision="bf16").predict(frames)
     np.testing.assert_allclose(bf16, pred, atol=0.05 * 25)  # bf16 keeps ~3 significant digits
     assert p.embed_processed([p.preprocess(f) for f in frames]).shape == (2, 512)
+
+
+def test_conv_stem_gives_the_patch_grid_and_survives_a_checkpoint(tmp_path):
+    torch.manual_seed(3)
+    m = create_model("tacvit_test", num_targets=3, image_size=32, patch_size=8, lora_r=0, stem="conv").eval()
+    stem = m.encoder.embeddings.patch_embeddings.projection
+    # log2(8) = 3 stride-2 stages then the 1x1 projection: a 32 px frame becomes the same 4x4 grid a patch stem gives.
+    assert sum(isinstance(l, torch.nn.Conv2d) and l.stride == (2, 2) for l in stem) == 3
+    x = torch.rand(2, 1, 32, 32)
+    with torch.inference_mode():
+        assert stem(x).shape == (2, 32, 4, 4)
+        assert m(x).shape == (2, 3)
+    out = save_checkpoint(m, _meta(m, "tacvit_test", 32), tmp_path)
+    loaded = load_model(out / "model.safetensors", read_manifest(out))
+    assert loaded.config["stem"] == "conv"
+    with torch.inference_mode():
+        assert torch.equal(loaded(x), m(x))
+    with pytest.raises(ValueError, match="stem"):
+        create_model("tacvit_test", stem="hybrid")
+    with pytest.raises(ValueError, match="power-of-two"):
+        create_model("tacvit_test", image_size=36, patch_size=12, stem="conv")
+
+
+def test_a_checkpoint_written_before_stems_existed_still_loads_as_a_patch_stem(tmp_path):
+    m = create_model("tacvit_test", num_targets=3, image_size=32, lora_r=0).eval()
+    meta = _meta(m, "tacvit_test", 32)
+    meta = meta.model_copy(update={"config": {k: v for k, v in meta.config.items() if k != "stem"}})
+    out = save_checkpoint(m, meta, tmp_path)
+    loaded = load_model(out / "model.safetensors", read_manifest(out))
+    assert loaded.config["stem"] == "patch"

@@ -179,6 +179,29 @@ def load_pretrained_encoder(path: str | Path, image_size: int) -> tuple[dict[str
     return state, settings
 
 
+class ConvStem(nn.Sequential):
+    """Stands where ViT's patch projection stood; ``weight`` is there because ``ViTModel.forward`` casts its
+    input to ``projection.weight.dtype``."""
+
+    @property
+    def weight(self) -> torch.Tensor:
+        return self[0].weight
+
+
+def conv_stem(channels: int, hidden: int, patch: int) -> ConvStem:
+    """log2(patch) stride-2 3x3 conv + BN + ReLU stages (widths doubling up to ``hidden``), then a 1x1 conv
+    to ``hidden``: maps ``(B, C, S, S)`` to ``(B, hidden, S/patch, S/patch)``, as the patch projection does."""
+    stages = int(math.log2(patch))
+    widths = [max(8, hidden >> (stages - 1 - i)) for i in range(stages)]
+    layers: list[nn.Module] = []
+    c = channels
+    for w in widths:
+        layers += [nn.Conv2d(c, w, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
+        c = w
+    layers.append(nn.Conv2d(c, hidden, 1))
+    return ConvStem(*layers)
+
+
 class TacViT(nn.Module):
     def __init__(
         self,
@@ -207,6 +230,12 @@ class TacViT(nn.Module):
         # What the head reads: "cls" (the paper, and what ImageNet ViTs were trained to fill) or "mean" of the
         # patch tokens, which a ViT trained from scratch on a few thousand frames learns from much sooner.
         pooling: str = "cls",
+        # How pixels become tokens: "patch" (one strided PxP convolution, the ViT's own) or "conv": a stack of
+        # stride-2 3x3 convolutions with batch norm down to the patch grid, then a 1x1 projection (Xiao et al.
+        # 2021, "Early convolutions help transformers see better"). Pins are a few pixels wide and move by
+        # fractions of a patch under contact; a patchify stem sees each pin cut at arbitrary patch borders, a
+        # convolutional one sees it whole and gives the tokens a translation-equivariant start.
+        stem: str = "patch",
         pretrained: str | Path | None = None,
     ):
         super().__init__()
@@ -231,6 +260,12 @@ class TacViT(nn.Module):
             if "pixel_mean" in snap:
                 pixel_mean, pixel_std = snap["pixel_mean"], snap["pixel_std"]
             self.pretrained_from = str(Path(pretrained).resolve())
+        if stem not in ("patch", "conv"):
+            raise ValueError(f"stem must be 'patch' or 'conv', got {stem!r}")
+        if stem == "conv" and (patch_size & (patch_size - 1) or patch_size < 2):
+            raise ValueError(f"a convolutional stem needs a power-of-two patch size, got {patch_size}")
+        if stem == "conv" and pretrained is not None:
+            raise PretrainedError("a convolutional stem cannot take a pretrained ViT's patch embedding; use stem 'patch'")
         if pooling not in ("cls", "mean"):
             raise ValueError(f"pooling must be 'cls' or 'mean', got {pooling!r}")
         if image_size % patch_size:
@@ -255,7 +290,7 @@ class TacViT(nn.Module):
             "lora_r": int(lora_r), "lora_alpha": int(lora_alpha), "lora_dropout": float(lora_dropout),
             "lora_targets": list(lora_targets), "lora_merged": bool(lora_merged),
             "head_hidden": [int(h) for h in head_hidden], "head_dropout": float(head_dropout),
-            "pooling": str(pooling),
+            "pooling": str(pooling), "stem": str(stem),
         }
         vit_cfg = ViTConfig(
             hidden_size=hidden_size, num_hidden_layers=num_layers, num_attention_heads=num_heads,
@@ -264,6 +299,8 @@ class TacViT(nn.Module):
             hidden_dropout_prob=dropout, attention_probs_dropout_prob=attention_dropout,
         )
         encoder = ViTModel(vit_cfg, add_pooling_layer=False)
+        if stem == "conv":
+            encoder.embeddings.patch_embeddings.projection = conv_stem(num_channels, hidden_size, patch_size)
         if state is not None:
             encoder.load_state_dict(state, strict=True)
         self.encoder = encoder
