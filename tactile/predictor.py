@@ -12,15 +12,28 @@ variance for the rest; plus the distances of held-out (validation) frames. A fra
 Mahalanobis distance under that model divided by sqrt(D) (about 1 in distribution). A diagonal
 (per-dimension) distance is not enough: frames unlike any training frame (noise, inverted images) can
 land near the mean in every single dimension yet off the low-dimensional subspace where tactile frames'
-embeddings lie (they vary in a few contact variables), which the residual term measures. The sample's
-``score`` is its mean frame distance divided by the median held-out frame distance: about 1 for frames
-like the training sensor's.
+embeddings lie (they vary in a few contact variables), which the residual term measures.
+
+The sample's ``score`` is sqrt(n) times the distance of its *mean* embedding (:meth:`Predictor._mean_statistic`):
+about 1 for n frames drawn like the training frames, whatever n, and growing like sqrt(n) times the offset for
+a sensor whose frames all sit to one side of them. The score before it, the mean *frame* distance over the
+held-out median, saw such a sensor only weakly: frame distances are dominated by the residual term (~95 % of a
+held-out frame's squared distance for a CNN trained on cr_tactip), which a new fingertip moves only a little,
+while its frames all move the mean embedding the same way. scripts/shift_real.py, a simple_cnn trained on
+cr_tactip (tilt MAE 0.5 deg held out, 13 deg on franka_tactip_1), 20 random samples each: at 4 frames the old
+score rated 7 franka samples in distribution, at 16 frames it flagged franka (median 1.32, threshold 1.13) but
+also 3 held-out cr samples; the mean-embedding score gives franka 2.40 and held-out cr 1.02 against 1.36 at 16
+frames (no held-out sample flagged at 4, 16 or 64 frames; at 4 frames 5 franka samples still pass).
 
 Levels, calibrated from the held-out frames themselves:
-- ``shifted``: the score is above the 99th percentile of the scores of held-out batches of the same size
-  (2000 seeded bootstrap batches), i.e. a held-out batch of that size scores this high 1% of the time;
-- ``far``: the score is also above the 99th percentile of single held-out frames' distances (relative to
-  their median), i.e. the sample's *average* frame is farther than 99% of individual held-out frames.
+- ``shifted``: the score is above ``reference["mean_embedding_null"]``: the 99th percentile of the scores of
+  1000 seeded random held-out batches of the tabulated size at or above n, i.e. a held-out sample of that size
+  scores this high 1 % of the time;
+- ``far``: shifted, and the sample's mean frame distance (relative to the held-out median) is above the 99th
+  percentile of single held-out frames', i.e. its *average* frame is farther than 99 % of individual held-out
+  frames.
+A reference written before the table (no ``mean_embedding_null``) is scored the old way, and says so in
+``details.method``: the mean frame distance, against 2000 bootstrap held-out batches of the same size.
 Embeddings for scoring are always computed in fp32 so they match the reference whatever the precision.
 
 Serving precision and compilation (see docs/performance.md for what each buys on an AMX CPU):
@@ -87,6 +100,31 @@ def _split(model):
     if head is None and hasattr(model, "head"):
         head = model.head
     return None if head is None else (features, head)
+
+
+# Sample sizes the mean-embedding statistic's held-out null is tabulated for (registration takes up to 64 frames).
+NULL_SIZES = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+def _mean_embedding_null(emb_held: np.ndarray, ref: dict, seed: int, batches: int = 1000) -> dict[str, float]:
+    """Per sample size n, the 99th percentile of :meth:`Predictor._mean_statistic` over ``batches`` random batches
+    of n held-out frames (with replacement): what a sample of the training sensor scores 1 % of the time."""
+    rng = np.random.default_rng(seed + 1)
+    out = {}
+    for n in NULL_SIZES:
+        idx = rng.integers(0, len(emb_held), size=(batches, n))
+        means = emb_held[idx].mean(axis=1)
+        stats = np.sqrt(n) * Predictor._distances(means, ref)
+        out[str(n)] = round(float(np.quantile(stats, 0.99)), 5)
+    return out
+
+
+def _null_threshold(null: dict, n: int) -> float:
+    """The tabulated threshold of the smallest tabulated size >= n (the largest beyond the table): held-out batches'
+    statistic grows slowly with n (their mean is a little off the training mean), so this errs towards in-distribution."""
+    sizes = sorted(int(k) for k in null)
+    at = next((k for k in sizes if k >= n), sizes[-1])
+    return float(null[str(at)])
 
 
 def white_fraction(images: np.ndarray) -> np.ndarray:
@@ -325,9 +363,11 @@ class Predictor:
             "variances": [float(max(v, floor)) for v in var[:k]],
             "residual_variance": resid,
         }
-        d_held = self._distances(self.embed_processed(held), ref)
+        emb_held = self.embed_processed(held).astype(np.float64)
+        d_held = self._distances(emb_held, ref)
         wf = white_fraction(train)
         ref.update(
+            mean_embedding_null=_mean_embedding_null(emb_held, ref, seed),
             heldout_distances=[round(float(x), 5) for x in d_held],
             heldout_source=source,
             train_frames=int(n),
@@ -357,6 +397,12 @@ class Predictor:
             return shifted, far
         return self._thresholds[n]
 
+    @classmethod
+    def _mean_statistic(cls, emb: np.ndarray, ref: dict) -> float:
+        """sqrt(n) x the distance of the sample's mean embedding (see the module docstring): about 1 for n frames
+        drawn like the training frames whatever n, growing like sqrt(n) for frames offset from them."""
+        return float(np.sqrt(len(emb)) * cls._distances(emb.mean(0, keepdims=True), ref)[0])
+
     def shift_score(self, images_processed) -> dict:
         """How far a sample of processed frames is from the training data; see the module docstring."""
         ref = self.meta.reference
@@ -371,10 +417,23 @@ class Predictor:
         held = np.asarray(ref["heldout_distances"], np.float64)
         med = float(np.median(held))
         d = self._distances(emb, ref)
-        score = float(d.mean() / med)
-        shifted_at, far_at = self._levels(len(arr), held)
-        level = "far" if score > far_at else "shifted" if score > shifted_at else "in-distribution"
         n = len(arr)
+        mean_distance = float(d.mean() / med)
+        shifted_at, far_at = self._levels(n, held)
+        null = ref.get("mean_embedding_null")
+        if null:
+            # The sample's mean embedding against held-out batches of the same size; 'far' stays the average frame
+            # being farther than 99 % of single held-out frames (a magnitude, not a sample-size effect).
+            method = "mean-embedding"
+            score = self._mean_statistic(emb, ref)
+            shifted_at = _null_threshold(null, n)
+            level = "far" if mean_distance > far_at and score > shifted_at else "shifted" if score > shifted_at else "in-distribution"
+            thresholds = {"shifted": shifted_at, "far_mean_distance": far_at}
+        else:
+            method = "mean-distance (this checkpoint's reference predates the mean-embedding calibration)"
+            score = mean_distance
+            level = "far" if score > far_at else "shifted" if score > shifted_at else "in-distribution"
+            thresholds = {"shifted": shifted_at, "far": far_at}
         z_mean = (emb.mean(0) - np.asarray(ref["mean"])) / (np.asarray(ref["std"]) / np.sqrt(n))
         wf = white_fraction(arr)
         wf_ref = ref["white_fraction"]
@@ -384,7 +443,9 @@ class Predictor:
             "level": level,
             "details": {
                 "frames": n,
-                "thresholds": {"shifted": shifted_at, "far": far_at},
+                "method": method,
+                "thresholds": thresholds,
+                "mean_frame_distance": mean_distance,
                 "frame_distance": {"mean": float(d.mean()), "median": float(np.median(d)), "max": float(d.max()),
                                    "heldout_median": med},
                 "mean_embedding_z": {"rms": float(np.sqrt((z_mean**2).mean())), "max_abs": float(np.abs(z_mean).max())},

@@ -307,8 +307,15 @@ def test_shift_score_flags_frames_unlike_the_training_sensor(tmp_path):
         assert other["level"] == "far", other
         assert other["score"] > 1.5 * same["score"]
     assert inv["details"]["white_fraction"]["z"] > 5
-    # calibration: thresholds come from held-out batches of the same size, so they tighten with more frames
-    assert p.shift_score(fresh[:1])["details"]["thresholds"]["shifted"] > same["details"]["thresholds"]["shifted"]
+    # calibration: the threshold is the 99th percentile of held-out batches of the tabulated size at or above n
+    assert same["details"]["method"] == "mean-embedding"
+    assert same["details"]["thresholds"]["shifted"] == res.meta.reference["mean_embedding_null"]["16"]
+    # A reference written before that table scores the old way: mean frame distance, bootstrap thresholds of the
+    # same size, which tighten with more frames.
+    old = Predictor(res.model, res.meta.model_copy(update={"reference": {
+        k: v for k, v in res.meta.reference.items() if k != "mean_embedding_null"}}))
+    assert old.shift_score(fresh)["details"]["method"].startswith("mean-distance")
+    assert old.shift_score(fresh[:1])["details"]["thresholds"]["shifted"] > old.shift_score(fresh)["details"]["thresholds"]["shifted"]
 
 
 def test_device_option_refuses_what_this_machine_lacks_and_cpu_is_the_default(tmp_path):

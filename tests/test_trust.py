@@ -168,6 +168,34 @@ def test_checkpoint_without_reference_still_answers_with_reasons(tmp_path):
         assert "z" in answer and answer["trust"]["ood_score"] is None and answer["trust"]["ood_reason"]
 
 
+def test_default_model_flags_bad_frames_and_passes_its_own_fingertips(tmp_path):
+    """Per-frame trust and the registration score on the shipped model: frames of its own simulated fingertips are
+    in distribution, black / white / noise / phone-like frames are not (bench/trust_check.py measures the scores)."""
+    from service.settings import Settings
+    from tactile.sim import hand_fingertips
+    from test_service_support import KEY
+
+    settings = Settings(store=tmp_path / "store", reload_poll_s=0.2, log_json=True, api_key=KEY)
+    tip = {t.id: t for t in hand_fingertips(5, 0)}["sim_tip_1"]
+    good = [encode_png(im) for im in render_frames(tip, sample_poses(np.random.default_rng(3), 16), rng=4)]
+    bad = bad_frames()
+    with running(settings) as client:
+        r = client.post("/v1/predict", json={"sensor": "sim_tip_1", "frames": b64([*good, *bad.values()])})
+        assert r.status_code == 200, r.text
+        trust = r.json()["trust"]
+        assert sum(t["ood_level"] == "in-distribution" for t in trust[:16]) >= 15, trust[:16]
+        for kind, t in zip(bad, trust[16:]):
+            assert t["ood_level"] in ("shifted", "far"), (kind, t)
+        assert all(t["contact"] and t["contact_basis"] == "predicted_depth" for t in trust[:16])
+
+        body = {"id": "lab_tip", "model": "default:production", "sample_frames": b64(good)}
+        shift = client.post("/v1/sensors", json=body, headers=AUTH).json()["shift"]
+        assert shift["level"] == "in-distribution" and shift["details"]["method"] == "mean-embedding", shift
+        body = {**body, "replace": True, "sample_frames": b64(list(bad.values()))}
+        shift = client.post("/v1/sensors", json=body, headers=AUTH).json()["shift"]
+        assert shift["level"] in ("shifted", "far"), shift
+
+
 # ------------------------------------------------------------------------------------------------ core
 
 
