@@ -48,6 +48,7 @@ def main(
     api_key: Annotated[Optional[str], typer.Option(help="API key (default: $TACTILE_API_KEY)")] = None,
     store: Annotated[Optional[Path], typer.Option(help="run locally against this store")] = None,
     time_budget: Annotated[float, typer.Option(help="seconds the fitting may take (--store)")] = 300.0,
+    threads: Annotated[int, typer.Option(help="torch threads for the fitting (--store); 1 is fastest on a busy box")] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="print the final job record as JSON")] = False,
 ) -> None:
     from tactile.calibration import CalibrationError, read_bristol_dir
@@ -63,6 +64,10 @@ def main(
     except (CalibrationError, OSError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
+    if store is not None:
+        import torch
+
+        torch.set_num_threads(max(1, threads))
     rec = (_remote if server else _local)(sensor, csv_bytes, files, server or store, api_key, seed, time_budget)
     if as_json:
         typer.echo(json.dumps(rec, indent=2))

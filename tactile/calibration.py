@@ -241,12 +241,19 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None):
                 if tuple(tensors[k].shape) != tuple(sd[k].shape):
                     raise CalibrationError(f"adapter tensor {k!r} has shape {tuple(tensors[k].shape)}, expected {tuple(sd[k].shape)}")
                 sd[k].copy_(tensors.pop(k))
+    if config.get("bn_params"):
+        for bn in _bn_names(base):
+            for part in ("weight", "bias"):
+                _copy_tensor(sd, tensors, f"{bn}.{part}")
+    for conv in config.get("convs") or []:
+        for k in [k for k in sd if k.startswith(conv + ".")]:
+            _copy_tensor(sd, tensors, k)
     if config.get("lora"):
         _inject_lora(base, config["lora"])
         lora_sd = {k[len("lora."):]: v for k, v in list(tensors.items()) if k.startswith("lora.")}
         for k in lora_sd:
             tensors.pop("lora." + k)
-        own = {n: p for n, p in base.encoder.named_parameters() if "lora_" in n}
+        own = {n: p for n, p in getattr(base, config["lora"].get("module", "encoder")).named_parameters() if "lora_" in n}
         if set(own) != set(lora_sd):
             missing = sorted(set(own) - set(lora_sd))[:1]
             unexpected = sorted(set(lora_sd) - set(own))[:1]
@@ -278,24 +285,41 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None):
     return base.eval()
 
 
+def _copy_tensor(sd: dict, tensors: dict, k: str) -> None:
+    if k not in tensors:
+        raise CalibrationError(f"adapter lacks tensor {k!r}")
+    if k not in sd or tuple(tensors[k].shape) != tuple(sd[k].shape):
+        raise CalibrationError(f"adapter tensor {k!r} does not fit the parent")
+    sd[k].copy_(tensors.pop(k))
+
+
+def _last_conv(model) -> str:
+    torch = _torch()
+    return [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)][-1]
+
+
 def _inject_lora(model, lora: dict) -> None:
-    """A fresh LoRA adapter (peft) on the (merged) TacViT encoder's attention projections."""
+    """A fresh LoRA adapter (peft) on a submodule: the (merged) TacViT encoder's attention projections, or the
+    CNN's fully connected layers (``module`` "fc", targets "1" and "4")."""
     from peft import LoraConfig, LoraModel
 
     if getattr(model, "has_lora", False):
         model.merge_lora()  # the parent's own adapters first: the fresh one goes on the merged encoder
     cfg = LoraConfig(r=int(lora["r"]), lora_alpha=int(lora["alpha"]), lora_dropout=0.0,
                      target_modules=list(lora.get("targets", LORA_TARGETS)))
-    model.encoder = LoraModel(model.encoder, cfg, "calibration")
+    module = lora.get("module", "encoder")
+    setattr(model, module, LoraModel(getattr(model, module), cfg, "calibration"))
 
 
 def merge_adapter(model):
-    """Fold an injected LoRA adapter into the encoder weights (peft ``merge_and_unload``)."""
+    """Fold an injected LoRA adapter into the base weights (peft ``merge_and_unload``)."""
     from peft import LoraModel
 
-    if isinstance(getattr(model, "encoder", None), LoraModel):
-        model.encoder = model.encoder.merge_and_unload()
-        model.config["lora_merged"] = True
+    for module in ("encoder", "fc"):
+        if isinstance(getattr(model, module, None), LoraModel):
+            setattr(model, module, getattr(model, module).merge_and_unload())
+            if module == "encoder":
+                model.config["lora_merged"] = True
     return model
 
 
@@ -370,6 +394,12 @@ class CalibrationOptions:
     time_budget_s: float = 300.0
     lora_rank: int = 4
     lora_epochs: int = 60
+    # Gradient fine-tuning of the CNN's batch-norm parameters, last convolution and output layer: epochs, capped so
+    # that epochs x frames stays under gd_frame_passes (the cost is one forward + backward per frame pass).
+    gd_epochs: int = 40
+    gd_frame_passes: int = 4000
+    cnn_lora_rank: int = 8  # LoRA on the CNN's fully connected layers during fine-tuning
+    inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
     batch_size: int = 16
 
@@ -523,8 +553,8 @@ LAMBDAS_AFFINE = (1e-3, 1e-2, 1e-1, 1.0)
 LAMBDAS_HEAD = (0.003, 0.03, 0.3, 3.0, 30.0)
 
 
-def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
-    """Choose and fit the CNN adapter on the fitting frames (Y normalised, NaN unlabelled)."""
+def _fit_cnn_closed(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
+    """Choose (k-fold CV) and fit the closed-form CNN adapter on the fitting frames (Y normalised, NaN unlabelled)."""
     import copy
 
     torch = _torch()
@@ -590,6 +620,105 @@ def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationO
         tensors[f"{name}.weight"] = torch.tensor(W, dtype=torch.float32).contiguous()
         tensors[f"{name}.bias"] = torch.tensor(b, dtype=torch.float32).contiguous()
     return config, tensors, best, scores
+
+
+def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress,
+                p0: float, p1: float):
+    """AdaBN, then AdamW on the batch-norm scales and shifts, the last convolution and the output layer (a few
+    thousand parameters of the 1.5 M), then the affine map on top."""
+    torch = _torch()
+    from tactile.preprocess import to_tensor
+
+    model = base_loader()
+    _adabn(model, images)
+    last, conv = _last_linear(model, meta.arch), _last_conv(model)
+    bns = _bn_names(model)
+    fc_linears = [n for n, m in model.fc.named_children() if isinstance(m, torch.nn.Linear)]
+    lora = {"r": options.cnn_lora_rank, "alpha": 2 * options.cnn_lora_rank, "module": "fc", "targets": fc_linears}
+    _inject_lora(model, lora)
+    train = {f"{b}.{p}" for b in bns for p in ("weight", "bias")} | {f"{last}.weight", f"{last}.bias"}
+    train |= {n for n, _ in model.named_parameters() if n.startswith(conv + ".") or "lora_" in n}
+    for n, p in model.named_parameters():
+        p.requires_grad_(n in train)
+    params = [p for p in model.parameters() if p.requires_grad]
+    epochs = max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, len(images))))
+    opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    x_all = to_tensor(images)
+    y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
+    mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
+    g = torch.Generator().manual_seed(options.seed)
+    for ep in range(epochs):
+        model.train()
+        for m in model.modules():  # the statistics stay the new fingertip's (AdaBN); only the parameters train
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
+        perm = torch.randperm(len(x_all), generator=g)
+        for i in range(0, len(perm), options.batch_size):
+            b = perm[i:i + options.batch_size]
+            loss = (((model(x_all[b]) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        sched.step()
+        progress(p0 + (p1 - p0) * (ep + 1) / epochs, f"fine-tuning epoch {ep + 1}/{epochs}")
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    sd = model.state_dict()
+    keys = [f"{b}.{s}" for b in bns for s in ("running_mean", "running_var", "weight", "bias")]
+    keys += [k for k in sd if k.startswith(conv + ".")] + [f"{last}.weight", f"{last}.bias"]
+    tensors = {k: sd[k].detach().clone().contiguous() for k in keys}
+    tensors.update({f"lora.{n}": p.detach().clone().contiguous() for n, p in model.fc.named_parameters() if "lora_" in n})
+    merge_adapter(model)
+    P = _predict_norm(model, images)
+    T = Y.shape[1]
+    W, b = _fit_linear(P, Y, np.eye(T), np.zeros(T), 1e-2 * len(P))
+    tensors["affine.weight"] = torch.tensor(W, dtype=torch.float32)
+    tensors["affine.bias"] = torch.tensor(b, dtype=torch.float32)
+    config = {"format": ADAPTER_FORMAT, "kind": "cnn", "bn_stats": True, "bn_params": True, "convs": [conv],
+              "head": True, "affine": True, "lora": lora, "epochs": epochs}
+    return config, tensors
+
+
+def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
+    """The closed-form candidates by k-fold CV; then, on an inner split of the fitting frames, the best of them
+    against gradient fine-tuning; the winner is fitted again on all the fitting frames."""
+    n = len(images)
+    inner_tr, inner_val = split_heldout(n, options.inner_val, options.seed + 1)
+    cfg_c, ten_c, method_c, cands = _fit_cnn_closed(base_loader, meta, images[inner_tr], Y[inner_tr], options,
+                                                    _scaled(progress, 0.0, 0.1))
+    cfg_g, ten_g = _fit_cnn_gd(base_loader, meta, images[inner_tr], Y[inner_tr], options, progress, 0.1, 0.45)
+    scores = {}
+    for label, cfg, ten in (("closed", cfg_c, ten_c), ("gd", cfg_g, ten_g)):
+        m = merge_adapter(adapt_model(base_loader(), meta.arch, cfg, {k: v.clone() for k, v in ten.items()}))
+        err = np.abs(_predict_norm(m, images[inner_val]) - Y[inner_val])
+        scores[label] = float(np.mean([np.nanmean(err[:, t]) for t in range(Y.shape[1]) if np.isfinite(Y[inner_val, t]).any()]))
+    cands = {**cands, f"inner-val {method_c}": round(scores["closed"], 5),
+             "inner-val fine-tuned bn-params+last-conv+lora(fc)+head+affine": round(scores["gd"], 5)}
+    if scores["gd"] < scores["closed"]:
+        cfg, ten = _fit_cnn_gd(base_loader, meta, images, Y, options, progress, 0.45, 0.95)
+        return cfg, ten, (f"fine-tuned bn-params+{cfg['convs'][0]}+lora(fc, r={cfg['lora']['r']})+head+affine "
+                          f"({cfg['epochs']} epochs)"), cands
+    cfg, ten, method, more = _fit_cnn_closed(base_loader, meta, images, Y, options, _scaled(progress, 0.45, 0.95))
+    return cfg, ten, method, {**cands, **more}
+
+
+def _scaled(progress, a: float, b: float) -> "_Sub":
+    return _Sub(progress, a, b)
+
+
+class _Sub:
+    """A progress that maps [0, 1] onto [a, b] of its parent (same clock, budget and cancellation)."""
+
+    def __init__(self, parent: _Progress, a: float, b: float):
+        self.parent, self.a, self.b = parent, a, b
+
+    def __call__(self, fraction: float, stage: str) -> None:
+        self.parent(self.a + (self.b - self.a) * fraction, stage)
+
+    def left(self) -> float:
+        return self.parent.left()
 
 
 def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
@@ -663,8 +792,7 @@ def calibrate(base_loader: Callable[[], Any], meta: CheckpointMeta, current, cal
     fit, held = split_heldout(len(cal.names), options.holdout, options.seed)
     Y = np.asarray(spec.normalise(cal.values), np.float64)
     progress(0.0, "starting")
-    sub = _Progress(lambda f, eta, s: progress(0.02 + 0.83 * f, s) if report else None, should_stop, options.time_budget_s)
-    sub.t0 = progress.t0
+    sub = _Sub(progress, 0.02, 0.85)
     if meta.arch in CNN_ARCHS:
         config, tensors, method, cands = _fit_cnn(base_loader, meta, cal.images[fit], Y[fit], options, sub)
     elif meta.arch.startswith("tacvit"):

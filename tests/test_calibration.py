@@ -35,6 +35,15 @@ from tactile.predictor import Predictor
 
 pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """What the calibration worker uses; on a busy 2-core box two threads make the small fits several times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 COLUMNS = {"z": "pose_z", "Rx": "pose_Rx", "Ry": "pose_Ry", "Fx": "force_x", "Fy": "force_y", "Fz": "force_z"}
 
 
