@@ -154,6 +154,7 @@ class Predictor:
         self.compiled = bool(compile)
         self._frame_levels: tuple[float, float, float] | None = None
         self._emb_dim: int | None = None  # the model's embedding width, seen on the first serving call
+        self._ref_arrays: dict | None = None
         self._serve_model, self._input_dtype = self._serving_model()
         # The serving forward that also returns the embedding (None: the model cannot be split, see _split).
         self._joint = self._joint_model()
@@ -274,10 +275,21 @@ class Predictor:
         if emb is not None:
             self._emb_dim = int(emb.shape[1])
         if ref is not None and emb is not None and emb.shape[1] == ref["dim"]:
-            dist = self._distances(emb, ref).astype(np.float32)
+            dist = self._distances(emb, self._reference_arrays()).astype(np.float32)
         else:
             dist = np.full(len(arr), np.nan, np.float32)
         return np.concatenate([self.spec.denormalise(out), dist[:, None]], 1)
+
+    def _reference_arrays(self) -> dict:
+        """The reference's PCA model as arrays, converted once (from the manifest's lists it is ~8000 numbers,
+        whose conversion cost more than the distance itself on every call)."""
+        if self._ref_arrays is None:
+            ref = self.reference
+            self._ref_arrays = {"mean": np.asarray(ref["mean"], np.float64),
+                                "components": np.asarray(ref["components"], np.float64).reshape(-1, int(ref["dim"])),
+                                "variances": np.asarray(ref["variances"], np.float64),
+                                "residual_variance": float(ref["residual_variance"])}
+        return self._ref_arrays
 
     @property
     def reference(self) -> dict | None:

@@ -22,7 +22,7 @@ inside the model's declared ranges, and is the fingertip touching anything at al
 from __future__ import annotations
 
 import base64
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -55,7 +55,9 @@ class FrameTrust:
     contact_reason: str | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = dict(self.__dict__)  # flat fields: dataclasses.asdict's deep copy costs ~10x more per frame
+        d["out_of_range"] = list(self.out_of_range)
+        return d
 
 
 def decode_reference_frame(text: str | None, size: int) -> tuple[np.ndarray | None, str | None]:
