@@ -20,7 +20,7 @@ a sensor whose frames all sit to one side of them. The score before it, the mean
 held-out median, saw such a sensor only weakly: frame distances are dominated by the residual term (~95 % of a
 held-out frame's squared distance for a CNN trained on cr_tactip), which a new fingertip moves only a little,
 while its frames all move the mean embedding the same way. scripts/shift_real.py, a simple_cnn trained on
-cr_tactip (tilt MAE 0.5 deg held out, 13 deg on franka_tactip_1), 20 random samples each: at 4 frames the old
+cr_tactip (tilt MAE 0.3-0.5 deg held out, 13 deg on franka_tactip_1), 20 random samples each: at 4 frames the old
 score rated 7 franka samples in distribution, at 16 frames it flagged franka (median 1.32, threshold 1.13) but
 also 3 held-out cr samples; the mean-embedding score gives franka 2.40 and held-out cr 1.02 against 1.36 at 16
 frames (no held-out sample flagged at 4, 16 or 64 frames; at 4 frames 5 franka samples still pass).
