@@ -221,11 +221,13 @@ def _last_linear(model, arch: str) -> str:
     return "out" if arch in CNN_ARCHS else f"head.{len(model.head) - 1}"
 
 
-def adapt_model(base, arch: str, config: dict, tensors: dict | None = None):
+def adapt_model(base, arch: str, config: dict, tensors: dict | None = None, merged: bool = True):
     """Apply an adapter (``config`` + ``tensors``) to a freshly loaded parent model, in place; returns the model.
 
-    The result is still the parent's architecture (adapters are merged), except for an unmerged LoRA adapter,
-    which stays as peft modules until :func:`merge_adapter` (``merge=False`` is what the tests compare against).
+    The result is a plain model of the parent's architecture. With ``merged=False`` a LoRA adapter is put in as
+    peft modules instead (what training uses; :func:`merge_adapter` folds them). ``merged=True`` folds the LoRA
+    matrices into the base weights directly (W += alpha / r * B A, peft's own formula): the serving process then
+    never imports peft, whose import holds the interpreter for seconds while fingertips stream.
     """
     torch = _torch()
     tensors = dict(tensors or {})
@@ -248,7 +250,9 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None):
     for conv in config.get("convs") or []:
         for k in [k for k in sd if k.startswith(conv + ".")]:
             _copy_tensor(sd, tensors, k)
-    if config.get("lora"):
+    if config.get("lora") and merged:
+        _merge_lora_tensors(base, config["lora"], {k: tensors.pop(k) for k in [k for k in tensors if k.startswith("lora.")]})
+    elif config.get("lora"):
         _inject_lora(base, config["lora"])
         lora_sd = {k[len("lora."):]: v for k, v in list(tensors.items()) if k.startswith("lora.")}
         for k in lora_sd:
@@ -285,6 +289,41 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None):
     return base.eval()
 
 
+def _merge_lora_tensors(model, lora: dict, tensors: dict) -> None:
+    """Fold stored peft LoRA tensors (``lora.model.<path>.lora_A.calibration.weight`` and ``lora_B``) into the
+    Linear layers they adapt: W += alpha / r * B @ A."""
+    torch = _torch()
+    if getattr(model, "has_lora", False):
+        model.merge_lora()
+    module = model.get_submodule(lora.get("module", "encoder"))
+    scale = float(lora["alpha"]) / float(lora["r"])
+    pairs: dict[str, dict[str, Any]] = {}
+    for k, v in tensors.items():
+        body = k[len("lora."):]
+        for part in ("lora_A", "lora_B"):
+            marker = f".{part}.calibration.weight"
+            if body.endswith(marker) and body.startswith("model."):
+                pairs.setdefault(body[len("model."):-len(marker)], {})[part] = v
+                break
+        else:
+            raise CalibrationError(f"adapter tensor {k!r} is not a LoRA A/B matrix of this adapter")
+    if not pairs:
+        raise CalibrationError("adapter names LoRA but holds no LoRA tensors")
+    with torch.no_grad():
+        for path, ab in pairs.items():
+            try:
+                lin = module.get_submodule(path)
+            except AttributeError:
+                raise CalibrationError(f"adapter LoRA tensors name {path!r}, which the parent does not have") from None
+            a, b = ab.get("lora_A"), ab.get("lora_B")
+            if not isinstance(lin, torch.nn.Linear) or a is None or b is None or \
+                    tuple(a.shape) != (int(lora["r"]), lin.in_features) or tuple(b.shape) != (lin.out_features, int(lora["r"])):
+                raise CalibrationError(f"adapter LoRA tensors for {path!r} do not fit the parent's layer")
+            lin.weight += scale * (b.to(lin.weight.dtype) @ a.to(lin.weight.dtype))
+    if lora.get("module", "encoder") == "encoder" and "lora_merged" in model.config:
+        model.config["lora_merged"] = True
+
+
 def _copy_tensor(sd: dict, tensors: dict, k: str) -> None:
     if k not in tensors:
         raise CalibrationError(f"adapter lacks tensor {k!r}")
@@ -313,6 +352,10 @@ def _inject_lora(model, lora: dict) -> None:
 
 def merge_adapter(model):
     """Fold an injected LoRA adapter into the base weights (peft ``merge_and_unload``)."""
+    import sys
+
+    if "peft" not in sys.modules:
+        return model  # nothing can hold a peft module then (and the import is not free)
     from peft import LoraModel
 
     for module in ("encoder", "fc"):

@@ -115,26 +115,33 @@ def test_csv_and_frames_are_checked_row_by_row(tmp_path):
     assert prepare_set(_csv(names, good), fr, meta, min_frames=2).images.shape == (3, 32, 32)
 
 
-def test_fresh_lora_adapter_is_a_noop_and_merged_matches_unmerged(tmp_path):
-    ckpt = make_checkpoint(tmp_path / "vit", arch="tacvit_test", size=32)
+@pytest.mark.parametrize("arch, lora", [("tacvit_test", {"r": 4, "alpha": 8}),
+                                         ("simple_cnn", {"r": 4, "alpha": 8, "module": "fc", "targets": ["1", "4"]})])
+def test_fresh_lora_adapter_is_a_noop_and_merged_matches_unmerged(tmp_path, arch, lora):
+    ckpt = make_checkpoint(tmp_path / "m", arch=arch, size=32)
     meta = read_manifest(ckpt)
     x = torch.rand(4, 1, 32, 32)
     base = load_model(ckpt / "model.safetensors", meta)
     with torch.no_grad():
         ref = base(x)
-    cfg = {"format": 1, "kind": "lora", "lora": {"r": 4, "alpha": 8}, "head": False, "affine": False}
+    cfg = {"format": 1, "kind": "lora", "lora": lora, "head": False, "affine": False}
     fresh = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg,
-                        _lora_tensors(meta, ckpt, cfg, zero_b=True))
+                        _lora_tensors(meta, ckpt, cfg, zero_b=True), merged=False)
     with torch.no_grad():
         assert torch.equal(fresh(x), ref)  # lora_B = 0: the adapter adds exactly nothing
     tensors = _lora_tensors(meta, ckpt, cfg, zero_b=False)
-    unmerged = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors)
-    merged = merge_adapter(adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors))
+    unmerged = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors, merged=False)
+    peft_merged = merge_adapter(adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors,
+                                            merged=False))
+    merged = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors)  # what serving loads
     with torch.no_grad():
-        a, b = unmerged(x), merged(x)
+        a, b, c = unmerged(x), peft_merged(x), merged(x)
+    assert "lora" in " ".join(n for n, _ in unmerged.named_parameters())
     assert (a - ref).abs().max() > 1e-3  # the adapter really changes the output...
-    torch.testing.assert_close(a, b, rtol=0, atol=1e-4)  # ...and merging keeps it
-    assert "lora" not in " ".join(n for n, _ in merged.named_parameters())
+    torch.testing.assert_close(b, a, rtol=0, atol=1e-4)  # ...and peft's merge keeps it...
+    torch.testing.assert_close(c, a, rtol=0, atol=1e-4)  # ...and so does the direct fold, without peft modules
+    for m in (peft_merged, merged):
+        assert "lora" not in " ".join(n for n, _ in m.named_parameters())
 
 
 def _lora_tensors(meta, ckpt, cfg, zero_b: bool) -> dict:
@@ -144,7 +151,7 @@ def _lora_tensors(meta, ckpt, cfg, zero_b: bool) -> dict:
     _inject_lora(m, cfg["lora"])
     g = torch.Generator().manual_seed(0)
     out = {}
-    for n, p in m.encoder.named_parameters():
+    for n, p in getattr(m, cfg["lora"].get("module", "encoder")).named_parameters():
         if "lora_" in n:
             out[f"lora.{n}"] = torch.zeros_like(p) if (zero_b and "lora_B" in n) else torch.randn(p.shape, generator=g) * 0.3
     return out
