@@ -9,7 +9,8 @@ the reference is rebuilt, as tactile-train now writes it, from the training fram
 half, never trained on nor used in the reference, is the held-out sample. Both scores use that same reference:
 ``mean-distance`` (the score before: mean frame distance / held-out median, bootstrap 99 % threshold) and
 ``mean-embedding`` (now: sqrt(n) x the distance of the sample's mean embedding, against held-out batches).
-Samples are seeded random draws of n frames, as a registration would send.
+Samples are seeded random draws of n frames, as a registration would send. Also printed: the per-frame OOD levels
+(tactile.trust) of the held-out cr frames and of 300 random franka frames.
 """
 
 from __future__ import annotations
@@ -63,6 +64,15 @@ def main() -> None:
     print(json.dumps({"checkpoint": str(ck), "train_frames": len(x_train), "reference_heldout": len(x_ref),
                       "cr_heldout_frames": len(x_cr), "franka_frames": len(x_fr)}))
     print(json.dumps({"mae_cr_heldout": mae(x_cr, cr, test_half), "mae_franka": mae(x_fr, fr, np.arange(len(fr)))}))
+    # Per frame (what every prediction carries): held-out cr frames vs 300 random franka frames.
+    from tactile.trust import assess
+
+    for sensor, x in (("cr_tactip held-out", x_cr), ("franka_tactip_1", x_fr[np.sort(np.random.default_rng(0).choice(len(x_fr), 300, replace=False))])):
+        out = new.serve_processed(x)
+        trust = assess(new, x, out[:, :len(names)], out[:, len(names)])
+        print(json.dumps({"per_frame": sensor, "frames": len(x),
+                          "levels": {lv: sum(t.ood_level == lv for t in trust) for lv in ("in-distribution", "shifted", "far")},
+                          "out_of_range": sum(bool(t.out_of_range) for t in trust)}))
     rng = np.random.default_rng(0)
     for n in [int(v) for v in args.sizes.split(",")]:
         for sensor, x in (("cr_tactip held-out", x_cr), ("franka_tactip_1", x_fr)):
