@@ -19,10 +19,19 @@ import time
 from collections import deque
 
 from model_store.calibrations import FINAL, CalibrationJobs
+from model_store.errors import NotFoundError
 from service.logs import get_logger
 from service.settings import Settings
 
 log = get_logger("calibration")
+
+class JobConflict(Exception):
+    """The sensor already has a queued or running calibration (its id is the argument)."""
+
+
+class QueueFull(Exception):
+    """As many calibrations as the queue holds are already waiting."""
+
 
 INTERRUPTED = "the service stopped while this calibration was running (restart or crash); upload it again"
 
@@ -61,7 +70,8 @@ class CalibrationManager:
 
     def start(self) -> None:
         self.recover()
-        self._task = asyncio.get_running_loop().create_task(self._loop(), name="calibrations")
+        self._event_loop = asyncio.get_running_loop()
+        self._task = self._event_loop.create_task(self._loop(), name="calibrations")
 
     async def stop(self) -> None:
         if self._task is not None:
@@ -79,7 +89,10 @@ class CalibrationManager:
     def active_for(self, sensor: str) -> str | None:
         """The queued or running job of ``sensor``, if any."""
         for job_id in ([self._current] if self._current else []) + list(self._queue):
-            rec = self.jobs.get(job_id)
+            try:
+                rec = self.jobs.get(job_id)
+            except NotFoundError:
+                continue
             if rec["sensor"] == sensor and rec["status"] not in FINAL:
                 return job_id
         return None
@@ -87,8 +100,18 @@ class CalibrationManager:
     def queue_full(self) -> bool:
         return len(self._queue) >= self.settings.calibration_queue_size
 
-    def submit(self, job_id: str) -> None:
-        self._queue.append(job_id)
+    def submit(self, sensor: str, create) -> dict:
+        """Create (``create()`` writes the job to the store) and queue a job, unless the sensor already has one or
+        the queue is full: the check and the queueing happen under one lock, so two uploads cannot both pass."""
+        with self._lock:
+            active = self.active_for(sensor)
+            if active:
+                raise JobConflict(active)
+            if self.queue_full():
+                raise QueueFull()
+            rec = create()
+            self._queue.append(rec["id"])
+            return rec
 
     def cancel(self, job_id: str) -> dict:
         """Cancel a queued or running job: the worker is killed (a running job's partial work is discarded: it
@@ -139,8 +162,8 @@ class CalibrationManager:
 
     def _finish(self) -> None:
         self._proc, self._current = None, None
-        if self.on_change is not None:
-            self.on_change()
+        if self.on_change is not None:  # runs in a worker thread; the registry's poke belongs to the event loop
+            self._event_loop.call_soon_threadsafe(self.on_change)
 
     def _launch(self, job_id: str) -> None:
         s = self.settings
@@ -188,5 +211,9 @@ class CalibrationManager:
             self._finish()
         while self._queue and self._proc is None:
             job_id = self._queue.popleft()
-            if self.jobs.get(job_id)["status"] == "queued":
+            try:
+                status = self.jobs.get(job_id)["status"]
+            except NotFoundError:  # its folder was removed by hand
+                continue
+            if status == "queued":
                 self._launch(job_id)

@@ -314,17 +314,20 @@ def test_bad_uploads_get_4xx_naming_the_problem_and_write_nothing(client, tmp_pa
 
 def test_cancel_queued_and_running_jobs_and_one_job_per_sensor(tmp_path, default_dir, monkeypatch):
     monkeypatch.setenv(ENV_TEST_HOLD, "60")  # the worker holds its job in "running" until cancelled
-    settings = make_settings(tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0)
+    settings = make_settings(tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0,
+                             calibration_queue_size=1)
     with running(settings) as c:
         store = ModelStore(tmp_path / "store")
         names, fr, labels = _upload(12, store)
         files = _files(_csv(names, labels), names, fr)
         first = c.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=files).json()
-        second = c.post("/v1/sensors/sim_tip_1/calibrations", headers=AUTH, files=files).json()
         r = c.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=files)
         assert r.status_code == 409 and first["id"] in r.json()["error"]
         _wait_job(c, first["id"], states=("running",), timeout=60)
+        second = c.post("/v1/sensors/sim_tip_1/calibrations", headers=AUTH, files=files).json()
         assert c.get(f"/v1/calibrations/{second['id']}").json()["status"] == "queued"
+        r = c.post("/v1/sensors/sim_tip_2/calibrations", headers=AUTH, files=files)  # one running, one waiting: full
+        assert r.status_code == 503 and r.json()["code"] == "queue_full" and int(r.headers["Retry-After"]) >= 30
         assert c.delete(f"/v1/calibrations/{second['id']}").status_code == 401
         r = c.delete(f"/v1/calibrations/{second['id']}", headers=AUTH)
         assert r.status_code == 200 and r.json()["status"] == "cancelled"

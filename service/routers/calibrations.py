@@ -17,6 +17,7 @@ from starlette.datastructures import UploadFile
 
 from model_store import SensorRecord, StoreError
 from service.bodies import read_form
+from service.calibration import JobConflict, QueueFull
 from service.errors import ApiError, store_error, unavailable
 from service.deps import ApiKeyDep, RegistryDep, SettingsDep, StoreDep
 from service.schemas import AUTH_ERRORS, ERRORS
@@ -76,13 +77,12 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
 
     manager = _manager(request)
     record = await _store_call(store.get_sensor, sensor_id)
+    # Checked before the body is read (cheap refusals), and again when the job is queued.
     active = await asyncio.to_thread(manager.active_for, sensor_id)
     if active:
-        raise ApiError(409, f"sensor {sensor_id!r} already has calibration {active} queued or running; wait for it or "
-                            f"DELETE /v1/calibrations/{active}", code="conflict")
+        raise _conflict(sensor_id, active)
     if manager.queue_full():
-        raise unavailable(f"{settings.calibration_queue_size} calibrations are already waiting; try again later",
-                          settings.retry_after_s * 30, code="queue_full")
+        raise _queue_full(settings)
     form = await read_form(request, max_files=settings.calibration_max_frames + 1, max_fields=8)
     try:
         targets = form.getlist("targets")
@@ -132,9 +132,25 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
             check_frame_name(name)
     except StoreError as e:
         raise ApiError(422, str(e), code="bad_calibration_data") from None
-    rec = await asyncio.to_thread(manager.jobs.create, sensor_id, csv_bytes, frames, parent=pinfo.ref, seed=seed)
-    manager.submit(rec["id"])
+    try:
+        rec = await asyncio.to_thread(manager.submit, sensor_id,
+                                      lambda: manager.jobs.create(sensor_id, csv_bytes, frames, parent=pinfo.ref, seed=seed))
+    except JobConflict as e:
+        raise _conflict(sensor_id, str(e)) from None
+    except QueueFull:
+        raise _queue_full(settings) from None
     return JSONResponse(_job(rec).model_dump(), status_code=202, headers={"Location": f"/v1/calibrations/{rec['id']}"})
+
+
+def _conflict(sensor_id: str, active: str) -> ApiError:
+    return ApiError(409, f"sensor {sensor_id!r} already has calibration {active} queued or running; wait for it or "
+                         f"DELETE /v1/calibrations/{active}", code="conflict")
+
+
+def _queue_full(settings) -> ApiError:
+    # A calibration takes minutes: asking again within a second would only be refused again.
+    return unavailable(f"{settings.calibration_queue_size} calibrations are already waiting; try again later",
+                       max(30, settings.retry_after_s), code="queue_full")
 
 
 async def _get(manager, job_id: str) -> dict:
