@@ -138,6 +138,9 @@ def test_reference_frame_at_registration_decides_contact(sim_client, sim_model, 
     r = sim_client.post("/v1/sensors", json={"id": "tip_bad", "model": "default", "reference_frame": base64.b64encode(b"nope").decode()},
                         headers=AUTH)
     assert r.status_code == 422 and "reference_frame" in r.json()["error"], r.text
+    r = sim_client.post("/v1/sensors", data={"id": "tip_bad", "model": "default"}, headers=AUTH,
+                        files=[("reference_frame", ("a.png", no_contact, "image/png")), ("reference_frame", ("b.png", no_contact, "image/png"))])
+    assert r.status_code == 422 and "reference_frame" in r.json()["error"], r.text
     r = sim_client.post("/v1/sensors", json={"id": "tip_bad", "model": "default", "reference_frame": "@@"}, headers=AUTH)
     assert r.status_code == 400 and "reference_frame" in r.json()["error"], r.text
     assert sim_client.get("/v1/sensors/tip_bad").status_code == 404
