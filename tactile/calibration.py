@@ -666,7 +666,7 @@ def _fit_cnn_closed(base_loader, meta: CheckpointMeta, images, Y, options: Calib
 
 
 def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress,
-                p0: float, p1: float):
+                p0: float, p1: float, seconds: float):
     """AdaBN, then AdamW on the batch-norm scales and shifts, the last convolution and the output layer (a few
     thousand parameters of the 1.5 M), then the affine map on top."""
     torch = _torch()
@@ -691,7 +691,10 @@ def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
     mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
     g = torch.Generator().manual_seed(options.seed)
+    t0 = time.monotonic()
     for ep in range(epochs):
+        if ep and (time.monotonic() - t0) / ep * (ep + 1) > seconds:
+            break  # the next epoch would overrun this fit's share of the time budget
         model.train()
         for m in model.modules():  # the statistics stay the new fingertip's (AdaBN); only the parameters train
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
@@ -720,7 +723,7 @@ def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     tensors["affine.weight"] = torch.tensor(W, dtype=torch.float32)
     tensors["affine.bias"] = torch.tensor(b, dtype=torch.float32)
     config = {"format": ADAPTER_FORMAT, "kind": "cnn", "bn_stats": True, "bn_params": True, "convs": [conv],
-              "head": True, "affine": True, "lora": lora, "epochs": epochs}
+              "head": True, "affine": True, "lora": lora, "epochs": ep + 1}
     return config, tensors
 
 
@@ -731,7 +734,9 @@ def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationO
     inner_tr, inner_val = split_heldout(n, options.inner_val, options.seed + 1)
     cfg_c, ten_c, method_c, cands = _fit_cnn_closed(base_loader, meta, images[inner_tr], Y[inner_tr], options,
                                                     _scaled(progress, 0.0, 0.1))
-    cfg_g, ten_g = _fit_cnn_gd(base_loader, meta, images[inner_tr], Y[inner_tr], options, progress, 0.1, 0.45)
+    # The budget's share: the trial run a third of what is left, the final run (on more frames) most of the rest.
+    cfg_g, ten_g = _fit_cnn_gd(base_loader, meta, images[inner_tr], Y[inner_tr], options, progress, 0.1, 0.45,
+                               progress.left() / 3)
     scores = {}
     for label, cfg, ten in (("closed", cfg_c, ten_c), ("gd", cfg_g, ten_g)):
         m = merge_adapter(adapt_model(base_loader(), meta.arch, cfg, {k: v.clone() for k, v in ten.items()}))
@@ -740,7 +745,8 @@ def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationO
     cands = {**cands, f"inner-val {method_c}": round(scores["closed"], 5),
              "inner-val fine-tuned bn-params+last-conv+lora(fc)+head+affine": round(scores["gd"], 5)}
     if scores["gd"] < scores["closed"]:
-        cfg, ten = _fit_cnn_gd(base_loader, meta, images, Y, options, progress, 0.45, 0.95)
+        cfg, ten = _fit_cnn_gd(base_loader, meta, images, Y, options, progress, 0.45, 0.95,
+                               max(1.0, progress.left() - 30 - 0.1 * options.time_budget_s))
         return cfg, ten, (f"fine-tuned bn-params+{cfg['convs'][0]}+lora(fc, r={cfg['lora']['r']})+head+affine "
                           f"({cfg['epochs']} epochs)"), cands
     cfg, ten, method, more = _fit_cnn_closed(base_loader, meta, images, Y, options, _scaled(progress, 0.45, 0.95))
