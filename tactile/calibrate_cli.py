@@ -76,7 +76,7 @@ def main(
     raise typer.Exit(0 if rec.get("status") == "succeeded" else 1)
 
 
-def _bar(total: float = 1.0):
+def _bar():
     from tqdm import tqdm
 
     return tqdm(total=100, desc="calibrating", unit="%", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{postfix}]",

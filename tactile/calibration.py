@@ -38,7 +38,7 @@ import numpy as np
 
 from tactile.checkpoint import CheckpointMeta, load_model, read_manifest, read_weights
 from tactile.frames import FrameError, decode_frame
-from tactile.preprocess import PreprocessParams, preprocess
+from tactile.preprocess import preprocess
 from tactile.targets import TargetSpec, target
 
 ADAPTER_FORMAT = 1
