@@ -375,3 +375,24 @@ def test_tactile_calibrate_cli_against_a_store(tmp_path):
     assert store.get_sensor("tip").model == "cal-tip:1"
     r = CliRunner().invoke(cli, ["--sensor", "tip", "--data", str(data), "--store", str(store.root), "--server", "x"])
     assert r.exit_code == 2 and "exactly one" in r.output
+
+
+def test_tacvit_parent_gets_a_lora_adapter_that_serves_merged(tmp_path):
+    from tactile.calibration import CalibrationOptions
+    from tactile.checkpoint import validate_checkpoint
+
+    store = ModelStore(tmp_path / "store")
+    ckpt = make_checkpoint(tmp_path / "vit", arch="tacvit_test", size=32)
+    store.publish("vit", ckpt / "model.safetensors", json.loads((ckpt / "manifest.json").read_text()),
+                  validate=validate_checkpoint)
+    store.put_sensor(SensorRecord(id="tip", model="vit"))
+    names, fr, labels = _upload(24, store, "vit")
+    out = calibrate_sensor(store, "tip", _csv(names, labels), dict(zip(names, fr)),
+                           CalibrationOptions(lora_epochs=15, lr=3e-3))
+    assert out["status"] == "succeeded", out
+    info = store.resolve(out["model"])
+    ad = info.manifest["adapter"]
+    assert ad["kind"] == "lora" and ad["config"]["lora"]["r"] == 4
+    model, _, _ = load_version(store, info.name, info.version)
+    assert not any("lora" in n for n, _ in model.named_parameters())  # served merged, as a plain TacViT
+    assert all(r.ok for r in store.verify_all())
