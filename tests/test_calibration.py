@@ -396,3 +396,27 @@ def test_tacvit_parent_gets_a_lora_adapter_that_serves_merged(tmp_path):
     model, _, _ = load_version(store, info.name, info.version)
     assert not any("lora" in n for n, _ in model.named_parameters())  # served merged, as a plain TacViT
     assert all(r.ok for r in store.verify_all())
+
+
+def test_tactile_calibrate_cli_against_a_server(tmp_path, default_dir):
+    from test_service_support import KEY, LiveServer
+    from typer.testing import CliRunner
+
+    from tactile.calibrate_cli import app as cli
+
+    with LiveServer(make_settings(tmp_path, default_dir, calibration_niceness=0)) as server:
+        store = ModelStore(tmp_path / "store")
+        names, fr, labels = _upload(30, store)
+        data = tmp_path / "tip_data"
+        (data / "processed_images").mkdir(parents=True)
+        (data / "targets_images.csv").write_bytes(_csv(names, labels))
+        for n, f in zip(names, fr):
+            (data / "processed_images" / n).write_bytes(f)
+        r = CliRunner().invoke(cli, ["--sensor", "sim_tip_2", "--data", str(data), "--frames", "25",
+                                     "--server", server.http, "--api-key", KEY, "--json"])
+        assert r.exit_code == 0, r.output
+        rec = json.loads(r.stdout[r.stdout.index("{"):])
+        assert rec["status"] == "succeeded" and rec["frames"] == 25 and rec["model"] == "cal-sim_tip_2:1"
+        assert store.get_sensor("sim_tip_2").model == "cal-sim_tip_2:1"
+        r = CliRunner().invoke(cli, ["--sensor", "sim_tip_2", "--data", str(data), "--server", server.http])
+        assert r.exit_code == 2 and "401" in r.output  # no key
