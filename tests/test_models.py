@@ -410,3 +410,20 @@ def test_a_checkpoint_written_before_stems_existed_still_loads_as_a_patch_stem(t
     out = save_checkpoint(m, meta, tmp_path)
     loaded = load_model(out / "model.safetensors", read_manifest(out))
     assert loaded.config["stem"] == "patch"
+
+
+def test_flattened_token_head_reads_the_grid_in_order_and_survives_a_checkpoint(tmp_path):
+    torch.manual_seed(4)
+    m = create_model("tacvit_test", num_targets=3, image_size=32, patch_size=8, lora_r=0, pooling="flatten", flatten_dim=4).eval()
+    x = torch.rand(2, 1, 32, 32)
+    with torch.inference_mode():
+        tokens = m.encoder(pixel_values=(x - 0.5) / 0.5).last_hidden_state[:, 1:]
+        assert torch.allclose(m.features(x), m.head_proj(tokens).flatten(1))  # 16 tokens x 4 values, grid order
+        assert m.features(x).shape == (2, 64) and torch.allclose(m(x), m.head(m.features(x)))
+    assert {n for n in m.param_group("head")} >= {"head_proj.weight", "head_proj.bias"}
+    out = save_checkpoint(m, _meta(m, "tacvit_test", 32), tmp_path)
+    loaded = load_model(out / "model.safetensors", read_manifest(out))
+    with torch.inference_mode():
+        assert torch.equal(loaded(x), m(x))
+    with pytest.raises(ValueError, match="flatten_dim"):
+        create_model("tacvit_test", pooling="flatten", flatten_dim=0)

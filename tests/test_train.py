@@ -331,3 +331,48 @@ def test_device_option_refuses_what_this_machine_lacks_and_cpu_is_the_default(tm
         fit(TrainConfig(arch="simple_cnn", device="cuda"), [], [], None, None)
     with pytest.raises(TrainError, match="device"):
         fit(TrainConfig(arch="simple_cnn", device="tpu"), [], [], None, None)
+
+
+def _fit_tilt(tmp_path, **model):
+    """tacvit_test from scratch on 64 frames whose tilt moves the contact point, with the CPU recipe's settings."""
+    folder = tmp_path / "tip_tilt"
+    if not folder.is_dir():
+        make_sensor_folder(folder, n=64, seed=3)
+    fs = load_folders([folder], targets=("z", "Rx", "Ry"), size=32)
+    parts = [(fs[0], np.arange(64))]
+    spec = merged_target_spec(fs)
+    cfg = TrainConfig(arch="tacvit_test", model={"patch_size": 8, "lora_r": 0, **model}, epochs=40, batch_size=16,
+                      lr=1e-3, lr_schedule="cosine", warmup_epochs=2, grad_clip=1.0, weight_decay=0.05, max_shift=0,
+                      patience=40, progress=False, threads=1, reference_frames=16)
+    r = fit(cfg, parts, parts, spec, fs[0].preprocess)
+    ds = TactileDataset(parts, spec, r.meta.preprocess)
+    mae = evaluate(Predictor(r.model, r.meta), ds).mae
+    constant = {n: float(np.abs(ds.values[:, j] - ds.values[:, j].mean()).mean()) for j, n in enumerate(spec.names)}
+    return mae, constant
+
+
+def test_a_tiny_tacvit_from_scratch_fits_the_tilt_of_64_frames(tmp_path):
+    # A TacViT whose head read the mean (or CLS) token sat near the constant predictor on tilt (this set-up, measured:
+    # mean pooling 0.58 / 0.78 of the constant's MAE on Rx / Ry). Tilt is *where* the pins move; the
+    # flattened token grid keeps that layout for the head (0.11 / 0.09 with the conv stem, 0.14 / 0.14 without).
+    mae, constant = _fit_tilt(tmp_path, pooling="flatten", stem="conv")
+    for name in ("Rx", "Ry"):
+        assert mae[name] < 0.3 * constant[name], (name, mae[name], constant[name])
+
+
+def test_training_can_start_from_a_tactile_checkpoint_and_refuses_another_config(sensors, tmp_path):
+    from tactile.checkpoint import save_checkpoint
+
+    first, fs, tr, va, spec = _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 4, "fc_units": 16})
+    ckpt = save_checkpoint(first.model, first.meta, tmp_path / "init")
+    # lr ~ 0: the second run's learnt weights are the first run's (batch-norm running statistics still move).
+    again, *_ = _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 4, "fc_units": 16}, lr=1e-12,
+                     init_checkpoint=str(ckpt))
+    theirs = dict(first.model.named_parameters())
+    for name, p in again.model.named_parameters():
+        assert torch.allclose(p, theirs[name], atol=1e-6), name
+    assert again.meta.training["init_checkpoint"] == str(ckpt.resolve())
+    with pytest.raises(TrainError, match="another model config"):
+        _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 8, "fc_units": 16}, init_checkpoint=str(ckpt))
+    with pytest.raises(TrainError, match="not a simple_cnn_lite"):
+        _fit([sensors[1]], epochs=1, arch="simple_cnn_lite", init_checkpoint=str(ckpt))

@@ -60,6 +60,9 @@ class TrainConfig:
     model: dict = field(default_factory=dict)
     # Local folder with a ViT snapshot to initialise the encoder from; None = from scratch.
     pretrained: str | None = None
+    # A tactile checkpoint folder (model.safetensors + manifest.json, e.g. supervised pretraining on many simulated
+    # fingertips) of the same architecture to start from: every tensor but the output layer is loaded. None = off.
+    init_checkpoint: str | None = None
     # Upper bound: early stopping usually ends first. ~40 epochs of 2400 frames converge the CNN.
     epochs: int = 40
     # 32 is the Bristol group's batch size; small batches also regularise on a few thousand frames.
@@ -410,6 +413,8 @@ def fit(
                 raise TrainError(f"bad model config for {cfg.arch}: {e}") from None
             if not hasattr(model, "pretrained_from"):
                 model.pretrained_from = None
+            if cfg.init_checkpoint is not None:
+                _load_init_checkpoint(model, cfg.arch, cfg.init_checkpoint)
         pretrained = model.pretrained_from
         model.to(device)  # before the optimizer is built, so its state lives beside the weights
         schedule_text = cfg.unfreeze or default_unfreeze(model)
@@ -562,6 +567,7 @@ def fit(
             "warmup_epochs": cfg.warmup_epochs, "grad_clip": cfg.grad_clip, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
             "max_shift": cfg.max_shift, "threads": torch.get_num_threads(), "wall_s": round(wall, 1),
             "torch": torch.__version__, "history": history, "model_overrides": cfg.model,
+            "init_checkpoint": getattr(model, "init_checkpoint", None),
         }
         provenance = {
             "data": _data_provenance(train_parts, val_parts),
@@ -591,6 +597,33 @@ def fit(
         return TrainResult(model, meta, history, best_epoch + 1)
     finally:
         torch.use_deterministic_algorithms(deterministic_before)
+
+
+def _load_init_checkpoint(model, arch: str, path: str) -> None:
+    """Start ``model`` from a tactile checkpoint of the same architecture: every tensor whose name and shape match
+    (the output layer differs when the targets do). The checkpoint must have been built from the same config
+    apart from its targets, or it is refused naming what differs."""
+    from tactile.checkpoint import CheckpointError, read_manifest, read_weights
+
+    folder = Path(path)
+    try:
+        meta = read_manifest(folder / "manifest.json")
+        tensors = read_weights(folder / "model.safetensors")
+    except (CheckpointError, OSError) as e:
+        raise TrainError(f"init checkpoint {path}: {e}") from None
+    if meta.arch != arch:
+        raise TrainError(f"init checkpoint {path} is a {meta.arch}, not a {arch}")
+    differ = {k: (meta.config.get(k), v) for k, v in model.config.items()
+              if k not in ("num_targets", "lora_merged") and meta.config.get(k, v) != v}
+    if differ:
+        detail = ", ".join(f"{k} {a!r} there vs {b!r} here" for k, (a, b) in differ.items())
+        raise TrainError(f"init checkpoint {path} has another model config ({detail})")
+    own = model.state_dict()
+    usable = {k: v for k, v in tensors.items() if k in own and own[k].shape == v.shape}
+    if len(usable) < len(own) // 2:
+        raise TrainError(f"init checkpoint {path}: only {len(usable)} of {len(own)} tensors fit this model")
+    model.load_state_dict(usable, strict=False)
+    model.init_checkpoint = str(folder.resolve())
 
 
 def _parts_record(train_parts, val_parts) -> list[dict]:

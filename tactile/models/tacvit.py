@@ -227,9 +227,14 @@ class TacViT(nn.Module):
         lora_merged: bool = False,
         head_hidden: list[int] | tuple[int, ...] = (512, 256, 128),
         head_dropout: float = 0.0,
-        # What the head reads: "cls" (the paper, and what ImageNet ViTs were trained to fill) or "mean" of the
-        # patch tokens, which a ViT trained from scratch on a few thousand frames learns from much sooner.
+        # What the head reads: "cls" (the paper, and what ImageNet ViTs were trained to fill), "mean" of the
+        # patch tokens, which a ViT trained from scratch on a few thousand frames learns from much sooner, or
+        # "flatten": every patch token projected to `flatten_dim` values, concatenated in grid order. Tilt and shear
+        # are where on the skin the pins move, not how much they move on average: a mean throws that layout away
+        # and a CLS token must learn to attend for it, while the flattened grid hands it to the head as the
+        # baseline CNN's fully connected layer gets its feature map.
         pooling: str = "cls",
+        flatten_dim: int = 16,
         # How pixels become tokens: "patch" (one strided PxP convolution, the ViT's own) or "conv": a stack of
         # stride-2 3x3 convolutions with batch norm down to the patch grid, then a 1x1 projection (Xiao et al.
         # 2021, "Early convolutions help transformers see better"). Pins are a few pixels wide and move by
@@ -266,8 +271,10 @@ class TacViT(nn.Module):
             raise ValueError(f"a convolutional stem needs a power-of-two patch size, got {patch_size}")
         if stem == "conv" and pretrained is not None:
             raise PretrainedError("a convolutional stem cannot take a pretrained ViT's patch embedding; use stem 'patch'")
-        if pooling not in ("cls", "mean"):
-            raise ValueError(f"pooling must be 'cls' or 'mean', got {pooling!r}")
+        if pooling not in ("cls", "mean", "flatten"):
+            raise ValueError(f"pooling must be 'cls', 'mean' or 'flatten', got {pooling!r}")
+        if flatten_dim < 1:
+            raise ValueError(f"flatten_dim must be >= 1, got {flatten_dim}")
         if image_size % patch_size:
             raise ValueError(f"image size {image_size} is not a multiple of the patch size {patch_size}")
         if hidden_size % num_heads:
@@ -290,7 +297,7 @@ class TacViT(nn.Module):
             "lora_r": int(lora_r), "lora_alpha": int(lora_alpha), "lora_dropout": float(lora_dropout),
             "lora_targets": list(lora_targets), "lora_merged": bool(lora_merged),
             "head_hidden": [int(h) for h in head_hidden], "head_dropout": float(head_dropout),
-            "pooling": str(pooling), "stem": str(stem),
+            "pooling": str(pooling), "flatten_dim": int(flatten_dim), "stem": str(stem),
         }
         vit_cfg = ViTConfig(
             hidden_size=hidden_size, num_hidden_layers=num_layers, num_attention_heads=num_heads,
@@ -318,6 +325,9 @@ class TacViT(nn.Module):
 
         layers: list[nn.Module] = []
         d = hidden_size
+        if pooling == "flatten":
+            self.head_proj = nn.Linear(hidden_size, flatten_dim)
+            d = flatten_dim * (image_size // patch_size) ** 2
         for h in self.config["head_hidden"]:
             layers += [nn.Linear(d, h), nn.ReLU(inplace=True), nn.Dropout(head_dropout)]
             d = h
@@ -329,13 +339,17 @@ class TacViT(nn.Module):
         return self.config["lora_r"] > 0 and not self.config["lora_merged"]
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        """What the regression head reads: the final-layer-normed CLS token, or the mean of the patch tokens."""
+        """What the regression head reads: the final-layer-normed CLS token, the mean of the patch tokens, or the
+        patch tokens projected and flattened in grid order."""
         c = self.config["num_channels"]
         if x.shape[1] != c:
             x = x.expand(-1, c, -1, -1)
         x = (x - self.pixel_mean) / self.pixel_std
         h = self.encoder(pixel_values=x).last_hidden_state
-        return h[:, 1:].mean(1) if self.config["pooling"] == "mean" else h[:, 0]
+        pooling = self.config["pooling"]
+        if pooling == "flatten":
+            return self.head_proj(h[:, 1:]).flatten(1)
+        return h[:, 1:].mean(1) if pooling == "mean" else h[:, 0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.features(x))
@@ -364,7 +378,7 @@ class TacViT(nn.Module):
         blocks' own weights and the final layer norm), ``all``."""
         names = [n for n, _ in self.named_parameters()]
         if group == "head":
-            return [n for n in names if n.startswith("head.")]
+            return [n for n in names if n.startswith(("head.", "head_proj."))]
         if group == "lora":
             if not self.has_lora:
                 raise ValueError("this TacViT has no LoRA adapters (lora_r=0 or merged); drop 'lora' from the schedule")
@@ -380,7 +394,7 @@ class TacViT(nn.Module):
             first = n_layers - k
             out = []
             for n in names:
-                if "lora_" in n or n.startswith("head."):
+                if "lora_" in n or n.startswith(("head.", "head_proj.")):
                     continue
                 lm = _LAYER_RE.search(n)
                 if (lm and int(lm.group(1)) >= first) or n.endswith(("encoder.layernorm.weight", "encoder.layernorm.bias")) \
