@@ -83,7 +83,7 @@ def make_server(kind: str, ckpt: Path, work: Path, log_dir: Path) -> Server:
         cmd = [sys.executable, str(REPO / "bench" / "litserve_server.py"), "--checkpoint", str(ckpt), "--port", str(port)]
         return Server(kind, cmd, env, port, "/health", log_path=log)
     store = Path(tempfile.mkdtemp(prefix="store-", dir=work))
-    env.update(TACTILE_DEFAULT_MODEL_DIR=str(ckpt), TACTILE_LOG_LEVEL="WARNING")
+    env.update(TACTILE_DEFAULT_MODEL_DIR=str(ckpt), TACTILE_SHIPPED_MODELS="{}", TACTILE_LOG_LEVEL="WARNING")
     if kind == "tactile-serve-fast":
         env.update(fast_env(ckpt))
     exe = Path(sys.executable).with_name("tactile-serve")

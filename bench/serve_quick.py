@@ -80,7 +80,7 @@ def main() -> None:
     default_dir = prepare_default_model(args, work)
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_LOG_LEVEL": "WARNING"}
+    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_SHIPPED_MODELS": "{}", "TACTILE_LOG_LEVEL": "WARNING"}
     env.pop("TACTILE_API_KEY", None)
     cmd = [sys.executable, "-c", "from service.cli import main; main()", "--port", str(port), "--store", str(work / "store")]
     t0 = time.perf_counter()

@@ -75,7 +75,7 @@ class Server:
         self.store = store
         self.log = log
         e = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
-        e.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_API_KEY=KEY, TACTILE_LOG_LEVEL="WARNING")
+        e.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_SHIPPED_MODELS="{}", TACTILE_API_KEY=KEY, TACTILE_LOG_LEVEL="WARNING")
         e.update({k: str(v) for k, v in env.items()})
         exe = Path(sys.executable).with_name("tactile-serve")
         cmd = [str(exe), "--host", "127.0.0.1", "--port", str(self.port), "--store", str(store)]

@@ -46,7 +46,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         if not settings.api_key_configured:
             log.warning("no TACTILE_API_KEY set: uploads, alias moves and sensor registration are disabled")
-        registry.start(seed=lambda: seed_store_if_empty(store, settings.default_model_dir, settings.default_model_name))
+        registry.start(seed=lambda: seed_store_if_empty(store, settings.default_model_dir, settings.default_model_name,
+                                                       shipped=settings.shipped_models))
         app.state.calibrations.start()
         try:
             yield

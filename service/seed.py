@@ -3,7 +3,9 @@
 ``service/default_model/`` holds a checkpoint (``model.safetensors`` + ``manifest.json``, made by ``tactile-train`` on
 simulated data, provenance in its manifest) and ``sensors.json``: ``[{"id": "sim_tip_0", "model": "default",
 "preprocess_overrides": {}, "notes": "..."}, ...]`` (or ``{"sensors": [...]}``). It is published through the store's
-normal verification, as model ``default`` with aliases latest and production.
+normal verification, as model ``default`` with aliases latest and production. Further shipped checkpoints
+(``Settings.shipped_models``, e.g. ``tactip`` from ``service/tactip_model/``) are published the same way beside it,
+with their own sensors.
 """
 
 from __future__ import annotations
@@ -17,25 +19,39 @@ from service.logs import get_logger
 log = get_logger("seed")
 
 
-def seed_store_if_empty(store: ModelStore, default_dir: Path, name: str = "default") -> bool:
-    """Publish the default checkpoint and its sensors when the store has no models; True when it did."""
+def seed_store_if_empty(store: ModelStore, default_dir: Path, name: str = "default",
+                        shipped: dict[str, Path] | None = None) -> bool:
+    """Publish the default checkpoint, the other shipped ones and their sensors when the store has no models;
+    True when it did."""
     if store.list_models():
         return False
-    weights = default_dir / "model.safetensors"
-    manifest_path = default_dir / "manifest.json"
+    seeded = _seed_one(store, Path(default_dir), name, required=True)
+    for other, folder in (shipped or {}).items():
+        if other == name:
+            continue
+        seeded = _seed_one(store, Path(folder), other, required=False) or seeded
+    return seeded
+
+
+def _seed_one(store: ModelStore, folder: Path, name: str, required: bool) -> bool:
+    weights = folder / "model.safetensors"
+    manifest_path = folder / "manifest.json"
     if not weights.is_file() or not manifest_path.is_file():
-        log.warning(
-            "the store is empty and there is no default checkpoint to seed it with; nothing will be served until a "
-            "model is published (tactile-train ... or POST /v1/models/{name}/versions)",
-            extra={"store": str(store.root), "default_model_dir": str(default_dir)},
-        )
+        if required:
+            log.warning(
+                "the store is empty and there is no default checkpoint to seed it with; nothing will be served until a "
+                "model is published (tactile-train ... or POST /v1/models/{name}/versions)",
+                extra={"store": str(store.root), "default_model_dir": str(folder)},
+            )
+        else:
+            log.warning("shipped model folder has no checkpoint; not seeded", extra={"model": name, "path": str(folder)})
         return False
     from tactile.checkpoint import validate_checkpoint
 
     manifest = json.loads(manifest_path.read_text())
     info = store.publish(name, weights, manifest, aliases=("latest", "production"), validate=validate_checkpoint)
-    log.info("seeded the empty store with the default model", extra={"model": info.name, "version": info.version})
-    sensors_path = default_dir / "sensors.json"
+    log.info("seeded the empty store with a shipped model", extra={"model": info.name, "version": info.version})
+    sensors_path = folder / "sensors.json"
     if sensors_path.is_file():
         raw = json.loads(sensors_path.read_text())
         entries = raw.get("sensors", []) if isinstance(raw, dict) else raw
@@ -47,7 +63,7 @@ def seed_store_if_empty(store: ModelStore, default_dir: Path, name: str = "defau
                 notes=entry.get("notes", ""),
             )
             store.put_sensor(record)
-        log.info("registered the default sensors", extra={"sensors": [e["id"] for e in entries]})
+        log.info("registered the shipped sensors", extra={"model": name, "sensors": [e["id"] for e in entries]})
     else:
-        log.warning("the default checkpoint has no sensors.json; no sensors registered", extra={"path": str(sensors_path)})
+        log.warning("the shipped checkpoint has no sensors.json; no sensors registered", extra={"path": str(sensors_path)})
     return True

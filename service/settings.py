@@ -46,6 +46,12 @@ class Settings(BaseSettings):
     # Seed an empty store from this checkpoint folder (model.safetensors + manifest.json + sensors.json).
     default_model_dir: Path = Field(default_factory=lambda: Path(__file__).resolve().parent / "default_model")
     default_model_name: str = "default"
+    # Further shipped checkpoints an empty store is seeded with beside the default, name -> folder (same layout):
+    # "tactip", the real-TacTip generalist (sim + real cr_tactip; its sensors.json binds cr_tactip to it).
+    # A missing folder is skipped with a warning. TACTILE_SHIPPED_MODELS='{}' seeds the default alone.
+    shipped_models: dict[str, Path] = Field(
+        default_factory=lambda: {"tactip": Path(__file__).resolve().parent / "tactip_model"}
+    )
     # Which aliases of every model in the store are kept loaded (besides what sensors point at).
     serve_aliases: tuple[str, ...] = ("production", "latest")
 

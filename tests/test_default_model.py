@@ -1,6 +1,7 @@
 """The shipped default model: an empty store is seeded with it, and it predicts the simulated hand it was trained on."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -17,7 +18,7 @@ def test_empty_store_serves_the_default_model_and_its_sensors(tmp_path):
     manifest = json.loads((settings.default_model_dir / "manifest.json").read_text())["checkpoint"]
     assert manifest["arch"].startswith("simple_cnn") and manifest["provenance"]["data"], "provenance of the default model"
     with running(settings) as client:
-        sensors = {s["id"]: s for s in client.get("/v1/sensors").json()}
+        sensors = {s["id"]: s for s in client.get("/v1/sensors").json() if s["model"].startswith("default")}
         assert sorted(sensors) == [f"sim_tip_{k}" for k in range(5)]
         assert all(s["status"] == "ready" and s["model"] == "default:production" for s in sensors.values())
         models = client.get("/v1/models/default").json()
@@ -39,3 +40,57 @@ def test_empty_store_serves_the_default_model_and_its_sensors(tmp_path):
         val = manifest["metrics"]["val_mae"]
         for j, name in enumerate(("z", "Rx", "Ry", "Fx", "Fy", "Fz")):
             assert mae[j] < 2.5 * val[name], (name, mae[j], val[name])
+
+
+TACTIP_DIR = Path(__file__).resolve().parents[1] / "service" / "tactip_model"
+
+
+def _tactip_manifest() -> dict:
+    return json.loads((TACTIP_DIR / "manifest.json").read_text())["checkpoint"]
+
+
+def test_the_shipped_tactip_generalist_never_saw_the_new_fingertip_and_records_its_data():
+    ck = _tactip_manifest()
+    assert (TACTIP_DIR / "model.safetensors").stat().st_size < 20 * 2**20
+    sensors = {d["sensor_id"] for d in ck["provenance"]["data"]}
+    assert "cr_tactip" in sensors and any(s.startswith("rand_tip") for s in sensors)
+    assert "franka_tactip_1" not in sensors and ck["provenance"]["excluded"] == ["franka_tactip_1"]
+    assert set(ck["metrics"]["test_mae"]) == {"z", "Rx", "Ry"} and ck["metrics"]["test"]["sensor"] == "cr_tactip"
+    assert ck["training"]["epochs_run"] >= 1 and ck["training"]["seed"] == ck["metrics"]["test"]["split_seed"]
+
+
+def test_empty_store_serves_tactip_with_cr_tactip_on_real_frames_png_and_jpeg(tmp_path, real_data):
+    import cv2
+
+    from tactile.dataset import read_sensor_folder
+    from training.experiments.splits import sensor_split
+
+    ck = _tactip_manifest()
+    t = ck["metrics"]["test"]
+    folder = read_sensor_folder(real_data / "cr_tactip", targets=("z", "Rx", "Ry"))
+    test = sensor_split(len(folder), "cr_tactip", t["split_seed"], t["test_fraction"], t["val_fraction"]).test[:48]
+    png = [folder.frame_paths[i].read_bytes() for i in test]
+    jpeg = [cv2.imencode(".jpg", cv2.imread(str(folder.frame_paths[i]), cv2.IMREAD_UNCHANGED),
+                         [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for i in test]
+    truth = folder.values[test]
+    settings = Settings(store=tmp_path / "store", reload_poll_s=0.2, log_json=True)
+    with running(settings) as client:
+        cr = client.get("/v1/sensors/cr_tactip").json()
+        assert cr["model"] == "tactip:production" and cr["status"] == "ready", cr
+        assert client.get("/v1/models/tactip").json()["aliases"]["production"] == "1"
+        preds = {}
+        for kind, frames in (("png", png), ("jpeg", jpeg)):
+            r = client.post("/v1/predict", json={"sensor": "cr_tactip", "frames": b64(frames)})
+            assert r.status_code == 200, r.text
+            assert r.json()["model"] == "tactip"
+            preds[kind] = np.array([[p[k] for k in ("z", "Rx", "Ry")] for p in r.json()["predictions"]])
+        mae = np.abs(preds["png"] - truth).mean(0)
+        for j, name in enumerate(("z", "Rx", "Ry")):
+            # 48 of the held-back frames: within 2x the checkpoint's own held-back MAE (a broken pipeline is far off).
+            assert mae[j] < 2.0 * ck["metrics"]["test_mae"][name], (name, mae[j], ck["metrics"]["test_mae"][name])
+            # A JPEG copy is snapped back to the binary frame it came from: nearly the same answer.
+            assert np.abs(preds["jpeg"][:, j] - preds["png"][:, j]).mean() < 0.25 * ck["metrics"]["test_mae"][name] + 1e-3
+        # Another sensor's frame size (franka is 445 x 440) goes through the same path.
+        franka = sorted((real_data / "franka_tactip_1" / "processed_images").glob("*.png"))[:2]
+        r = client.post("/v1/predict", json={"sensor": "cr_tactip", "frames": b64([f.read_bytes() for f in franka])})
+        assert r.status_code == 200 and len(r.json()["predictions"]) == 2, r.text

@@ -41,7 +41,7 @@ def _free_port() -> int:
 def _serve(port: int, store: Path, default_dir: Path, log: Path) -> subprocess.Popen:
     exe = Path(sys.executable).with_name("tactile-serve")
     env = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
-    env.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_API_KEY=KEY, TACTILE_RELOAD_POLL_S="0.1", TACTILE_UNLOAD_GRACE_S="0.2")
+    env.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_SHIPPED_MODELS="{}", TACTILE_API_KEY=KEY, TACTILE_RELOAD_POLL_S="0.1", TACTILE_UNLOAD_GRACE_S="0.2")
     cmd = [str(exe), "--host", "127.0.0.1", "--port", str(port), "--store", str(store)]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=log.open("ab"))
 

@@ -134,7 +134,7 @@ def test_stream_and_http_agree_over_the_network(tmp_path, default_dir):
 
 
 def _spawn_cli(port: int, store, default_dir):
-    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_API_KEY": KEY, "TACTILE_RELOAD_POLL_S": "0.1"}
+    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_SHIPPED_MODELS": "{}", "TACTILE_API_KEY": KEY, "TACTILE_RELOAD_POLL_S": "0.1"}
     cmd = [sys.executable, "-c", "from service.cli import main; main()", "--host", "127.0.0.1", "--port", str(port), "--store", str(store)]
     return subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
 

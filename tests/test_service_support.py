@@ -34,6 +34,7 @@ def make_settings(tmp_path: Path, default_dir: Path, **kw) -> Settings:
     base = dict(
         store=tmp_path / "store",
         default_model_dir=default_dir,
+        shipped_models={},  # only the test's default model: tests count sensors and models
         api_key=KEY,
         reload_poll_s=0.05,
         unload_grace_s=0.2,

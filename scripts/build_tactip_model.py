@@ -1,0 +1,129 @@
+"""Rebuild ``service/tactip_model/``: the real-TacTip generalist an empty store is seeded with, as model ``tactip``.
+
+What it is trained on, and why:
+- real ``cr_tactip`` frames (the train part of a seeded train / val / test split of its folder; val stops early,
+  test is held back and only measured), so the model works on a real TacTip as it comes;
+- labelled frames of many random simulated fingertips (``tactile-sim generate --spread 1.5``), so it has seen
+  fingertips that differ in lens, lighting and pin layout rather than one sensor's look;
+- never ``franka_tactip_1``: that sensor is the new fingertip of every evaluation here. Its frames are read only
+  to record, in the manifest, how the generalist does on it zero-shot (nothing is chosen on that figure).
+
+``simple_cnn_lite`` at 96 px: small enough to commit (< 1 MB) and to serve a 5 x 60 Hz hand on two cores, with a
+pin ~5 px wide (at 64 px, 3.5 px). The manifest records the data (paths, hashes, frame counts, split seed), the
+settings, the held-back test MAE on cr_tactip and the zero-shot MAE on franka_tactip_1.
+
+    python scripts/build_tactip_model.py [--real-data ../shared/data/tactip_real] [--epochs 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "service" / "tactip_model"
+NEW_FINGERTIP = "franka_tactip_1"
+TRAIN_SENSOR = "cr_tactip"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--real-data", type=Path, default=ROOT.parent / "shared" / "data" / "tactip_real")
+    ap.add_argument("--sim-fingertips", type=int, default=40, help="random simulated fingertips (default 40)")
+    ap.add_argument("--sim-frames", type=int, default=25, help="labelled frames per simulated fingertip (default 25)")
+    ap.add_argument("--size", type=int, default=96)
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--arch", default="simple_cnn_lite")
+    ap.add_argument("--filters", type=int, default=None, help="conv filters (default: the architecture's)")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--test-fraction", type=float, default=0.2)
+    ap.add_argument("--val-fraction", type=float, default=0.1)
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args()
+
+    from tactile.checkpoint import save_checkpoint
+    from tactile.dataset import TactileDataset, merged_target_spec, read_sensor_folder
+    from tactile.predictor import Predictor
+    from tactile.sim.generate import generate
+    from training.evaluate import evaluate
+    from training.experiments.splits import sensor_split
+    from training.trainer import TrainConfig, fit
+
+    real = args.real_data / TRAIN_SENSOR
+    if not (real / "targets_images.csv").is_file():
+        raise SystemExit(f"{real}: no cr_tactip folder (targets_images.csv); pass --real-data")
+    t0 = time.time()
+    work = Path(tempfile.mkdtemp(prefix="tactip_build_"))
+    try:
+        sim_root = work / "sim"
+        generate(sim_root, n_sensors=args.sim_fingertips, per_sensor=args.sim_frames, seed=args.seed + 7, spread=1.5,
+                 prefix="rand_tip", overwrite=True, progress=True)
+        sim_dirs = sorted(p for p in sim_root.iterdir() if (p / "targets_images.csv").is_file())
+        cr = read_sensor_folder(real, size=args.size)
+        sims = [read_sensor_folder(d, size=args.size) for d in sim_dirs]
+        split = sensor_split(len(cr), cr.sensor_id, args.seed, args.test_fraction, args.val_fraction)
+        spec = merged_target_spec([cr, *sims])
+        train_parts = [(cr, split.train)] + [(f, np.arange(len(f))) for f in sims]
+        val_parts = [(cr, split.val)]
+        model = {"image_size": args.size, **({"filters": args.filters} if args.filters else {})}
+        cfg = TrainConfig(arch=args.arch, model=model, epochs=args.epochs, batch_size=args.batch_size,
+                          precision=args.precision,
+                          lr=1e-3, lr_schedule="cosine", patience=args.epochs, max_shift=2, seed=args.seed,
+                          val_fraction=args.val_fraction, threads=args.threads)
+        params = cr.preprocess.with_overrides(size=args.size)
+        result = fit(cfg, train_parts, val_parts, spec, params)
+        predictor = Predictor(result.model, result.meta)
+
+        test = evaluate(predictor, TactileDataset([(cr, split.test)], spec, params)).mae
+        zero_shot = None
+        franka_dir = args.real_data / NEW_FINGERTIP
+        if (franka_dir / "targets_images.csv").is_file():
+            fr = read_sensor_folder(franka_dir, size=args.size)
+            ds = TactileDataset([(fr, np.arange(len(fr)))], spec, fr.preprocess.with_overrides(size=args.size))
+            zero_shot = {"sensor": NEW_FINGERTIP, "frames": len(fr), "mae": evaluate(predictor, ds).mae,
+                         "note": "never trained on; recorded only, nothing was chosen on it"}
+        metrics = {
+            **result.meta.metrics,
+            "test_mae": test,
+            "test": {"sensor": TRAIN_SENSOR, "frames": int(len(split.test)), "split_seed": args.seed,
+                     "test_fraction": args.test_fraction, "val_fraction": args.val_fraction},
+            "zero_shot": zero_shot,
+        }
+        provenance = {**result.meta.provenance, "built_by": "scripts/build_tactip_model.py",
+                      "sim": {"fingertips": args.sim_fingertips, "frames_per_fingertip": args.sim_frames,
+                              "seed": args.seed + 7, "spread": 1.5, "prefix": "rand_tip"},
+                      "excluded": [NEW_FINGERTIP]}
+        # Temp sim folders are gone after the build; say what they were instead of where.
+        for rec in provenance.get("data", []):
+            if rec.get("sensor_id", "").startswith("rand_tip"):
+                rec["path"] = f"tactile-sim generate --prefix rand_tip --seed {args.seed + 7} --spread 1.5 ({rec['sensor_id']})"
+        meta = result.meta.model_copy(update={"metrics": metrics, "provenance": provenance})
+        staged = work / "ckpt"
+        save_checkpoint(result.model, meta, staged)
+        sensors = [{"id": TRAIN_SENSOR, "model": "tactip:production",
+                    "notes": "the real midi TacTip on the CR arm (dexterousrobot tactile_data_shear); processed frames"}]
+        (staged / "sensors.json").write_text(json.dumps(sensors, indent=2) + "\n")
+        new = args.out.with_name(args.out.name + ".new")
+        shutil.rmtree(new, ignore_errors=True)
+        new.mkdir(parents=True)
+        for name in ("model.safetensors", "manifest.json", "sensors.json"):
+            shutil.copy2(staged / name, new / name)
+        shutil.rmtree(args.out, ignore_errors=True)
+        new.rename(args.out)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps({"test_mae": test, "zero_shot": zero_shot and zero_shot["mae"], "wall_s": round(time.time() - t0, 1),
+                      "best_epoch": result.best_epoch}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
