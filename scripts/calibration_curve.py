@@ -24,14 +24,27 @@ import numpy as np
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--parent", nargs="+", required=True, help="checkpoint folder(s) (model.safetensors + manifest.json)")
-    ap.add_argument("--data", required=True, help="the new fingertip's Bristol-layout folder")
+    ap.add_argument("--parent", nargs="+", help="checkpoint folder(s) (model.safetensors + manifest.json)")
+    ap.add_argument("--data", help="the new fingertip's Bristol-layout folder")
+    ap.add_argument("--from-json", nargs="+", help="only draw the table and figure from earlier runs' JSON files")
     ap.add_argument("--frames", nargs="+", type=int, default=[0, 25, 50, 100, 400])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--test", type=int, default=None, help="score on this many test frames (default: all the rest)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="results/calibration")
     args = ap.parse_args(argv)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.from_json:
+        rows = [r for f in args.from_json for r in json.loads(Path(f).read_text())]
+        targets = [t for t in ("z", "Rx", "Ry", "Fx", "Fy", "Fz") if any(t in r for r in rows)]
+        _table(rows, out / "calibration_curve.md", targets)
+        _figure(rows, out / "calibration_curve.png", targets)
+        print(f"wrote {out}/calibration_curve.{{md,png}}")
+        return 0
+    if not args.parent or not args.data:
+        ap.error("--parent and --data are required (or --from-json)")
 
     import torch
 
@@ -41,8 +54,6 @@ def main(argv=None) -> int:
     from tactile.predictor import Predictor
 
     torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     rows = []
     for parent in args.parent:
         meta = read_manifest(parent)
@@ -65,8 +76,8 @@ def main(argv=None) -> int:
             n_max = max(args.frames)
             pool = [i for i in perm[: n_max * 2] if in_range[i]][:n_max]
             test = np.setdiff1d(np.arange(len(images)), perm[: n_max * 2])
-            if args.test:
-                test = test[: args.test]
+            if args.test:  # a random subset: the folder's row order is not random (it follows the collection)
+                test = np.sort(np.random.default_rng(2000 + seed).choice(test, min(args.test, len(test)), replace=False))
             base_pred = Predictor(parent_model, meta).predict_processed(images[test])
             for n in args.frames:
                 t1 = time.monotonic()
@@ -110,7 +121,7 @@ def _table(rows, path: Path, targets) -> None:
         if not rs:
             continue
         cells = [f"{np.mean([r[t] for r in rs]):.3f} ± {np.std([r[t] for r in rs]):.3f}" for t in targets]
-        lines.append(f"| {arch} | {n} | {len(rs)} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in rs]):.0f} |")
+        lines.append(f"| {arch} ({Path(parent).name}) | {n} | {len(rs)} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in rs]):.0f} |")
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -128,7 +139,7 @@ def _figure(rows, path: Path, targets) -> None:
         for ax, t in zip(axes, targets):
             m = [np.mean([r[t] for r in rs if r["frames"] == n]) for n in ns]
             s = [np.std([r[t] for r in rs if r["frames"] == n]) for n in ns]
-            ax.errorbar(ns, m, yerr=s, marker="o", capsize=3, label=rs[0]["arch"])
+            ax.errorbar(ns, m, yerr=s, marker="o", capsize=3, label=f"{rs[0]['arch']} ({Path(parent).name})")
     units = {"z": "mm", "Rx": "deg", "Ry": "deg", "Fx": "N", "Fy": "N", "Fz": "N"}
     for ax, t in zip(axes, targets):
         ax.set_xscale("symlog", linthresh=25)
