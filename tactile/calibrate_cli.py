@@ -25,7 +25,9 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split
 
 def _print_result(rec: dict) -> None:
     m = rec.get("metrics") or {}
-    before, after = m.get("before") or {}, m.get("after") or {}
+    order = ("z", "Rx", "Ry", "Fx", "Fy", "Fz")  # the service's JSON comes with sorted keys
+    before = {t: m["before"][t] for t in order if t in (m.get("before") or {})}
+    after = m.get("after") or {}
     if before:
         typer.echo("held-back MAE      " + "  ".join(f"{t:>8}" for t in before))
         typer.echo("  before           " + "  ".join(f"{before[t]:8.3f}" for t in before))

@@ -367,7 +367,8 @@ def test_websocket_malformed_messages_never_kill_a_socket_or_the_worker(server):
 
 # POSTs that only compute (inference): everything else that is not GET/HEAD changes the store and needs the key.
 READ_ONLY_POSTS = {"/v1/predict", "/v2/models/{name}/infer", "/v2/models/{name}/versions/{version}/infer"}
-PATH_VALUES = {"name": "default", "alias": "production", "version": "1", "sensor_id": "sim_tip_2"}
+PATH_VALUES = {"name": "default", "alias": "production", "version": "1", "sensor_id": "sim_tip_2",
+               "job_id": "cal-20261215T000000-00000000"}
 
 
 def _walk_routes(routes, prefix: str = ""):
