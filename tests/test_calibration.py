@@ -420,3 +420,24 @@ def test_tactile_calibrate_cli_against_a_server(tmp_path, default_dir):
         assert store.get_sensor("sim_tip_2").model == "cal-sim_tip_2:1"
         r = CliRunner().invoke(cli, ["--sensor", "sim_tip_2", "--data", str(data), "--server", server.http])
         assert r.exit_code == 2 and "401" in r.output  # no key
+
+
+def test_a_worker_killed_mid_job_fails_the_job_and_the_next_one_runs(tmp_path, default_dir, monkeypatch):
+    import os
+    import signal
+
+    monkeypatch.setenv(ENV_TEST_HOLD, "60")
+    settings = make_settings(tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0)
+    with running(settings) as c:
+        store = ModelStore(tmp_path / "store")
+        names, fr, labels = _upload(12, store)
+        files = _files(_csv(names, labels), names, fr)
+        first = c.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=files).json()
+        job = _wait_job(c, first["id"], states=("running",), timeout=60)
+        second = c.post("/v1/sensors/sim_tip_1/calibrations", headers=AUTH, files=files).json()
+        os.kill(CalibrationJobs(store.root).get(job["id"])["pid"], signal.SIGKILL)  # an OOM kill, say
+        done = _wait_job(c, first["id"])
+        assert done["status"] == "failed" and "worker exited with code -9" in done["error"]
+        assert _wait_job(c, second["id"], states=("running",), timeout=60)["status"] == "running"
+        c.delete(f"/v1/calibrations/{second['id']}", headers=AUTH)
+        assert store.get_sensor("sim_tip_0").model == "default" and store.list_models() == ["default"]
