@@ -283,6 +283,20 @@ def test_calibration_job_lifecycle_rebinds_the_sensor_and_serves_the_adapter(cli
     assert client.post("/v1/sensors/sim_tip_2/rollback", headers=AUTH).status_code == 409
 
 
+def test_a_calibration_that_does_not_help_ends_failed_through_the_app(client, tmp_path):
+    # Labels equal to the parent's own outputs: nothing can beat it on the held-back frames (a shuffle would not
+    # do: a constant beats a model whose outputs no longer match the labels, so calibrating would rightly help).
+    store = ModelStore(tmp_path / "store")
+    names, fr, labels = _upload(24, store, kind="exact")
+    r = client.post("/v1/sensors/sim_tip_1/calibrations", headers=AUTH, files=_files(_csv(names, labels), names, fr))
+    assert r.status_code == 202, r.text
+    j = _wait_job(client, r.json()["id"])
+    assert j["status"] == "failed" and "does not help" in j["error"] and j["model"] is None
+    assert j["metrics"]["score_after"] >= j["metrics"]["score_before"] and j["metrics"]["before"] and j["metrics"]["after"]
+    assert client.get("/v1/sensors/sim_tip_1").json()["model"] == "default"
+    assert store.get_sensor("sim_tip_1").previous_model is None and store.list_models() == ["default"]
+
+
 def test_bad_uploads_get_4xx_naming_the_problem_and_write_nothing(client, tmp_path):
     store = ModelStore(tmp_path / "store")
     names, fr, labels = _upload(12, store)
