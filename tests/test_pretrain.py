@@ -164,3 +164,30 @@ def test_baseline_targets_match_vitmae_loss(norm_pix):
     m = zero.mask.bool()
     assert float(zero.loss) == pytest.approx(float((ours ** 2).mean(-1)[m].mean()), rel=1e-5)
     assert float(zero.loss) > 0.1
+
+
+def test_supervised_sim_pretraining_gives_a_checkpoint_training_starts_from(tmp_path):
+    import numpy as np
+
+    from tactile.dataset import merged_target_spec
+    from training.sim_pretrain import META_FILE, SimPretrainConfig, sim_pretrain
+    from training.trainer import TrainConfig, fit, load_folders, make_parts
+    from tactile.sim.generate import generate
+
+    cfg = SimPretrainConfig(arch="tacvit_test", model={"image_size": 32, "patch_size": 8, "lora_r": 0, "pooling": "flatten"},
+                            size=32, fingertips=3, frames_per_fingertip=6, epochs=1, batch_size=8, threads=1)
+    out = sim_pretrain(tmp_path / "simsup", cfg, progress=False)
+    record = json.loads((out / META_FILE).read_text())
+    assert record["frames"] == 18 and len(record["history"]) == 1 and (out / "model.safetensors").is_file()
+    assert not (tmp_path / "simsup.partial").exists() and not (out / "corpus").exists()
+    stamp = (out / "model.safetensors").stat().st_mtime_ns
+    assert sim_pretrain(tmp_path / "simsup", cfg, progress=False) == out  # same settings: reused, not retrained
+    assert (out / "model.safetensors").stat().st_mtime_ns == stamp
+    # A task's training starts from it (the hand's fingertips are not among the pretraining's).
+    generate(tmp_path / "hand", n_sensors=1, per_sensor=8, seed=0, overwrite=True, progress=False)
+    fs = load_folders([tmp_path / "hand" / "sim_tip_0"], size=32)
+    tr, va = make_parts(fs, 0.25, 0)
+    r = fit(TrainConfig(arch="tacvit_test", model=dict(cfg.model), epochs=1, batch_size=8, progress=False,
+                        init_checkpoint=str(out), reference_frames=4), tr, va, merged_target_spec(fs), fs[0].preprocess)
+    assert r.meta.training["init_checkpoint"] == str(out.resolve())
+    assert np.isfinite(r.history[0]["train_loss"])

@@ -51,7 +51,8 @@ class Family:
     arch: str  # registered architecture
     config: dict = field(default_factory=dict)  # create_model overrides
     train: dict = field(default_factory=dict)  # TrainConfig overrides
-    # Encoder initialisation: None = from scratch, "tactile" = this profile's tactile pretraining,
+    # Encoder initialisation: None = from scratch, "tactile" = this profile's tactile (MAE) pretraining,
+    # "simsup" = this profile's supervised pretraining on random simulated fingertips,
     # "imagenet" = the --pretrained snapshot given on the command line.
     init: Optional[str] = None
     protocols: tuple[str, ...] = ALL_PROTOCOLS
@@ -81,6 +82,9 @@ class Profile:
     splits: Splits
     families: tuple[Family, ...]
     pretrain: Optional[Pretrain] = None
+    # Supervised pretraining on many random simulated fingertips, for families with init="simsup"
+    # (training/sim_pretrain.py); only sim_fingertips, frames_per_fingertip, epochs, batch_size and lr are read.
+    sim_pretrain: Optional[Pretrain] = None
     seed: int = 0
     device: str = "auto"  # "auto" = cuda when available
     plot_max_points: int = 3000  # scatter plots subsample beyond this many frames
@@ -173,6 +177,39 @@ CPU = Profile(
     pretrain=Pretrain(sim_fingertips=200, frames_per_fingertip=25, epochs=8, batch_size=64, lr=1e-3),
 )
 
+# TacViT priors without ImageNet weights, each measured on the cpu profile's own data, splits and seed (so its
+# CNN and patch-stem TacViT runs are the cpu study's) on the questions that matter: the unseen simulated fingertip
+# (Tr4-TeU) and the unseen real sensor (real Tr1-TeU, trained on cr_tactip, tested on franka_tactip_1).
+# The read-out: "mean" (the cpu profile's) against "flatten" (every token, in grid order; see tactile/models/tacvit.py).
+CPU_VIT_FLAT = {**CPU_VIT, "pooling": "flatten"}
+# The stem: a stack of stride-2 3x3 convolutions to the same 8x8 grid instead of one 8x8 patch projection.
+CPU_VIT_CONV = {**CPU_VIT, "stem": "conv"}
+CPU_VIT_CONV_FLAT = {**CPU_VIT, "stem": "conv", "pooling": "flatten"}
+_ABLATION_PROTOCOLS = (TR4_TEU, REAL_CROSS)
+ABLATION = replace(
+    CPU,
+    name="ablation",
+    description="TacViT read-out and stem on the cpu profile's data (Tr4-TeU, real cr_tactip -> franka_tactip_1)",
+    families=(
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, dict(CPU_CNN_TRAIN), role="cnn",
+               protocols=_ABLATION_PROTOCOLS),
+        Family("tacvit", "TacViT (patch stem, mean)", "tacvit_ti16_128", dict(CPU_VIT), dict(CPU_VIT_TRAIN),
+               protocols=_ABLATION_PROTOCOLS),
+        Family("tacvit_conv", "TacViT (conv stem, mean)", "tacvit_ti16_128", dict(CPU_VIT_CONV), dict(CPU_VIT_TRAIN),
+               protocols=_ABLATION_PROTOCOLS),
+        Family("tacvit_flat", "TacViT (patch stem, flatten)", "tacvit_ti16_128", dict(CPU_VIT_FLAT), dict(CPU_VIT_TRAIN),
+               protocols=_ABLATION_PROTOCOLS),
+        Family("tacvit_convflat", "TacViT (conv stem, flatten)", "tacvit_ti16_128", dict(CPU_VIT_CONV_FLAT),
+               dict(CPU_VIT_TRAIN), protocols=_ABLATION_PROTOCOLS),
+        Family("tacvit_convflat_sim", "TacViT (conv stem, flatten, sim-pretrained)", "tacvit_ti16_128",
+               dict(CPU_VIT_CONV_FLAT), dict(CPU_VIT_TRAIN), init="simsup", protocols=_ABLATION_PROTOCOLS),
+    ),
+    pretrain=None,
+    # 100 random fingertips (spread 1.5, their own seed) x 20 labelled frames, 5 epochs: ~5 min of training on an
+    # idle 2-core box (17 min measured while two other trainings held the cores).
+    sim_pretrain=Pretrain(sim_fingertips=100, frames_per_fingertip=20, use_real=False, epochs=5, batch_size=64, lr=1e-3),
+)
+
 # The paper: ViT-B/16 at 224 px from google/vit-base-patch16-224 (local snapshot via --pretrained), LoRA on the
 # attention projections, gradual unfreezing, and the group's CNN at 128 px. Bigger hand, all real frames.
 PAPER = Profile(
@@ -190,7 +227,7 @@ PAPER = Profile(
     device="auto",
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (SMOKE, CPU, PAPER)}
+PROFILES: dict[str, Profile] = {p.name: p for p in (SMOKE, CPU, ABLATION, PAPER)}
 
 
 def get_profile(name: str) -> Profile:

@@ -26,6 +26,7 @@ from training.experiments.protocols import (
 
 SIM_DIR = Path("data") / "sim"
 PRETRAIN_DIR = Path("pretrained") / "tactile_mae"
+SIM_PRETRAIN_DIR = Path("pretrained") / "sim_supervised"
 CHECKPOINT_DIR = "checkpoint"
 
 
@@ -113,7 +114,10 @@ def train_family(*, family: Family, train_parts, val_parts, spec, size: int, ini
     unknown = set(family.train) - known
     if unknown:
         raise StudyError(f"family {family.key!r}: unknown training settings {sorted(unknown)}")
-    cfg = TrainConfig(arch=family.arch, model=model_cfg, pretrained=str(init) if init else None, seed=seed,
+    # "simsup" starts from a tactile checkpoint of the same architecture; "tactile" / "imagenet" from a ViT snapshot.
+    from_checkpoint = family.init == "simsup"
+    cfg = TrainConfig(arch=family.arch, model=model_cfg, pretrained=str(init) if init and not from_checkpoint else None,
+                      init_checkpoint=str(init) if init and from_checkpoint else None, seed=seed,
                       progress=False, reference_frames=200, threads=threads, device=device, **family.train)
     params = train_parts[0][0].preprocess.with_overrides(size=size)
     result = fit(cfg, train_parts, val_parts, spec, params, on_epoch=on_epoch)
@@ -174,6 +178,24 @@ def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Pa
     h = meta["history"]
     console.print(f"tactile pretraining: held-out reconstruction loss {h[0]['heldout_loss']:.4f} → "
                   f"{h[-1]['heldout_loss']:.4f} in {meta['seconds']['total']:.0f} s")
+    return target
+
+
+def ensure_sim_pretrained(profile: Profile, out: Path, console, threads: Optional[int] = None) -> Path:
+    """Supervised pretraining on many random simulated fingertips for the family that starts from it."""
+    from training.sim_pretrain import SimPretrainConfig, sim_pretrain
+
+    fam = next(f for f in profile.families if f.init == "simsup")
+    sp = profile.sim_pretrain
+    cfg = SimPretrainConfig(arch=fam.arch, model=dict(fam.config), size=profile.size_of(fam), fingertips=sp.sim_fingertips,
+                            frames_per_fingertip=sp.frames_per_fingertip, epochs=sp.epochs, batch_size=sp.batch_size,
+                            lr=sp.lr, threads=threads)
+    target = Path(out) / SIM_PRETRAIN_DIR
+    console.print(f"supervised sim pretraining: {sp.sim_fingertips} random fingertips x {sp.frames_per_fingertip} "
+                  f"labelled frames, {sp.epochs} epochs -> {target}")
+    t0 = time.time()
+    sim_pretrain(target, cfg, progress=False)
+    console.print(f"supervised sim pretraining: ready in {time.time() - t0:.0f} s")
     return target
 
 
@@ -249,6 +271,10 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
         if any(profile.family(u.family).init == "tactile" for u in todo) or (out / PRETRAIN_DIR / "config.json").is_file():
             init_paths["tactile"] = ensure_pretrained_encoder(profile, out, sim_dirs, real_dirs,
                                                               opts.force and bool(todo), console, opts.threads)
+    if profile.sim_pretrain is not None and any(profile.family(u.family).init == "simsup" for u in todo):
+        init_paths["simsup"] = ensure_sim_pretrained(profile, out, console, opts.threads)
+    elif (out / SIM_PRETRAIN_DIR / "model.safetensors").is_file():
+        init_paths["simsup"] = out / SIM_PRETRAIN_DIR
     if (out / PRETRAIN_DIR).is_dir():
         from training.pretrain import load_meta
 
