@@ -321,3 +321,30 @@ def test_a_reused_encoder_must_match_the_real_split(tmp_path):
     (enc / "tactile_pretrain.json").write_text(json.dumps(meta))
     with pytest.raises(StudyError, match="real split"):
         _check_encoder_matches(prof, enc, [real])
+
+
+def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curve(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from tactile.checkpoint import save_checkpoint
+    from tactile.dataset import merged_target_spec
+    from tactile.sim.generate import generate
+    from training.experiments.cli import app
+    from training.trainer import TrainConfig, fit, load_folders, make_parts
+
+    generate(tmp_path / "hand", n_sensors=2, per_sensor=40, seed=0, overwrite=True, progress=False)
+    fs = load_folders([tmp_path / "hand" / "sim_tip_0"], size=32)
+    tr, va = make_parts(fs, 0.2, 0)
+    r = fit(TrainConfig(arch="simple_cnn_lite", model={"image_size": 32}, epochs=2, batch_size=16, progress=False,
+                        reference_frames=16), tr, va, merged_target_spec(fs), fs[0].preprocess.with_overrides(size=32))
+    parent = save_checkpoint(r.model, r.meta, tmp_path / "parent")
+    out = tmp_path / "curve"
+    res = CliRunner().invoke(app, ["newsensor", "--parent", str(parent), "--data", str(tmp_path / "hand" / "sim_tip_1"),
+                                   "--frames", "0", "12", "--seeds", "0", "--test", "10", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((out / "calibration_curve.json").read_text())
+    assert [r["frames"] for r in rows] == [0, 12] and rows[0]["method"] == "parent"
+    assert all(r["test_frames"] == 10 and r["z"] >= 0 for r in rows)
+    assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in (out / "calibration_curve.md").read_text()

@@ -92,6 +92,17 @@ def _last_run_info(out: Path) -> Optional[dict]:
     return {k: v for k, v in info.items() if k != "rerendered"}
 
 
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True}, add_help_option=False)
+def newsensor(ctx: typer.Context) -> None:
+    """The new-sensor story: parents that never saw a fingertip, zero-shot, then calibrated on N of its labelled
+    frames (the service's calibration code), scored on the rest: --parent CKPT [CKPT ...] --data DIR
+    [--frames 0 25 50 100 400] [--seeds 0 1 2] [--test N] [--threads 1] [--out results/calibration]
+    (or --from-json F ... to redraw); --help lists every option."""
+    from training.experiments.newsensor import main as curve
+
+    raise typer.Exit(curve(list(ctx.args)))
+
+
 @app.command("list")
 def list_runs(
     profile: str = typer.Option("smoke", "--profile"),

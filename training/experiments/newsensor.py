@@ -1,0 +1,159 @@
+"""The new-sensor protocol: zero-shot, then MAE on a new fingertip against the number of calibration frames.
+
+``tactile-experiments newsensor`` (and ``python scripts/calibration_curve.py``, the same code) writes a table, the
+per-run JSON and a figure under ``--out``.
+
+The parent checkpoint(s) never saw the new fingertip. For every seed, the new fingertip's folder is split at random
+into calibration candidates and a test set (everything else); for N in --frames the first N of the shuffled
+candidates are given to ``tactile.calibration.calibrate`` (the code the service and tactile-calibrate run: its own
+held-back part of those N decides before/after), and the adapted model is scored on the test set. N = 0 is the
+parent as it is. Rows whose labels lie outside the parent's ranges (plus the calibration margin) are left out of
+the calibration frames only, as a client of the API would have to; the test set keeps every frame.
+
+    tactile-experiments newsensor --parent /tmp/cnn_cr --data ../shared/data/tactip_real/franka_tactip_1 \
+        --frames 0 25 50 100 400 --seeds 0 1 2 --out results/calibration
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--parent", nargs="+", help="checkpoint folder(s) (model.safetensors + manifest.json)")
+    ap.add_argument("--data", help="the new fingertip's Bristol-layout folder")
+    ap.add_argument("--from-json", nargs="+", help="only draw the table and figure from earlier runs' JSON files")
+    ap.add_argument("--frames", nargs="+", type=int, default=[0, 25, 50, 100, 400])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--test", type=int, default=None, help="score on this many test frames (default: all the rest)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="results/calibration")
+    args = ap.parse_args(argv)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.from_json:
+        rows = [r for f in args.from_json for r in json.loads(Path(f).read_text())]
+        targets = [t for t in ("z", "Rx", "Ry", "Fx", "Fy", "Fz") if any(t in r for r in rows)]
+        _table(rows, out / "calibration_curve.md", targets)
+        _figure(rows, out / "calibration_curve.png", targets)
+        print(f"wrote {out}/calibration_curve.{{md,png}}")
+        return 0
+    if not args.parent or not args.data:
+        ap.error("--parent and --data are required (or --from-json)")
+
+    import torch
+
+    from tactile.calibration import RANGE_MARGIN, CalibrationOptions, CalibrationSet, calibrate, norm_score
+    from tactile.checkpoint import load_model, read_manifest
+    from tactile.dataset import load_processed_frames, read_sensor_folder
+    from tactile.predictor import Predictor
+
+    torch.set_num_threads(args.threads)
+    rows = []
+    for parent in args.parent:
+        meta = read_manifest(parent)
+        weights = (Path(parent) / "model.safetensors").read_bytes()
+        spec = meta.targets
+        folder = read_sensor_folder(args.data, targets=spec.names, size=meta.preprocess.size)
+        t0 = time.monotonic()
+        images = load_processed_frames(folder, folder.preprocess.with_overrides(size=meta.preprocess.size))
+        print(f"{parent}: {meta.arch}, {len(images)} frames of {folder.sensor_id} read in {time.monotonic() - t0:.0f} s",
+              flush=True)
+        values = folder.values
+        labelled = tuple(t for t in spec.names if t in folder.present)
+        lo = np.array([spec.ranges[t][0] for t in spec.names])
+        hi = np.array([spec.ranges[t][1] for t in spec.names])
+        pad = RANGE_MARGIN * (hi - lo)
+        in_range = np.all(np.isnan(values) | ((values >= lo - pad) & (values <= hi + pad)), axis=1)
+        parent_model = load_model(weights, meta)
+        for seed in args.seeds:
+            perm = np.random.default_rng(1000 + seed).permutation(len(images))
+            n_max = max(args.frames)
+            pool = [i for i in perm[: n_max * 2] if in_range[i]][:n_max]
+            test = np.setdiff1d(np.arange(len(images)), perm[: n_max * 2])
+            if args.test:  # a random subset: the folder's row order is not random (it follows the collection)
+                test = np.sort(np.random.default_rng(2000 + seed).choice(test, min(args.test, len(test)), replace=False))
+            base_pred = Predictor(parent_model, meta).predict_processed(images[test])
+            for n in args.frames:
+                t1 = time.monotonic()
+                if n == 0:
+                    pred, method = base_pred, "parent"
+                else:
+                    idx = np.array(pool[:n])
+                    cal = CalibrationSet([str(i) for i in idx], values[idx], labelled, images[idx])
+                    try:
+                        res = calibrate(lambda: load_model(weights, meta), meta, parent_model, cal,
+                                        CalibrationOptions(seed=seed))
+                    except TimeoutError as e:
+                        rows.append({"parent": str(parent), "arch": meta.arch, "seed": seed, "frames": n,
+                                     "method": f"failed: {e}", "seconds": round(time.monotonic() - t1, 1)})
+                        print(json.dumps(rows[-1]), flush=True)
+                        continue
+                    from tactile.calibration import adapt_model, merge_adapter
+
+                    adapted = merge_adapter(adapt_model(load_model(weights, meta), meta.arch, res.config, res.tensors))
+                    pred = Predictor(adapted, meta).predict_processed(images[test])
+                    method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
+                score, per = norm_score(pred, values[test], spec, labelled)
+                row = {"parent": str(parent), "arch": meta.arch, "seed": seed, "frames": n, "test_frames": len(test),
+                       "score": round(score, 5), **{t: round(v, 4) for t, v in per.items()},
+                       "method": method, "seconds": round(time.monotonic() - t1, 1)}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    (out / "calibration_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
+    _table(rows, out / "calibration_curve.md", labelled)
+    _figure(rows, out / "calibration_curve.png", labelled)
+    print(f"wrote {out}/calibration_curve.{{json,md,png}}")
+    return 0
+
+
+def _table(rows, path: Path, targets) -> None:
+    lines = ["| parent | frames | seeds | " + " | ".join(f"{t} MAE (mean ± sd over seeds)" for t in targets)
+             + " | s per calibration |", "|" + "---|" * (len(targets) + 4)]
+    keys = sorted({(r["arch"], r["parent"], r["frames"]) for r in rows}, key=lambda k: (k[1], k[2]))
+    for arch, parent, n in keys:
+        rs = [r for r in rows if r["parent"] == parent and r["frames"] == n and "score" in r]
+        if not rs:
+            continue
+        cells = [f"{np.mean([r[t] for r in rs]):.3f} ± {np.std([r[t] for r in rs]):.3f}" for t in targets]
+        lines.append(f"| {arch} ({Path(parent).name}) | {n} | {len(rs)} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in rs]):.0f} |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _figure(rows, path: Path, targets) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(targets), figsize=(4 * len(targets), 3.4))
+    axes = np.atleast_1d(axes)
+    for parent in sorted({r["parent"] for r in rows}):
+        rs = [r for r in rows if r["parent"] == parent and "score" in r]
+        ns = sorted({r["frames"] for r in rs})
+        for ax, t in zip(axes, targets):
+            m = [np.mean([r[t] for r in rs if r["frames"] == n]) for n in ns]
+            s = [np.std([r[t] for r in rs if r["frames"] == n]) for n in ns]
+            ax.errorbar(ns, m, yerr=s, marker="o", capsize=3, label=f"{rs[0]['arch']} ({Path(parent).name})")
+    units = {"z": "mm", "Rx": "deg", "Ry": "deg", "Fx": "N", "Fy": "N", "Fz": "N"}
+    for ax, t in zip(axes, targets):
+        ax.set_xscale("symlog", linthresh=25)
+        ax.set_xlabel("calibration frames")
+        ax.set_ylabel(f"{t} MAE ({units.get(t, '')})")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle("new fingertip: test MAE vs calibration frames")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
