@@ -665,6 +665,16 @@ def _fit_cnn_closed(base_loader, meta: CheckpointMeta, images, Y, options: Calib
     return config, tensors, best, scores
 
 
+def _masked_epoch(model, opt, x_all, y, mask, perm, batch_size: int) -> None:
+    """One pass over ``perm`` in mini-batches: masked MSE (unlabelled targets add nothing), one step each."""
+    for i in range(0, len(perm), batch_size):
+        b = perm[i:i + batch_size]
+        loss = (((model(x_all[b]) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
 def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress,
                 p0: float, p1: float, seconds: float):
     """AdaBN, then AdamW on the batch-norm scales and shifts, the last convolution and the output layer (a few
@@ -699,13 +709,7 @@ def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
         for m in model.modules():  # the statistics stay the new fingertip's (AdaBN); only the parameters train
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
-        perm = torch.randperm(len(x_all), generator=g)
-        for i in range(0, len(perm), options.batch_size):
-            b = perm[i:i + options.batch_size]
-            loss = (((model(x_all[b]) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        _masked_epoch(model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size)
         sched.step()
         progress(p0 + (p1 - p0) * (ep + 1) / epochs, f"fine-tuning epoch {ep + 1}/{epochs}")
     model.eval()
@@ -791,13 +795,7 @@ def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     epochs = options.lora_epochs
     for ep in range(epochs):
         model.train()
-        perm = torch.randperm(len(x_all), generator=g)
-        for i in range(0, len(perm), options.batch_size):
-            b = perm[i:i + options.batch_size]
-            loss = (((model(x_all[b]) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        _masked_epoch(model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size)
         progress(0.05 + 0.8 * (ep + 1) / epochs, f"LoRA epoch {ep + 1}/{epochs}")
         per_epoch = (time.monotonic() - t0) / (ep + 1)
         if progress.left() < 2 * per_epoch + 10:  # leave time for the affine fit and the before/after check
