@@ -202,8 +202,8 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=4)
     ap.add_argument("--frames", type=int, default=8, help="frames per HTTP request")
     # 64 (the request limit): the generator's cost is per request, so big requests let one Python process on the
-    # same two cores offer 10x. Session 2's 32-frame attempt (6x offered, 25 s recovery: the server parsed hundreds
-    # of bodies it then refused) predates the door's in-flight limit (reliability/results/overload_session2_*.json).
+    # same two cores offer 10x. The 32-frame attempt at dad36b9 (6x offered, 25 s recovery: the server parsed hundreds
+    # of bodies it then refused) predates the door's in-flight limit (reliability/results/overload_32frame_requests_dad36b9.json).
     ap.add_argument("--load-frames", type=int, default=64, help="frames per HTTP request during the overload")
     ap.add_argument("--max-inflight", type=int, default=300, help="HTTP requests the load generator keeps open at most")
     # 20: each socket's share of 10x stays under the service's 250 frames/s per-sensor limit.
