@@ -204,7 +204,7 @@ class Registry:
             await self._explain_missing_sensor(sensor_id, state)
         model = snap.models[state.serving]
         return Route(model=model, sensor=sensor_id, overrides=dict(state.record.preprocess_overrides or {}) or None,
-                     reference_frame=getattr(state.record, "reference_frame", None))
+                     reference_frame=state.record.reference_frame)
 
     async def _explain_missing_sensor(self, sensor_id: str, state: SensorState | None):
         retry = self.settings.retry_after_s

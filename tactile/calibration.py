@@ -169,18 +169,13 @@ def read_bristol_dir(root: str | Path, n: int | None = None, seed: int | None = 
 
     ``n`` keeps the first N rows, or a seeded random N when ``seed`` is given; the CSV is rewritten with only those
     rows, so what is uploaded is exactly what is used."""
+    from tactile.dataset import DatasetError, find_image_dir, find_targets_csv
+
     root = Path(root)
-    csv_path = root / "targets_images.csv"
-    if not csv_path.is_file():
-        found = sorted(root.glob("targets*.csv"))
-        if not found:
-            raise CalibrationError(f"{root}: no targets_images.csv")
-        csv_path = found[0]
-    image_dir = root / "processed_images"
-    if not image_dir.is_dir():
-        image_dir = root / "images"
-    if not image_dir.is_dir():
-        raise CalibrationError(f"{root}: no processed_images/ folder")
+    try:
+        csv_path, image_dir = find_targets_csv(root), find_image_dir(root)
+    except DatasetError as e:
+        raise CalibrationError(str(e)) from None
     with csv_path.open(newline="") as f:
         reader = csv.DictReader(f)
         header = reader.fieldnames or []
@@ -498,26 +493,24 @@ class _Progress:
         return self.budget - (time.monotonic() - self.t0)
 
 
-def _predict_norm(model, images: np.ndarray, batch: int = 64) -> np.ndarray:
+def _batched(fn, images: np.ndarray, batch: int = 64) -> np.ndarray:
+    """``fn`` (a model, or its ``features``) over processed frames in batches, as float64."""
     torch = _torch()
     from tactile.preprocess import to_tensor
 
     outs = []
     with torch.inference_mode():
         for i in range(0, len(images), batch):
-            outs.append(model(to_tensor(images[i:i + batch])).float().numpy())
+            outs.append(fn(to_tensor(images[i:i + batch])).float().numpy())
     return np.concatenate(outs).astype(np.float64)
 
 
-def _features(model, images: np.ndarray, batch: int = 64) -> np.ndarray:
-    torch = _torch()
-    from tactile.preprocess import to_tensor
+def _predict_norm(model, images: np.ndarray) -> np.ndarray:
+    return _batched(model, images)
 
-    outs = []
-    with torch.inference_mode():
-        for i in range(0, len(images), batch):
-            outs.append(model.features(to_tensor(images[i:i + batch])).float().numpy())
-    return np.concatenate(outs).astype(np.float64)
+
+def _features(model, images: np.ndarray) -> np.ndarray:
+    return _batched(model.features, images)
 
 
 def norm_score(pred_units: np.ndarray, values: np.ndarray, spec: TargetSpec, labelled) -> tuple[float, dict[str, float]]:

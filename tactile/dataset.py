@@ -63,7 +63,15 @@ class SensorFolder:
         return len(self.frame_paths)
 
 
-def _find_targets_csv(root: Path) -> Path:
+def find_image_dir(root: Path) -> Path:
+    """A sensor folder's frames: ``processed_images/``, or ``images/`` in some older collections."""
+    for name in ("processed_images", "images"):
+        if (root / name).is_dir():
+            return root / name
+    raise DatasetError(f"{root}: no processed_images/ folder")
+
+
+def find_targets_csv(root: Path) -> Path:
     preferred = root / "targets_images.csv"
     if preferred.is_file():
         return preferred
@@ -91,7 +99,7 @@ def read_sensor_folder(
         raise DatasetError(f"{root}: not a directory")
     for t in targets:
         target(t)
-    csv_path = _find_targets_csv(root)
+    csv_path = find_targets_csv(root)
     with csv_path.open(newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
@@ -106,11 +114,7 @@ def read_sensor_folder(
     if limit is not None:
         rows = rows[:limit]
 
-    image_dir = root / "processed_images"
-    if not image_dir.is_dir():
-        image_dir = root / "images"
-    if not image_dir.is_dir():
-        raise DatasetError(f"{root}: no processed_images/ folder")
+    image_dir = find_image_dir(root)
     frame_paths = [image_dir / r["sensor_image"] for r in rows]
     missing = [p.name for p in frame_paths if not p.is_file()]
     if missing:

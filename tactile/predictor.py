@@ -240,7 +240,8 @@ class Predictor:
         import torch
 
         outs = []
-        serving = fn is self._serve_model or (fn is not None and fn is getattr(self, "_joint", None) and self.precision == "fp32")
+        # The joint module runs on the serving copy (its dtype and layout) only at fp32; otherwise on the fp32 model.
+        serving = fn is self._serve_model or (fn is self._joint and self.precision == "fp32")
         dtype = self._input_dtype if serving else torch.float32
         layout = torch.channels_last if serving and self.channels_last else torch.contiguous_format
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):

@@ -84,22 +84,23 @@ class TargetSpec(BaseModel):
     def units(self) -> dict[str, str]:
         return {n: target(n).unit for n in self.names}
 
-    def _lo_hi(self) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of every target, in output order (float64)."""
         lo = np.array([self.ranges[n][0] for n in self.names], dtype=np.float64)
         hi = np.array([self.ranges[n][1] for n in self.names], dtype=np.float64)
         return lo, hi
 
     def normalise(self, values: np.ndarray) -> np.ndarray:
         """Physical units -> [-1, 1]; NaN (absent target) stays NaN."""
-        lo, hi = self._lo_hi()
+        lo, hi = self.bounds()
         return (2.0 * (np.asarray(values, dtype=np.float64) - lo) / (hi - lo) - 1.0).astype(np.float32)
 
     def denormalise(self, values: np.ndarray) -> np.ndarray:
         """[-1, 1] -> physical units."""
-        lo, hi = self._lo_hi()
+        lo, hi = self.bounds()
         return ((np.asarray(values, dtype=np.float64) + 1.0) * 0.5 * (hi - lo) + lo).astype(np.float32)
 
     def scale(self) -> np.ndarray:
         """Units per normalised unit, per target: turns a normalised MAE into one in units."""
-        lo, hi = self._lo_hi()
+        lo, hi = self.bounds()
         return ((hi - lo) / 2.0).astype(np.float32)

@@ -110,8 +110,7 @@ def assess(predictor, processed: np.ndarray, values: np.ndarray, distances: np.n
         for t in out:
             t.ood_reason = problem
 
-    lo = np.array([predictor.spec.ranges[k][0] for k in names])
-    hi = np.array([predictor.spec.ranges[k][1] for k in names])
+    lo, hi = predictor.spec.bounds()
     outside = (values < lo) | (values > hi)
     for t, row in zip(out, outside):
         t.out_of_range = [k for k, o in zip(names, row) if o]

@@ -69,8 +69,7 @@ def main(argv=None) -> int:
               flush=True)
         values = folder.values
         labelled = tuple(t for t in spec.names if t in folder.present)
-        lo = np.array([spec.ranges[t][0] for t in spec.names])
-        hi = np.array([spec.ranges[t][1] for t in spec.names])
+        lo, hi = spec.bounds()
         pad = RANGE_MARGIN * (hi - lo)
         in_range = np.all(np.isnan(values) | ((values >= lo - pad) & (values <= hi + pad)), axis=1)
         parent_model = load_model(weights, meta)
