@@ -17,7 +17,6 @@ import csv
 import io
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -29,13 +28,11 @@ import httpx
 import numpy as np
 from websockets.sync.client import connect
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import free_port, wait_ready  # noqa: E402
+
 KEY = "bench-calibration-key"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def pct(values, q):
@@ -79,16 +76,7 @@ def main() -> None:
     sensors = [f"sim_tip_{i}" for i in range(args.jobs + 1)]
     tips = {t.sensor: t for t in build_fingertips(sensors, max(64, args.frames), 0, 5)}
     try:
-        t0 = time.perf_counter()
-        while True:
-            try:
-                if httpx.get(base + "/v2/health/ready", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None or time.perf_counter() - t0 > 120:
-                raise SystemExit("tactile-serve did not become ready")
-            time.sleep(0.1)
+        wait_ready(base, proc, interval_s=0.1)
 
         running = threading.Event()
         stop = threading.Event()

@@ -94,6 +94,25 @@ def wait_port(port: int, timeout_s: float) -> None:
             time.sleep(0.1)
 
 
+def wait_ready(base_url: str, proc: subprocess.Popen, timeout_s: float = 120.0, interval_s: float = 0.05) -> float:
+    """Until the tactile-serve ``proc`` at ``base_url`` answers /v2/health/ready with 200; the seconds it took.
+    SystemExit when the process exits first or ``timeout_s`` passes."""
+    import httpx
+
+    t0 = time.perf_counter()
+    while True:
+        try:
+            if httpx.get(base_url + "/v2/health/ready", timeout=1).status_code == 200:
+                return time.perf_counter() - t0
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise SystemExit(f"tactile-serve exited with {proc.returncode}")
+        if time.perf_counter() - t0 > timeout_s:
+            raise SystemExit(f"tactile-serve not ready after {timeout_s:.0f} s")
+        time.sleep(interval_s)
+
+
 # ---- frames and checkpoints -----------------------------------------------------------------------------------
 
 def bench_frames(n: int = 64, seed: int = 0) -> tuple[list[bytes], str]:

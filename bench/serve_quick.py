@@ -19,7 +19,6 @@ import argparse
 import base64
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,17 +31,15 @@ import numpy as np
 from tqdm import tqdm
 from websockets.sync.client import connect
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import free_port, wait_ready  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 
 
 def pct(values, q):
     return round(float(np.percentile(np.asarray(values) * 1000.0, q)), 2)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def prepare_default_model(args, work: Path) -> Path:
@@ -87,17 +84,7 @@ def main() -> None:
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     out: dict = {"default_model": str(default_dir), "cpu_count": os.cpu_count()}
     try:
-        while True:
-            try:
-                if httpx.get(base + "/v2/health/ready", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None:
-                raise SystemExit(f"tactile-serve exited with {proc.returncode}")
-            if time.perf_counter() - t0 > 120:
-                raise SystemExit("not ready after 120 s")
-            time.sleep(0.05)
+        wait_ready(base, proc)
         out["ready_s"] = round(time.perf_counter() - t0, 2)
         sensors = [s["id"] for s in httpx.get(base + "/v1/sensors").json()]
         model = httpx.get(base + "/v1/models/default").json()

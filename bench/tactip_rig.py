@@ -14,21 +14,18 @@ import argparse
 import asyncio
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import free_port, wait_ready  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "bench-key"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main() -> None:
@@ -50,21 +47,12 @@ def main() -> None:
     folder = read_sensor_folder(args.real_data / "cr_tactip", targets=("z", "Rx", "Ry"))
     rng = np.random.default_rng(0)
     store = Path(tempfile.mkdtemp(prefix="tactip_rig_")) / "store"
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "TACTILE_STORE": str(store), "TACTILE_API_KEY": KEY, "TACTILE_LOG_LEVEL": "WARNING"}
     server = subprocess.Popen([sys.executable, "-m", "service.cli", "--port", str(port)], env=env, cwd=ROOT)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                if httpx.get(f"{url}/v2/health/ready", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.time() > deadline or server.poll() is not None:
-                raise SystemExit("tactile-serve did not become ready")
-            time.sleep(0.5)
+        wait_ready(url, server, interval_s=0.5)
         ids = ["cr_tactip"] + [f"cr_tactip_{k}" for k in range(1, args.fingertips)]
         for sid in ids[1:]:
             r = httpx.post(f"{url}/v1/sensors", headers={"X-API-Key": KEY},
@@ -86,7 +74,7 @@ def main() -> None:
         server.terminate()
         server.wait(timeout=30)
     tot = result["total"]
-    print(f"| fingertips x rate | sent | answered | dropped | lost | answers/s | p50 ms | p99 ms |")
+    print("| fingertips x rate | sent | answered | dropped | lost | answers/s | p50 ms | p99 ms |")
     print("|---|---|---|---|---|---|---|---|")
     print(f"| {args.fingertips} x {args.rate:g} Hz, {args.seconds:g} s | {tot['sent']} | {tot['answered']} | {tot['dropped']} | "
           f"{tot['lost']} | {tot['answered_per_s']:.1f} | {tot['p50_ms']:.1f} | {tot['p99_ms']:.1f} |")
