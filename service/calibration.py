@@ -22,6 +22,7 @@ from model_store.calibrations import FINAL, CalibrationJobs
 from model_store.errors import NotFoundError
 from service.logs import get_logger
 from service.settings import Settings
+from service.workers import cancel_and_wait
 
 log = get_logger("calibration")
 
@@ -74,12 +75,7 @@ class CalibrationManager:
         self._task = self._event_loop.create_task(self._loop(), name="calibrations")
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
+        await cancel_and_wait(self._task)
         if self._proc is not None and self._proc.is_alive():
             await asyncio.to_thread(self._kill)
             self.jobs.update(self._current, status="failed", error=INTERRUPTED, stage="failed")

@@ -21,7 +21,7 @@ from service.errors import ApiError, not_found, unavailable
 from service.logs import get_logger
 from service.metrics import Metrics
 from service.settings import Settings
-from service.workers import background_executor
+from service.workers import background_executor, cancel_and_wait
 
 log = get_logger("registry")
 
@@ -153,12 +153,7 @@ class Registry:
         self._poke.set()
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
+        await cancel_and_wait(self._task)
         for t in list(self._retiring):
             t.cancel()
         for m in self._snapshot.models.values():

@@ -89,3 +89,16 @@ def background_executor(threads: int, name: str) -> ThreadPoolExecutor:
     """Threads for work nobody is waiting on in real time (verifying, loading and warming a new model version):
     the OS runs them when the serving threads (event loop, decoding, model calls) leave a core free."""
     return ThreadPoolExecutor(max_workers=threads, thread_name_prefix=name, initializer=_lower_this_threads_priority)
+
+
+async def cancel_and_wait(task) -> None:
+    """Cancel a background task and wait until it has stopped, whatever it ended with (shutdown must go on)."""
+    import asyncio
+
+    if task is None:
+        return
+    task.cancel()
+    try:
+        await task
+    except (asyncio.CancelledError, Exception):
+        pass
