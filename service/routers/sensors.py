@@ -43,7 +43,7 @@ def _info(record: SensorRecord, state: SensorState | None) -> SensorInfo:
         preprocess_overrides=record.preprocess_overrides,
         notes=record.notes,
         created=record.created,
-        has_reference_frame=bool(getattr(record, "reference_frame", None)),
+        has_reference_frame=bool(record.reference_frame),
     )
 
 
@@ -149,16 +149,15 @@ async def register_sensor(
     shift = None
     shift_error = None
     reference_text = None
+    predictor = await _predictor(registry, info.name, info.version) if (reference is not None or frames) else None
     if reference is not None:
         # Stored processed, exactly as the model's input is made for this sensor: the contact flag compares the two.
-        predictor = await _predictor(registry, info.name, info.version)
         try:
             processed = await inference.prepare_frames(predictor, body.preprocess_overrides or None, [reference])
         except ApiError as e:
             raise ApiError(e.status, f"reference_frame: {e.message}", code=e.code, headers=e.headers) from None
         reference_text = base64.b64encode(encode_png(processed[0])).decode("ascii")
     if frames:
-        predictor = await _predictor(registry, info.name, info.version)
         try:
             processed = await inference.prepare_frames(predictor, body.preprocess_overrides or None, frames)
         except ApiError:
