@@ -241,8 +241,8 @@ class SensorRecord(BaseModel):
     preprocess_overrides: dict[str, Any] = Field(default_factory=dict)
     notes: str = ""
     created: str = Field(default_factory=_utcnow)
-    # The model reference this sensor was bound to before its last re-binding (a calibration, or a
-    # registration with replace), so a rollback is one call; None = never re-bound.
+    # The model reference this sensor was bound to before a calibration (or a rollback) re-bound it, so a rollback
+    # is one call; None = never re-bound that way (a registration with "replace" starts a fresh record).
     previous_model: str | None = None
     # The sensor's no-contact frame, processed and PNG-encoded, base64 (a few hundred bytes at model size):
     # the contact flag and reference-aware models compare against it. None = not captured.
