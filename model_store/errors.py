@@ -27,3 +27,7 @@ class IntegrityError(StoreError):
 class ConflictError(StoreError):
     """The operation would break something that exists (an alias or sensor still points at a version), or the store
     lock could not be taken in time."""
+
+
+class StoreFullError(StoreError, OSError):
+    """The store's disk is full (ENOSPC) or over quota (EDQUOT): the operation changed nothing; free space and retry."""

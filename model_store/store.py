@@ -922,18 +922,12 @@ class ModelStore:
         path = self._sensor_path(record.id)
         parse_ref(record.model)
         if record.preprocess_overrides:
-            from tactile.preprocess import PreprocessParams  # schema only; imported lazily (pulls in OpenCV)
+            from tactile.preprocess import OverrideError, validate_overrides  # imported lazily (pulls in OpenCV)
 
-            unknown = sorted(set(record.preprocess_overrides) - set(PreprocessParams.model_fields))
-            if unknown:
-                raise InvalidReferenceError(
-                    f"sensor {record.id!r}: unknown preprocess overrides {unknown} "
-                    f"(known: {', '.join(PreprocessParams.model_fields)})"
-                )
             try:
-                PreprocessParams().with_overrides(**record.preprocess_overrides)
-            except ValueError as exc:
-                raise InvalidReferenceError(f"sensor {record.id!r}: invalid preprocess overrides: {exc}") from None
+                validate_overrides(record.preprocess_overrides)
+            except OverrideError as exc:
+                raise InvalidReferenceError(f"sensor {record.id!r}: {exc}") from None
         with self._locked():
             self._resolve_number(record.model)
             self._atomic_write(path, _dumps(record.model_dump(mode="json")))

@@ -12,7 +12,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from model_store.errors import ConflictError, IntegrityError, InvalidReferenceError, NotFoundError, StoreError
+from model_store.errors import ConflictError, IntegrityError, InvalidReferenceError, NotFoundError, StoreError, StoreFullError
 from tactile.frames import FrameError
 
 
@@ -39,6 +39,7 @@ _DEFAULT_CODES = {
     422: "invalid",
     500: "internal_error",
     503: "unavailable",
+    507: "store_full",
 }
 
 
@@ -65,6 +66,8 @@ def frame_error(e: FrameError, index: int | None = None) -> ApiError:
 
 def store_error(e: StoreError, *, upload: bool = False) -> ApiError:
     """The store's own message, with the status its error class means."""
+    if isinstance(e, StoreFullError):
+        return ApiError(507, str(e), code="store_full")
     if isinstance(e, InvalidReferenceError):
         return ApiError(400, str(e), code="invalid_reference")
     if isinstance(e, NotFoundError):

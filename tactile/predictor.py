@@ -53,11 +53,10 @@ from typing import Literal
 import numpy as np
 
 from tactile.checkpoint import CheckpointError, CheckpointMeta, load_model, read_manifest
-from tactile.preprocess import PreprocessParams, preprocess, to_tensor
+from tactile.preprocess import OVERRIDE_KEYS, PreprocessParams, preprocess, to_tensor, validate_overrides
 
 Precision = Literal["fp32", "bf16", "bf16-weights"]
 PRECISIONS = ("fp32", "bf16", "bf16-weights")
-OVERRIDE_KEYS = frozenset({"bbox", "thresh", "circle_mask_radius", "input_mode"})
 REFERENCE_KIND = "embedding-pca-v1"
 _COMPONENTS = 32  # principal directions kept; the rest is one pooled residual variance
 _STD_FLOOR = 0.1  # fraction of the median per-dimension std below which a std is floored
@@ -211,14 +210,14 @@ class Predictor:
     def params_for(self, overrides: dict | None = None) -> PreprocessParams:
         if not overrides:
             return self.params
-        bad = set(overrides) - OVERRIDE_KEYS
-        if bad:
-            raise ValueError(f"preprocess overrides may set {sorted(OVERRIDE_KEYS)}, not {sorted(bad)}")
-        key = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()))
-        params = self._params_cache.get(key)
+        try:
+            key = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()))
+            params = self._params_cache.get(key)
+        except (AttributeError, TypeError):  # not a dict, or unhashable values: validate_overrides says why
+            key, params = None, None
         if params is None:
-            params = self.params.with_overrides(**overrides)
-            if len(self._params_cache) < 256:  # a handful of sensors; bounded anyway
+            params = validate_overrides(overrides, self.params)
+            if key is not None and len(self._params_cache) < 256:  # a handful of sensors; bounded anyway
                 self._params_cache[key] = params
         return params
 

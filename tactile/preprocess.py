@@ -72,6 +72,45 @@ class PreprocessParams(BaseModel):
         return self.model_validate({**self.model_dump(), **overrides})
 
 
+# What a sensor may change about its model's preprocessing: where its skin sits in the camera frame, its lighting
+# (threshold) and what its frames are. Never ``size``: that is the model's input, and a different one makes every
+# prediction fail.
+OVERRIDE_KEYS = ("bbox", "thresh", "circle_mask_radius", "input_mode")
+
+
+class OverrideError(ValueError):
+    """A sensor's preprocess overrides that cannot apply; the message names the key and what is allowed."""
+
+
+def validate_overrides(overrides, base: "PreprocessParams | dict | None" = None) -> PreprocessParams:
+    """The one check of a sensor's ``preprocess_overrides``, used by the store, the service and the predictor.
+
+    ``overrides`` must be a JSON object with keys from :data:`OVERRIDE_KEYS` whose values are valid on ``base``
+    (the checkpoint's params; the defaults when not known, as in the store, which does not read checkpoints for
+    this). Returns the params a frame of that sensor is preprocessed with; raises :class:`OverrideError`.
+    """
+    if base is None:
+        base = PreprocessParams()
+    elif not isinstance(base, PreprocessParams):
+        base = PreprocessParams.model_validate(base)
+    if not overrides:
+        return base
+    if not isinstance(overrides, dict):
+        raise OverrideError(f"preprocess_overrides must be a JSON object, got {type(overrides).__name__}")
+    bad = sorted(set(overrides) - set(OVERRIDE_KEYS))
+    if bad:
+        why = " (size is the model's input side and comes from the checkpoint)" if "size" in bad else ""
+        raise OverrideError(f"preprocess_overrides may set {list(OVERRIDE_KEYS)}, not {bad}{why}")
+    try:
+        return base.with_overrides(**overrides)
+    except ValueError as e:  # pydantic's ValidationError is a ValueError
+        errors = getattr(e, "errors", None)
+        if callable(errors):
+            parts = [f"{'.'.join(str(p) for p in err.get('loc', ()))}: {err.get('msg', '')}" for err in errors()]
+            raise OverrideError("invalid preprocess_overrides: " + "; ".join(parts)) from None
+        raise OverrideError(f"invalid preprocess_overrides: {e}") from None
+
+
 # A JPEG copy of a processed (binary) frame is no longer exactly 0/255: the codec leaves values near both ends
 # and a little ringing at pin edges. Measured on the real sets' frames: at JPEG quality 50 at most 0.75 % of the
 # pixels lie in (48, 208), at 75 and above none; a raw camera frame (simulated or real) has 25 % or more there.

@@ -203,9 +203,12 @@ def test_sensor_records(store):
     assert [r.id for r in store.list_sensors()] == ["franka_tactip_1"]
     with pytest.raises(NotFoundError):
         store.put_sensor(SensorRecord(id="tip2", model="unknown:latest"))
-    with pytest.raises(InvalidReferenceError, match="unknown preprocess overrides"):
+    with pytest.raises(InvalidReferenceError, match=r"may set .*not \['gamma'\]"):
         store.put_sensor(SensorRecord(id="tip2", model="m", preprocess_overrides={"gamma": 2}))
-    with pytest.raises(InvalidReferenceError, match="invalid preprocess overrides"):
+    # size is the model's input: a sensor changing it made every prediction fail (the store used to accept it)
+    with pytest.raises(InvalidReferenceError, match=r"not \['size'\]"):
+        store.put_sensor(SensorRecord(id="tip2", model="m", preprocess_overrides={"size": 128}))
+    with pytest.raises(InvalidReferenceError, match="invalid preprocess_overrides"):
         store.put_sensor(SensorRecord(id="tip2", model="m", preprocess_overrides={"bbox": [5, 5, 1, 1]}))
     with pytest.raises(NotFoundError):
         store.get_sensor("tip2")

@@ -19,7 +19,7 @@ from service.registry import Registry, SensorState
 from service.schemas import AUTH_ERRORS, ERRORS, SensorCreate, SensorCreated, SensorInfo, ShiftScore
 from tactile.checkpoint import CheckpointError
 from tactile.frames import FrameError, encode_png
-from tactile.preprocess import PreprocessParams
+from tactile.preprocess import OverrideError, validate_overrides
 
 router = APIRouter(tags=["sensors"])
 
@@ -185,11 +185,9 @@ def _check_overrides(checkpoint_preprocess: dict, overrides: dict) -> None:
     if not overrides:
         return
     try:
-        PreprocessParams.model_validate(checkpoint_preprocess).with_overrides(**overrides)
-    except ValidationError as e:
-        raise validation_error(e, where="preprocess_overrides") from None
-    except (TypeError, ValueError) as e:
-        raise ApiError(422, f"invalid preprocess_overrides: {e}", code="validation_error") from None
+        validate_overrides(overrides, checkpoint_preprocess)
+    except OverrideError as e:
+        raise ApiError(422, str(e), code="validation_error") from None
 
 
 async def _predictor(registry: Registry, name: str, version: str):
