@@ -21,7 +21,8 @@ class Metrics:
             buckets=_LATENCY_BUCKETS,
             registry=r,
         )
-        self.frames = Counter("tactile_frames", "Frames run through a model", ["model", "transport"], registry=r)
+        # priority: "stream" (WebSocket frames, served first) or "batch" (HTTP requests), the inference path's priority.
+        self.frames = Counter("tactile_frames", "Frames run through a model", ["model", "priority"], registry=r)
         self.batch_size = Histogram(
             "tactile_batch_size", "Frames per model call", ["model"], buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256), registry=r
         )
