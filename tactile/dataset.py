@@ -264,6 +264,12 @@ class TactileDataset:
     def __len__(self) -> int:
         return len(self.images)
 
+    def reseed(self, seed: int) -> None:
+        """Restart the augmentation generator from ``seed``; the trainer does this every epoch, from (seed, epoch),
+        so an epoch's shifts do not depend on the epochs before it (a resumed run draws what an uninterrupted one
+        would)."""
+        self._rng = np.random.default_rng(seed)
+
     def _shift(self, img: np.ndarray) -> np.ndarray:
         dx, dy = self._rng.integers(-self.max_shift, self.max_shift + 1, size=2)
         if dx == 0 and dy == 0:

@@ -298,7 +298,48 @@ def read_resume_state(ckpt_dir: str | Path) -> tuple[dict, dict]:
     return info, tensors
 
 
-# -- the loop ---------------------------------------------------------------------------------------
+def load_resume_state(resume_from: str | Path, cfg: TrainConfig, spec: TargetSpec) -> tuple[dict, dict]:
+    """``read_resume_state``, refused when it is another architecture's or predicts other targets."""
+    info, tensors = read_resume_state(resume_from)
+    if info["arch"] != cfg.arch:
+        raise TrainError(f"resume state is for {info['arch']}, not {cfg.arch}")
+    if list(info["spec"]["names"]) != list(spec.names):
+        raise TrainError(f"resume state predicts {info['spec']['names']}, not {list(spec.names)}")
+    return info, tensors
+
+
+def restore_run_state(run: _Run, info: dict, tensors: dict) -> RunState:
+    """Put the optimizer and scheduler back where the resume state left them; the counters and best weights."""
+    run.opt.load_state_dict(_unflatten_optimizer(tensors, info["optimizer"]))
+    run.sched.load_state_dict(info["scheduler"])
+    best_state = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")}
+    if not best_state:
+        raise TrainError("resume state has no best weights")
+    return RunState(epoch=info["epoch"], history=info["history"], best_score=info["best_score"],
+                    best_epoch=info["best_epoch"], bad_epochs=info["bad_epochs"], best_state=best_state,
+                    wall_before=info.get("wall_s", 0.0))
+
+
+def save_resume_state(run: _Run, state: RunState) -> Path:
+    """After an epoch: the last and best weights, the optimizer and scheduler, the counters and what the run
+    trains on, to ``<cfg.out_dir>/resume/`` (see ``write_resume_state``)."""
+    cfg, model = run.cfg, run.model
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    tensors.update({f"best.{k}": v for k, v in state.best_state.items()})
+    opt_tensors, opt_info = _flatten_optimizer(run.opt)
+    tensors.update(opt_tensors)
+    tensors = {k: v.detach().cpu() for k, v in tensors.items()}
+    return write_resume_state(Path(cfg.out_dir), tensors, {
+        "format": RESUME_FORMAT, "epoch": state.epoch, "best_score": state.best_score, "best_epoch": state.best_epoch,
+        "bad_epochs": state.bad_epochs, "history": state.history, "arch": cfg.arch, "model_config": model.config,
+        "pretrained_from": run.pretrained, "cfg": asdict(cfg), "spec": run.spec.model_dump(mode="json"),
+        "params": run.params.model_dump(mode="json"), "optimizer": opt_info, "scheduler": run.sched.state_dict(),
+        "data": _parts_record(run.train_parts, run.val_parts), "parent": run.parent,
+        "wall_s": state.wall_before + time.monotonic() - run.t_start,
+    })
+
+
+# -- loss and validation metrics -------------------------------------------------------------------
 
 
 def _epoch_seed(seed: int, epoch: int) -> int:
@@ -330,6 +371,223 @@ def _validate(model, dataset: TactileDataset, precision: str, batch: int = 256, 
         return abs_sum / count, count
 
 
+@dataclass
+class RunState:
+    """What a run carries from epoch to epoch: the counters and best weights the resume state holds."""
+
+    epoch: int = 0  # epochs done
+    history: list[dict] = field(default_factory=list)
+    best_score: float = float("inf")
+    best_epoch: int = -1  # 0-based
+    bad_epochs: int = 0
+    best_state: dict | None = None
+    wall_before: float = 0.0  # seconds of training in earlier invocations of a resumed run
+    stop_reason: str = "epochs"
+
+    def update_best(self, epoch: int, score: float, model) -> bool:
+        """Count ``epoch``'s validation score: keep the weights when it is the best so far."""
+        if score < self.best_score:
+            self.best_score, self.best_epoch, self.bad_epochs = score, epoch, 0
+            self.best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            return True
+        self.bad_epochs += 1
+        return False
+
+
+@dataclass
+class _Run:
+    """One fit's fixed parts: what it trains on, the model and its optimiser, schedule and provenance."""
+
+    cfg: TrainConfig
+    spec: TargetSpec
+    params: PreprocessParams
+    train_parts: list
+    val_parts: list
+    parent: str | None
+    device: object
+    model: object
+    opt: object
+    sched: object
+    schedule: list[tuple[str, int]]
+    schedule_text: str
+    groups: dict[str, set[str]]
+    lr: float
+    enc_mult: float
+    pretrained: str | None  # the ViT snapshot the encoder started from
+    t_start: float
+
+
+def _check_config(cfg: TrainConfig):
+    """Refuse bad settings before any data is read or model built; returns the torch device."""
+    import torch
+
+    if cfg.precision not in ("fp32", "bf16"):
+        raise TrainError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
+    if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.patience < 1:
+        raise TrainError("epochs, batch size and patience must be >= 1")
+    if cfg.lr_schedule not in ("plateau", "cosine"):
+        raise TrainError(f"lr schedule must be plateau or cosine, got {cfg.lr_schedule!r}")
+    if cfg.warmup_epochs < 0 or (cfg.warmup_epochs > 0 and cfg.lr_schedule != "cosine"):
+        raise TrainError(f"warm-up ({cfg.warmup_epochs} epochs) needs the cosine schedule and must be >= 0")
+    if cfg.grad_clip is not None and not cfg.grad_clip > 0:
+        raise TrainError(f"grad clip must be > 0, got {cfg.grad_clip}")
+    try:
+        device = torch.device(cfg.device)
+    except RuntimeError as e:
+        raise TrainError(f"device {cfg.device!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrainError(f"device {cfg.device!r} asked for, but torch sees no CUDA GPU here")
+    if device.type not in ("cpu", "cuda"):
+        raise TrainError(f"device must be cpu or cuda[:N], got {cfg.device!r}")
+    return device
+
+
+def _datasets(cfg: TrainConfig, train_parts, val_parts, spec: TargetSpec, params: PreprocessParams):
+    train_ds = TactileDataset(train_parts, spec, params, max_shift=cfg.max_shift, seed=cfg.seed, progress=cfg.progress)
+    val_ds = TactileDataset(val_parts, spec, params, progress=cfg.progress)
+    if len(train_ds) == 0:
+        raise DatasetError("no training frames")
+    if not train_ds.mask.any():
+        raise DatasetError(f"no training frame labels any of the targets {list(spec.names)}")
+    return train_ds, val_ds
+
+
+def _build_model(cfg: TrainConfig, spec: TargetSpec, params: PreprocessParams, resume: tuple[dict, dict] | None):
+    """The model a run starts from: the resume state's last weights, or a new one (pretrained encoder and
+    ``init_checkpoint`` applied)."""
+    from tactile.models import create_model
+    from tactile.models.tacvit import PretrainedError
+
+    if resume is not None:
+        info, tensors = resume
+        model = create_model(cfg.arch, **info["model_config"])
+        model.pretrained_from = info.get("pretrained_from")
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
+        return model
+    extra = dict(cfg.model)
+    for key, value in (("num_targets", len(spec.names)), ("image_size", params.size)):
+        if extra.get(key, value) != value:
+            raise TrainError(f"model config {key}={extra[key]} contradicts the data ({key} {value})")
+        extra[key] = value
+    if cfg.pretrained is not None:
+        extra["pretrained"] = cfg.pretrained
+    try:
+        model = create_model(cfg.arch, **extra)
+    except PretrainedError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise TrainError(f"bad model config for {cfg.arch}: {e}") from None
+    if not hasattr(model, "pretrained_from"):
+        model.pretrained_from = None
+    if cfg.init_checkpoint is not None:
+        _load_init_checkpoint(model, cfg.arch, cfg.init_checkpoint)
+    return model
+
+
+def _build_optimizer(cfg: TrainConfig, model, lr: float, enc_mult: float, steps_per_epoch: int):
+    """AdamW over the parameter groups, and the LR scheduler (stepped per batch for cosine, per epoch for plateau)."""
+    import torch
+
+    opt = torch.optim.AdamW(_param_groups(model, lr, enc_mult, cfg.weight_decay), lr=lr)
+    if cfg.lr_schedule == "cosine":
+        total_steps = cfg.epochs * steps_per_epoch
+        warm = min(int(round(cfg.warmup_epochs * steps_per_epoch)), total_steps - 1)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps - warm, eta_min=lr * 0.01)
+        if warm > 0:
+            ramp = torch.optim.lr_scheduler.LinearLR(opt, start_factor=0.01, total_iters=warm)
+            sched = torch.optim.lr_scheduler.SequentialLR(opt, [ramp, sched], milestones=[warm])
+    else:
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
+    return opt, sched
+
+
+def _setup(cfg, train_parts, val_parts, spec, params, parent, device, resume, steps_per_epoch: int, t_start: float) -> _Run:
+    model = _build_model(cfg, spec, params, resume)
+    model.to(device)  # before the optimizer is built, so its state lives beside the weights
+    schedule_text = cfg.unfreeze or default_unfreeze(model)
+    schedule = parse_unfreeze(schedule_text)
+    try:
+        groups = {g: set(model.param_group(g)) for g, _ in schedule}
+    except ValueError as e:
+        raise TrainError(f"unfreeze schedule {schedule_text!r}: {e}") from None
+    pretrained = model.pretrained_from
+    lr = cfg.lr if cfg.lr is not None else (1e-3 if (pretrained is not None or not cfg.arch.startswith("tacvit")) else 3e-4)
+    enc_mult = cfg.encoder_lr_mult if cfg.encoder_lr_mult is not None else (0.1 if pretrained is not None else 1.0)
+    opt, sched = _build_optimizer(cfg, model, lr, enc_mult, steps_per_epoch)
+    return _Run(cfg, spec, params, train_parts, val_parts, parent, device, model, opt, sched, schedule, schedule_text,
+                groups, lr, enc_mult, pretrained, t_start)
+
+
+# -- one epoch --------------------------------------------------------------------------------------
+
+
+def _seed_epoch(seed: int, epoch: int, loader) -> None:
+    """Every random draw of an epoch comes from (seed, epoch): reproducible and resumable."""
+    import torch
+
+    es = _epoch_seed(seed, epoch)
+    torch.manual_seed(es)  # dropout
+    loader.generator.manual_seed(es)  # shuffle order
+    loader.dataset.reseed(es)  # augmentation shifts
+
+
+def train_one_epoch(model, loader, opt, sched, cfg: TrainConfig, device, epoch: int) -> tuple[float, int]:
+    """One pass over ``loader``; returns the mean training loss per frame and the number of frames seen."""
+    import torch
+    from tqdm.auto import tqdm
+
+    model.train()
+    loss_sum, n_seen = 0.0, 0
+    batches = tqdm(loader, desc=f"epoch {epoch + 1}", unit="batch", leave=False, disable=not cfg.progress, dynamic_ncols=True)
+    for x, y, mask, _ in batches:
+        x, y, mask = x.to(device), y.to(device), mask.to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+            out = model(x)
+        loss = _masked_mse(out.float(), y, mask)
+        if not torch.isfinite(loss):
+            raise TrainError(f"training diverged at epoch {epoch + 1} (loss {loss.item()}); lower --lr")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        if cfg.lr_schedule == "cosine":
+            sched.step()
+        loss_sum += loss.item() * len(x)
+        n_seen += len(x)
+        batches.set_postfix(loss=f"{loss.item():.4f}")
+    return loss_sum / max(n_seen, 1), n_seen
+
+
+def validate(model, dataset: TactileDataset, precision: str, device) -> tuple[float, dict[str, float]]:
+    """The early-stopping score (mean normalised MAE over the targets the frames label) and each such target's
+    MAE in its own unit."""
+    mae_norm, counts = _validate(model, dataset, precision, device=device)
+    labelled = counts > 0
+    scale = dataset.spec.scale()
+    val_mae = {n: float(mae_norm[j] * scale[j]) for j, n in enumerate(dataset.spec.names) if labelled[j]}
+    return float(np.mean(mae_norm[labelled])), val_mae
+
+
+def _stop_reason(cfg: TrainConfig, state: RunState, rec: dict, t_start: float) -> str | None:
+    """Why the run ends after this epoch (``time_limit``, ``early_stop``), or None to go on."""
+    from tqdm.auto import tqdm
+
+    elapsed = time.monotonic() - t_start
+    if cfg.time_limit_s is not None and elapsed + rec["seconds"] > cfg.time_limit_s and state.epoch < cfg.epochs:
+        if cfg.progress:
+            tqdm.write(f"time limit: another epoch would pass {cfg.time_limit_s:.0f} s; best epoch {state.best_epoch + 1}")
+        return "time_limit"
+    if state.bad_epochs >= cfg.patience:
+        if cfg.progress:
+            tqdm.write(f"early stop: no better validation score for {cfg.patience} epochs; best epoch {state.best_epoch + 1}")
+        return "early_stop"
+    return None
+
+
+# -- the loop ---------------------------------------------------------------------------------------
+
+
 def fit(
     cfg: TrainConfig,
     train_parts,
@@ -350,253 +608,115 @@ def fit(
     import torch
     from tqdm.auto import tqdm
 
-    from tactile.models import create_model, merge_lora
-    from tactile.models.tacvit import PretrainedError
-    from tactile.predictor import Predictor
-    from training.evaluate import evaluate
-
-    if cfg.precision not in ("fp32", "bf16"):
-        raise TrainError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
-    if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.patience < 1:
-        raise TrainError("epochs, batch size and patience must be >= 1")
-    # Schedule settings are checked before any data is read or model built.
-    if cfg.lr_schedule not in ("plateau", "cosine"):
-        raise TrainError(f"lr schedule must be plateau or cosine, got {cfg.lr_schedule!r}")
-    if cfg.warmup_epochs < 0 or (cfg.warmup_epochs > 0 and cfg.lr_schedule != "cosine"):
-        raise TrainError(f"warm-up ({cfg.warmup_epochs} epochs) needs the cosine schedule and must be >= 0")
-    if cfg.grad_clip is not None and not cfg.grad_clip > 0:
-        raise TrainError(f"grad clip must be > 0, got {cfg.grad_clip}")
-    try:
-        device = torch.device(cfg.device)
-    except RuntimeError as e:
-        raise TrainError(f"device {cfg.device!r}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise TrainError(f"device {cfg.device!r} asked for, but torch sees no CUDA GPU here")
-    if device.type not in ("cpu", "cuda"):
-        raise TrainError(f"device must be cpu or cuda[:N], got {cfg.device!r}")
+    device = _check_config(cfg)
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     deterministic_before = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.manual_seed(cfg.seed)  # model initialisation
     t_start = time.monotonic()
     try:
-        train_ds = TactileDataset(train_parts, spec, params, max_shift=cfg.max_shift, seed=cfg.seed, progress=cfg.progress)
-        val_ds = TactileDataset(val_parts, spec, params, progress=cfg.progress)
-        if len(train_ds) == 0:
-            raise DatasetError("no training frames")
-        if not train_ds.mask.any():
-            raise DatasetError(f"no training frame labels any of the targets {list(spec.names)}")
-
-        state_info, state_tensors = (None, None)
-        if resume_from is not None:
-            state_info, state_tensors = read_resume_state(resume_from)
-            if state_info["arch"] != cfg.arch:
-                raise TrainError(f"resume state is for {state_info['arch']}, not {cfg.arch}")
-            if list(state_info["spec"]["names"]) != list(spec.names):
-                raise TrainError(f"resume state predicts {state_info['spec']['names']}, not {list(spec.names)}")
-            model = create_model(cfg.arch, **state_info["model_config"])
-            model.pretrained_from = state_info.get("pretrained_from")
-            model.load_state_dict({k[6:]: v for k, v in state_tensors.items() if k.startswith("model.")}, strict=True)
-        else:
-            extra = dict(cfg.model)
-            for key, value in (("num_targets", len(spec.names)), ("image_size", params.size)):
-                if extra.get(key, value) != value:
-                    raise TrainError(f"model config {key}={extra[key]} contradicts the data ({key} {value})")
-                extra[key] = value
-            if cfg.pretrained is not None:
-                extra["pretrained"] = cfg.pretrained
-            try:
-                model = create_model(cfg.arch, **extra)
-            except PretrainedError:
-                raise
-            except (TypeError, ValueError) as e:
-                raise TrainError(f"bad model config for {cfg.arch}: {e}") from None
-            if not hasattr(model, "pretrained_from"):
-                model.pretrained_from = None
-            if cfg.init_checkpoint is not None:
-                _load_init_checkpoint(model, cfg.arch, cfg.init_checkpoint)
-        pretrained = model.pretrained_from
-        model.to(device)  # before the optimizer is built, so its state lives beside the weights
-        schedule_text = cfg.unfreeze or default_unfreeze(model)
-        schedule = parse_unfreeze(schedule_text)
-        try:
-            groups = {g: set(model.param_group(g)) for g, _ in schedule}
-        except ValueError as e:
-            raise TrainError(f"unfreeze schedule {schedule_text!r}: {e}") from None
-        lr = cfg.lr if cfg.lr is not None else (1e-3 if (pretrained is not None or not cfg.arch.startswith("tacvit")) else 3e-4)
-        enc_mult = cfg.encoder_lr_mult if cfg.encoder_lr_mult is not None else (0.1 if pretrained is not None else 1.0)
-
-        opt = torch.optim.AdamW(_param_groups(model, lr, enc_mult, cfg.weight_decay), lr=lr)
+        train_ds, val_ds = _datasets(cfg, train_parts, val_parts, spec, params)
+        resume = load_resume_state(resume_from, cfg, spec) if resume_from is not None else None
         steps_per_epoch = -(-len(train_ds) // cfg.batch_size)
-        if cfg.lr_schedule == "cosine":
-            total_steps = cfg.epochs * steps_per_epoch
-            warm = min(int(round(cfg.warmup_epochs * steps_per_epoch)), total_steps - 1)
-            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps - warm, eta_min=lr * 0.01)
-            if warm > 0:
-                ramp = torch.optim.lr_scheduler.LinearLR(opt, start_factor=0.01, total_iters=warm)
-                sched = torch.optim.lr_scheduler.SequentialLR(opt, [ramp, sched], milestones=[warm])
-        else:
-            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.lr_patience)
-        history: list[dict] = []
-        best_score, best_epoch, bad, start = float("inf"), -1, 0, 0
-        best_state = None
-        wall_before = 0.0
-        if state_info is not None:
-            opt.load_state_dict(_unflatten_optimizer(state_tensors, state_info["optimizer"]))
-            sched.load_state_dict(state_info["scheduler"])
-            best_state = {k[5:]: v for k, v in state_tensors.items() if k.startswith("best.")}
-            best_score, best_epoch, bad = state_info["best_score"], state_info["best_epoch"], state_info["bad_epochs"]
-            start, history, wall_before = state_info["epoch"], state_info["history"], state_info.get("wall_s", 0.0)
-            if best_state is None or not best_state:
-                raise TrainError("resume state has no best weights")
-
-        scale = spec.scale()
-        names = list(spec.names)
-        loader_gen = torch.Generator()
-        loader = torch.utils.data.DataLoader(
-            train_ds, batch_size=cfg.batch_size, shuffle=True, generator=loader_gen, num_workers=cfg.workers, drop_last=False
-        )
-        active_before = [g for g, e in schedule if e < start]
-        bar = tqdm(range(start, cfg.epochs), desc=f"train {cfg.arch}", unit="epoch", initial=start, total=cfg.epochs,
-                   disable=not cfg.progress, dynamic_ncols=True)
-        stopped_early = False
-        stop_reason = "epochs"
+        run = _setup(cfg, train_parts, val_parts, spec, params, parent, device, resume, steps_per_epoch, t_start)
+        state = restore_run_state(run, *resume) if resume is not None else RunState()
+        loader = torch.utils.data.DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True, generator=torch.Generator(),
+                                             num_workers=cfg.workers, drop_last=False)
+        active_before = [g for g, e in run.schedule if e < state.epoch]
+        bar = tqdm(range(state.epoch, cfg.epochs), desc=f"train {cfg.arch}", unit="epoch", initial=state.epoch,
+                   total=cfg.epochs, disable=not cfg.progress, dynamic_ncols=True)
         for epoch in bar:
             t0 = time.monotonic()
-            active = _apply_unfreeze(model, schedule, epoch, groups)
+            active = _apply_unfreeze(run.model, run.schedule, epoch, run.groups)
             if active != active_before and epoch > 0:
-                bad = 0  # a newly unfrozen group gets a fresh patience budget
+                state.bad_epochs = 0  # a newly unfrozen group gets a fresh patience budget
             active_before = active
-            # Every random draw of this epoch comes from (seed, epoch): reproducible and resumable.
-            es = _epoch_seed(cfg.seed, epoch)
-            torch.manual_seed(es)
-            loader_gen.manual_seed(es)
-            train_ds._rng = np.random.default_rng(es)  # TactileDataset's augmentation generator
-
-            model.train()
-            loss_sum, n_seen = 0.0, 0
-            batches = tqdm(loader, desc=f"epoch {epoch + 1}", unit="batch", leave=False, disable=not cfg.progress, dynamic_ncols=True)
-            for x, y, mask, _ in batches:
-                x, y, mask = x.to(device), y.to(device), mask.to(device)
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-                    out = model(x)
-                loss = _masked_mse(out.float(), y, mask)
-                if not torch.isfinite(loss):
-                    raise TrainError(f"training diverged at epoch {epoch + 1} (loss {loss.item()}); lower --lr")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
-                if cfg.lr_schedule == "cosine":
-                    sched.step()
-                loss_sum += loss.item() * len(x)
-                n_seen += len(x)
-                batches.set_postfix(loss=f"{loss.item():.4f}")
-            train_loss = loss_sum / max(n_seen, 1)
-
-            if len(val_ds):
-                mae_norm, counts = _validate(model, val_ds, cfg.precision, device=device)
-                labelled = counts > 0
-                score = float(np.mean(mae_norm[labelled]))
-                val_mae = {n: float(mae_norm[j] * scale[j]) for j, n in enumerate(names) if labelled[j]}
-            else:  # no validation frames: the training loss is all there is
-                score, val_mae = train_loss, {}
-            improved = score < best_score
-            if improved:
-                best_score, best_epoch, bad = score, epoch, 0
-                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            else:
-                bad += 1
+            _seed_epoch(cfg.seed, epoch, loader)
+            train_loss, n_seen = train_one_epoch(run.model, loader, run.opt, run.sched, cfg, device, epoch)
+            # No validation frames: the training loss is all there is.
+            score, val_mae = validate(run.model, val_ds, cfg.precision, device) if len(val_ds) else (train_loss, {})
+            improved = state.update_best(epoch, score, run.model)
             if cfg.lr_schedule == "plateau":
-                sched.step(score)
+                run.sched.step(score)
+            state.epoch = epoch + 1
             rec = {
                 "epoch": epoch + 1, "train_loss": train_loss, "val_score": score, "val_mae": val_mae,
-                "lr": opt.param_groups[0]["lr"], "groups": active, "seconds": round(time.monotonic() - t0, 3),
+                "lr": run.opt.param_groups[0]["lr"], "groups": active, "seconds": round(time.monotonic() - t0, 3),
                 "img_per_s": round(n_seen / max(time.monotonic() - t0, 1e-9), 1),
             }
-            history.append(rec)
+            state.history.append(rec)
             maes = " ".join(f"{n} {v:.3g}{spec.units[n]}" for n, v in val_mae.items())
             bar.set_postfix_str(f"loss {train_loss:.4f} | val {maes}")
             if cfg.progress:
                 tqdm.write(f"epoch {epoch + 1}/{cfg.epochs} loss {train_loss:.4f} val score {score:.4f} {maes}{' *' if improved else ''}")
             if cfg.out_dir is not None:
-                tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
-                tensors.update({f"best.{k}": v for k, v in best_state.items()})
-                opt_tensors, opt_info = _flatten_optimizer(opt)
-                tensors.update(opt_tensors)
-                tensors = {k: v.detach().cpu() for k, v in tensors.items()}
-                write_resume_state(Path(cfg.out_dir), tensors, {
-                    "format": RESUME_FORMAT, "epoch": epoch + 1, "best_score": best_score, "best_epoch": best_epoch,
-                    "bad_epochs": bad, "history": history, "arch": cfg.arch, "model_config": model.config,
-                    "pretrained_from": pretrained, "cfg": asdict(cfg), "spec": spec.model_dump(mode="json"),
-                    "params": params.model_dump(mode="json"), "optimizer": opt_info, "scheduler": sched.state_dict(),
-                    "data": _parts_record(train_parts, val_parts), "parent": parent,
-                    "wall_s": wall_before + time.monotonic() - t_start,
-                })
+                save_resume_state(run, state)
             if on_epoch is not None:
                 on_epoch(rec)
-            elapsed = time.monotonic() - t_start
-            if cfg.time_limit_s is not None and elapsed + rec["seconds"] > cfg.time_limit_s and epoch + 1 < cfg.epochs:
-                stop_reason = "time_limit"
-                if cfg.progress:
-                    tqdm.write(f"time limit: another epoch would pass {cfg.time_limit_s:.0f} s; best epoch {best_epoch + 1}")
-                break
-            if bad >= cfg.patience:
-                stopped_early = True
-                stop_reason = "early_stop"
-                if cfg.progress:
-                    tqdm.write(f"early stop: no better validation score for {cfg.patience} epochs; best epoch {best_epoch + 1}")
+            reason = _stop_reason(cfg, state, rec, t_start)
+            if reason is not None:
+                state.stop_reason = reason
                 break
         bar.close()
-        if best_state is None:
-            raise TrainError(f"resume state already covers {start} epochs; ask for more than {start} with --epochs")
-
-        model.load_state_dict(best_state)
-        model.to("cpu")
-        if cfg.merge_lora:
-            merge_lora(model)
-        model.eval()
-        wall = wall_before + time.monotonic() - t_start
-        training = {
-            "epochs_max": cfg.epochs, "epochs_run": len(history), "best_epoch": best_epoch + 1, "stopped_early": stopped_early, "stop_reason": stop_reason,
-            "time_limit_s": cfg.time_limit_s,
-            "batch_size": cfg.batch_size, "lr": lr, "weight_decay": cfg.weight_decay, "encoder_lr_mult": enc_mult,
-            "unfreeze": [[g, e] for g, e in schedule], "unfreeze_text": schedule_text, "precision": cfg.precision,
-            "patience": cfg.patience, "lr_schedule": cfg.lr_schedule, "lr_patience": cfg.lr_patience,
-            "warmup_epochs": cfg.warmup_epochs, "grad_clip": cfg.grad_clip, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
-            "max_shift": cfg.max_shift, "threads": torch.get_num_threads(), "wall_s": round(wall, 1),
-            "torch": torch.__version__, "history": history, "model_overrides": cfg.model,
-            "init_checkpoint": getattr(model, "init_checkpoint", None),
-        }
-        provenance = {
-            "data": _data_provenance(train_parts, val_parts),
-            "seed": cfg.seed,
-            "code_version": code_version(),
-            "parent": parent,
-        }
-        meta = CheckpointMeta(
-            arch=cfg.arch, config=json.loads(json.dumps(model.config)), preprocess=params, targets=spec,
-            pretrained=pretrained, lora_merged=bool(model.config.get("lora_merged", False)),
-            training=training, provenance=provenance,
-        )
-        predictor = Predictor(model, meta)
-        eval_ds = val_ds if len(val_ds) else train_ds
-        ev = evaluate(predictor, eval_ds)
-        key = "val_mae" if len(val_ds) else "train_mae"
-        metrics = {
-            key: ev.mae,
-            "val_frames": len(val_ds),
-            "train_frames": len(train_ds),
-            "val_score": float(best_score),
-            "units": dict(spec.units),
-        }
-        reference = predictor.build_reference(train_ds.images, val_ds.images if len(val_ds) else None,
-                                              max_frames=cfg.reference_frames, seed=cfg.seed)
-        meta = meta.model_copy(update={"metrics": metrics, "reference": reference})
-        return TrainResult(model, meta, history, best_epoch + 1)
+        return finalise(run, state, train_ds, val_ds)
     finally:
         torch.use_deterministic_algorithms(deterministic_before)
+
+
+def finalise(run: _Run, state: RunState, train_ds: TactileDataset, val_ds: TactileDataset) -> TrainResult:
+    """The best epoch's weights on the CPU (LoRA merged if asked), the checkpoint meta with the training record
+    and provenance, the held-back metrics through the serving predictor, and the distribution-shift reference."""
+    import torch
+
+    from tactile.models import merge_lora
+    from tactile.predictor import Predictor
+    from training.evaluate import evaluate
+
+    cfg, model, spec = run.cfg, run.model, run.spec
+    if state.best_state is None:
+        raise TrainError(f"resume state already covers {state.epoch} epochs; ask for more than {state.epoch} with --epochs")
+    model.load_state_dict(state.best_state)
+    model.to("cpu")
+    if cfg.merge_lora:
+        merge_lora(model)
+    model.eval()
+    wall = state.wall_before + time.monotonic() - run.t_start
+    training = {
+        "epochs_max": cfg.epochs, "epochs_run": len(state.history), "best_epoch": state.best_epoch + 1,
+        "stopped_early": state.stop_reason == "early_stop", "stop_reason": state.stop_reason,
+        "time_limit_s": cfg.time_limit_s,
+        "batch_size": cfg.batch_size, "lr": run.lr, "weight_decay": cfg.weight_decay, "encoder_lr_mult": run.enc_mult,
+        "unfreeze": [[g, e] for g, e in run.schedule], "unfreeze_text": run.schedule_text, "precision": cfg.precision,
+        "patience": cfg.patience, "lr_schedule": cfg.lr_schedule, "lr_patience": cfg.lr_patience,
+        "warmup_epochs": cfg.warmup_epochs, "grad_clip": cfg.grad_clip, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
+        "max_shift": cfg.max_shift, "threads": torch.get_num_threads(), "wall_s": round(wall, 1),
+        "torch": torch.__version__, "history": state.history, "model_overrides": cfg.model,
+        "init_checkpoint": getattr(model, "init_checkpoint", None),
+    }
+    provenance = {
+        "data": _data_provenance(run.train_parts, run.val_parts),
+        "seed": cfg.seed,
+        "code_version": code_version(),
+        "parent": run.parent,
+    }
+    meta = CheckpointMeta(
+        arch=cfg.arch, config=json.loads(json.dumps(model.config)), preprocess=run.params, targets=spec,
+        pretrained=run.pretrained, lora_merged=bool(model.config.get("lora_merged", False)),
+        training=training, provenance=provenance,
+    )
+    predictor = Predictor(model, meta)
+    ev = evaluate(predictor, val_ds if len(val_ds) else train_ds)
+    metrics = {
+        "val_mae" if len(val_ds) else "train_mae": ev.mae,
+        "val_frames": len(val_ds),
+        "train_frames": len(train_ds),
+        "val_score": float(state.best_score),
+        "units": dict(spec.units),
+    }
+    reference = predictor.build_reference(train_ds.images, val_ds.images if len(val_ds) else None,
+                                          max_frames=cfg.reference_frames, seed=cfg.seed)
+    meta = meta.model_copy(update={"metrics": metrics, "reference": reference})
+    return TrainResult(model, meta, state.history, state.best_epoch + 1)
 
 
 def _load_init_checkpoint(model, arch: str, path: str) -> None:
