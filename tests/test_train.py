@@ -121,6 +121,61 @@ def test_cli_publishes_to_the_store(sensors, tmp_path):
     info = store_mod.ModelStore(tmp_path / "store").resolve("cnn-tiny:latest")
     p = Predictor.from_files(info.weights, info.manifest)
     assert p.meta.arch == "simple_cnn" and p.predict([np.zeros((64, 64), np.uint8)]).shape == (1, 3)
+    # a parent the store holds (a version of the same name) passes the check made before training
+    rc = train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--publish", "cnn-tiny", "--parent", "1",
+                     "--alias", "candidate", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "ck2"),
+                     "--epochs", "1", "--no-progress"])
+    assert rc == 0
+    info = store_mod.ModelStore(tmp_path / "store").resolve("cnn-tiny:candidate")
+    assert info.version == "2" and info.manifest["parent"] == "cnn-tiny:1"
+
+
+def test_cli_refuses_a_run_it_could_not_publish_before_training(sensors, tmp_path, capsys, monkeypatch):
+    """--publish, --alias, --store and --parent are checked by the store's rules before any frame is read or epoch
+    run: a wrong name costs nothing, where it used to cost the whole training run and then fail."""
+    pytest.importorskip("model_store")
+    import training.trainer
+
+    def no_training(*a, **kw):
+        raise AssertionError("training started")
+
+    monkeypatch.setattr(training.trainer, "fit", no_training)
+    monkeypatch.setattr(training.trainer, "load_folders", no_training)
+    tip_a, _ = sensors
+    store = tmp_path / "store"
+    base = ["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(tmp_path / "ck"), "--no-progress"]
+    for extra, says in (
+        (["--publish", "bad/name", "--store", str(store)], "invalid model name 'bad/name'"),
+        (["--publish", "../up", "--store", str(store)], "invalid model name"),
+        (["--publish", "x" * 65, "--store", str(store)], "1-64 characters"),
+        (["--publish", "cnn", "--alias", "2", "--store", str(store)], "an alias cannot be a number"),
+        (["--publish", "cnn", "--alias", "prod uction", "--store", str(store)], "invalid alias"),
+        (["--publish", "cnn", "--store", str(store), "--parent", "other:3"], "--parent other:3"),
+        (["--publish", "cnn", "--store", str(store), "--parent", "4"], "--parent 4"),
+        (["--alias", "production"], "--alias only apply with --publish"),
+        (["--store", str(store)], "--store only apply with --publish"),
+    ):
+        err = _cli_error(base + extra, capsys)
+        assert says in err and err.count("\n") == 1, err
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    assert "--store" in _cli_error(base + ["--publish", "cnn", "--store", str(not_a_dir / "store")], capsys)
+    assert not (tmp_path / "ck").exists()
+
+
+def test_cli_with_an_invalid_publish_name_exits_at_once_in_a_real_process(sensors, tmp_path):
+    import subprocess
+    import sys
+
+    tip_a, _ = sensors
+    out = tmp_path / "ck"
+    proc = subprocess.run([sys.executable, "-m", "training.cli", "--arch", "simple_cnn", "--size", "32", "--data", str(tip_a),
+                           "--publish", "no/slashes", "--store", str(tmp_path / "store"), "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 2, proc.stderr
+    assert "tactile-train: error: --publish: invalid model name 'no/slashes'" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr and "epoch" not in proc.stderr and proc.stdout == ""
+    assert not out.exists()  # nothing was trained or written
 
 
 # ---------------------------------------------------------------- determinism and resume
@@ -131,6 +186,31 @@ def test_training_is_deterministic(sensors):
     assert a.meta.metrics["val_mae"] == b.meta.metrics["val_mae"]
     c, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2, seed=1)
     assert not _state_equal(a.model, c.model)  # the seed matters, so the equality above means something
+
+
+def test_two_epochs_give_the_losses_and_weights_recorded_at_b1a9b58(sensors):
+    """What a seeded run computes, pinned: the values are those the trainer gave at commit b1a9b58 (2026-12-15, before
+    fit() was split into train_one_epoch, validate, the resume-state functions and finalise), so a refactor of the
+    loop that changes the order of random draws, the loss or the schedule fails here. The tolerance allows float
+    differences between CPUs, not a changed computation."""
+    res, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2)
+    assert [h["train_loss"] for h in res.history] == pytest.approx([0.3674759070078532, 0.28331879443592495], rel=1e-4)
+    assert [h["val_score"] for h in res.history] == pytest.approx([0.43194505241182113, 0.449029803276062], rel=1e-4)
+    assert [h["lr"] for h in res.history] == [0.001, 0.001] and res.best_epoch == 1
+    weight_sum = sum(float(v.double().abs().sum()) for v in res.model.state_dict().values())
+    assert weight_sum == pytest.approx(11156.781718325428, rel=1e-5)
+
+
+def test_reseeding_the_dataset_repeats_its_augmentation(sensors):
+    fs = load_folders(list(sensors), size=32)
+    tr, _ = make_parts(fs, 0.25, 0)
+    ds = TactileDataset(tr, merged_target_spec(fs), fs[0].preprocess, max_shift=3)
+    ds.reseed(7)
+    first = [ds[i][0] for i in range(8)]
+    ds.reseed(7)
+    assert all(torch.equal(a, ds[i][0]) for i, a in enumerate(first))
+    ds.reseed(8)
+    assert not all(torch.equal(a, ds[i][0]) for i, a in enumerate(first))
 
 
 def test_resume_continues_exactly(sensors, tmp_path):
@@ -273,6 +353,10 @@ def test_cli_errors_are_one_line_and_exit_2(sensors, tmp_path, capsys):
     assert "unfreeze" in _cli_error(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(tmp_path / "o"),
                                      "--unfreeze", "lora:0", "--no-progress"], capsys)
     assert "resume" in _cli_error(["--resume", str(tmp_path / "never")], capsys)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert "--out" in _cli_error(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(a_file / "ck"),
+                                  "--no-progress"], capsys)
     assert "patch size" in _cli_error(["--arch", "tacvit_test", "--size", "40", "--data", str(tip_a), "--out", str(tmp_path / "o"),
                                        "--no-progress"], capsys)
 

@@ -103,11 +103,9 @@ def run(args) -> int:
     from tactile.targets import TargetSpec, target
     from training.trainer import TrainConfig, TrainError, _fingerprint, fit, load_folders, make_parts, read_resume_state
 
-    root = None
-    if args.publish:
-        from model_store import default_root
-
-        root = args.store or str(default_root())
+    # A run that could not be published (bad --publish, --alias, --store or --parent) fails before any frame is read.
+    store = _open_store(args)
+    _check_parent(args.parent, args.publish, store)
     resume_info = None
     if args.resume:
         resume_info, _ = read_resume_state(args.resume)
@@ -192,8 +190,11 @@ def run(args) -> int:
     print(f"tactile-train: {cfg.arch} on {sum(len(i) for _, i in train_parts)} train / "
           f"{sum(len(i) for _, i in val_parts)} val frames from {len(folders)} folder(s); targets {', '.join(spec.names)}; "
           f"{params.size} px; out {out_dir}", file=sys.stderr)
-    out_dir.mkdir(parents=True, exist_ok=True)
     parent = args.parent or (resume_info.get("parent") if resume_info else None)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TrainError(f"--out {out_dir}: cannot create the checkpoint folder ({e.strerror or e})") from None
     try:
         result = fit(cfg, train_parts, val_parts, spec, params, resume_from=args.resume, parent=parent,
                      on_epoch=None if cfg.progress else _epoch_line(cfg.epochs, spec))
@@ -209,23 +210,66 @@ def run(args) -> int:
     print(f"best epoch {result.best_epoch} of {meta.training['epochs_run']}; {kind} MAE: "
           + ", ".join(f"{n} {v:.4g} {spec.units[n]}" for n, v in maes.items()))
     print(f"checkpoint: {out_dir}")
-    if args.publish:
-        from model_store import ModelStore  # the store is only needed on this path
+    if store is not None:
+        from model_store import StoreError
 
         from tactile.checkpoint import validate_checkpoint
 
-        from model_store import StoreError
-
         manifest = {"checkpoint": read_manifest(out_dir).model_dump(mode="json")}
         try:
-            info = ModelStore(root).publish(
+            info = store.publish(
                 args.publish, out_dir / "model.safetensors", manifest, parent=args.parent,
                 aliases=tuple(args.alias or ("latest",)), validate=validate_checkpoint,
             )
         except StoreError as e:
             raise TrainError(f"publishing failed ({e}); the checkpoint is kept in {out_dir}") from None
-        print(f"published {info.name}:{info.version} to {root}")
+        print(f"published {info.name}:{info.version} to {store.root}")
     return 0
+
+
+def _open_store(args):
+    """The model store ``--publish`` goes to, with the name, the aliases and the store folder checked by the store's
+    own rules, so a run that could not be published fails before it trains. None without ``--publish``."""
+    from training.trainer import TrainError
+
+    if not args.publish:
+        unused = [flag for flag, value in (("--alias", args.alias), ("--store", args.store)) if value]
+        if unused:
+            raise TrainError(f"{' and '.join(unused)} only apply with --publish NAME (nothing is published without it)")
+        return None
+    from model_store import ModelStore, StoreError, check_alias, check_name, default_root
+
+    try:
+        check_name(args.publish, "model name")
+        for alias in args.alias or ():
+            check_alias(alias)
+    except StoreError as e:
+        raise TrainError(f"--publish: {e}") from None
+    root = Path(args.store) if args.store else default_root()
+    try:
+        store = ModelStore(root)
+    except StoreError as e:
+        raise TrainError(f"--store: {e}") from None
+    for d in (store.root / "models", store.root / ".tmp"):
+        if not os.access(d, os.W_OK | os.X_OK):
+            raise TrainError(f"--store: {d} is not writable; the model could not be published")
+    return store
+
+
+def _check_parent(parent: str | None, publish: str | None, store) -> None:
+    """When publishing, ``--parent`` (NAME, NAME:ALIAS, NAME:VERSION, or a VERSION of the published model) must be in
+    the store, as ``publish`` records it resolved. Without ``--publish`` it is provenance only, taken as given."""
+    from training.trainer import TrainError
+
+    if parent is None or store is None:
+        return
+    from model_store import StoreError
+
+    ref = f"{publish}:{parent}" if parent.isdigit() else parent
+    try:
+        store.resolve(ref)
+    except StoreError as e:
+        raise TrainError(f"--parent {parent}: {e}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
