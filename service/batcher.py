@@ -5,6 +5,10 @@ until it has ``max_batch_size`` or ``max_wait`` has passed, and runs the model o
 worker thread (torch releases the GIL, so the event loop keeps serving). While the model runs, new frames queue up
 and form the next batch, so under load batches fill by themselves and the wait costs nothing. Stream frames are
 taken before HTTP frames, so a lab's batch job does not hold up a hand's control loop.
+
+Admission is one check, here: a request :meth:`Batcher.reserve` s its queue slots *before* its frames are decoded
+(decoding a 64-frame request takes longer than the model's call), so frames being decoded and frames queued share
+one bound, ``queue_size``, and a request the queue cannot take is refused before any work is spent on it.
 """
 
 from __future__ import annotations
@@ -17,23 +21,11 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from service.domain import Priority, QueueFull, Reloaded
 from service.logs import get_logger
 from service.metrics import Metrics
 
 log = get_logger("batcher")
-
-
-class QueueFull(Exception):
-    """The model's queue has no room for the request; the client should retry later (HTTP 503 + Retry-After)."""
-
-    def __init__(self, model: str, depth: int, capacity: int, wanted: int):
-        super().__init__(
-            f"model {model} is overloaded: {depth} of {capacity} queue slots in use, the request needs {wanted}; retry later"
-        )
-
-
-class BatcherClosed(Exception):
-    """The model version was unloaded (replaced by a reload) before the frames were queued."""
 
 
 # While both lines wait, stream-only batches in a row before HTTP frames get one (HTTP gets every 4th batch).
@@ -71,12 +63,23 @@ class Batcher:
         self._changed: asyncio.Condition | None = None  # frames queued, or room freed, or closing
         self._task: asyncio.Task | None = None
         self._closed = False
+        self._reserved = 0  # slots of requests whose frames are being decoded (see reserve)
         # One thread per model: batches of one model run one after another, different models run side by side.
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"model-{label}")
 
     @property
     def depth(self) -> int:
+        """Frames queued for the model."""
         return len(self._urgent) + len(self._bulk)
+
+    @property
+    def in_use(self) -> int:
+        """Queue slots taken: frames queued plus frames reserved and still being decoded."""
+        return self.depth + self._reserved
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def start(self) -> None:
         self._changed = asyncio.Condition()
@@ -86,35 +89,51 @@ class Batcher:
         async with self._changed:
             self._changed.notify_all()
 
-    async def submit(self, images: np.ndarray, *, wait: bool = False) -> np.ndarray:
-        """Queue ``(N, S, S)`` uint8 images; return the model's ``(N, T)`` outputs in the same order.
+    def reserve(self, n: int, priority: Priority) -> "Reservation":
+        """``async with batcher.reserve(n, priority) as slots: ... await slots.run(images)``.
 
-        ``wait=False`` (HTTP): all or nothing, :class:`QueueFull` at once when the queue cannot take all N.
-        ``wait=True`` (streams): wait for room, and go ahead of HTTP frames; the stream's own drop-oldest buffer
-        bounds what piles up behind.
+        ``Priority.BATCH`` (HTTP): all or nothing, :class:`QueueFull` at once when the queue cannot take all N.
+        ``Priority.STREAM``: wait for room, then go ahead of HTTP frames; the stream's own drop-oldest buffer bounds
+        what piles up behind. :class:`Reloaded` once the batcher is closing. Slots not used are given back on exit.
         """
+        return Reservation(self, n, priority)
+
+    async def submit(self, images: np.ndarray, priority: Priority = Priority.BATCH) -> np.ndarray:
+        """Reserve and run in one step, for images already preprocessed: the model's ``(N, T)`` outputs, in order."""
+        async with self.reserve(len(images), priority) as slots:
+            return await slots.run(images)
+
+    async def _take_slots(self, n: int, priority: Priority) -> None:
         if self._closed or self._changed is None:
-            raise BatcherClosed(self.label)
-        n = len(images)
-        loop = asyncio.get_running_loop()
-        futures = [loop.create_future() for _ in range(n)]
-        if not wait:
-            # No await between the check and the appends, so the check holds.
-            if self.depth + n > self.capacity:
+            raise Reloaded(self.label)
+        if priority is Priority.BATCH or n > self.capacity:
+            # No await between the check and the count, so the check holds.
+            if self.in_use + n > self.capacity:
                 if self._metrics:
                     self._metrics.queue_full.labels(self.label).inc()
-                raise QueueFull(self.label, self.depth, self.capacity, n)
-            self._bulk.extend(zip(images, futures))
+                raise QueueFull(self.label, self.in_use, self.capacity, n)
         else:
-            for img, fut in zip(images, futures):
-                async with self._changed:
-                    await self._changed.wait_for(lambda: self._closed or self.depth < self.capacity)
-                if self._closed:
-                    for f in futures:
-                        f.cancel()  # whatever of this call was already queued is skipped
-                    raise BatcherClosed(self.label)
-                self._urgent.append((img, fut))
-                self._last_stream_frame = time.monotonic()
+            async with self._changed:
+                await self._changed.wait_for(lambda: self._closed or self.in_use + n <= self.capacity)
+            if self._closed:
+                raise Reloaded(self.label)
+        self._reserved += n
+
+    async def _give_back(self, n: int) -> None:
+        self._reserved -= n
+        await self._notify()  # room freed for waiting streams
+
+    async def _queue(self, images: np.ndarray, priority: Priority) -> np.ndarray:
+        """Frames whose slots are reserved -> the line of their priority; their outputs once the model ran."""
+        if self._closed:
+            raise Reloaded(self.label)
+        loop = asyncio.get_running_loop()
+        futures = [loop.create_future() for _ in range(len(images))]
+        if priority is Priority.STREAM:
+            self._urgent.extend(zip(images, futures))
+            self._last_stream_frame = time.monotonic()
+        else:
+            self._bulk.extend(zip(images, futures))
         await self._notify()
         self._observe_depth()
         try:
@@ -205,8 +224,8 @@ class Batcher:
                     fut.set_result(out[i])
 
     async def close(self) -> None:
-        """Stop taking frames, answer the ones already queued, then stop. Streams still waiting for room are told
-        (:class:`BatcherClosed`), never left waiting."""
+        """Stop taking frames, answer the ones already queued, then stop. Streams still waiting for room, and
+        requests whose frames were still being decoded, are told (:class:`Reloaded`), never left waiting."""
         if self._closed:
             return
         self._closed = True
@@ -222,3 +241,31 @@ class Batcher:
                 self._metrics.queue_depth.remove(self.label)
             except KeyError:
                 pass
+
+
+class Reservation:
+    """Queue slots held for one request's frames while they are decoded; see :meth:`Batcher.reserve`."""
+
+    def __init__(self, batcher: Batcher, n: int, priority: Priority):
+        self.batcher = batcher
+        self.n = n
+        self.priority = priority
+        self._held = 0
+
+    async def __aenter__(self) -> "Reservation":
+        await self.batcher._take_slots(self.n, self.priority)
+        self._held = self.n
+        return self
+
+    async def run(self, images: np.ndarray) -> np.ndarray:
+        """Queue the decoded frames in the reserved slots (the queue's count moves from reserved to queued)."""
+        if len(images) != self._held:
+            raise ValueError(f"{len(images)} frames for {self._held} reserved slots")
+        self.batcher._reserved -= self._held
+        self._held = 0
+        return await self.batcher._queue(images, self.priority)
+
+    async def __aexit__(self, *exc) -> None:
+        if self._held:
+            held, self._held = self._held, 0
+            await self.batcher._give_back(held)

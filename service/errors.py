@@ -12,6 +12,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.domain import BadFrame, NotServed, QueueFull, Reloaded, ServingError
 from model_store.errors import ConflictError, IntegrityError, InvalidReferenceError, NotFoundError, StoreError, StoreFullError
 from tactile.frames import FrameError
 
@@ -79,6 +80,34 @@ def store_error(e: StoreError, *, upload: bool = False) -> ApiError:
     return ApiError(422 if upload else 400, str(e), code="store_refused")
 
 
+def serving_error(e: ServingError, retry_after_s: int = 1) -> ApiError:
+    """The one mapping of the serving path's domain errors to answers (HTTP status and code; a WebSocket message
+    carries the same ``error`` and ``code``)."""
+    retry = {"Retry-After": str(retry_after_s)}
+    if isinstance(e, (QueueFull, Reloaded)):
+        return ApiError(503, e.message, code=e.code, headers=retry)
+    if isinstance(e, BadFrame):
+        return ApiError(422, e.message, code=e.code)
+    if isinstance(e, NotServed):
+        status = {"unknown": 404, "not_served": 404, "invalid": 400, "unresolvable": 409}.get(e.reason, 503)
+        return ApiError(status, e.message, code=e.code, headers=retry if e.retryable else None)
+    return ApiError(500, e.message, code=e.code)
+
+
+def stream_answer(e: Exception, retry_after_s: int = 1) -> ApiError | None:
+    """What a stream frame's failure is answered with (the same as HTTP's), or None for an unexpected error
+    (a bug: the stream reports ``internal_error`` for that frame and goes on)."""
+    if isinstance(e, ServingError):
+        return serving_error(e, retry_after_s)
+    if isinstance(e, StoreError):
+        return store_error(e)
+    if isinstance(e, ApiError):
+        return e
+    if isinstance(e, FrameError):
+        return ApiError(422, str(e), code="bad_frame")
+    return None
+
+
 def error_body(status: int, message: str, code: str, **extra) -> dict:
     return {"error": message, "status": status, "code": code, **extra}
 
@@ -118,6 +147,11 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(FrameError)
     async def _frame_error(request: Request, exc: FrameError):
         return error_response(422, str(exc), "bad_frame")
+
+    @app.exception_handler(ServingError)
+    async def _serving_error(request: Request, exc: ServingError):
+        e = serving_error(exc, request.app.state.settings.retry_after_s)
+        return error_response(e.status, e.message, e.code, headers=e.headers)
 
     @app.exception_handler(StoreError)
     async def _store_error(request: Request, exc: StoreError):

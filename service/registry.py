@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from service.batcher import Batcher
-from service.errors import ApiError, not_found, unavailable
+from service.domain import NotServed, Priority
 from service.logs import get_logger
 from service.metrics import Metrics
+from service.served import FrameDecoder, InferenceResult, SensorBinding, ServedVersion
 from service.settings import Settings
 from service.workers import background_executor, cancel_and_wait
 
@@ -35,33 +36,15 @@ def label(key: Key) -> str:
     return f"{key[0]}:{key[1]}"
 
 
-@dataclass
-class LoadedModel:
-    name: str
-    version: str
-    predictor: Any  # tactile.predictor.Predictor
-    batcher: Batcher
-    manifest: dict
-    loaded_at: float
-    load_seconds: float
-
-    @property
-    def key(self) -> Key:
-        return (self.name, self.version)
-
-    @property
-    def label(self) -> str:
-        return label(self.key)
-
-
 @dataclass(frozen=True)
 class Route:
-    """Where frames of one request go: a loaded model version, and the sensor whose preprocessing applies."""
+    """Where frames of one request go: a served version, and the sensor whose preprocessing applies."""
 
-    model: LoadedModel
-    sensor: str | None = None
-    overrides: dict | None = None
-    reference_frame: str | None = None  # the sensor's no-contact frame (base64 PNG, processed), for the contact flag
+    version: ServedVersion
+    sensor: SensorBinding | None = None
+
+    async def infer(self, frames: list[bytes], priority: Priority) -> InferenceResult:
+        return await self.version.infer(frames, priority, self.sensor)
 
 
 @dataclass(frozen=True)
@@ -72,6 +55,11 @@ class SensorState:
     wanted: Key | None  # what the reference resolves to in the store now
     serving: Key | None  # what actually serves it (the previous version while a new one failed to load)
     error: str | None = None
+
+    @property
+    def binding(self) -> SensorBinding:
+        overrides = dict(self.record.preprocess_overrides or {}) or None
+        return SensorBinding(self.id, overrides, self.record.reference_frame)
 
     @property
     def status(self) -> str:
@@ -85,18 +73,24 @@ class SensorState:
 @dataclass(frozen=True)
 class Snapshot:
     generation: Any = None
-    models: dict[Key, LoadedModel] = field(default_factory=dict)
+    models: dict[Key, ServedVersion] = field(default_factory=dict)
     refs: dict[str, Key] = field(default_factory=dict)  # served reference -> loaded version
     wanted_refs: dict[str, Key] = field(default_factory=dict)  # reference -> what the store says now
     sensors: dict[str, SensorState] = field(default_factory=dict)
     failures: dict[Key, dict] = field(default_factory=dict)  # versions wanted but failing to load
+    # Model names whose default reference points at nothing (an alias at a removed version): name -> why.
+    unresolved: dict[str, str] = field(default_factory=dict)
 
 
 class Registry:
-    def __init__(self, store, settings: Settings, metrics: Metrics):
+    def __init__(self, store, settings: Settings, metrics: Metrics, decoder: FrameDecoder | None = None):
         self.store = store
         self.settings = settings
         self.metrics = metrics
+        self._own_decoder = decoder is None
+        self.decoder = decoder or FrameDecoder(
+            settings.preprocess_threads, max_side=settings.max_frame_side, max_bytes=settings.max_frame_bytes
+        )
         self._snapshot = Snapshot()
         self._initial_done = False
         self._initial_error: str | None = None
@@ -110,6 +104,7 @@ class Registry:
         self._loader = background_executor(2, "model-loader")
         self.started_at = time.perf_counter()
         self.ready_after_s: float | None = None
+        self._store_models: set[str] = set()
 
     # ---- life cycle -------------------------------------------------------------------------------------------
 
@@ -157,9 +152,11 @@ class Registry:
         for t in list(self._retiring):
             t.cancel()
         for m in self._snapshot.models.values():
-            await m.batcher.close()
+            await m.close()
         self._snapshot = Snapshot()
         self._loader.shutdown(wait=False, cancel_futures=True)
+        if self._own_decoder:
+            self.decoder.close()
 
     # ---- state ----------------------------------------------------------------------------------------------
 
@@ -192,85 +189,95 @@ class Registry:
 
     # ---- routing --------------------------------------------------------------------------------------------
 
-    async def route_for_sensor(self, sensor_id: str) -> Route:
+    async def route_for_sensor(self, sensor_id: str, *, ask_store: bool = True) -> Route:
+        """The served version and binding of a sensor, or :class:`NotServed` saying why not.
+
+        ``ask_store=False`` answers from the loaded table alone (a hand socket's unknown ids must cost nothing);
+        with it, a sensor not in the table is looked up in the store, to tell "just registered" from "unknown".
+        """
         snap = self._snapshot
         state = snap.sensors.get(sensor_id)
         if state is None or state.serving is None:
-            await self._explain_missing_sensor(sensor_id, state)
-        model = snap.models[state.serving]
-        return Route(model=model, sensor=sensor_id, overrides=dict(state.record.preprocess_overrides or {}) or None,
-                     reference_frame=state.record.reference_frame)
+            await self._explain_missing_sensor(sensor_id, state, ask_store)
+        return Route(snap.models[state.serving], state.binding)
 
-    async def _explain_missing_sensor(self, sensor_id: str, state: SensorState | None):
-        retry = self.settings.retry_after_s
+    async def _explain_missing_sensor(self, sensor_id: str, state: SensorState | None, ask_store: bool):
         if state is None:
+            unknown = NotServed("unknown", f"unknown sensor {sensor_id!r}; see GET /v1/sensors")
+            if not ask_store:
+                raise unknown
             # Registered a moment ago (the next reload will load it) or unknown: ask the store.
+            from model_store.errors import InvalidReferenceError, NotFoundError
+
             try:
                 record = await asyncio.to_thread(self.store.get_sensor, sensor_id)
-            except Exception as e:
-                from model_store.errors import InvalidReferenceError, NotFoundError
-
-                if isinstance(e, InvalidReferenceError):
-                    raise ApiError(400, str(e), code="invalid_reference") from None
-                if isinstance(e, NotFoundError):
-                    raise not_found(f"unknown sensor {sensor_id!r}; see GET /v1/sensors") from None
-                raise
+            except InvalidReferenceError as e:
+                raise NotServed("invalid", str(e)) from None
+            except NotFoundError:
+                raise unknown from None
             if record is None:
-                raise not_found(f"unknown sensor {sensor_id!r}; see GET /v1/sensors")
-            raise unavailable(f"sensor {sensor_id!r} was just registered; its model is loading", retry, code="loading")
+                raise unknown
+            raise NotServed("loading", f"sensor {sensor_id!r} was just registered; its model is loading")
         if state.wanted is None:
-            raise ApiError(
-                409, f"sensor {sensor_id!r} uses model {state.ref!r}, which is not in the store: {state.error}", code="unresolvable"
+            raise NotServed(
+                "unresolvable", f"sensor {sensor_id!r} uses model {state.ref!r}, which is not in the store: {state.error}"
             )
         if state.error:
-            raise unavailable(f"sensor {sensor_id!r}: its model failed to load: {state.error}", retry, code="model_failed")
-        raise unavailable(f"sensor {sensor_id!r}: model {label(state.wanted)} is loading", retry, code="loading")
+            raise NotServed("failed", f"sensor {sensor_id!r}: its model failed to load: {state.error}")
+        raise NotServed("loading", f"sensor {sensor_id!r}: model {label(state.wanted)} is loading")
 
     async def route_for_model(self, name: str, version: str | None = None) -> Route:
         """A model by name (its default reference) or by explicit version, with its checkpoint's own preprocessing."""
         snap = self._snapshot
-        retry = self.settings.retry_after_s
         if version is None:
             key = snap.refs.get(name)
             if key is not None:
-                return Route(model=snap.models[key])
+                return Route(snap.models[key])
+            if name in snap.unresolved:
+                raise NotServed("unresolvable", f"model {name}: {snap.unresolved[name]}")
             if name in snap.wanted_refs:
                 wanted = snap.wanted_refs[name]
                 if wanted in snap.failures:
-                    raise unavailable(f"model {name} failed to load: {snap.failures[wanted]['message']}", retry, code="model_failed")
-                raise unavailable(f"model {name} is loading", retry, code="loading")
+                    raise NotServed("failed", f"model {name} failed to load: {snap.failures[wanted]['message']}")
+                raise NotServed("loading", f"model {name} is loading")
         else:
             key = (name, version)
             if key in snap.models:
-                return Route(model=snap.models[key])
+                return Route(snap.models[key])
             if key in snap.failures:
-                raise unavailable(f"model {label(key)} failed to load: {snap.failures[key]['message']}", retry, code="model_failed")
+                raise NotServed("failed", f"model {label(key)} failed to load: {snap.failures[key]['message']}")
         await self._explain_missing_model(name, version)
 
     async def _explain_missing_model(self, name: str, version: str | None):
-        from model_store.errors import StoreError
+        from model_store.errors import InvalidReferenceError, NotFoundError
 
         try:
             versions = await asyncio.to_thread(self.store.versions, name)
-        except StoreError as e:
-            from service.errors import store_error
-
-            raise store_error(e) from None
+        except InvalidReferenceError as e:
+            raise NotServed("invalid", str(e)) from None
+        except NotFoundError:
+            versions = []
         if not versions:
-            raise not_found(f"unknown model {name!r}; see GET /v1/models")
+            if name in self.store_model_names():
+                raise NotServed("unresolvable", f"model {name!r} has no versions left in the store")
+            raise NotServed("unknown", f"unknown model {name!r}; see GET /v1/models")
         if version is not None and version not in [v.version for v in versions]:
-            raise not_found(f"model {name!r} has no version {version!r}")
+            raise NotServed("unknown", f"model {name!r} has no version {version!r}")
         if not self._initial_done or (name, version) in self._loading:
-            raise unavailable(f"model {name} is loading", self.settings.retry_after_s, code="loading")
+            raise NotServed("loading", f"model {name} is loading")
         if version is not None:
-            raise not_found(
-                f"model {name} version {version} is in the store but not served; point an alias or a sensor at it"
+            raise NotServed(
+                "not_served", f"model {name} version {version} is in the store but not served; point an alias or a sensor at it"
             )
-        raise unavailable(f"model {name} is loading", self.settings.retry_after_s, code="loading")
+        raise NotServed("loading", f"model {name} is loading")
+
+    def store_model_names(self) -> set[str]:
+        """Model names the last reload saw in the store (whether or not any version resolves)."""
+        return set(self._store_models)
 
     # ---- reload ---------------------------------------------------------------------------------------------
 
-    def _desired(self) -> tuple[str, dict[str, Key], list[tuple[Any, Key | None, str | None]]]:
+    def _desired(self) -> tuple[str, dict[str, Key], dict[str, str], list[tuple[Any, Key | None, str | None]]]:
         """Resolve every reference the service should serve in one state of the store (blocking).
 
         The references are read one file at a time, so a writer moving an alias in between would give a mix of
@@ -279,35 +286,62 @@ class Registry:
         """
         for _ in range(_CONSISTENT_READ_TRIES):
             before = self.store.generation()
-            refs, sensors = self._resolve_all()
+            refs, unresolved, sensors = self._resolve_all()
             if self.store.generation() == before:
                 break
         # After the tries (a writer changing the store non-stop) the last, possibly mixed, read is used: it is
         # labelled with the generation read before it, which has since changed, so the next poll reads again.
-        return before, refs, sensors
+        return before, refs, unresolved, sensors
 
-    def _resolve_all(self) -> tuple[dict[str, Key], list[tuple[Any, Key | None, str | None]]]:
+    def _resolve_all(self) -> tuple[dict[str, Key], dict[str, str], list[tuple[Any, Key | None, str | None]]]:
         store = self.store
         refs: dict[str, Key] = {}
-        for name in _model_names(store.list_models()):
+        unresolved: dict[str, str] = {}
+        names = _model_names(store.list_models())
+        self._store_models = set(names)
+        for name in names:
+            try:
+                aliases = store.aliases(name)
+            except Exception as e:
+                unresolved[name] = str(e)
+                log.warning("cannot read the aliases of a model", extra={"model": name, "error": str(e)})
+                continue
             try:
                 info = store.resolve(name)
                 refs[name] = (info.name, str(info.version))
-                aliases = store.aliases(name)
             except Exception as e:
+                # e.g. production points at a removed version: reported (409 unresolvable, readiness), not served
+                # from another version, and not "loading" forever.
+                unresolved[name] = str(e)
                 log.warning("cannot resolve model", extra={"model": name, "error": str(e)})
-                continue
             for alias in self.settings.serve_aliases:
                 if alias in aliases:
-                    refs[f"{name}:{alias}"] = (name, str(aliases[alias]))
+                    try:
+                        info = store.resolve(f"{name}:{alias}")
+                    except Exception as e:
+                        log.warning("cannot resolve alias", extra={"model": name, "alias": alias, "error": str(e)})
+                        continue
+                    refs[f"{name}:{alias}"] = (name, str(info.version))
         sensors = []
+        resolved: dict[str, tuple[Key | None, str | None]] = {}  # many sensors share a reference: resolve it once
         for rec in store.list_sensors():
-            try:
-                info = store.resolve(rec.model)
-                sensors.append((rec, (info.name, str(info.version)), None))
-            except Exception as e:
-                sensors.append((rec, None, str(e)))
-        return refs, sensors
+            hit = resolved.get(rec.model)
+            if hit is None:
+                try:
+                    info = store.resolve(rec.model)
+                    hit = ((info.name, str(info.version)), None)
+                except Exception as e:
+                    hit = (None, str(e))
+                resolved[rec.model] = hit
+            sensors.append((rec, *hit))
+        return refs, unresolved, sensors
+
+    def _still_in_store(self, key: Key) -> bool:
+        try:
+            self.store.resolve(f"{key[0]}:{key[1]}")
+            return True
+        except Exception:
+            return False
 
     async def reload(self, force: bool = False) -> bool:
         """Bring the loaded set in line with the store; True when a new snapshot was swapped in."""
@@ -316,10 +350,10 @@ class Registry:
             old = self._snapshot
             if not force and generation == old.generation:
                 return False
-            generation, wanted_refs, sensor_rows = await asyncio.to_thread(self._desired)
+            generation, wanted_refs, unresolved, sensor_rows = await asyncio.to_thread(self._desired)
             needed: list[Key] = list(dict.fromkeys([*wanted_refs.values(), *(k for _, k, _ in sensor_rows if k)]))
 
-            models: dict[Key, LoadedModel] = {}
+            models: dict[Key, ServedVersion] = {}
             failures: dict[Key, dict] = {}
             for key in needed:
                 if key in old.models:
@@ -330,14 +364,35 @@ class Registry:
                 except Exception as e:
                     failures[key] = self._report_failure(key, e)
 
-            # A reference whose new version failed keeps the version it had, if that one is still loaded.
+            # Only a version that *failed to load* is covered for by the one served before it, and only while that
+            # one is still in the store: a reference that no longer resolves (a version removed with --force, an
+            # alias at nothing) stops being served at once, instead of answering from a deleted version forever.
+            kept: dict[Key, bool] = {}
+
+            def keep(key: Key) -> bool:
+                if key not in kept:
+                    kept[key] = key in old.models and self._still_in_store(key)
+                return kept[key]
+
+            fallbacks = {old.refs[ref] for ref, key in wanted_refs.items()
+                         if key in failures and ref in old.refs}
+            fallbacks |= {old.sensors[rec.id].serving for rec, key, _ in sensor_rows
+                          if key in failures and rec.id in old.sensors and old.sensors[rec.id].serving is not None
+                          and old.sensors[rec.id].ref == rec.model}
+            fallbacks -= models.keys()
+            if fallbacks:
+                alive = await asyncio.to_thread(lambda: {k for k in fallbacks if keep(k)})
+            else:
+                alive = set()
+            for key in alive:
+                models[key] = old.models[key]
+
             refs: dict[str, Key] = {}
             for ref, key in wanted_refs.items():
                 if key in models:
                     refs[ref] = key
-                elif ref in old.refs and old.refs[ref] in old.models:
+                elif key in failures and ref in old.refs and old.refs[ref] in models:
                     refs[ref] = old.refs[ref]
-                    models.setdefault(refs[ref], old.models[refs[ref]])
             sensors: dict[str, SensorState] = {}
             for rec, key, err in sensor_rows:
                 prev = old.sensors.get(rec.id)
@@ -345,16 +400,14 @@ class Registry:
                 error = err
                 if key is not None and key in models:
                     serving = key
-                else:
-                    if key is not None and key in failures:
-                        error = f"version {key[1]} of {key[0]} failed to load: {failures[key]['message']}"
+                elif key is not None and key in failures:
+                    error = f"version {key[1]} of {key[0]} failed to load: {failures[key]['message']}"
                     # The previous version keeps serving this sensor while its new one cannot load.
-                    if prev is not None and prev.serving in old.models and prev.ref == rec.model:
+                    if prev is not None and prev.serving in models and prev.ref == rec.model:
                         serving = prev.serving
-                        models.setdefault(serving, old.models[serving])
                 sensors[rec.id] = SensorState(rec.id, rec.model, rec, key, serving, error)
 
-            new = Snapshot(generation, models, refs, wanted_refs, sensors, failures)
+            new = Snapshot(generation, models, refs, wanted_refs, sensors, failures, unresolved)
             self._snapshot = new  # the atomic swap: readers see the old or the new snapshot, never a mix
             self.metrics.reloads.inc()
             for key in old.models.keys() - models.keys():
@@ -365,7 +418,7 @@ class Registry:
                 self._retire(old.models[key])
             for key in models:
                 self.metrics.loaded.labels(*key).set(1)
-            changed = old.models.keys() != models.keys() or old.refs != refs
+            changed = old.models.keys() != models.keys() or old.refs != refs or old.unresolved != unresolved
             if changed or failures:
                 log.info(
                     "registry reloaded",
@@ -374,6 +427,7 @@ class Registry:
                         "models": sorted(label(k) for k in models),
                         "refs": {r: label(k) for r, k in sorted(refs.items())},
                         "failed": sorted(label(k) for k in failures),
+                        "unresolved": unresolved,
                     },
                 )
             return True
@@ -406,7 +460,7 @@ class Registry:
         predictor.warmup()
         return predictor, manifest, time.perf_counter() - t0
 
-    async def _load(self, key: Key) -> LoadedModel:
+    async def _load(self, key: Key) -> ServedVersion:
         self._loading.add(key)
         try:
             predictor, manifest, seconds = await asyncio.get_running_loop().run_in_executor(self._loader, self._load_blocking, key)
@@ -423,14 +477,14 @@ class Registry:
         )
         batcher.start()
         log.info("model loaded and warmed", extra={"model": key[0], "version": key[1], "seconds": round(seconds, 3)})
-        return LoadedModel(key[0], key[1], predictor, batcher, manifest, time.time(), seconds)
+        return ServedVersion(key[0], key[1], predictor, batcher, self.decoder, manifest, time.time(), seconds, self.metrics)
 
-    def _retire(self, model: LoadedModel) -> None:
+    def _retire(self, model: ServedVersion) -> None:
         """Unload a replaced version after a grace period, so requests already routed to it finish."""
 
         async def later():
             await asyncio.sleep(self.settings.unload_grace_s)
-            await model.batcher.close()
+            await model.close()
             log.info("model unloaded", extra={"model": model.name, "version": model.version})
 
         t = asyncio.get_running_loop().create_task(later())
@@ -460,6 +514,10 @@ class Registry:
             )
         failures = [f for k, f in snap.failures.items() if k[0] == name]
         last_error = max(failures, key=lambda f: f["at"]) if failures else None
+        if name in snap.unresolved:
+            # Its default reference points at nothing: that is the state to report, whatever else is loaded.
+            return {"loaded": loaded, "status": "unresolvable",
+                    "last_error": {"version": None, "message": snap.unresolved[name], "at": time.time()}}
         if loaded:
             status = "ready"
         elif any(k[0] == name for k in self._loading) or not self._initial_done:

@@ -2,7 +2,8 @@
 
 Frame decoding runs in a pool shared by every transport. With a plain FIFO pool, one 64-frame HTTP request puts 64
 jobs in front of the next fingertip frame, and a lab's batches hold up a hand's control loop. Here stream frames
-(``STREAM``) are taken before HTTP frames (``BATCH``); within one priority, jobs run in the order they came.
+(``Priority.STREAM``) are taken before HTTP frames (``Priority.BATCH``); within one priority, jobs run in the order
+they came.
 """
 
 from __future__ import annotations
@@ -14,8 +15,7 @@ import sys
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 
-STREAM = 0
-BATCH = 1
+from service.domain import Priority
 
 _STOP = (float("inf"), 0, None, (), None)
 
@@ -32,7 +32,7 @@ class PriorityPool:
         for t in self._threads:
             t.start()
 
-    def submit(self, priority: int, fn, *args) -> Future:
+    def submit(self, priority: Priority, fn, *args) -> Future:
         future: Future = Future()
         with self._lock:
             if self._closed:

@@ -245,16 +245,29 @@ def _check_model_against(p: Path, meta: CheckpointMeta, model, tensors: dict, to
 def validate_checkpoint(weights_path: str | Path, manifest_dict: dict) -> None:
     """Everything a service would do to a checkpoint before serving it; raises :class:`CheckpointError`.
 
-    Parses the meta, loads the weights strictly and runs one frame through the model to check the output.
+    Parses the meta, loads the weights strictly and runs probe frames through the model to check the output: a
+    blank frame, a white one and random pin-like binary frames (processed frames are 0/1). A blank frame alone
+    let through checkpoints whose activations overflow on any lit pixel, and then every real frame was NaN.
     """
+    import numpy as np
     import torch
 
     meta = read_manifest(manifest_dict)
     model = load_model(weights_path, meta)
     s = meta.preprocess.size
+    rng = np.random.default_rng(0)  # fixed: the same probes every time
+    probes = {
+        "a blank frame": np.zeros((1, 1, s, s), np.float32),
+        "a white frame": np.ones((1, 1, s, s), np.float32),
+        "random binary frames": (rng.random((4, 1, s, s)) < 0.3).astype(np.float32),
+    }
     with torch.inference_mode():
-        out = model(torch.zeros(1, 1, s, s))
-    if tuple(out.shape) != (1, len(meta.targets.names)):
-        raise CheckpointError(f"{weights_path}: the model outputs shape {tuple(out.shape)}, expected (1, {len(meta.targets.names)})")
-    if not bool(torch.isfinite(out).all()):
-        raise CheckpointError(f"{weights_path}: the model outputs non-finite values for a blank frame")
+        for what, x in probes.items():
+            out = model(torch.from_numpy(x))
+            if tuple(out.shape) != (len(x), len(meta.targets.names)):
+                raise CheckpointError(
+                    f"{Path(weights_path).name}: the model outputs shape {tuple(out.shape)}, "
+                    f"expected ({len(x)}, {len(meta.targets.names)})"
+                )
+            if not bool(torch.isfinite(out).all()):
+                raise CheckpointError(f"{Path(weights_path).name}: the model outputs non-finite values for {what}")

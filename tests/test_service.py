@@ -526,7 +526,7 @@ def test_metrics_exposes_requests_batches_versions(client):
     assert 'tactile_requests_total{endpoint="/v1/predict",model="",status="404"} 1.0' in text
     assert 'tactile_request_latency_seconds_count{endpoint="/v1/predict",model="default:1"} 1.0' in text
     assert 'tactile_batch_size_count{model="default:1"}' in text
-    assert 'tactile_frames_total{model="default:1",transport="http"} 2.0' in text
+    assert 'tactile_frames_total{model="default:1",priority="batch"} 2.0' in text
     assert 'tactile_model_loaded_info{model="default",version="1"} 1.0' in text
     for name in ("tactile_queue_depth", "tactile_dropped_frames", "tactile_reload_failures", "tactile_ws_connections"):
         assert f"# TYPE {name}" in text

@@ -11,7 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from service.batcher import Batcher, BatcherClosed, QueueFull
+from service.batcher import Batcher
+from service.domain import Priority, QueueFull, Reloaded
 
 
 def _images(values):
@@ -79,7 +80,7 @@ def test_queue_full_is_all_or_nothing_and_streams_wait():
         with pytest.raises(QueueFull):
             await b.submit(_images([4, 5]))  # 2 + 2 > 3: refused whole
         assert b.depth == 2
-        waiting = asyncio.create_task(b.submit(_images([6, 7]), wait=True))  # a stream waits for room instead
+        waiting = asyncio.create_task(b.submit(_images([6, 7]), Priority.STREAM))  # a stream waits for room instead
         await asyncio.sleep(0.01)
         model.gate.set()
         out = await asyncio.gather(first, queued, waiting)
@@ -115,20 +116,20 @@ def test_close_answers_queued_frames_and_refuses_the_rest():
         await asyncio.sleep(0.05)  # inside the held model call
         queued = asyncio.create_task(b.submit(_images([2, 3])))  # fills the queue
         await asyncio.sleep(0.01)
-        behind = asyncio.create_task(b.submit(_images([4, 5]), wait=True))  # a stream waiting for room
+        behind = asyncio.create_task(b.submit(_images([4, 5]), Priority.STREAM))  # a stream waiting for room
         await asyncio.sleep(0.01)
         closing = asyncio.create_task(b.close())  # while frames 4 and 5 wait for room
         await asyncio.sleep(0.01)
         model.gate.set()
         await closing
-        with pytest.raises(BatcherClosed):
+        with pytest.raises(Reloaded):
             await b.submit(_images([9]))
         return await asyncio.gather(held, queued, behind, return_exceptions=True), model
 
     (held, queued, behind), model = run(main())
     assert int(held[0, 0]) == 1 and [int(x) for x in queued[:, 0]] == [2, 3]
     # Frames still waiting for room when the close began: their caller is told, not left waiting forever.
-    assert isinstance(behind, BatcherClosed)
+    assert isinstance(behind, Reloaded)
     assert sum(model.batches) == 3  # the queued frames 1-3 ran, 4 and 5 did not
 
 
@@ -142,7 +143,7 @@ def test_stream_frames_go_before_queued_http_frames_in_batches_of_their_own():
         await asyncio.sleep(0.05)  # the model is busy with frame 0
         lab = asyncio.create_task(b.submit(_images(list(range(10, 22)))))  # a 12-frame HTTP batch queues first
         await asyncio.sleep(0.01)
-        hand = [asyncio.create_task(b.submit(_images([v]), wait=True)) for v in (1, 2)]  # then two stream frames
+        hand = [asyncio.create_task(b.submit(_images([v]), Priority.STREAM)) for v in (1, 2)]  # then two stream frames
         await asyncio.sleep(0.01)
         order = []
         model.gate.set()
@@ -165,7 +166,7 @@ def test_while_streams_are_active_http_batches_are_cut_to_the_stream_budget():
         model = TimedModel(0.004)  # 4 ms a frame
         b = Batcher("m:1", model, max_batch_size=8, max_wait_s=0.0, queue_size=64, stream_budget_s=0.010)
         b.start()
-        await b.submit(_images([1]), wait=True)  # a fingertip streams: the model's time per frame is now known
+        await b.submit(_images([1]), Priority.STREAM)  # a fingertip streams: the model's time per frame is now known
         await b.submit(_images(list(range(10, 18))))  # an 8-frame HTTP request: cut to 10 ms / 4 ms = 2 frames a call
         cut = list(model.batches)
         b._last_stream_frame = time.monotonic() - 5  # no stream frame for a while: whole batches again
@@ -189,7 +190,7 @@ def test_streams_that_keep_the_model_busy_do_not_starve_an_admitted_http_request
 
         async def fingertip(v):  # always a frame waiting: on its own enough to keep the model busy
             while not stop.is_set():
-                await b.submit(_images([v]), wait=True)
+                await b.submit(_images([v]), Priority.STREAM)
                 answered[0] += 1
 
         tips = [asyncio.create_task(fingertip(v)) for v in range(1, 7) for _ in range(2)]  # two in flight each

@@ -156,7 +156,7 @@ def test_references_are_read_from_one_state_of_the_store(tmp_path, default_dir, 
     moving = _AliasMovedMidRead(store, ModelStore(settings.store), to="2")
     registry = Registry(moving, settings, Metrics())
 
-    generation, refs, sensors = registry._desired()
+    generation, refs, _unresolved, sensors = registry._desired()
     assert moving.moved
     (rec, sensor_key, err), = sensors
     # One state: the alias reference and the sensor following it agree (before the fix: latest -> 1, sensor -> 2).

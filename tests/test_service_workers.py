@@ -6,7 +6,10 @@ import threading
 
 import pytest
 
-from service.workers import BATCH, STREAM, PriorityPool
+from service.domain import Priority
+from service.workers import PriorityPool
+
+STREAM, BATCH = Priority.STREAM, Priority.BATCH
 
 
 def test_waiting_stream_jobs_run_before_waiting_batch_jobs_in_arrival_order():

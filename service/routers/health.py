@@ -31,7 +31,9 @@ async def ready(registry: RegistryDep):
         ready=registry.ready,
         models=served,
         loading=sorted(label(k) for k in registry.loading()),
-        failed=sorted(label(k) for k in snap.failures),
+        # Versions that failed to load, and models whose default reference points at nothing (an alias at a
+        # removed version): both are wanted and not served.
+        failed=sorted(label(k) for k in snap.failures) + sorted(f"{n} (unresolvable: {why})" for n, why in snap.unresolved.items()),
         seconds_to_ready=registry.ready_after_s,
         error=registry.initial_error,
     )
@@ -52,6 +54,8 @@ async def model_ready(name: str, registry: RegistryDep):
         state = registry.model_state(name)
         if state["status"] == "not_served" and name not in snap.wanted_refs:
             await registry.route_for_model(name)  # raises 404/400 for unknown or invalid names
-        body = ModelReadyResponse(name=name, ready=False, status=state["status"])
+        # Whatever else of the model is loaded, its default reference is not: never "ready" beside a 503.
+        status = state["status"] if state["status"] != "ready" else "loading"
+        body = ModelReadyResponse(name=name, ready=False, status=status)
         return JSONResponse(body.model_dump(), status_code=503)
     return ModelReadyResponse(name=name, ready=True, version=key[1], status="ready")

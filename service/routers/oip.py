@@ -10,7 +10,8 @@ from fastapi import APIRouter, Request
 import tactile
 from model_store import StoreError
 from service.codec import check_frame_count, decode_base64_frames
-from service.deps import InferenceDep, RegistryDep, SettingsDep, StoreDep, tag_model
+from service.deps import RegistryDep, SettingsDep, StoreDep, tag_model
+from service.domain import Priority
 from service.errors import bad_request, store_error
 from service.registry import Registry, Route
 from service.schemas import (
@@ -38,10 +39,10 @@ async def _route(registry: Registry, name: str, version: str | None, parameters:
     if not isinstance(sensor, str):
         raise bad_request("parameters.sensor must be a sensor id string")
     sroute = await registry.route_for_sensor(sensor)
-    if version is None and sroute.model.name == name:
+    if version is None and sroute.version.name == name:
         return sroute  # exactly what /v1/predict and the stream serve for this sensor
     mroute = await registry.route_for_model(name, version)
-    return Route(model=mroute.model, sensor=sensor, overrides=sroute.overrides)
+    return Route(mroute.version, sroute.sensor)
 
 
 def _frames_of(body: InferRequest, settings) -> list[bytes]:
@@ -62,16 +63,16 @@ def _frames_of(body: InferRequest, settings) -> list[bytes]:
     return decode_base64_frames(data, settings, where="inputs[0].data")
 
 
-async def _infer(name: str, version: str | None, body: InferRequest, request: Request, registry, inference, settings):
+async def _infer(name: str, version: str | None, body: InferRequest, request: Request, registry, settings):
     frames = _frames_of(body, settings)
     route = await _route(registry, name, version, body.parameters)
-    tag_model(request, route.model.label)
-    known = [*route.model.predictor.target_names, *TRUST_OUTPUTS]
+    tag_model(request, route.version.label)
+    known = [*route.version.predictor.target_names, *TRUST_OUTPUTS]
     wanted = [o.name for o in body.outputs] if body.outputs else known
     unknown = [w for w in wanted if w not in known]
     if unknown:
         raise bad_request(f"unknown outputs {unknown}; this model has {known}")
-    result = await inference.infer_frames(route, frames, transport="oip")
+    result = await route.infer(frames, Priority.BATCH)
     n = len(frames)
     outputs = [
         InferOutputTensor(
@@ -83,7 +84,7 @@ async def _infer(name: str, version: str | None, body: InferRequest, request: Re
         for t in wanted
         if t in result.target_names
     ]
-    params: dict = {"sensor": route.sensor} if route.sensor else {}
+    params: dict = {"sensor": route.sensor.id} if route.sensor else {}
     trust_tensors, trust_params = _trust_outputs(result.trust, n)
     outputs += [trust_tensors[t] for t in wanted if t in trust_tensors]
     params.update(trust_params)
@@ -120,22 +121,22 @@ def _trust_outputs(trust: list[dict], n: int) -> tuple[dict[str, InferOutputTens
 
 
 @router.post("/v2/models/{name}/infer", response_model=InferResponse, responses=ERRORS)
-async def infer(name: str, body: InferRequest, request: Request, registry: RegistryDep, inference: InferenceDep, settings: SettingsDep):
+async def infer(name: str, body: InferRequest, request: Request, registry: RegistryDep, settings: SettingsDep):
     """Contact targets for a batch of frames, one FP32 output per target (in units: mm, deg, N)."""
-    return await _infer(name, None, body, request, registry, inference, settings)
+    return await _infer(name, None, body, request, registry, settings)
 
 
 @router.post("/v2/models/{name}/versions/{version}/infer", response_model=InferResponse, responses=ERRORS)
 async def infer_version(
-    name: str, version: str, body: InferRequest, request: Request, registry: RegistryDep, inference: InferenceDep, settings: SettingsDep
+    name: str, version: str, body: InferRequest, request: Request, registry: RegistryDep, settings: SettingsDep
 ):
-    return await _infer(name, version, body, request, registry, inference, settings)
+    return await _infer(name, version, body, request, registry, settings)
 
 
 @router.get("/v2/models/{name}", response_model=ModelMetadataResponse, responses=ERRORS)
 async def model_metadata(name: str, registry: RegistryDep, store: StoreDep) -> ModelMetadataResponse:
     route = await registry.route_for_model(name)
-    predictor = route.model.predictor
+    predictor = route.version.predictor
     try:
         versions = [v.version for v in await asyncio.to_thread(store.versions, name)]
     except StoreError as e:

@@ -6,7 +6,8 @@ from fastapi import APIRouter, Request
 
 from service.bodies import content_kind, form_files, form_text, json_body_doc, read_form, read_json
 from service.codec import check_frame_count, decode_base64_frames
-from service.deps import InferenceDep, RegistryDep, SettingsDep, tag_model
+from service.deps import RegistryDep, SettingsDep, tag_model
+from service.domain import Priority
 from service.schemas import ERRORS, PredictRequest, PredictResponse
 
 router = APIRouter(tags=["inference"])
@@ -24,7 +25,7 @@ _MULTIPART = {
 @router.post(
     "/v1/predict", response_model=PredictResponse, responses=ERRORS, openapi_extra=json_body_doc(PredictRequest, multipart=_MULTIPART)
 )
-async def predict(request: Request, registry: RegistryDep, inference: InferenceDep, settings: SettingsDep) -> PredictResponse:
+async def predict(request: Request, registry: RegistryDep, settings: SettingsDep) -> PredictResponse:
     """Contact targets (z mm, Rx/Ry deg, Fx/Fy/Fz N) for each frame, in input order, with the sensor's preprocessing."""
     if content_kind(request) == "json":
         body = await read_json(request, PredictRequest)
@@ -40,8 +41,8 @@ async def predict(request: Request, registry: RegistryDep, inference: InferenceD
         finally:
             await form.close()
     route = await registry.route_for_sensor(sensor)
-    tag_model(request, route.model.label)
-    result = await inference.infer_frames(route, frames)
+    tag_model(request, route.version.label)
+    result = await route.infer(frames, Priority.BATCH)
     return PredictResponse(
         sensor=sensor,
         model=result.model,

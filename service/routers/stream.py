@@ -26,9 +26,11 @@ from dataclasses import dataclass, field
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from service.deps import InferenceDep, MetricsDep, RegistryDep, SettingsDep
-from service.errors import ApiError
+from service.deps import MetricsDep, RegistryDep, SettingsDep
+from service.domain import NotServed, Priority, Reloaded
+from service.errors import stream_answer
 from service.logs import get_logger
+from service.served import json_safe
 
 router = APIRouter(tags=["stream"])
 log = get_logger("stream")
@@ -54,10 +56,9 @@ class Lane:
 
 
 class StreamSession:
-    def __init__(self, ws: WebSocket, registry, inference, settings, metrics, sensor: str | None):
+    def __init__(self, ws: WebSocket, registry, settings, metrics, sensor: str | None):
         self.ws = ws
         self.registry = registry
-        self.inference = inference
         self.settings = settings
         self.metrics = metrics
         self.single = sensor
@@ -82,7 +83,8 @@ class StreamSession:
 
     async def emit(self, message: dict) -> None:
         if not self.closed:
-            await self.outbox.put(json.dumps(message))
+            # Valid JSON always: a non-finite value is null, as in the HTTP answers (json.dumps would write NaN).
+            await self.outbox.put(json.dumps(json_safe(message), allow_nan=False))
 
     # ---- receiving ------------------------------------------------------------------------------------------
 
@@ -175,13 +177,15 @@ class StreamSession:
         return sensor, data[1 + n :]
 
     async def _open_lane(self, sensor: str) -> bool:
+        # A hand socket asks the loaded table only: an unknown id costs a dict lookup, never a store read (a sensor
+        # registered outside the API is known after the next reload, within TACTILE_RELOAD_POLL_S).
         try:
-            await self.registry.route_for_sensor(sensor)
-        except ApiError as e:
-            if e.status in (400, 404, 409):
+            await self.registry.route_for_sensor(sensor, ask_store=self.single is not None)
+        except NotServed as e:
+            if not e.retryable:
                 await self.emit({"sensor": sensor, "error": e.message, "code": e.code})
                 return False
-            # 503 (its model is loading): open the lane; its frames get an error answer until the model is ready.
+            # Its model is loading: open the lane; its frames get an error answer until the model is ready.
         lane = Lane(sensor=sensor, capacity=self.settings.ws_pending_frames, tokens=self._burst(), refilled=time.monotonic())
         lane.task = asyncio.get_running_loop().create_task(self._drain_lane(lane), name=f"lane-{sensor}")
         self.lanes[sensor] = lane
@@ -230,25 +234,25 @@ class StreamSession:
     async def _answer(self, lane: Lane, seq: int, frame: bytes, t0: float) -> dict:
         model_label = ""
         try:
-            for attempt in (1, 2):
-                route = await self.registry.route_for_sensor(lane.sensor)
-                model_label = route.model.label
-                try:
-                    result = await self.inference.infer_frames(route, [frame], wait=True, transport="ws")
-                    break
-                except ApiError as e:
-                    if e.code != "reloaded" or attempt == 2:
-                        raise
-                    # The version was swapped out under this frame: route it again, to the new one.
-        except ApiError as e:
-            self.metrics.requests.labels(ENDPOINT, model_label, str(e.status)).inc()
-            return {"seq": seq, "sensor": lane.sensor, "error": e.message, "code": e.code}
+            try:
+                route = await self.registry.route_for_sensor(lane.sensor, ask_store=self.single is not None)
+                model_label = route.version.label
+                result = await route.infer([frame], Priority.STREAM)
+            except Reloaded:
+                # The version was swapped out under this frame: route it again, to the new one (once).
+                route = await self.registry.route_for_sensor(lane.sensor, ask_store=self.single is not None)
+                model_label = route.version.label
+                result = await route.infer([frame], Priority.STREAM)
         except asyncio.CancelledError:
             raise
-        except Exception as e:  # a bug, not the client's fault: report it on this frame and keep streaming
-            log.exception("stream frame failed", extra={"sensor": lane.sensor, "seq": seq})
-            self.metrics.requests.labels(ENDPOINT, model_label, "500").inc()
-            return {"seq": seq, "sensor": lane.sensor, "error": f"internal error: {type(e).__name__}", "code": "internal_error"}
+        except Exception as e:
+            answer = stream_answer(e, self.settings.retry_after_s)
+            if answer is None:  # a bug, not the client's fault: report it on this frame and keep streaming
+                log.exception("stream frame failed", extra={"sensor": lane.sensor, "seq": seq})
+                self.metrics.requests.labels(ENDPOINT, model_label, "500").inc()
+                return {"seq": seq, "sensor": lane.sensor, "error": f"internal error: {type(e).__name__}", "code": "internal_error"}
+            self.metrics.requests.labels(ENDPOINT, model_label, str(answer.status)).inc()
+            return {"seq": seq, "sensor": lane.sensor, "error": answer.message, "code": answer.code}
         latency = time.perf_counter() - t0
         self.metrics.requests.labels(ENDPOINT, model_label, "200").inc()
         self.metrics.latency.labels(ENDPOINT, model_label).observe(latency)
@@ -268,7 +272,6 @@ class StreamSession:
 async def stream(
     websocket: WebSocket,
     registry: RegistryDep,
-    inference: InferenceDep,
     settings: SettingsDep,
     metrics: MetricsDep,
     sensor: str | None = None,
@@ -276,6 +279,6 @@ async def stream(
     await websocket.accept()
     metrics.ws_connections.inc()
     try:
-        await StreamSession(websocket, registry, inference, settings, metrics, sensor).run()
+        await StreamSession(websocket, registry, settings, metrics, sensor).run()
     finally:
         metrics.ws_connections.dec()
