@@ -53,7 +53,7 @@ from typing import Literal
 import numpy as np
 
 from tactile.checkpoint import CheckpointError, CheckpointMeta, load_model, read_manifest
-from tactile.preprocess import OVERRIDE_KEYS, PreprocessParams, preprocess, to_tensor, validate_overrides
+from tactile.preprocess import PreprocessParams, preprocess, to_tensor, validate_overrides
 
 Precision = Literal["fp32", "bf16", "bf16-weights"]
 PRECISIONS = ("fp32", "bf16", "bf16-weights")
