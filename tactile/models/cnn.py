@@ -101,7 +101,8 @@ def simple_cnn(
 
 # The serving CNN: the same blocks at half the width with smaller kernels, sized for a hand rig on 2 CPU cores.
 # At 64 px the Bristol CNN costs ~0.23 GFLOP a frame, 80% of it in the 9x9 conv on 32 channels; this one costs
-# ~0.02. Measured here (one thread, channels-last, batch 5, session 2): 2.5 ms a batch against 12.3 ms.
+# ~0.02. Measured on 2026-12-14, when it was added (cb074a8; one thread, channels-last, batch 5): 2.5 ms a batch
+# against 12.3 ms.
 LITE_KERNELS = (7, 5, 5, 3)
 
 

@@ -119,7 +119,8 @@ CPU_VIT = {
     # encoder trained from scratch or from our own MAE weights is cheap to train whole, and trains better so.
     "lora_r": 0,
     # Mean of the patch tokens: from scratch on ~700 frames the CLS read-out sat at the constant predictor for
-    # 6 epochs (session 2, Tr4 fold sim_tip_0); mean pooling left that plateau after 2.
+    # 6 epochs (Tr4 fold sim_tip_0, measured on 2026-12-13 when pooling was added, 32ae73c); mean pooling left that
+    # plateau after 2.
     "pooling": "mean",
 }
 
