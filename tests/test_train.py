@@ -16,7 +16,15 @@ from tactile.models import create_model
 from tactile.predictor import Predictor
 from training.cli import main as train_main
 from training.evaluate import evaluate
-from training.trainer import TrainConfig, _masked_mse, fit, load_folders, make_parts, parse_unfreeze, TrainError
+from training.trainer import (
+    TrainConfig,
+    TrainError,
+    _masked_mse,
+    fit,
+    load_folders,
+    make_parts,
+    parse_unfreeze,
+)
 
 
 def draw_tactip(z, rx, ry, size=64, shift=(0.0, 0.0)):
@@ -171,7 +179,7 @@ def test_cli_with_an_invalid_publish_name_exits_at_once_in_a_real_process(sensor
     out = tmp_path / "ck"
     proc = subprocess.run([sys.executable, "-m", "training.cli", "--arch", "simple_cnn", "--size", "32", "--data", str(tip_a),
                            "--publish", "no/slashes", "--store", str(tmp_path / "store"), "--out", str(out), "--no-progress"],
-                          capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+                          capture_output=True, text=True, timeout=120, check=False, cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 2, proc.stderr
     assert "tactile-train: error: --publish: invalid model name 'no/slashes'" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr and "epoch" not in proc.stderr and proc.stdout == ""
@@ -447,7 +455,7 @@ def test_a_tiny_tacvit_from_scratch_fits_the_tilt_of_64_frames(tmp_path):
 def test_training_can_start_from_a_tactile_checkpoint_and_refuses_another_config(sensors, tmp_path):
     from tactile.checkpoint import save_checkpoint
 
-    first, fs, tr, va, spec = _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 4, "fc_units": 16})
+    first, *_ = _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 4, "fc_units": 16})
     ckpt = save_checkpoint(first.model, first.meta, tmp_path / "init")
     # lr ~ 0: the second run's learnt weights are the first run's (batch-norm running statistics still move).
     again, *_ = _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 4, "fc_units": 16}, lr=1e-12,

@@ -101,7 +101,15 @@ def run(args) -> int:
     from tactile.models import model_info
     from tactile.preprocess import PreprocessParams
     from tactile.targets import TargetSpec, target
-    from training.trainer import TrainConfig, TrainError, _fingerprint, fit, load_folders, make_parts, read_resume_state
+    from training.trainer import (
+        TrainConfig,
+        TrainError,
+        _fingerprint,
+        fit,
+        load_folders,
+        make_parts,
+        read_resume_state,
+    )
 
     # A run that could not be published (bad --publish, --alias, --store or --parent) fails before any frame is read.
     store = _open_store(args)
@@ -212,7 +220,6 @@ def run(args) -> int:
     print(f"checkpoint: {out_dir}")
     if store is not None:
         from model_store import StoreError
-
         from tactile.checkpoint import validate_checkpoint
 
         manifest = {"checkpoint": read_manifest(out_dir).model_dump(mode="json")}
@@ -237,7 +244,13 @@ def _open_store(args):
         if unused:
             raise TrainError(f"{' and '.join(unused)} only apply with --publish NAME (nothing is published without it)")
         return None
-    from model_store import ModelStore, StoreError, check_alias, check_name, default_root
+    from model_store import (
+        ModelStore,
+        StoreError,
+        check_alias,
+        check_name,
+        default_root,
+    )
 
     try:
         check_name(args.publish, "model name")

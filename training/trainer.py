@@ -34,14 +34,22 @@ import os
 import re
 import subprocess
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
 from tactile.checkpoint import CheckpointMeta, _fsync_write
-from tactile.dataset import DatasetError, SensorFolder, TactileDataset, folder_fingerprint, read_sensor_folder, split_indices
+from tactile.dataset import (
+    DatasetError,
+    SensorFolder,
+    TactileDataset,
+    folder_fingerprint,
+    read_sensor_folder,
+    split_indices,
+)
 from tactile.preprocess import PreprocessParams
 from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec
 
@@ -161,7 +169,7 @@ def _fingerprint(root: Path) -> str:
 def code_version() -> str:
     here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=False)
         if out.returncode == 0 and re.fullmatch(r"[0-9a-f]{40}", out.stdout.strip()):
             return out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
@@ -491,7 +499,7 @@ def _build_optimizer(cfg: TrainConfig, model, lr: float, enc_mult: float, steps_
     opt = torch.optim.AdamW(_param_groups(model, lr, enc_mult, cfg.weight_decay), lr=lr)
     if cfg.lr_schedule == "cosine":
         total_steps = cfg.epochs * steps_per_epoch
-        warm = min(int(round(cfg.warmup_epochs * steps_per_epoch)), total_steps - 1)
+        warm = min(round(cfg.warmup_epochs * steps_per_epoch), total_steps - 1)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps - warm, eta_min=lr * 0.01)
         if warm > 0:
             ramp = torch.optim.lr_scheduler.LinearLR(opt, start_factor=0.01, total_iters=warm)
@@ -567,6 +575,17 @@ def validate(model, dataset: TactileDataset, precision: str, device) -> tuple[fl
     scale = dataset.spec.scale()
     val_mae = {n: float(mae_norm[j] * scale[j]) for j, n in enumerate(dataset.spec.names) if labelled[j]}
     return float(np.mean(mae_norm[labelled])), val_mae
+
+
+def _report_epoch(bar, cfg: TrainConfig, spec: TargetSpec, rec: dict, improved: bool) -> None:
+    """The epoch bar's postfix and, with progress on, one line per epoch (``*`` marks a new best)."""
+    from tqdm.auto import tqdm
+
+    maes = " ".join(f"{n} {v:.3g}{spec.units[n]}" for n, v in rec["val_mae"].items())
+    bar.set_postfix_str(f"loss {rec['train_loss']:.4f} | val {maes}")
+    if cfg.progress:
+        tqdm.write(f"epoch {rec['epoch']}/{cfg.epochs} loss {rec['train_loss']:.4f} val score {rec['val_score']:.4f} "
+                   f"{maes}{' *' if improved else ''}")
 
 
 def _stop_reason(cfg: TrainConfig, state: RunState, rec: dict, t_start: float) -> str | None:
@@ -645,16 +664,12 @@ def fit(
                 "img_per_s": round(n_seen / max(time.monotonic() - t0, 1e-9), 1),
             }
             state.history.append(rec)
-            maes = " ".join(f"{n} {v:.3g}{spec.units[n]}" for n, v in val_mae.items())
-            bar.set_postfix_str(f"loss {train_loss:.4f} | val {maes}")
-            if cfg.progress:
-                tqdm.write(f"epoch {epoch + 1}/{cfg.epochs} loss {train_loss:.4f} val score {score:.4f} {maes}{' *' if improved else ''}")
+            _report_epoch(bar, cfg, spec, rec, improved)
             if cfg.out_dir is not None:
                 save_resume_state(run, state)
             if on_epoch is not None:
                 on_epoch(rec)
-            reason = _stop_reason(cfg, state, rec, t_start)
-            if reason is not None:
+            if (reason := _stop_reason(cfg, state, rec, t_start)) is not None:
                 state.stop_reason = reason
                 break
         bar.close()
