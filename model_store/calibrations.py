@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from model_store.errors import InvalidReferenceError, NotFoundError
+from model_store.store import _store_full_on_enospc, _write_new_file
 
 STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 FINAL = frozenset({"succeeded", "failed", "cancelled"})
@@ -67,12 +68,15 @@ class CalibrationJobs:
             os.close(fd)
 
     def _write(self, path: Path, data: dict) -> None:
+        """Replace ``path`` by a fully written, fsynced temp file (removed again if any step fails)."""
         tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        _write_new_file(tmp, (json.dumps(data, indent=2, sort_keys=True)).encode())
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
 
     def path(self, job_id: str) -> Path:
         return self.root / check_job_id(job_id)
@@ -83,19 +87,22 @@ class CalibrationJobs:
             check_frame_name(name)
         job_id = f"cal-{datetime.now(timezone.utc):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
         work = self._tmp / f"{job_id}.job"
-        (work / "frames").mkdir(parents=True)
-        try:
-            (work / "targets.csv").write_bytes(csv_bytes)
-            for name, data in frames.items():
-                (work / "frames" / name).write_bytes(data)
-            record = {"id": job_id, "sensor": sensor, "status": "queued", "frames": len(frames), "progress": 0.0,
-                      "eta_s": None, "stage": "queued", "metrics": None, "model": None, "error": None,
-                      "created": _utcnow(), "started": None, "finished": None, **fields}
-            self._write(work / "job.json", record)
-            os.rename(work, self.root / job_id)
-        except BaseException:
-            shutil.rmtree(work, ignore_errors=True)
-            raise
+        with _store_full_on_enospc(f"calibration upload for sensor {sensor!r}"):
+            try:
+                os.mkdir(work)
+                os.mkdir(work / "frames")
+                # The inputs (up to calibration_max_frames files) are not fsynced one by one; job.json is.
+                _write_new_file(work / "targets.csv", csv_bytes, durable=False)
+                for name, data in frames.items():
+                    _write_new_file(work / "frames" / name, data, durable=False)
+                record = {"id": job_id, "sensor": sensor, "status": "queued", "frames": len(frames), "progress": 0.0,
+                          "eta_s": None, "stage": "queued", "metrics": None, "model": None, "error": None,
+                          "created": _utcnow(), "started": None, "finished": None, **fields}
+                self._write(work / "job.json", record)
+                os.rename(work, self.root / job_id)
+            except BaseException:
+                shutil.rmtree(work, ignore_errors=True)
+                raise
         return record
 
     def get(self, job_id: str) -> dict:
@@ -111,8 +118,9 @@ class CalibrationJobs:
         return (d / "targets.csv").read_bytes(), frames
 
     def update(self, job_id: str, **fields) -> dict:
-        """Merge ``fields`` into the job; a job in a final state is left as it is (its record is returned)."""
-        with self._locked():
+        """Merge ``fields`` into the job; a job in a final state is left as it is (its record is returned). On a
+        full disk: :class:`StoreFullError`, and job.json is as it was."""
+        with _store_full_on_enospc(f"updating calibration {job_id}"), self._locked():
             rec = self.get(job_id)
             if rec["status"] in FINAL:
                 return rec

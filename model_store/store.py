@@ -34,6 +34,7 @@ import stat
 import threading
 import time
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from datetime import datetime, timezone
 from pathlib import Path
@@ -47,6 +48,7 @@ from model_store.errors import (
     InvalidReferenceError,
     NotFoundError,
     StoreError,
+    StoreFullError,
 )
 from model_store.safetensors_check import read_safetensors_header
 
@@ -162,18 +164,223 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _open_nofollow(path: Path) -> int:
+def _write_all(fd: int, data: bytes | bytearray | memoryview) -> None:
+    view = memoryview(data).cast("B")
+    while view:
+        n = os.write(fd, view)
+        view = view[n:]
+
+
+def _write_new_file(path: Path, payload: bytes, durable: bool = True, mode: int = 0o644) -> None:
+    """Create ``path`` (which must not exist) holding ``payload``; fsynced when ``durable``. Removed again if any
+    step fails, so a full disk leaves no partial file behind."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode)
+    try:
+        _write_all(fd, payload)
+        if durable:
+            os.fsync(fd)
+    except BaseException:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        raise
+    os.close(fd)
+
+
+_FULL_ERRNOS = {errno.ENOSPC: "is full (no space left on device)", errno.EDQUOT: "is over its disk quota"}
+
+
+@contextlib.contextmanager
+def _store_full_on_enospc(what: str) -> Iterator[None]:
+    """Turn ENOSPC / EDQUOT from any write of ``what`` into :class:`StoreFullError`. Every mutation stages its files
+    before it changes anything visible and undoes what it did on a failure, so the message can say so."""
+    try:
+        yield
+    except StoreError:
+        raise
+    except OSError as exc:
+        why = _FULL_ERRNOS.get(exc.errno)
+        if why is None:
+            raise
+        err = StoreFullError(f"{what}: the model store's disk {why}; nothing was changed. Free space and retry.")
+        err.errno = exc.errno
+        raise err from None
+
+
+class _Change:
+    """One store mutation as a list of steps (file replaces, folder renames, deletions), staged first, then applied.
+
+    ``write`` creates and fsyncs the new content next to nothing visible (in ``stage_dir``) and hard-links the file
+    it replaces, so every byte a change needs is allocated before :meth:`apply` moves anything. ``apply`` performs
+    the steps in order (each a rename: atomic, and a rename onto an existing name needs no new space) and, if one of
+    them fails, undoes the ones already done in reverse order, so the store is left exactly as it was. Staged and
+    undo files carry the writer's host--pid--uuid tag, so a crash leaves only entries :meth:`ModelStore.clean_tmp`
+    recognises as dead.
+    """
+
+    def __init__(self, store: "ModelStore", stage_dir: Path | None = None):
+        self.store = store
+        self.stage_dir = stage_dir  # None: the store's .tmp/; else each file is staged beside its target
+        self.tag = store._tag()
+        self.steps: list[tuple] = []
+        self.scratch: list[Path] = []  # staged / undo files to remove when done
+        self.dirs: set[Path] = set()  # directories to fsync after apply
+        self.touched: dict[Path, os.stat_result] = {}  # directories whose mtime an abort restores
+        self.created: list[Path] = []  # folders made while staging, removed by an abort
+        self._n = 0
+
+    def _scratch_path(self, target: Path, suffix: str) -> Path:
+        self._n += 1
+        where = self.stage_dir if self.stage_dir is not None else self.store._tmp
+        if where == "beside":
+            where = target.parent
+        self._remember(where)
+        p = where / f".{self.tag}.{self._n}.{target.name}.{suffix}"
+        self.scratch.append(p)
+        return p
+
+    def _remember(self, d: Path) -> None:
+        if d not in self.touched:
+            with contextlib.suppress(FileNotFoundError):
+                self.touched[d] = os.stat(d)
+
+    def write(self, target: Path, payload: bytes, durable: bool = True, mode: int = 0o644) -> None:
+        self._remember(target.parent)
+        new = self._scratch_path(target, "new")
+        _write_new_file(new, payload, durable=durable, mode=mode)
+        undo = None
+        if os.path.lexists(target):
+            undo = self._scratch_path(target, "undo")
+            try:
+                os.link(target, undo, follow_symlinks=False)
+            except OSError as exc:
+                if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EXDEV, errno.EMLINK):
+                    raise
+                with open(target, "rb") as f:  # no hard links here: keep a copy instead
+                    _write_new_file(undo, f.read(), durable=False)
+        self.steps.append(("replace", new, target, undo))
+        if durable:
+            self.dirs.add(target.parent)
+
+    def remove_file(self, target: Path) -> None:
+        self._remember(target.parent)
+        undo = self._scratch_path(target, "undo")
+        os.link(target, undo, follow_symlinks=False)
+        self.steps.append(("unlink", target, undo))
+        self.dirs.add(target.parent)
+
+    def mkdir(self, path: Path) -> None:
+        self._remember(path.parent)
+        self.steps.append(("mkdir", path))
+        self.dirs.add(path.parent)
+
+    def rename_dir(self, src: Path, dst: Path) -> None:
+        """Move a whole folder (a version into place, or out to be deleted); ``dst`` must not exist yet."""
+        self._remember(src.parent)
+        self._remember(dst.parent)
+        self.steps.append(("rename", src, dst))
+        self.dirs.update((src.parent, dst.parent))
+
+    def new_dir(self, path: Path) -> None:
+        """Create a folder now (files are staged in it); removed again if the change fails."""
+        self._remember(path.parent)
+        os.mkdir(path)
+        self.created.append(path)
+        self.dirs.add(path.parent)
+
+    def mark(self, step: str) -> None:
+        self.steps.append(("mark", step))
+
+    def bump_generation(self) -> None:
+        path = self.store.root / ".generation"
+        try:
+            n = int(path.read_text().strip() or 0)
+        except (FileNotFoundError, ValueError):
+            n = 0
+        # Not fsynced: after a power cut every reader restarts anyway; the dir mtimes in generation() cover a crash
+        # between a change and this bump.
+        self.write(path, f"{n + 1}\n".encode(), durable=False)
+        self.dirs.discard(path.parent)
+
+    @staticmethod
+    def _do(step: tuple) -> None:
+        kind = step[0]
+        if kind == "replace":
+            os.replace(step[1], step[2])
+        elif kind == "unlink":
+            os.unlink(step[1])
+        elif kind == "mkdir":
+            os.mkdir(step[1])
+        elif kind == "rename":
+            os.rename(step[1], step[2])
+        elif kind == "mark":
+            _crash_point(step[1])
+
+    @staticmethod
+    def _undo(step: tuple) -> None:
+        kind = step[0]
+        if kind == "replace":
+            if step[3] is not None:
+                os.replace(step[3], step[2])
+            else:
+                os.unlink(step[2])
+        elif kind == "unlink":
+            os.replace(step[2], step[1])
+        elif kind == "mkdir":
+            os.rmdir(step[1])
+        elif kind == "rename":
+            os.rename(step[2], step[1])
+
+    def apply(self) -> None:
+        done: list[tuple] = []
+        try:
+            for step in self.steps:
+                self._do(step)
+                done.append(step)
+        except BaseException:
+            for step in reversed(done):
+                try:
+                    self._undo(step)
+                except OSError as exc:  # pragma: no cover - a second failure while undoing; say what is left
+                    log.error("could not undo a failed store change (%s %s): %s", step[0], step[-1].name, exc)
+            self.discard(restore_mtimes=True)
+            raise
+        self.discard()
+        for d in sorted(self.dirs):
+            try:
+                _fsync_dir(d)
+            except OSError as exc:  # the change is made and visible; only its durability before a power cut is not
+                log.warning("store change made, but fsync of %s failed: %s", d.name, exc)
+
+    def discard(self, restore_mtimes: bool = False) -> None:
+        for p in self.scratch:
+            with contextlib.suppress(OSError):
+                os.unlink(p)
+        if restore_mtimes:
+            for d in reversed(self.created):
+                with contextlib.suppress(OSError):
+                    os.rmdir(d)
+            self.created = []
+            # A staged file created and removed again changed its folder's mtime, which generation() reads: put it
+            # back, so a change that did not happen does not look like one to pollers.
+            for d, st in self.touched.items():
+                with contextlib.suppress(OSError):
+                    os.utime(d, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def _open_nofollow(path: Path, label: str | None = None) -> int:
     try:
         return os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
     except OSError as exc:
         if exc.errno == errno.ELOOP:
-            raise IntegrityError(f"{path} is a symbolic link; refused") from None
+            raise IntegrityError(f"{label or path.name} is a symbolic link; refused") from None
         raise
 
 
-def _read_json(path: Path, label: str, limit: int = MAX_JSON_BYTES) -> Any:
-    """Read a small JSON file without following links and without trusting its size."""
-    fd = _open_nofollow(path)
+def _read_json(path: Path, label: str, limit: int = MAX_JSON_BYTES, with_stat: bool = False) -> Any:
+    """Read a small JSON file without following links and without trusting its size (``with_stat``: also the
+    ``os.stat_result`` of exactly the file that was read)."""
+    fd = _open_nofollow(path, label)
     with os.fdopen(fd, "rb") as f:
         st = os.fstat(f.fileno())
         if not stat.S_ISREG(st.st_mode):
@@ -182,14 +389,15 @@ def _read_json(path: Path, label: str, limit: int = MAX_JSON_BYTES) -> Any:
             raise IntegrityError(f"{label}: {path.name} is {st.st_size} bytes (limit {limit})")
         raw = f.read(limit + 1)
     try:
-        return json.loads(raw.decode("utf-8"))
+        data = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise IntegrityError(f"{label}: {path.name} is not valid JSON ({exc})") from None
+    return (data, st) if with_stat else data
 
 
-def sha256_file(path: Path) -> str:
+def sha256_file(path: Path, label: str | None = None) -> str:
     h = hashlib.sha256()
-    fd = _open_nofollow(path)
+    fd = _open_nofollow(path, label)
     with os.fdopen(fd, "rb") as f:
         while chunk := f.read(_CHUNK):
             h.update(chunk)
@@ -198,6 +406,108 @@ def sha256_file(path: Path) -> str:
 
 def _dumps(data: Any) -> bytes:
     return (json.dumps(data, indent=2, sort_keys=True) + "\n").encode("utf-8")
+
+
+# --------------------------------------------------------------------------------------------- read caches
+
+
+class _FrozenDict(dict):
+    """A parsed manifest's objects, shared by every VersionInfo read from one cached parse: changing one in place
+    would change what every later reader sees, so it is refused. ``copy.deepcopy`` (and ``thaw``) give plain,
+    mutable containers."""
+
+    __slots__ = ()
+
+    def _refuse(self, *args, **kwargs):
+        raise TypeError("a store manifest is shared and read-only; copy.deepcopy() it to change it")
+
+    __setitem__ = __delitem__ = clear = pop = popitem = setdefault = update = __ior__ = _refuse  # type: ignore[assignment]
+
+    def __copy__(self):
+        return dict(self)
+
+    def __deepcopy__(self, memo):
+        return thaw(self)
+
+    def __reduce_ex__(self, protocol):
+        return (dict, (thaw(self),))
+
+
+class _FrozenList(list):
+    __slots__ = ()
+
+    def _refuse(self, *args, **kwargs):
+        raise TypeError("a store manifest is shared and read-only; copy.deepcopy() it to change it")
+
+    __setitem__ = __delitem__ = append = extend = insert = pop = remove = clear = sort = reverse = _refuse  # type: ignore[assignment]
+    __iadd__ = __imul__ = _refuse  # type: ignore[assignment]
+
+    def __copy__(self):
+        return list(self)
+
+    def __deepcopy__(self, memo):
+        return thaw(self)
+
+    def __reduce_ex__(self, protocol):
+        return (list, (thaw(self),))
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, dict):
+        d = _FrozenDict()
+        for k, v in value.items():
+            dict.__setitem__(d, k, _freeze(v))
+        return d
+    if isinstance(value, list):
+        return _FrozenList(_freeze(v) for v in value)
+    return value
+
+
+def thaw(value: Any) -> Any:
+    """A plain, mutable deep copy of a (possibly frozen) manifest value."""
+    if isinstance(value, dict):
+        return {k: thaw(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [thaw(v) for v in value]
+    return value
+
+
+def _stat_key(st: os.stat_result) -> tuple:
+    # Every write of the store replaces a file by rename, so a changed file has a new inode; size, mtime and ctime
+    # also catch an edit in place.
+    return (st.st_ino, st.st_dev, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+class _LRU:
+    """A small thread-safe least-recently-used map (the service reads the store from several threads)."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self._d: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key, default=None):
+        with self._lock:
+            try:
+                self._d.move_to_end(key)
+                return self._d[key]
+            except KeyError:
+                return default
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._d[key] = value
+            self._d.move_to_end(key)
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+
+    def pop(self, key) -> None:
+        with self._lock:
+            self._d.pop(key, None)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
 
 
 # --------------------------------------------------------------------------------------------- records
@@ -274,6 +584,13 @@ class ModelStore:
         self._tmp = self.root / ".tmp"
         self._host = re.sub(r"[^A-Za-z0-9.-]", "_", socket.gethostname()) or "host"
         self._tls = threading.local()
+        # Read caches (see "Reading at scale" in docs/store.md): each entry is checked against a stat of its file
+        # on every use, so a change by any process is seen at once; only unchanged files are not parsed again.
+        self._aliases_cache = _LRU(256)      # aliases.json path -> (stat key, {alias: version})
+        self._manifest_cache = _LRU(32)      # manifest.json path -> (stat key, frozen manifest)
+        self._info_cache = _LRU(1024)        # (name, version) -> (manifest key, aliases key, VersionInfo)
+        self._sensor_cache: dict[str, tuple[tuple, SensorRecord]] = {}
+        self._sensor_lock = threading.Lock()
         if create:
             try:
                 for d in (self._models, self._sensors, self._tmp):
@@ -313,8 +630,7 @@ class ModelStore:
                 except BlockingIOError:
                     if time.monotonic() > deadline:
                         raise ConflictError(
-                            f"model store {self.root} is locked by another writer for more than "
-                            f"{self.lock_timeout:.0f} s"
+                            f"the model store is locked by another writer for more than {self.lock_timeout:.0f} s"
                         ) from None
                     time.sleep(0.005)
             self._tls.depth = 1
@@ -329,34 +645,19 @@ class ModelStore:
         # host--pid--uuid: lets a cleaner tell a live publish from a crashed one.
         return f"{self._host}--{os.getpid()}--{uuid.uuid4().hex}"
 
-    # ----------------------------------------------------------------------------------------- atomic writes
+    # ----------------------------------------------------------------------------------------- changes
 
-    def _atomic_write(self, target: Path, payload: bytes, durable: bool = True) -> None:
-        tmp = self._tmp / f"{self._tag()}.{target.name}"
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            with os.fdopen(fd, "wb") as f:
-                f.write(payload)
-                if durable:
-                    f.flush()
-                    os.fsync(f.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            raise
-        if durable:
-            _fsync_dir(target.parent)
-
-    def _bump_generation(self) -> None:
-        path = self.root / ".generation"
-        try:
-            n = int(path.read_text().strip() or 0)
-        except (FileNotFoundError, ValueError):
-            n = 0
-        # Not fsynced: after a power cut every reader restarts anyway; the dir mtimes in generation() cover a crash
-        # between a change and this bump.
-        self._atomic_write(path, f"{n + 1}\n".encode(), durable=False)
+    @contextlib.contextmanager
+    def _change(self, what: str, stage_dir: Path | str | None = None) -> Iterator[_Change]:
+        """Under the writers' lock: a :class:`_Change` to stage and apply; ENOSPC / EDQUOT become
+        :class:`StoreFullError` and whatever was staged is removed, so a failure changes nothing."""
+        with _store_full_on_enospc(what), self._locked():
+            change = _Change(self, stage_dir)
+            try:
+                yield change
+            except BaseException:
+                change.discard(restore_mtimes=True)
+                raise
 
     def generation(self) -> str:
         """A cheap token that changes whenever anything visible changes (for hot reload by polling)."""
@@ -384,7 +685,7 @@ class ModelStore:
             age = time.time() - entry.lstat().st_mtime
         except FileNotFoundError:
             return False
-        parts = entry.name.rsplit("--", 2)
+        parts = entry.name.lstrip(".").split("--", 2)  # staged files are ".<host>--<pid>--<uuid>.<n>.<target>..."
         if len(parts) == 3 and parts[0] == self._host and parts[1].isdigit():
             pid = int(parts[1])
             if pid == os.getpid():
@@ -412,8 +713,25 @@ class ModelStore:
                     except FileNotFoundError:
                         pass
                     except OSError as exc:
-                        log.warning("could not remove stale %s: %s", entry, exc)
+                        log.warning("could not remove stale %s: %s", entry.name, exc)
+        self._clean_staged_beside(max_age_s)
         return removed
+
+    def _clean_staged_beside(self, max_age_s: float) -> None:
+        """A publish stages its small files beside their targets (``models/<name>/.<tag>...``, ``.<tag>...generation``
+        in the root); a crashed one leaves them there. They are never read; delete those of dead writers."""
+        folders = [self.root]
+        with contextlib.suppress(FileNotFoundError):
+            folders += [p for p in self._models.iterdir() if p.is_dir() and not p.is_symlink()]
+        for d in folders:
+            with contextlib.suppress(FileNotFoundError, NotADirectoryError):
+                for entry in os.scandir(d):
+                    if (entry.name.startswith(f".{self._host}--") or entry.name.count("--") >= 2) \
+                            and entry.name.startswith(".") and entry.name.endswith((".new", ".undo")) \
+                            and entry.is_file(follow_symlinks=False) and self._tmp_entry_is_stale(Path(entry.path), max_age_s):
+                        with contextlib.suppress(FileNotFoundError):
+                            os.unlink(entry.path)
+                            log.info("removed a crashed writer's staged file %s", entry.name)
 
     def pending_tmp(self) -> list[str]:
         with contextlib.suppress(FileNotFoundError):
@@ -424,16 +742,20 @@ class ModelStore:
 
     def _model_dir(self, name: str) -> Path:
         d = self._models / check_name(name, "model name")
-        if not d.is_dir() or d.is_symlink():
+        try:
+            st = os.lstat(d)
+        except FileNotFoundError:
+            st = None
+        if st is None or not stat.S_ISDIR(st.st_mode):  # lstat: a symbolic link is not a model folder
             raise NotFoundError(f"no model named {name!r} in the store")
         return d
 
     def _version_numbers(self, model_dir: Path) -> list[str]:
         out = []
         with contextlib.suppress(FileNotFoundError):
-            for p in model_dir.iterdir():
-                if _VERSION_RE.fullmatch(p.name) and p.is_dir() and not p.is_symlink():
-                    out.append(p.name)
+            for e in os.scandir(model_dir):
+                if _VERSION_RE.fullmatch(e.name) and e.is_dir(follow_symlinks=False):
+                    out.append(e.name)
         return sorted(out, key=int)
 
     def list_models(self) -> list[str]:
@@ -449,17 +771,33 @@ class ModelStore:
         d = self._model_dir(name)
         return self._read_aliases(d, name)
 
-    def _read_aliases(self, model_dir: Path, name: str) -> dict[str, str]:
+    def _aliases_cached(self, model_dir: Path, name: str) -> tuple[dict[str, str], tuple | None]:
+        """The model's aliases (shared: do not change) and the stat key of the aliases.json they came from."""
+        path = model_dir / ALIASES_FILE
         try:
-            data = _read_json(model_dir / ALIASES_FILE, f"model {name!r}")
+            st = os.lstat(path)
         except FileNotFoundError:
-            return {}
+            return {}, None
+        key = _stat_key(st)
+        hit = self._aliases_cache.get(str(path))
+        if hit is not None and hit[0] == key:
+            return hit[1], key
+        try:
+            data, st = _read_json(path, f"model {name!r}", with_stat=True)
+        except FileNotFoundError:
+            return {}, None
         if not isinstance(data, dict) or not all(
             isinstance(k, str) and isinstance(v, str) and _NAME_RE.fullmatch(k) and not k.isdigit()
             and _VERSION_RE.fullmatch(v) for k, v in data.items()
         ):
             raise IntegrityError(f"model {name!r}: {ALIASES_FILE} is malformed (expected {{alias: version}})")
-        return dict(sorted(data.items()))
+        data = dict(sorted(data.items()))
+        key = _stat_key(st)  # of the file actually read
+        self._aliases_cache.put(str(path), (key, data))
+        return data, key
+
+    def _read_aliases(self, model_dir: Path, name: str) -> dict[str, str]:
+        return dict(self._aliases_cached(model_dir, name)[0])
 
     def _read_manifest(self, vdir: Path, label: str) -> dict[str, Any]:
         try:
@@ -470,17 +808,42 @@ class ModelStore:
             raise IntegrityError(f"{label}: {MANIFEST_FILE} is not a JSON object")
         return manifest
 
-    def _version_info(self, name: str, version: str, manifest: dict | None = None,
-                      aliases: dict[str, str] | None = None) -> VersionInfo:
-        d = self._model_dir(name)
-        vdir = d / version
-        label = f"{name}:{version}"
-        if not vdir.is_dir() or vdir.is_symlink():
+    def _manifest_cached(self, vdir: Path, label: str) -> tuple[dict[str, Any], tuple]:
+        """The version's manifest, frozen (shared by every reader), and the stat key of the file it was read from;
+        parsed again only when that file changes."""
+        path = vdir / MANIFEST_FILE
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            raise IntegrityError(f"{label}: {MANIFEST_FILE} is missing") from None
+        key = _stat_key(st)
+        hit = self._manifest_cache.get(str(path))
+        if hit is not None and hit[0] == key:
+            return hit[1], key
+        try:
+            manifest, st = _read_json(path, label, with_stat=True)
+        except FileNotFoundError:
+            raise IntegrityError(f"{label}: {MANIFEST_FILE} is missing") from None
+        if not isinstance(manifest, dict):
+            raise IntegrityError(f"{label}: {MANIFEST_FILE} is not a JSON object")
+        frozen = _freeze(manifest)
+        key = _stat_key(st)
+        self._manifest_cache.put(str(path), (key, frozen))
+        return frozen, key
+
+    def _version_dir(self, name: str, version: str) -> Path:
+        vdir = self._model_dir(name) / version
+        try:
+            st = os.lstat(vdir)
+        except FileNotFoundError:
+            st = None
+        if st is None or not stat.S_ISDIR(st.st_mode):
             raise NotFoundError(f"model {name!r} has no version {version}")
-        if manifest is None:
-            manifest = self._read_manifest(vdir, label)
-        if aliases is None:
-            aliases = self._read_aliases(d, name)
+        return vdir
+
+    def _build_info(self, name: str, version: str, vdir: Path, manifest: dict, aliases: dict[str, str],
+                    frozen: bool) -> VersionInfo:
+        label = f"{name}:{version}"
         files = manifest.get("files")
         if manifest.get("name") != name or str(manifest.get("version")) != version:
             raise IntegrityError(
@@ -490,20 +853,51 @@ class ModelStore:
             raise IntegrityError(f"{label}: manifest 'files' must map file names to sha256 digests")
         created = manifest.get("created")
         parent = manifest.get("parent")
-        return VersionInfo(
+        fields = dict(
             name=name, version=version, created=created if isinstance(created, str) else "",
             parent=parent if isinstance(parent, str) else None,
             aliases=sorted(a for a, v in aliases.items() if v == version),
             files=files, path=vdir, manifest=manifest,
         )
+        if frozen:  # shared between callers: nothing in it may be changed in place
+            fields["aliases"] = _FrozenList(fields["aliases"])
+            return VersionInfo.model_construct(**fields)
+        return VersionInfo(**fields)
+
+    def _version_info(self, name: str, version: str, manifest: dict | None = None,
+                      aliases: dict[str, str] | None = None, fresh: bool = False) -> VersionInfo:
+        """``fresh``: read the manifest from disk (verification); else from the cache, as one shared, read-only
+        VersionInfo per (name, version) while neither its manifest nor the model's aliases.json changes."""
+        vdir = self._version_dir(name, version)
+        label = f"{name}:{version}"
+        if fresh or manifest is not None:
+            if manifest is None:
+                manifest = self._read_manifest(vdir, label)
+            if aliases is None:
+                aliases = self._read_aliases(vdir.parent, name)
+            return self._build_info(name, version, vdir, manifest, aliases, frozen=False)
+        frozen_manifest, mkey = self._manifest_cached(vdir, label)
+        current, akey = self._aliases_cached(vdir.parent, name)
+        if aliases is not None and aliases != current:  # a listing's aliases read a moment ago; the file moved on
+            return self._build_info(name, version, vdir, frozen_manifest, aliases, frozen=True)
+        hit = self._info_cache.get((name, version))
+        if hit is not None and hit[0] == mkey and hit[1] == akey:
+            return hit[2]
+        info = self._build_info(name, version, vdir, frozen_manifest, current, frozen=True)
+        self._info_cache.put((name, version), (mkey, akey, info))
+        return info
 
     def versions(self, name: str) -> list[VersionInfo]:
         """All published versions of ``name``, oldest first. A version whose manifest is unreadable is left out
-        here (with a warning) and reported by :meth:`verify_all`."""
+        here (with a warning) and reported by :meth:`verify_all`. A model whose every version was removed is a
+        :class:`NotFoundError` saying so. The VersionInfo objects (and their manifests) are shared and read-only."""
         d = self._model_dir(name)
-        aliases = self._read_aliases(d, name)
+        aliases, _ = self._aliases_cached(d, name)
+        numbers = self._version_numbers(d)
+        if not numbers:
+            raise NotFoundError(self._no_versions(name, d))
         out = []
-        for v in self._version_numbers(d):
+        for v in numbers:
             try:
                 out.append(self._version_info(name, v, aliases=aliases))
             except NotFoundError:
@@ -512,16 +906,22 @@ class ModelStore:
                 log.warning("skipping unreadable version: %s", exc)
         return out
 
+    @staticmethod
+    def _no_versions(name: str, model_dir: Path) -> str:
+        if (model_dir / LAST_VERSION_FILE).exists():
+            return f"model {name!r} has no versions left: every version was removed (publish one to serve it again)"
+        return f"model {name!r} has no published versions"
+
     def _latest_number(self, name: str, model_dir: Path) -> str:
         numbers = self._version_numbers(model_dir)
         if not numbers:
-            raise NotFoundError(f"model {name!r} has no published versions")
+            raise NotFoundError(self._no_versions(name, model_dir))
         return numbers[-1]
 
     def _resolve_number(self, ref: str) -> tuple[str, str]:
         name, sel = parse_ref(ref)
         d = self._model_dir(name)
-        aliases = self._read_aliases(d, name)
+        aliases, _ = self._aliases_cached(d, name)
         if sel is None:
             sel = "production" if "production" in aliases else "latest"
         if _VERSION_RE.fullmatch(sel):
@@ -533,17 +933,34 @@ class ModelStore:
         else:
             known = ", ".join(aliases) or "none"
             raise NotFoundError(f"model {name!r} has no alias {sel!r} (aliases: {known})")
-        if not (d / version).is_dir():
+        try:
+            present = stat.S_ISDIR(os.lstat(d / version).st_mode)
+        except FileNotFoundError:
+            present = False
+        if not present:
+            if not self._version_numbers(d):
+                raise NotFoundError(self._no_versions(name, d))
             raise NotFoundError(f"{ref!r} refers to version {version} of {name!r}, which does not exist")
         return name, version
 
     def resolve(self, ref: str) -> VersionInfo:
-        """``name`` (production, else latest), ``name:alias`` or ``name:version`` -> that version."""
+        """``name`` (production, else latest), ``name:alias`` or ``name:version`` -> that version.
+
+        Costs a few ``stat`` calls when nothing changed: the VersionInfo is cached (per version, checked against
+        its manifest's and the aliases' stat on every call) and shared between callers, so treat it, and its
+        ``manifest``, as read-only (the manifest's containers refuse changes; ``copy.deepcopy`` gives a plain
+        copy)."""
         name, version = self._resolve_number(ref)
         return self._version_info(name, version)
 
+    def resolve_key(self, ref: str) -> tuple[str, str]:
+        """``(name, version)`` a reference points at now, without reading the version's manifest."""
+        return self._resolve_number(ref)
+
     def manifest(self, name: str, version: str | int) -> dict[str, Any]:
-        return self._version_info(name, check_version(version)).manifest
+        """The version's manifest as a plain dict of the caller's own (a deep copy; change it freely)."""
+        return thaw(self._version_info(name, check_version(version)).manifest)
+
 
     # ----------------------------------------------------------------------------------------- verification
 
@@ -561,8 +978,8 @@ class ModelStore:
         except FileNotFoundError:
             raise NotFoundError(f"model {name!r} has no version {version}") from None
         if not stat.S_ISDIR(st.st_mode):
-            raise IntegrityError(f"{label}: {vdir} is not a directory (symbolic link?); refused")
-        info = self._version_info(name, version)
+            raise IntegrityError(f"{label}: models/{name}/{version} is not a directory (symbolic link?); refused")
+        info = self._version_info(name, version, fresh=True)
         files = info.files
         if not files:
             raise IntegrityError(f"{label}: manifest lists no files")
@@ -584,7 +1001,7 @@ class ModelStore:
                 raise IntegrityError(f"{label}: {fname} is missing") from None
             if not stat.S_ISREG(fst.st_mode):
                 raise IntegrityError(f"{label}: {fname} is not a regular file (symbolic link?); refused")
-            actual = sha256_file(path)
+            actual = sha256_file(path, f"{label}: {fname}")
             if actual != digest:
                 why = ""
                 if fname == WEIGHTS_FILE:
@@ -648,7 +1065,7 @@ class ModelStore:
             for d in sorted(p for p in self._models.iterdir() if p.is_dir() and not p.is_symlink()):
                 for v in self._version_numbers(d):
                     try:
-                        m = self._read_manifest(d / v, f"{d.name}:{v}")
+                        m, _ = self._manifest_cached(d / v, f"{d.name}:{v}")
                     except StoreError:
                         continue
                     if m.get("parent") == ref and isinstance(m.get("adapter"), dict):
@@ -707,25 +1124,27 @@ class ModelStore:
 
     def _copy_weights(self, weights: str | os.PathLike | bytes | bytearray | memoryview, dst: Path) -> str:
         h = hashlib.sha256()
-        fd = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        with os.fdopen(fd, "wb") as out:
+        if not isinstance(weights, (bytes, bytearray, memoryview)):
+            src = Path(weights)
+            try:
+                st = os.stat(src)
+            except FileNotFoundError:
+                raise NotFoundError(f"weights file {src.name} does not exist") from None
+            if not stat.S_ISREG(st.st_mode):
+                raise IntegrityError(f"weights {src.name} is not a regular file")
+        fd = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+        try:
             if isinstance(weights, (bytes, bytearray, memoryview)):
                 h.update(weights)
-                out.write(weights)
+                _write_all(fd, weights)
             else:
-                src = Path(weights)
-                try:
-                    st = os.stat(src)
-                except FileNotFoundError:
-                    raise NotFoundError(f"weights file {src} does not exist") from None
-                if not stat.S_ISREG(st.st_mode):
-                    raise IntegrityError(f"weights {src} is not a regular file")
                 with open(src, "rb") as f:
                     while chunk := f.read(_CHUNK):
                         h.update(chunk)
-                        out.write(chunk)
-            out.flush()
-            os.fsync(out.fileno())
+                        _write_all(fd, chunk)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         return h.hexdigest()
 
     def _check_incoming_files(self, name: str, files: Any, digest: str) -> None:
@@ -779,11 +1198,13 @@ class ModelStore:
         parent_ref = self._canonical_parent(name, parent) if parent is not None else None
         self.clean_tmp()
 
+        what = f"publish of {name!r}"
         work = self._tmp / self._tag()
-        work.mkdir()
         try:
-            weights_tmp = work / WEIGHTS_FILE
-            digest = self._copy_weights(weights, weights_tmp)
+            with _store_full_on_enospc(what):
+                os.mkdir(work)
+                weights_tmp = work / WEIGHTS_FILE
+                digest = self._copy_weights(weights, weights_tmp)
             _crash_point("copied")
             self._check_incoming_files(name, body.get("files"), digest)
             read_safetensors_header(weights_tmp, label=f"publish of {name!r}: {WEIGHTS_FILE}")
@@ -800,37 +1221,35 @@ class ModelStore:
                     raise IntegrityError(f"publish of {name!r} refused by validation: {exc}") from exc
             _crash_point("validated")
 
-            with self._locked():
+            # The small files are staged beside their targets (not in .tmp/): once the version folder has left
+            # .tmp/, a crash leaves nothing there (see the crash table in docs/store.md).
+            with self._change(what, stage_dir="beside") as change:
                 _crash_point("locked")
                 model_dir = self._models / name
                 if not model_dir.is_dir():
-                    model_dir.mkdir()
-                    _fsync_dir(self._models)
+                    change.new_dir(model_dir)
                 version = self._next_version(model_dir)
                 full["version"] = version
                 mpath = work / MANIFEST_FILE
-                with open(mpath, "xb") as f:
-                    f.write(_dumps(full))
-                    f.flush()
-                    os.fsync(f.fileno())
+                _write_new_file(mpath, _dumps(full))
                 for p in (weights_tmp, mpath):
                     os.chmod(p, 0o444)  # published versions are immutable
                 _fsync_dir(work)
-                # High-water mark first: a crash before the rename then only skips a number, never reuses one.
-                self._atomic_write(model_dir / LAST_VERSION_FILE, f"{version}\n".encode())
-                _crash_point("manifest")
                 target = model_dir / version
-                if target.exists():  # cannot happen under the lock; refuse rather than overwrite
+                if os.path.lexists(target):  # cannot happen under the lock; refuse rather than overwrite
                     raise ConflictError(f"{name}:{version} already exists")
-                os.rename(work, target)
-                _fsync_dir(model_dir)
-                _crash_point("renamed")
+                # High-water mark first: a crash before the rename then only skips a number, never reuses one.
+                change.write(model_dir / LAST_VERSION_FILE, f"{version}\n".encode())
+                change.mark("manifest")
+                change.rename_dir(work, target)
+                change.mark("renamed")
                 if aliases:
                     current = self._read_aliases(model_dir, name)
                     current.update({a: version for a in aliases})
-                    self._atomic_write(model_dir / ALIASES_FILE, _dumps(dict(sorted(current.items()))))
-                _crash_point("aliased")
-                self._bump_generation()
+                    change.write(model_dir / ALIASES_FILE, _dumps(dict(sorted(current.items()))))
+                change.mark("aliased")
+                change.bump_generation()
+                change.apply()
         except BaseException:
             if work.exists():
                 shutil.rmtree(work, ignore_errors=True)
@@ -843,25 +1262,27 @@ class ModelStore:
     def set_alias(self, name: str, alias: str, version: str | int) -> None:
         check_alias(alias)
         version = check_version(version)
-        with self._locked():
+        with self._change(f"moving alias {name}:{alias}") as change:
             d = self._model_dir(name)
             if not (d / version).is_dir():
                 raise NotFoundError(f"model {name!r} has no version {version}")
             current = self._read_aliases(d, name)
             current[alias] = version
-            self._atomic_write(d / ALIASES_FILE, _dumps(dict(sorted(current.items()))))
-            self._bump_generation()
+            change.write(d / ALIASES_FILE, _dumps(dict(sorted(current.items()))))
+            change.bump_generation()
+            change.apply()
 
     def remove_alias(self, name: str, alias: str) -> None:
         check_alias(alias)
-        with self._locked():
+        with self._change(f"removing alias {name}:{alias}") as change:
             d = self._model_dir(name)
             current = self._read_aliases(d, name)
             if alias not in current:
                 raise NotFoundError(f"model {name!r} has no alias {alias!r}")
             del current[alias]
-            self._atomic_write(d / ALIASES_FILE, _dumps(current))
-            self._bump_generation()
+            change.write(d / ALIASES_FILE, _dumps(current))
+            change.bump_generation()
+            change.apply()
 
     # ----------------------------------------------------------------------------------------- removal
 
@@ -883,7 +1304,7 @@ class ModelStore:
         """Delete a version. Refused while an alias or a sensor points at it, unless ``force`` (which also drops
         the aliases pointing at it; such sensors then follow their reference to whatever it resolves to next)."""
         version = check_version(version)
-        with self._locked():
+        with self._change(f"removing {name}:{version}") as change:
             d = self._model_dir(name)
             vdir = d / version
             if not vdir.is_dir():
@@ -903,11 +1324,13 @@ class ModelStore:
             if aliases:
                 # Aliases first: a crash before the rename leaves a version no alias points at, never a dangling alias.
                 current = {a: v for a, v in self._read_aliases(d, name).items() if v != version}
-                self._atomic_write(d / ALIASES_FILE, _dumps(current))
+                change.write(d / ALIASES_FILE, _dumps(current))
             trash = self._tmp / f"{self._tag()}.rm"
-            os.rename(vdir, trash)  # atomic: readers see the whole version or none of it
-            _fsync_dir(d)
-            self._bump_generation()
+            # An empty folder in its place now: renaming the version onto it then needs no new space.
+            change.new_dir(trash)
+            change.rename_dir(vdir, trash)  # atomic: readers see the whole version or none of it
+            change.bump_generation()
+            change.apply()
         shutil.rmtree(trash, ignore_errors=True)
 
     # ----------------------------------------------------------------------------------------- sensors
@@ -915,8 +1338,10 @@ class ModelStore:
     def _sensor_path(self, sensor_id: str) -> Path:
         return self._sensors / f"{check_name(sensor_id, 'sensor id')}.json"
 
-    def put_sensor(self, record: SensorRecord) -> SensorRecord:
-        """Create or replace a sensor record; its model reference must resolve now."""
+    def put_sensor(self, record: SensorRecord, *, replace: bool = True) -> SensorRecord:
+        """Create or replace a sensor record; its model reference must resolve now. ``replace=False``: create only,
+        :class:`ConflictError` if the sensor exists (checked under the writers' lock, so two creators cannot both
+        succeed)."""
         if not isinstance(record, SensorRecord):
             record = SensorRecord.model_validate(record)
         path = self._sensor_path(record.id)
@@ -928,16 +1353,31 @@ class ModelStore:
                 validate_overrides(record.preprocess_overrides)
             except OverrideError as exc:
                 raise InvalidReferenceError(f"sensor {record.id!r}: {exc}") from None
-        with self._locked():
+        with self._change(f"saving sensor {record.id!r}") as change:
+            if not replace and os.path.lexists(path):
+                raise ConflictError(f"sensor {record.id!r} exists; delete it first or replace it")
             self._resolve_number(record.model)
-            self._atomic_write(path, _dumps(record.model_dump(mode="json")))
-            self._bump_generation()
+            change.write(path, _dumps(record.model_dump(mode="json")))
+            change.bump_generation()
+            change.apply()
+        self._forget_sensor(record.id)
         return record
 
     def get_sensor(self, sensor_id: str) -> SensorRecord:
-        path = self._sensor_path(sensor_id)
+        """The sensor's record (the caller's own copy). Parsed again only when its file changed."""
+        return self._sensor_record(sensor_id, self._sensor_path(sensor_id)).model_copy(deep=True)
+
+    def _sensor_record(self, sensor_id: str, path: Path, st: os.stat_result | None = None) -> SensorRecord:
+        if st is None:
+            try:
+                st = os.lstat(path)
+            except FileNotFoundError:
+                raise NotFoundError(f"no sensor {sensor_id!r} in the store") from None
+        hit = self._sensor_cache.get(sensor_id)
+        if hit is not None and stat.S_ISREG(st.st_mode) and hit[0] == _stat_key(st):
+            return hit[1]
         try:
-            data = _read_json(path, f"sensor {sensor_id!r}")
+            data, st = _read_json(path, f"sensor {sensor_id!r}", with_stat=True)
         except FileNotFoundError:
             raise NotFoundError(f"no sensor {sensor_id!r} in the store") from None
         try:
@@ -946,27 +1386,58 @@ class ModelStore:
             raise IntegrityError(f"sensor {sensor_id!r}: record is malformed: {exc}") from None
         if rec.id != sensor_id:
             raise IntegrityError(f"sensor {sensor_id!r}: record names itself {rec.id!r}")
+        with self._sensor_lock:
+            self._sensor_cache[sensor_id] = (_stat_key(st), rec)
         return rec
 
-    def list_sensors(self) -> list[SensorRecord]:
-        """All readable sensor records by id; a malformed one is skipped with a warning (verify_all reports it)."""
-        out = []
+    def _forget_sensor(self, sensor_id: str) -> None:
+        with self._sensor_lock:
+            self._sensor_cache.pop(sensor_id, None)
+
+    def sensor_ids(self) -> list[str]:
+        """Every sensor id with a record, sorted; one directory listing, no record is read."""
+        ids = []
         with contextlib.suppress(FileNotFoundError):
-            for path in sorted(self._sensors.glob("*.json")):
-                try:
-                    out.append(self.get_sensor(path.stem))
-                except NotFoundError:
-                    continue
-                except StoreError as exc:
-                    log.warning("skipping sensor record: %s", exc)
+            with os.scandir(self._sensors) as it:
+                for e in it:
+                    sid, ext = e.name[:-5], e.name[-5:]
+                    if ext == ".json" and _NAME_RE.fullmatch(sid) and ".." not in sid:
+                        ids.append(sid)
+        return sorted(ids)
+
+    def sensor_count(self) -> int:
+        """How many sensor records there are (one directory listing)."""
+        return len(self.sensor_ids())
+
+    def list_sensors(self, offset: int = 0, limit: int | None = None) -> list[SensorRecord]:
+        """Readable sensor records by id (``offset``/``limit``: that page of the sorted ids, and only its records
+        are read); a malformed one is skipped with a warning (verify_all reports it).
+
+        Costs one ``stat`` per record when nothing changed: parsed records are cached per instance and re-read only
+        when their file's inode, size, mtime or ctime changes. Each call returns the caller's own copies."""
+        ids = self.sensor_ids()
+        whole = offset <= 0 and limit is None
+        page = ids[max(0, offset):] if limit is None else ids[max(0, offset):max(0, offset) + max(0, limit)]
+        out = []
+        for sid in page:
+            try:
+                out.append(self._sensor_record(sid, self._sensors / f"{sid}.json").model_copy(deep=True))
+            except NotFoundError:
+                continue
+            except StoreError as exc:
+                log.warning("skipping sensor record: %s", exc)
+        if whole:  # drop what was deleted (by any process) from the cache
+            with self._sensor_lock:
+                for sid in self._sensor_cache.keys() - set(ids):
+                    del self._sensor_cache[sid]
         return out
 
     def delete_sensor(self, sensor_id: str) -> None:
         path = self._sensor_path(sensor_id)
-        with self._locked():
-            try:
-                path.unlink()
-            except FileNotFoundError:
-                raise NotFoundError(f"no sensor {sensor_id!r} in the store") from None
-            _fsync_dir(self._sensors)
-            self._bump_generation()
+        with self._change(f"deleting sensor {sensor_id!r}") as change:
+            if not os.path.lexists(path):
+                raise NotFoundError(f"no sensor {sensor_id!r} in the store")
+            change.remove_file(path)
+            change.bump_generation()
+            change.apply()
+        self._forget_sensor(sensor_id)

@@ -6,6 +6,9 @@ simulated data, provenance in its manifest) and ``sensors.json``: ``[{"id": "sim
 normal verification, as model ``default`` with aliases latest and production. Further shipped checkpoints
 (``Settings.shipped_models``, e.g. ``tactip`` from ``service/tactip_model/``) are published the same way beside it,
 with their own sensors.
+
+Seeding creates only the shipped sensors the store has no record of: an existing record (say ``sim_tip_0`` with an
+operator's notes and ``preprocess_overrides``, left behind when every model was removed) is kept as it is.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from model_store import ModelStore, SensorRecord
+from model_store import ConflictError, ModelStore, SensorRecord
 from service.logs import get_logger
 
 log = get_logger("seed")
@@ -55,6 +58,7 @@ def _seed_one(store: ModelStore, folder: Path, name: str, required: bool) -> boo
     if sensors_path.is_file():
         raw = json.loads(sensors_path.read_text())
         entries = raw.get("sensors", []) if isinstance(raw, dict) else raw
+        created, kept = [], []
         for entry in entries:
             record = SensorRecord(
                 id=entry["id"],
@@ -62,8 +66,16 @@ def _seed_one(store: ModelStore, folder: Path, name: str, required: bool) -> boo
                 preprocess_overrides=entry.get("preprocess_overrides") or {},
                 notes=entry.get("notes", ""),
             )
-            store.put_sensor(record)
-        log.info("registered the shipped sensors", extra={"model": name, "sensors": [e["id"] for e in entries]})
+            # Only sensors the store does not know: a record an operator edited (notes, overrides, binding) is theirs.
+            try:
+                store.put_sensor(record, replace=False)
+            except ConflictError:
+                kept.append(record.id)
+            else:
+                created.append(record.id)
+        log.info("registered the shipped sensors", extra={"model": name, "sensors": created})
+        if kept:
+            log.info("kept the existing records of shipped sensors as they are", extra={"model": name, "sensors": kept})
     else:
         log.warning("the shipped checkpoint has no sensors.json; no sensors registered", extra={"path": str(sensors_path)})
     return True
