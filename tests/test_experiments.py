@@ -291,6 +291,20 @@ def test_cli_errors_are_clear(tmp_path):
     assert r.exit_code == 0 and "Tr4-TeU" in r.output
 
 
+def test_publish_best_with_a_bad_name_or_store_fails_before_any_run(tmp_path):
+    pytest.importorskip("model_store")
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    for extra, says in ((["--publish-best", "bad/name", "--store", str(tmp_path / "store")], "invalid model name"),
+                        (["--publish-best", "x" * 70, "--store", str(tmp_path / "store")], "invalid model name"),
+                        (["--publish-best", "smoke", "--store", str(not_a_dir / "store")], "cannot create model store"),
+                        (["--publish-best", "smoke"], "needs --store")):
+        out = tmp_path / "study"
+        r = CliRunner().invoke(app, ["run", "--profile", "smoke", "--out", str(out), *extra], env={"TACTILE_STORE": ""})
+        assert r.exit_code == 2 and says in r.output, r.output
+        assert not any(out.iterdir())  # no hand generated, nothing trained
+
+
 def test_a_reused_encoder_must_match_the_real_split(tmp_path):
     from dataclasses import replace as dc_replace
 

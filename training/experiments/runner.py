@@ -250,8 +250,8 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
         from tactile.models.tacvit import read_snapshot_config
 
         read_snapshot_config(opts.pretrained)  # a clear error now, not after hours of other runs
-    if opts.publish_best and not opts.store:
-        raise StudyError("--publish-best needs --store DIR (the model store to publish into)")
+    if opts.publish_best:
+        _check_publish_target(profile, opts)  # a bad name or store fails now, not after every run has trained
 
     sim_dirs = ensure_sim_hand(profile, out, console)
     real_dirs = find_real_sensors(profile, opts.real_root, console)
@@ -406,6 +406,24 @@ def _profile_dict(profile: Profile) -> dict:
 # -- publishing ---------------------------------------------------------------------------------------
 
 
+def _published_name(opts: StudyOptions, family_key: str) -> str:
+    return f"{opts.publish_best}-{family_key.replace('_', '-')}"
+
+
+def _check_publish_target(profile: Profile, opts: StudyOptions) -> None:
+    """``--publish-best``'s names (one per family) and ``--store`` by the store's own rules, before any work."""
+    if not opts.store:
+        raise StudyError("--publish-best needs --store DIR (the model store to publish into)")
+    from model_store import ModelStore, StoreError, check_name
+
+    try:
+        for fam in profile.families:
+            check_name(_published_name(opts, fam.key), "model name")
+        ModelStore(opts.store)
+    except StoreError as e:
+        raise StudyError(f"--publish-best {opts.publish_best} --store {opts.store}: {e}") from None
+
+
 def publish_best(profile: Profile, units: Sequence[RunUnit], out: Path, metrics: list[dict], opts: StudyOptions,
                  console) -> list[dict]:
     """Per family, the finished run matching ``publish_from`` with the lowest mean normalised test MAE,
@@ -445,7 +463,7 @@ def publish_best(profile: Profile, units: Sequence[RunUnit], out: Path, metrics:
             "experiment": {"run_id": u.id, "profile": profile.name, "test_score_normalised": score,
                            "evaluations": m["evaluations"]},
         }
-        name = f"{opts.publish_best}-{fam.key.replace('_', '-')}"
+        name = _published_name(opts, fam.key)
         info = store.publish(name, ck / WEIGHTS_FILE, manifest)
         console.print(f"published {u.id} as {name}:{info.version}")
         published.append({"name": name, "version": info.version, "run": u.id})
