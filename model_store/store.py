@@ -14,7 +14,9 @@ change) and ``models/<name>/.last_version`` (high-water mark, so a removed versi
 
 Crash safety rests on three POSIX facts: a rename within one filesystem is atomic, ``fsync`` of a file and then of
 its directory makes the data and the name durable, and an ``flock`` dies with its process. A version is built in
-``.tmp/`` and renamed into place whole, so a reader either sees all of it or none of it.
+``.tmp/`` and renamed into place whole, so a reader either sees all of it or none of it. Every mutation stages all
+its files before it moves anything and undoes its steps if one fails (:class:`_Change`), so a full disk changes
+nothing (:class:`StoreFullError`).
 """
 
 from __future__ import annotations
@@ -726,9 +728,10 @@ class ModelStore:
         for d in folders:
             with contextlib.suppress(FileNotFoundError, NotADirectoryError):
                 for entry in os.scandir(d):
-                    if (entry.name.startswith(f".{self._host}--") or entry.name.count("--") >= 2) \
-                            and entry.name.startswith(".") and entry.name.endswith((".new", ".undo")) \
-                            and entry.is_file(follow_symlinks=False) and self._tmp_entry_is_stale(Path(entry.path), max_age_s):
+                    staged = entry.name.startswith(".") and entry.name.count("--") >= 2 \
+                        and entry.name.endswith((".new", ".undo"))
+                    if staged and entry.is_file(follow_symlinks=False) \
+                            and self._tmp_entry_is_stale(Path(entry.path), max_age_s):
                         with contextlib.suppress(FileNotFoundError):
                             os.unlink(entry.path)
                             log.info("removed a crashed writer's staged file %s", entry.name)

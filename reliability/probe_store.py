@@ -85,17 +85,29 @@ def part_reload(default_dir: Path, work: Path, n: int) -> dict:
     from model_store import ModelStore
 
     reader = ModelStore(store.root)  # a fresh instance, as a starting service has
-    times = []
+    per_sensor, per_ref, listing = [], [], []
     for _ in range(3):
+        # As service/registry.py read it until bc97840: resolve(rec.model) for every sensor.
         t0 = time.perf_counter()
         for name in reader.list_models():
             reader.resolve(name)
             reader.aliases(name)
         for rec in reader.list_sensors():
             reader.resolve(rec.model)
-        times.append(round(time.perf_counter() - t0, 3))
+        per_sensor.append(round(time.perf_counter() - t0, 3))
+        # As it reads since bc97840: each distinct reference resolved once.
+        t0 = time.perf_counter()
+        seen = {}
+        for rec in reader.list_sensors():
+            if rec.model not in seen:
+                seen[rec.model] = reader.resolve(rec.model).version
+        per_ref.append(round(time.perf_counter() - t0, 3))
+        t0 = time.perf_counter()
+        reader.list_sensors()
+        listing.append(round(time.perf_counter() - t0, 3))
     size = (store.root / "models" / "default" / "1" / "manifest.json").stat().st_size
-    return {"sensors": n + 4, "reload_store_side_s": times, "manifest_bytes": size,
+    return {"sensors": n + 4, "reload_resolve_per_sensor_s": per_sensor, "reload_resolve_per_reference_s": per_ref,
+            "list_sensors_s": listing, "manifest_bytes": size,
             "sensor_record_bytes": (store.root / "sensors" / "tip_00000.json").stat().st_size}
 
 
