@@ -12,11 +12,21 @@ from fastapi import FastAPI
 
 import tactile
 from model_store import ModelStore
-from service.errors import install_error_handlers
+from service.errors import error_response, install_error_handlers
 from service.inference import Inference
 from service.logs import get_logger
 from service.metrics import Metrics
-from service.middleware import AdmissionMiddleware, BodyLimitMiddleware, MetricsMiddleware
+from service.middleware import (
+    AdmissionMiddleware,
+    BodyBudget,
+    BodyLimitMiddleware,
+    BodyTimeout,
+    BodyTimeoutMiddleware,
+    HostOriginMiddleware,
+    MetricsMiddleware,
+    RouteMatchMiddleware,
+    WebSocketLimitMiddleware,
+)
 from service.registry import Registry
 from service.calibration import CalibrationManager
 from service.routers import calibrations, health, metrics, models, oip, predict, sensors, stream
@@ -44,6 +54,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "starting",
             extra={"store": str(store.root), "api_key_configured": settings.api_key_configured, "precision": settings.precision},
         )
+        if settings.api_key_was_stripped:
+            log.warning("TACTILE_API_KEY had surrounding whitespace (e.g. a trailing newline); it was removed: "
+                        "clients send the key without it")
         if not settings.api_key_configured:
             log.warning("no TACTILE_API_KEY set: uploads, alias moves and sensor registration are disabled")
         registry.start(seed=lambda: seed_store_if_empty(store, settings.default_model_dir, settings.default_model_name,
@@ -64,12 +77,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.metrics = app_metrics
+    app.state.body_budget = BodyBudget(settings.max_inflight_body_bytes)
     install_error_handlers(app)
+
+    @app.exception_handler(BodyTimeout)
+    async def _body_timeout(request, exc: BodyTimeout):
+        return error_response(408, exc.detail, "body_timeout", headers=exc.headers)
+
     for r in (health.router, oip.router, models.router, sensors.router, calibrations.router, predict.router, stream.router,
               metrics.router):
         app.include_router(r)
-    # Outermost last: metrics + last-resort 500 wrap the door's load shedding, then the body limit, then the routes.
+    # Outermost last. From the outside in: metrics and the last-resort 500; the route match every inner layer goes
+    # by; stream socket limits; the body size limit (a body that can never fit is 413, whatever the load); load
+    # shedding at the door (requests in flight, body bytes in flight); the body timeouts; the Host/Origin
+    # allowlist (after the door's refusals, which depend on no name and show nothing); the routes.
+    app.add_middleware(HostOriginMiddleware, settings=settings)
+    app.add_middleware(BodyTimeoutMiddleware, settings=settings)
+    app.add_middleware(AdmissionMiddleware, settings=settings, metrics=app_metrics, budget=app.state.body_budget)
     app.add_middleware(BodyLimitMiddleware, settings=settings)
-    app.add_middleware(AdmissionMiddleware, settings=settings, metrics=app_metrics)
+    app.add_middleware(WebSocketLimitMiddleware, settings=settings, metrics=app_metrics)
+    app.add_middleware(RouteMatchMiddleware, router=app.router)
     app.add_middleware(MetricsMiddleware, metrics=app_metrics)
     return app

@@ -44,3 +44,11 @@ def check_api_key(request: Request, configured: str | None) -> None:
         )
     if not hmac.compare_digest(key.encode("utf-8"), configured.encode("utf-8")):
         raise ApiError(403, "the API key is not valid", code="forbidden")
+
+
+def key_is_valid(request, configured: str | None) -> bool:
+    """Whether the request carries the configured key (reads that show more to a key holder; never raises)."""
+    if configured is None:
+        return False
+    key = presented_key(request)
+    return key is not None and hmac.compare_digest(key.encode("utf-8"), configured.encode("utf-8"))

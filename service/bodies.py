@@ -57,7 +57,7 @@ async def read_form(request: Request, *, max_files: int, max_fields: int = 16) -
         return await request.form(max_files=max_files, max_fields=max_fields)
     except HTTPException as e:
         detail = str(e.detail)
-        if e.status_code == 413:
+        if e.status_code in (408, 413, 503):  # body timeout, size limit, in-flight budget: the door's own answers
             raise
         if "Too many files" in detail:
             raise ApiError(413, f"too many files in one request: {detail}", code="too_large") from None
@@ -66,11 +66,25 @@ async def read_form(request: Request, *, max_files: int, max_fields: int = 16) -
         raise ApiError(400, f"malformed multipart body: {detail}", code="bad_multipart") from None
 
 
+def _given(form: FormData) -> str:
+    names = sorted({k for k, _ in form.multi_items()})
+    return f"this form has {names}" if names else "this form has no fields"
+
+
+def expect_fields(form: FormData, expected: dict[str, str]) -> None:
+    """422 for a part whose name is not in ``expected`` (name -> what it holds), naming every expected field:
+    a misspelt field would otherwise be ignored and the request fail later, or worse, succeed without it."""
+    unknown = sorted({k for k, _ in form.multi_items()} - set(expected))
+    if unknown:
+        listing = "; ".join(f"{k!r}: {v}" for k, v in expected.items())
+        raise ApiError(422, f"unknown multipart field(s) {unknown}; the fields are {listing}", code="validation_error")
+
+
 def form_text(form: FormData, field: str, *, required: bool = False, limit: int = 1 << 20) -> str | None:
     values = form.getlist(field)
     if not values:
         if required:
-            raise ApiError(422, f"multipart field {field!r} is required", code="validation_error")
+            raise ApiError(422, f"multipart field {field!r} is required ({_given(form)})", code="validation_error")
         return None
     if len(values) > 1:
         raise ApiError(422, f"multipart field {field!r} was given {len(values)} times; give it once", code="validation_error")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from pydantic import ValidationError
@@ -56,11 +57,85 @@ def uvicorn_config(app, settings):
         port=settings.port,
         workers=1,
         log_config=None,
+        http=guarded_protocol(settings),
         # Above our own limit, so a moderately oversized message gets our JSON error before uvicorn's 1009 close.
         ws_max_size=2 * settings.ws_max_message_bytes,
         ws_per_message_deflate=settings.ws_per_message_deflate,
+        timeout_keep_alive=settings.idle_timeout_s,
         timeout_graceful_shutdown=10,
     )
+
+
+def _raw_json_response(status: int, reason: bytes, body: dict, headers: list[bytes] | None = None) -> bytes:
+    payload = json.dumps(body).encode()
+    head = [b"HTTP/1.1 %d %s\r\n" % (status, reason), b"content-type: application/json\r\n",
+            b"content-length: %d\r\n" % len(payload), b"connection: close\r\n", *(headers or []), b"\r\n"]
+    return b"".join(head) + payload
+
+
+def guarded_protocol(settings):
+    """uvicorn's httptools HTTP protocol with what it lacks: a request-head timeout and a connection cap.
+
+    * A connection that has not completed a request head ``header_timeout_s`` after it opened (or after the first
+      byte of a later request on it) gets 408 and is closed. uvicorn only times out idle keep-alive connections,
+      so a client that sends half a request line and then nothing held its socket (and a file descriptor) forever.
+    * A connection that opens while ``settings.connection_limit()`` connections (HTTP and WebSocket) are already
+      open gets 503 with ``Retry-After`` and is closed at once: the process keeps descriptors for the store and
+      the models instead of failing hot reloads and store reads with EMFILE.
+    """
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    header_timeout = settings.header_timeout_s
+    limit = settings.connection_limit()
+    retry = str(settings.retry_after_s).encode()
+    timeout_response = _raw_json_response(408, b"Request Timeout", {
+        "error": f"the request head did not arrive within {header_timeout:g} s (TACTILE_HEADER_TIMEOUT_S)",
+        "status": 408, "code": "header_timeout"})
+    full_response = _raw_json_response(503, b"Service Unavailable", {
+        "error": f"the service has {limit} connections open, its limit (TACTILE_MAX_CONNECTIONS); retry later",
+        "status": 503, "code": "too_many_connections"}, [b"retry-after: " + retry + b"\r\n"])
+
+    class GuardedHttpToolsProtocol(HttpToolsProtocol):
+        _head_timer = None
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            if len(self.connections) > limit:
+                self.logger.warning("connection refused: %d connections open, the limit", len(self.connections) - 1)
+                transport.write(full_response)
+                transport.close()
+                return
+            self._arm_head_timer()
+
+        def connection_lost(self, exc) -> None:
+            self._cancel_head_timer()
+            super().connection_lost(exc)
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            if self._head_timer is None:
+                self._arm_head_timer()
+
+        def on_headers_complete(self) -> None:
+            self._cancel_head_timer()
+            super().on_headers_complete()
+
+        def _arm_head_timer(self) -> None:
+            self._head_timer = self.loop.call_later(header_timeout, self._head_timed_out)
+
+        def _cancel_head_timer(self) -> None:
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _head_timed_out(self) -> None:
+            self._head_timer = None
+            if self.transport.is_closing() or (self.cycle is not None and not self.cycle.response_complete):
+                return
+            self.transport.write(timeout_response)
+            self.transport.close()
+
+    return GuardedHttpToolsProtocol
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ import binascii
 
 from service.errors import ApiError, too_large
 from service.settings import Settings
+from tactile.frames import FrameError, frame_size
 
 
 def check_frame_count(n: int, settings: Settings, what: str = "frames") -> None:
@@ -30,4 +31,28 @@ def decode_base64_frames(items: list, settings: Settings, where: str = "frames")
             out.append(base64.b64decode(item, validate=True))
         except (binascii.Error, ValueError):
             raise ApiError(400, f"{where}[{i}] is not valid base64", code="bad_base64") from None
+    check_frame_pixels(out, settings, where)
     return out
+
+
+def check_frame_pixels(frames: list[bytes], settings: Settings, where: str = "frames") -> None:
+    """Bound what decoding a request will cost, from the PNG/JPEG headers alone (nothing is decoded): 422 for a frame
+    over ``max_frame_pixels``, 413 for a request whose frames together are over ``max_request_pixels``. A frame
+    whose header cannot be read is left to the decoder, which names what is wrong with it."""
+    total = 0
+    for i, data in enumerate(frames):
+        try:
+            width, height = frame_size(data)
+        except FrameError:
+            continue
+        if width > settings.max_frame_side or height > settings.max_frame_side:
+            continue  # the decoder's own side check names it
+        pixels = width * height
+        if pixels > settings.max_frame_pixels:
+            at = f"frame {i}: " if len(frames) > 1 else ""
+            raise ApiError(422, f"{at}frame is {width}x{height} = {pixels} pixels; the limit is "
+                                f"{settings.max_frame_pixels} a frame (TACTILE_MAX_FRAME_PIXELS)", code="bad_frame")
+        total += pixels
+    if total > settings.max_request_pixels:
+        raise too_large(f"the {len(frames)} {where} hold {total} pixels; the limit is {settings.max_request_pixels} a "
+                        "request (TACTILE_MAX_REQUEST_PIXELS): send fewer or smaller frames per request")

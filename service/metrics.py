@@ -11,13 +11,15 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry(auto_describe=True)
         r = self.registry
+        # endpoint: the matched route's template ("unmatched" for none); method: the HTTP method. Per-model counts are
+        # tactile_frames'.
         self.requests = Counter(
-            "tactile_requests", "HTTP requests and WebSocket frames answered", ["endpoint", "model", "status"], registry=r
+            "tactile_requests", "HTTP requests and WebSocket frames answered", ["endpoint", "method", "status"], registry=r
         )
         self.latency = Histogram(
             "tactile_request_latency_seconds",
             "Time from request (or WebSocket frame) received to answer ready",
-            ["endpoint", "model"],
+            ["endpoint", "method"],
             buckets=_LATENCY_BUCKETS,
             registry=r,
         )
@@ -47,3 +49,7 @@ class Metrics:
         )
         self.reloads = Counter("tactile_reloads", "Registry reloads that swapped in a new set of models", registry=r)
         self.ws_connections = Gauge("tactile_ws_connections", "Open streaming sockets", registry=r)
+        self.refused = Counter(
+            "tactile_refused_connections", "Stream sockets refused at a connection limit (ws_total, ws_per_client)",
+            ["limit"], registry=r,
+        )

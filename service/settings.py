@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import Field, PrivateAttr, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MiB = 1024 * 1024
@@ -34,6 +34,7 @@ def default_store_dir() -> Path:
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TACTILE_", extra="ignore", frozen=True)
+    _api_key_stripped: bool = PrivateAttr(False)
 
     # Where the model store lives (TACTILE_STORE).
     store: Path = Field(default_factory=default_store_dir)
@@ -77,6 +78,52 @@ class Settings(BaseSettings):
     # 64 is 8x the closed-loop clients that saturate the 2-core box, so ordinary load never meets it, while a
     # flood's extra requests cost the event loop only their headers.
     max_inflight_requests: int = Field(64, ge=1)
+    # Bytes of inference request bodies being received or decoded at once, over the whole process (from each
+    # request's Content-Length, or counted as a chunked body arrives). Beyond it a new inference request gets 503
+    # overloaded with Retry-After before its body is read. 256 MiB is 32 full 8 MiB frames, or 4x the largest
+    # single body: ordinary clients (a 64-frame batch of camera PNGs is ~20 MB) never meet it, while twelve hand
+    # sockets' worth of 8 MiB frames (which took RSS from 0.79 to 2.08 GiB on 83b99ae) cannot all be held at once.
+    max_inflight_body_bytes: int = Field(256 * MiB, ge=MiB)
+    # Decoded pixels per frame and per request, checked from the PNG/JPEG header before anything is decoded.
+    # Decoding costs ~3 ns of CPU a pixel on the 2-core box (64 x 4096^2 black PNGs: 3.1 s, and a 60 Hz stream
+    # beside them dropped 61 % of its frames). 4 MP per frame is twice a 1080p camera; 32 MP per request is 64
+    # frames at half a megapixel (~0.1 s of decoding), and 100 VGA TacTip frames.
+    max_frame_pixels: int = Field(4 * 1024 * 1024, ge=64)
+    max_request_pixels: int = Field(32 * 1024 * 1024, ge=64)
+
+    # Connection timeouts (uvicorn runs the HTTP protocol; see service/cli.py). A connection that has not sent a
+    # complete request head this long after it opened (or after its previous response) is answered 408 and closed:
+    # 10 s is far beyond any real client on a LAN, and bounds what a slowloris holds.
+    header_timeout_s: float = Field(10.0, gt=0)
+    # The longest wait for the next piece of a request body; beyond it the request is answered 408 and its
+    # admission slot is freed. A real client sends its body right after the headers.
+    body_timeout_s: float = Field(10.0, gt=0)
+    # Below this average rate (after the first body_timeout_s, which is free) a body is answered 408 too, so a
+    # client trickling a byte every few seconds cannot hold a slot. 32 KiB/s is 1/30 of a 1 Mbit/s link.
+    body_min_rate_bytes_s: float = Field(32 * 1024.0, ge=0)
+    # An idle keep-alive connection is closed after this many seconds (uvicorn's timeout_keep_alive, same default).
+    idle_timeout_s: float = Field(5.0, gt=0)
+    # Open connections (HTTP and WebSocket) at once; a connection beyond is answered 503 and closed at once, before
+    # the process runs out of file descriptors. Unset: the process's RLIMIT_NOFILE minus fd_reserve, so store
+    # reads, hot reloads and model loads always find a descriptor (at `ulimit -n 1024`: 896 connections).
+    max_connections: int | None = Field(None, ge=1)
+    # File descriptors kept for the store, the model files, logs and the calibration worker. 128 is several times
+    # what a hot reload of a model with a dozen sensors opens at once.
+    fd_reserve: int = Field(128, ge=16)
+    # Open stream sockets (WebSocket), in all and per client address; a socket beyond is accepted and closed at once
+    # with 1013 (try again later) and a reason saying which limit. A five-fingertip hand uses one socket (or five);
+    # 64 per address leaves a lab's rigs room, 256 in all keeps the event loop's per-socket work bounded.
+    ws_max_connections: int = Field(256, ge=1)
+    ws_max_connections_per_client: int = Field(64, ge=1)
+
+    # DNS rebinding: the Host names served (any port), and the Origin hosts a WebSocket may come from (no Origin is
+    # always allowed: non-browser clients send none). Unset: a connection that arrives on a loopback address
+    # (127.0.0.0/8, ::1; always so for the default 127.0.0.1 bind) is served only under a loopback name (localhost,
+    # 127.0.0.1, [::1]) and streams only from a loopback Origin, because a web page whose name resolves to 127.0.0.1
+    # must not reach the service through a browser on the same machine; other connections: any. "*" allows any.
+    allowed_hosts: tuple[str, ...] | None = None
+    allowed_origins: tuple[str, ...] | None = None
+
     # Seconds a client is told to wait (Retry-After) when a queue is full or a model is still loading.
     retry_after_s: int = Field(1, ge=1)
     # Threads for decoding and preprocessing frames (off the event loop).
@@ -131,9 +178,26 @@ class Settings(BaseSettings):
     @classmethod
     def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
         # compose files pass TACTILE_API_KEY="" when the operator set nothing: that means "no key", not "the empty key".
-        if v is not None and not v.get_secret_value().strip():
+        if v is None or not v.get_secret_value().strip():
             return None
-        return v
+        # A key read from a file or a heredoc often ends in a newline, which no client sends (and an HTTP header
+        # cannot carry), so it could never match: surrounding whitespace is not part of the key.
+        return SecretStr(v.get_secret_value().strip())
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _note_stripped_key(cls, data, handler):
+        raw = data.get("api_key") if isinstance(data, dict) else None
+        if isinstance(raw, SecretStr):
+            raw = raw.get_secret_value()
+        out = handler(data)
+        out._api_key_stripped = isinstance(raw, str) and bool(raw.strip()) and raw != raw.strip()
+        return out
+
+    @property
+    def api_key_was_stripped(self) -> bool:
+        """The key as given had surrounding whitespace, which was removed (start-up warns)."""
+        return self._api_key_stripped
 
     @model_validator(mode="after")
     def _limits_consistent(self) -> "Settings":
@@ -147,3 +211,18 @@ class Settings(BaseSettings):
     @property
     def api_key_configured(self) -> bool:
         return self.api_key is not None
+
+    def connection_limit(self) -> int:
+        """Open connections at once: ``max_connections``, else RLIMIT_NOFILE minus ``fd_reserve`` (at least 16)."""
+        if self.max_connections is not None:
+            return self.max_connections
+        try:
+            import resource
+
+            soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+        except (ImportError, OSError, ValueError):
+            soft = 1024
+        if soft == resource.RLIM_INFINITY or soft <= 0:
+            soft = 65536
+        return max(16, soft - self.fd_reserve)
+

@@ -69,8 +69,21 @@ def frame_dimensions(data: bytes) -> tuple[int, int, int]:
     raise FrameError("frame is neither PNG nor JPEG")
 
 
-def decode_frame(data: bytes, max_side: int = DEFAULT_MAX_SIDE, max_bytes: int = DEFAULT_MAX_BYTES) -> np.ndarray:
-    """PNG/JPEG bytes -> uint8 array, grey ``(H, W)`` or colour ``(H, W, 3)`` in BGR order."""
+def frame_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from the header alone (:class:`FrameError` if it cannot be read)."""
+    if not data:
+        raise FrameError("frame is empty (0 bytes)")
+    width, height, _ = frame_dimensions(bytes(data[:65536]))
+    return width, height
+
+
+def decode_frame(
+    data: bytes, max_side: int = DEFAULT_MAX_SIDE, max_bytes: int = DEFAULT_MAX_BYTES, max_pixels: int | None = None
+) -> np.ndarray:
+    """PNG/JPEG bytes -> uint8 array, grey ``(H, W)`` or colour ``(H, W, 3)`` in BGR order.
+
+    ``max_pixels`` bounds width x height (checked from the header, like ``max_side``): decoding costs time in
+    proportion to the area, so a frame of many pixels is refused before it costs any."""
     if not data:
         raise FrameError("frame is empty (0 bytes)")
     if len(data) > max_bytes:
@@ -80,6 +93,8 @@ def decode_frame(data: bytes, max_side: int = DEFAULT_MAX_SIDE, max_bytes: int =
         raise FrameError(f"frame header claims {width}x{height} pixels")
     if width > max_side or height > max_side:
         raise FrameError(f"frame is {width}x{height} pixels; the limit is {max_side} per side")
+    if max_pixels is not None and width * height > max_pixels:
+        raise FrameError(f"frame is {width}x{height} = {width * height} pixels; the limit is {max_pixels}")
     if depth != 8:
         raise FrameError(f"frame has {depth}-bit samples; only 8-bit frames are supported")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
