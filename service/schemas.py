@@ -25,6 +25,42 @@ ERRORS = {
 }
 AUTH_ERRORS = {401: {"model": ErrorResponse}, 403: {"model": ErrorResponse}}
 
+# ---------------------------------------------------------------------------------------------------- redaction
+# What a reader without the API key does not see (docs/service.md, "What a public read shows"): the training
+# machine's data paths and file hashes (provenance.data[].path, .sha256), the code commit (provenance.code_version),
+# the per-epoch training history (training.history) and absolute store paths in error messages.
+
+PROVENANCE_PRIVATE = ("code_version",)
+PROVENANCE_DATA_PRIVATE = ("path", "sha256")
+TRAINING_PRIVATE = ("history",)
+
+
+def public_provenance(provenance: dict) -> dict:
+    out = {k: v for k, v in provenance.items() if k not in PROVENANCE_PRIVATE}
+    if isinstance(out.get("data"), list):
+        out["data"] = [{k: v for k, v in d.items() if k not in PROVENANCE_DATA_PRIVATE} if isinstance(d, dict) else d
+                       for d in out["data"]]
+    return out
+
+
+def public_training(training: dict) -> dict:
+    out = {k: v for k, v in training.items() if k not in TRAINING_PRIVATE}
+    if isinstance(training.get("history"), list):
+        out["history_epochs"] = len(training["history"])
+    return out
+
+
+def scrub_paths(text: str | None, *roots) -> str | None:
+    """``text`` with each of ``roots`` (absolute folders, e.g. the store's) written as ``<store>``."""
+    if not text:
+        return text
+    for root in roots:
+        for form in {str(root), str(getattr(root, "resolve", lambda: root)())}:
+            if form and form != "/":
+                text = text.replace(form, "<store>")
+    return text
+
+
 # ---------------------------------------------------------------------------------------------------- health
 
 
@@ -165,6 +201,9 @@ class ModelDetail(ModelSummary):
     metrics: dict[str, Any]
     provenance: dict[str, Any]
     training: dict[str, Any]
+    redacted: bool = Field(
+        False, description="provenance and training without data paths, hashes, code commit and history (no API key)"
+    )
 
 
 class PublishResponse(BaseModel):
@@ -200,7 +239,13 @@ class SensorCreate(BaseModel):
     reference_frame: str | None = Field(
         None, description="base64 PNG/JPEG frame of the fingertip touching nothing: stored processed, the basis of the contact flag"
     )
-    replace: bool = Field(False, description="replace an existing sensor with this id instead of refusing (409)")
+    replace: bool = Field(
+        False,
+        description="replace an existing sensor with this id instead of refusing (409). The new model binding and "
+        "every field this request gives replace the old; notes, preprocess_overrides and the reference frame it does "
+        "not give are kept, and the old binding becomes previous_model (POST .../rollback undoes the replace). The "
+        "answer's 'kept' lists what was kept",
+    )
 
 
 class ShiftScore(BaseModel):
@@ -226,6 +271,10 @@ class SensorInfo(BaseModel):
 class SensorCreated(SensorInfo):
     shift: ShiftScore | None = Field(None, description="Distribution shift of the sample frames vs the training data")
     shift_error: str | None = None
+    replaced: bool = Field(False, description="An existing sensor with this id was replaced")
+    kept: list[str] | None = Field(
+        None, description="With replaced: the fields kept from the existing record (those this request did not give)"
+    )
 
 
 # ---------------------------------------------------------------------------------------------------- predict

@@ -20,6 +20,7 @@ from service.bodies import read_form
 from service.calibration import JobConflict, QueueFull
 from service.errors import ApiError, store_error, unavailable
 from service.deps import ApiKeyDep, RegistryDep, SettingsDep, StoreDep
+from service.routers.models import scrubbed
 from service.schemas import AUTH_ERRORS, ERRORS
 
 router = APIRouter(tags=["calibrations"])
@@ -55,7 +56,8 @@ async def _store_call(fn, *args):
     try:
         return await asyncio.to_thread(fn, *args)
     except StoreError as e:
-        raise store_error(e) from None
+        # The store is the bound method's, or (calibration_parent(store, ...)) the first argument.
+        raise scrubbed(store_error(e), getattr(fn, "__self__", None) or (args[0] if args else None)) from None
 
 
 _MULTIPART = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
@@ -157,7 +159,7 @@ async def _get(manager, job_id: str) -> dict:
     try:
         return await asyncio.to_thread(manager.jobs.get, job_id)
     except StoreError as e:
-        raise store_error(e) from None
+        raise scrubbed(store_error(e), getattr(manager, "store", None)) from None
 
 
 @router.get("/v1/calibrations/{job_id}", response_model=CalibrationJob, responses=ERRORS)

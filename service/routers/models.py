@@ -13,7 +13,8 @@ from fastapi import APIRouter, Request
 from starlette.datastructures import UploadFile
 
 from model_store import StoreError
-from service.bodies import form_text, json_body_doc, read_form, read_json
+from service.auth import key_is_valid
+from service.bodies import expect_fields, form_text, json_body_doc, read_form, read_json
 from service.deps import ApiKeyDep, RegistryDep, SettingsDep, StoreDep
 from service.errors import ApiError, store_error
 from service.registry import Registry
@@ -26,6 +27,9 @@ from service.schemas import (
     ModelSummary,
     PublishResponse,
     TargetInfo,
+    public_provenance,
+    public_training,
+    scrub_paths,
 )
 from tactile.targets import target as target_def
 
@@ -34,11 +38,30 @@ router = APIRouter(tags=["models"])
 MAX_MANIFEST_BYTES = 16 * 1024 * 1024
 
 
-async def _store_call(fn, *args, upload: bool = False, **kwargs):
+async def _store_call(fn, *args, upload: bool = False, root=None, **kwargs):
     try:
         return await asyncio.to_thread(fn, *args, **kwargs)
     except StoreError as e:
-        raise store_error(e, upload=upload) from None
+        raise scrubbed(store_error(e, upload=upload), root if root is not None else getattr(fn, "__self__", None)) from None
+
+
+def scrubbed(err: ApiError, store) -> ApiError:
+    """``err`` without the store's absolute path in its message (``store``: the ModelStore, or None)."""
+    root = getattr(store, "root", None)
+    if root is not None:
+        err.message = scrub_paths(err.message, root)
+        err.args = (err.message,)
+    return err
+
+
+def _authorized(request: Request, settings) -> bool:
+    return key_is_valid(request, settings.api_key.get_secret_value() if settings.api_key is not None else None)
+
+
+def _public_error(error: dict | None, store) -> dict | None:
+    if not error:
+        return error
+    return {**error, "message": scrub_paths(error.get("message"), store.root)}
 
 
 def _summary(store, registry: Registry, name: str) -> dict[str, Any]:
@@ -57,12 +80,12 @@ def _summary(store, registry: Registry, name: str) -> dict[str, Any]:
         "default_version": default_version,
         "status": state["status"],
         "loaded": state["loaded"],
-        "last_error": state["last_error"],
+        "last_error": _public_error(state["last_error"], store),
         "_versions": versions,
     }
 
 
-def _describe_checkpoint(manifest: dict) -> dict[str, Any]:
+def _describe_checkpoint(manifest: dict, authorized: bool = True) -> dict[str, Any]:
     ckpt = manifest.get("checkpoint") if isinstance(manifest.get("checkpoint"), dict) else {}
     targets_section = ckpt.get("targets") or {}
     ranges = targets_section.get("ranges") or {}
@@ -80,8 +103,9 @@ def _describe_checkpoint(manifest: dict) -> dict[str, Any]:
         "targets": targets,
         "preprocess": ckpt.get("preprocess") or {},
         "metrics": ckpt.get("metrics") or {},
-        "provenance": ckpt.get("provenance") or {},
-        "training": ckpt.get("training") or {},
+        "provenance": (ckpt.get("provenance") or {}) if authorized else public_provenance(ckpt.get("provenance") or {}),
+        "training": (ckpt.get("training") or {}) if authorized else public_training(ckpt.get("training") or {}),
+        "redacted": not authorized,
     }
 
 
@@ -100,23 +124,28 @@ async def list_models(store: StoreDep, registry: RegistryDep):
             out.append(s)
         return out
 
-    return await _store_call(collect)
+    return await _store_call(collect, root=store)
 
 
 @router.get("/v1/models/{name}", response_model=ModelDetail, responses=ERRORS)
-async def get_model(name: str, store: StoreDep, registry: RegistryDep, version: str | None = None):
+async def get_model(name: str, request: Request, store: StoreDep, registry: RegistryDep, settings: SettingsDep,
+                    version: str | None = None):
     """Versions, aliases, architecture, targets with units, metrics and provenance (of ``version``, default: the
-    version the bare name resolves to), the loaded versions, status and the last load error."""
-    s = await _store_call(_summary, store, registry, name)
+    version the bare name resolves to), the loaded versions, status and the last load error. Without the API key,
+    the provenance's data paths, file hashes and code commit and the training history are left out
+    (``redacted: true``; docs/service.md)."""
+    s = await _store_call(_summary, store, registry, name, root=store)
     versions = s.pop("_versions")
     chosen = version or s["default_version"] or (s["versions"][-1] if s["versions"] else None)
     info = next((v for v in versions if v.version == chosen), None)
     if info is None:
+        if chosen is None:
+            raise ApiError(404, f"model {name!r} has no versions", code="not_found")
         raise ApiError(404, f"model {name!r} has no version {chosen!r}")
     s["version_details"] = [
         {"version": v.version, "created": v.created, "parent": v.parent, "aliases": v.aliases, "files": v.files} for v in versions
     ]
-    s.update(_describe_checkpoint(info.manifest))
+    s.update(_describe_checkpoint(info.manifest, authorized=_authorized(request, settings)))
     return s
 
 
@@ -141,6 +170,14 @@ _UPLOAD_DOC = {
 }
 
 
+_UPLOAD_FIELDS = {
+    "file": "model.safetensors (a file)",
+    "manifest": "manifest.json (a file or text)",
+    "aliases": "comma-separated aliases (text; default latest)",
+    "parent": "the version it was fine-tuned from (text)",
+}
+
+
 @router.post(
     "/v1/models/{name}/versions",
     status_code=201,
@@ -157,6 +194,7 @@ async def upload_version(name: str, request: Request, _: ApiKeyDep, store: Store
         raise ApiError(415, "upload a checkpoint as multipart/form-data with fields 'file' and 'manifest'", code="unsupported_media_type")
     form = await read_form(request, max_files=2, max_fields=8)
     try:
+        expect_fields(form, _UPLOAD_FIELDS)
         weights = form.getlist("file")
         if len(weights) != 1 or not isinstance(weights[0], UploadFile):
             raise ApiError(422, "multipart field 'file' (model.safetensors) is required, once, as a file", code="validation_error")

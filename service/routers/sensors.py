@@ -6,17 +6,27 @@ import asyncio
 import base64
 import json
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from pydantic import ValidationError
 
 from model_store import SensorRecord, StoreError
-from model_store.errors import NotFoundError
-from service.bodies import content_kind, form_files, form_text, json_body_doc, read_form, read_json, validation_error
-from service.codec import decode_base64_frames
+from model_store.errors import ConflictError, NotFoundError
+from service.bodies import (
+    content_kind,
+    expect_fields,
+    form_files,
+    form_text,
+    json_body_doc,
+    read_form,
+    read_json,
+    validation_error,
+)
+from service.codec import check_frame_pixels, decode_base64_frames
+from service.routers.models import scrubbed
 from service.deps import ApiKeyDep, InferenceDep, RegistryDep, SettingsDep, StoreDep
 from service.errors import ApiError, frame_error, store_error
 from service.registry import Registry, SensorState
-from service.schemas import AUTH_ERRORS, ERRORS, SensorCreate, SensorCreated, SensorInfo, ShiftScore
+from service.schemas import AUTH_ERRORS, ERRORS, SensorCreate, SensorCreated, SensorInfo, ShiftScore, scrub_paths
 from tactile.checkpoint import CheckpointError
 from tactile.frames import FrameError, encode_png
 from tactile.preprocess import OverrideError, validate_overrides
@@ -24,7 +34,7 @@ from tactile.preprocess import OverrideError, validate_overrides
 router = APIRouter(tags=["sensors"])
 
 
-def _info(record: SensorRecord, state: SensorState | None) -> SensorInfo:
+def _info(record: SensorRecord, state: SensorState | None, store=None) -> SensorInfo:
     if state is None or state.ref != record.model:
         # In the store but not yet seen by the registry (registered a moment ago): the next reload loads it.
         status, version, wanted, error = "loading", None, None, None
@@ -39,7 +49,7 @@ def _info(record: SensorRecord, state: SensorState | None) -> SensorInfo:
         version=version,
         wanted_version=wanted,
         status=status,
-        error=error,
+        error=scrub_paths(error, store.root) if store is not None else error,
         preprocess_overrides=record.preprocess_overrides,
         notes=record.notes,
         created=record.created,
@@ -51,20 +61,43 @@ async def _store_call(fn, *args, **kwargs):
     try:
         return await asyncio.to_thread(fn, *args, **kwargs)
     except StoreError as e:
-        raise store_error(e) from None
+        raise scrubbed(store_error(e), getattr(fn, "__self__", None)) from None
+
+
+# GET /v1/sensors pages: a default a page of which is a few tens of KB, and a maximum that keeps one answer under
+# ~200 KB and ~0.1 s at 10,000 sensors (the whole list was 1.85 MB in 1.5 s, read from every record file).
+LIST_DEFAULT_LIMIT = 100
+LIST_MAX_LIMIT = 1000
 
 
 @router.get("/v1/sensors", response_model=list[SensorInfo])
-async def list_sensors(store: StoreDep, registry: RegistryDep):
-    records = await _store_call(store.list_sensors)
-    snap = registry.snapshot
-    return [_info(r, snap.sensors.get(r.id)) for r in records]
+async def list_sensors(
+    request: Request,
+    response: Response,
+    store: StoreDep,
+    registry: RegistryDep,
+    limit: int = Query(LIST_DEFAULT_LIMIT, ge=1, le=LIST_MAX_LIMIT, description="sensors per page"),
+    offset: int = Query(0, ge=0, description="sensors to skip (by id order)"),
+):
+    """The sensors the service serves, by id, a page at a time (from the service's loaded table, in memory). The
+    body is the page, a list; ``X-Total-Count`` is the number of sensors, and while more follow ``Link`` names the
+    next page (``rel="next"``) and ``X-Next-Offset`` its offset. A sensor registered a moment ago appears after the
+    next reload (immediate after a registration through the API); ``GET /v1/sensors/{id}`` reads the store."""
+    states = registry.snapshot.sensors
+    ids = sorted(states)
+    page = ids[offset : offset + limit]
+    response.headers["X-Total-Count"] = str(len(ids))
+    if offset + limit < len(ids):
+        nxt = offset + limit
+        response.headers["X-Next-Offset"] = str(nxt)
+        response.headers["Link"] = f'<{request.url.path}?limit={limit}&offset={nxt}>; rel="next"'
+    return [_info(states[i].record, states[i], store) for i in page]
 
 
 @router.get("/v1/sensors/{sensor_id}", response_model=SensorInfo, responses=ERRORS)
 async def get_sensor(sensor_id: str, store: StoreDep, registry: RegistryDep):
     record = await _store_call(store.get_sensor, sensor_id)
-    return _info(record, registry.snapshot.sensors.get(sensor_id))
+    return _info(record, registry.snapshot.sensors.get(sensor_id), store)
 
 
 _SENSOR_MULTIPART = {
@@ -76,7 +109,8 @@ _SENSOR_MULTIPART = {
         "preprocess_overrides": {"type": "string", "description": "JSON object"},
         "notes": {"type": "string"},
         "replace": {"type": "boolean"},
-        "frames": {"type": "array", "items": {"type": "string", "format": "binary"}},
+        "sample_frames": {"type": "array", "items": {"type": "string", "format": "binary"},
+                          "description": "PNG/JPEG frames for a distribution-shift score ('frames' is taken too)"},
         "reference_frame": {"type": "string", "format": "binary", "description": "the fingertip touching nothing"},
     },
 }
@@ -95,6 +129,7 @@ async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[
         return body, decode_base64_frames(samples, settings, where="sample_frames"), reference
     form = await read_form(request, max_files=settings.max_sample_frames + 1, max_fields=16)
     try:
+        expect_fields(form, _SENSOR_FIELDS)
         overrides_text = form_text(form, "preprocess_overrides")
         try:
             overrides = json.loads(overrides_text) if overrides_text else {}
@@ -103,15 +138,20 @@ async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[
         fields = {
             "id": form_text(form, "id", required=True),
             "model": form_text(form, "model", required=True),
-            "preprocess_overrides": overrides,
-            "notes": form_text(form, "notes") or "",
             "replace": (form_text(form, "replace") or "false").lower() in ("1", "true", "yes"),
         }
+        # Only what the form gives counts as given (a replace keeps the rest from the existing record).
+        if overrides_text is not None:
+            fields["preprocess_overrides"] = overrides
+        notes = form_text(form, "notes")
+        if notes is not None:
+            fields["notes"] = notes
         try:
             body = SensorCreate.model_validate(fields)
         except ValidationError as e:
             raise validation_error(e) from None
-        frames = await form_files(form, "frames", settings.max_frame_bytes)
+        frames = await form_files(form, "sample_frames", settings.max_frame_bytes)
+        frames += await form_files(form, "frames", settings.max_frame_bytes)
         references = await form_files(form, "reference_frame", settings.max_frame_bytes)
         if len(references) > 1:
             raise ApiError(422, f"{len(references)} reference_frame parts; send one", code="validation_error")
@@ -135,17 +175,38 @@ async def register_sensor(
     """Register a fingertip bound to a model reference. With sample frames, the answer carries a
     distribution-shift score of those frames against the model's training data."""
     body, frames, reference = await _parse_create(request, settings)
-    if not body.replace:
-        try:
-            await asyncio.to_thread(store.get_sensor, body.id)
-        except NotFoundError:
-            pass
-        except StoreError as e:
-            raise store_error(e) from None
-        else:
-            raise ApiError(409, f"sensor {body.id!r} exists; DELETE it first or send \"replace\": true", code="conflict")
+    check_frame_pixels(frames + ([reference] if reference is not None else []), settings)
+    existing = None
+    try:
+        existing = await asyncio.to_thread(store.get_sensor, body.id)
+    except NotFoundError:
+        pass
+    except StoreError as e:
+        raise scrubbed(store_error(e), store) from None
+    if existing is not None and not body.replace:
+        raise _exists(body.id)
+    # A replace re-binds the sensor and takes what the request gives; what it does not give (notes,
+    # preprocess_overrides, the reference frame) is kept, and the old binding becomes previous_model (a rollback
+    # undoes the replace). The answer's "kept" lists what was kept.
+    given = body.model_fields_set
+    overrides = body.preprocess_overrides
+    notes = body.notes
+    kept: list[str] = []
+    previous_model = None
+    if existing is not None:
+        if "preprocess_overrides" not in given and existing.preprocess_overrides:
+            overrides = existing.preprocess_overrides
+            kept.append("preprocess_overrides")
+        if "notes" not in given and existing.notes:
+            notes = existing.notes
+            kept.append("notes")
+        if reference is None and existing.reference_frame:
+            kept.append("reference_frame")
+        previous_model = existing.model if existing.model != body.model else existing.previous_model
+        if previous_model:
+            kept.append("previous_model")
     info = await _store_call(store.resolve, body.model)
-    _check_overrides(info.checkpoint.get("preprocess") or {}, body.preprocess_overrides)
+    _check_overrides(info.checkpoint.get("preprocess") or {}, overrides)
     shift = None
     shift_error = None
     reference_text = None
@@ -153,13 +214,13 @@ async def register_sensor(
     if reference is not None:
         # Stored processed, exactly as the model's input is made for this sensor: the contact flag compares the two.
         try:
-            processed = await inference.prepare_frames(predictor, body.preprocess_overrides or None, [reference])
+            processed = await inference.prepare_frames(predictor, overrides or None, [reference])
         except ApiError as e:
             raise ApiError(e.status, f"reference_frame: {e.message}", code=e.code, headers=e.headers) from None
         reference_text = base64.b64encode(encode_png(processed[0])).decode("ascii")
     if frames:
         try:
-            processed = await inference.prepare_frames(predictor, body.preprocess_overrides or None, frames)
+            processed = await inference.prepare_frames(predictor, overrides or None, frames)
         except ApiError:
             raise
         except FrameError as e:
@@ -172,13 +233,40 @@ async def register_sensor(
             shift = ShiftScore(
                 score=float(result["score"]), level=str(result["level"]), details=result.get("details") or {}, frames=len(frames)
             )
-    record = SensorRecord(id=body.id, model=body.model, preprocess_overrides=body.preprocess_overrides, notes=body.notes,
-                          reference_frame=reference_text)
-    record = await _store_call(store.put_sensor, record)
+    if reference_text is None and existing is not None:
+        reference_text = existing.reference_frame
+    record = SensorRecord(id=body.id, model=body.model, preprocess_overrides=overrides, notes=notes,
+                          reference_frame=reference_text, previous_model=previous_model,
+                          **({"created": existing.created} if existing is not None else {}))
+    try:
+        # replace=False: created only if no sensor has this id, checked under the store's lock (two registrations
+        # of one id cannot both succeed).
+        record = await asyncio.to_thread(store.put_sensor, record, replace=existing is not None)
+    except ConflictError:
+        raise _exists(body.id) from None
+    except StoreError as e:
+        raise scrubbed(store_error(e), store) from None
     registry.poke()
     out = _info(record, None).model_dump()
     out["wanted_version"] = info.version
-    return SensorCreated(**out, shift=shift, shift_error=shift_error)
+    return SensorCreated(**out, shift=shift, shift_error=shift_error, replaced=existing is not None,
+                         kept=kept if existing is not None else None)
+
+
+def _exists(sensor_id: str) -> ApiError:
+    return ApiError(409, f"sensor {sensor_id!r} exists; DELETE it first or send \"replace\": true", code="conflict")
+
+
+_SENSOR_FIELDS = {
+    "id": "the sensor id (text)",
+    "model": "name, name:alias or name:version (text)",
+    "preprocess_overrides": "a JSON object (text)",
+    "notes": "text",
+    "replace": "true/false",
+    "sample_frames": "PNG/JPEG files for a distribution-shift score ('frames' is taken too)",
+    "frames": "same as sample_frames",
+    "reference_frame": "one PNG/JPEG file of the fingertip touching nothing",
+}
 
 
 def _check_overrides(checkpoint_preprocess: dict, overrides: dict) -> None:
@@ -194,7 +282,7 @@ async def _predictor(registry: Registry, name: str, version: str):
     try:
         return await registry.predictor_for(name, version)
     except StoreError as e:
-        raise store_error(e) from None
+        raise scrubbed(store_error(e), registry.store) from None
 
 
 @router.delete("/v1/sensors/{sensor_id}", status_code=204, responses={**ERRORS, **AUTH_ERRORS})
