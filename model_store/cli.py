@@ -17,7 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from model_store.errors import StoreError
+from model_store.errors import NotFoundError, StoreError
 from model_store.store import (
     ENV_ROOT,
     default_root,
@@ -114,8 +114,11 @@ def list_cmd(store: StoreOpt = None, as_json: JsonOpt = False) -> None:
         s = _open(store)
         models = []
         for name in s.list_models():
-            models.append({"name": name, "aliases": s.aliases(name),
-                           "versions": [_version_row(v) for v in s.versions(name)]})
+            try:
+                models.append({"name": name, "aliases": s.aliases(name),
+                               "versions": [_version_row(v) for v in s.versions(name)]})
+            except NotFoundError:
+                continue  # its last version was removed while listing
         if as_json:
             _emit(models)
             return
