@@ -1180,6 +1180,7 @@ class ModelStore:
         parent: str | None = None,
         aliases: Iterable[str] = ("latest",),
         validate: Callable[[Path, dict[str, Any]], None] | None = None,
+        bind: Callable[[str], SensorRecord] | None = None,
     ) -> VersionInfo:
         """Publish a new immutable version of ``name`` atomically and point ``aliases`` at it.
 
@@ -1187,6 +1188,10 @@ class ModelStore:
         ``checkpoint`` section). ``validate(tmp_weights_path, manifest)`` may raise to refuse the checkpoint; it runs
         on the store's private copy before the version becomes visible. ``parent`` is a version number of the same
         model or any reference in the store, recorded as ``name:version``.
+
+        ``bind(ref)``: the sensor record to save in the same change, given the new version's ``name:version`` (a
+        calibration binds its sensor to the adapter it publishes): the version and the binding are made together or,
+        on any failure, neither.
         """
         check_name(name, "model name")
         aliases = tuple(check_alias(a) for a in aliases)
@@ -1251,6 +1256,14 @@ class ModelStore:
                     current.update({a: version for a in aliases})
                     change.write(model_dir / ALIASES_FILE, _dumps(dict(sorted(current.items()))))
                 change.mark("aliased")
+                if bind is not None:
+                    record = bind(f"{name}:{version}")
+                    if not isinstance(record, SensorRecord):
+                        record = SensorRecord.model_validate(record)
+                    self._check_sensor(record)
+                    if record.model != f"{name}:{version}":
+                        self._resolve_number(record.model)
+                    change.write(self._sensor_path(record.id), _dumps(record.model_dump(mode="json")))
                 change.bump_generation()
                 change.apply()
         except BaseException:
@@ -1341,13 +1354,8 @@ class ModelStore:
     def _sensor_path(self, sensor_id: str) -> Path:
         return self._sensors / f"{check_name(sensor_id, 'sensor id')}.json"
 
-    def put_sensor(self, record: SensorRecord, *, replace: bool = True) -> SensorRecord:
-        """Create or replace a sensor record; its model reference must resolve now. ``replace=False``: create only,
-        :class:`ConflictError` if the sensor exists (checked under the writers' lock, so two creators cannot both
-        succeed)."""
-        if not isinstance(record, SensorRecord):
-            record = SensorRecord.model_validate(record)
-        path = self._sensor_path(record.id)
+    def _check_sensor(self, record: SensorRecord) -> None:
+        self._sensor_path(record.id)
         parse_ref(record.model)
         if record.preprocess_overrides:
             from tactile.preprocess import OverrideError, validate_overrides  # imported lazily (pulls in OpenCV)
@@ -1356,6 +1364,15 @@ class ModelStore:
                 validate_overrides(record.preprocess_overrides)
             except OverrideError as exc:
                 raise InvalidReferenceError(f"sensor {record.id!r}: {exc}") from None
+
+    def put_sensor(self, record: SensorRecord, *, replace: bool = True) -> SensorRecord:
+        """Create or replace a sensor record; its model reference must resolve now. ``replace=False``: create only,
+        :class:`ConflictError` if the sensor exists (checked under the writers' lock, so two creators cannot both
+        succeed)."""
+        if not isinstance(record, SensorRecord):
+            record = SensorRecord.model_validate(record)
+        path = self._sensor_path(record.id)
+        self._check_sensor(record)
         with self._change(f"saving sensor {record.id!r}") as change:
             if not replace and os.path.lexists(path):
                 raise ConflictError(f"sensor {record.id!r} exists; delete it first or replace it")

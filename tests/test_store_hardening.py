@@ -26,6 +26,7 @@ import model_store.store as store_mod
 from model_store import (
     ConflictError,
     IntegrityError,
+    InvalidReferenceError,
     ModelStore,
     NotFoundError,
     SensorRecord,
@@ -111,6 +112,10 @@ OPS = {
     "publish": lambda s: s.publish("m", weights(7), MANIFEST, aliases=("latest", "production")),
     "publish (new model)": lambda s: s.publish("n", weights(8), MANIFEST, aliases=("latest",)),
     "remove --force": lambda s: s.remove("m", "1", force=True),
+    # A calibration's adapter and its sensor's new binding, in one change.
+    "publish + bind sensor": lambda s: s.publish(
+        "cal-tip_a", weights(9), MANIFEST, parent="m:1", aliases=("latest",),
+        bind=lambda ref: SensorRecord(**{**s.get_sensor("tip_a").model_dump(), "model": ref, "previous_model": "m:production"})),
 }
 
 
@@ -147,6 +152,18 @@ def test_every_mutation_is_all_or_nothing_when_the_disk_fills_at_any_write(store
             monkeypatch.setattr(store_mod, "os", real_os)
         k += 1
     assert failures >= 3, f"{op}: only {failures} write points were hit"
+
+
+def test_publish_with_bind_makes_the_version_and_the_binding_together(store):
+    info = store.publish("cal-tip_a", weights(9), MANIFEST, parent="m:1",
+                         bind=lambda ref: SensorRecord(id="tip_a", model=ref, notes="left", previous_model="m:production"))
+    rec = store.get_sensor("tip_a")
+    assert info.ref == "cal-tip_a:1" and rec.model == "cal-tip_a:1" and rec.previous_model == "m:production"
+    before = state(store)
+    with pytest.raises(InvalidReferenceError):  # a binding the store refuses: no version either
+        store.publish("cal-tip_a", weights(10), MANIFEST,
+                      bind=lambda ref: SensorRecord(id="tip_a", model=ref, preprocess_overrides={"size": 128}))
+    assert state(store)["files"] == before["files"] and store.versions("cal-tip_a")[-1].version == "1"
 
 
 def test_put_sensor_on_a_full_disk_then_retry_is_created_not_conflict(store, monkeypatch):
