@@ -1,7 +1,7 @@
 """The service's edge: connection and body timeouts, connection and resource limits, what a public read shows, the
 Host/Origin allowlist, sensor list pages, route-labelled metrics and the errors a client meets first.
 
-Each test fails on the code before these limits existed (commit 68def22's parent) and passes with them; the
+Each test fails on the code before these limits existed (b1a9b58) and passes with them; the
 subprocess tests run a real ``tactile-serve`` (the same uvicorn protocol and middleware as production).
 """
 
