@@ -127,7 +127,16 @@ def part_scale(default_dir: Path, work: Path, n: int, reps: int, cap_s: float, f
         with httpx.Client(base_url=server.http, timeout=120, headers=HEADERS) as http:
             t = time.perf_counter()
             r = http.get("/v1/sensors")
-            out["get_sensors"] = {"status": r.status_code, "bytes": len(r.content), "s": round(time.perf_counter() - t, 3)}
+            out["get_sensors"] = {"status": r.status_code, "bytes": len(r.content), "s": round(time.perf_counter() - t, 3),
+                                  "items": len(r.json()) if r.status_code == 200 else None,
+                                  "total_header": r.headers.get("X-Total-Count")}
+            # Every page, where the listing is paged (X-Next-Offset): what a client reading the whole table pays.
+            t, pages, total_bytes, items, nxt = time.perf_counter(), 1, len(r.content), len(r.json()), r.headers.get("X-Next-Offset")
+            while nxt is not None and r.status_code == 200 and pages < 10_000:
+                r = http.get("/v1/sensors", params={"offset": nxt, "limit": 1000})
+                pages, total_bytes, items, nxt = pages + 1, total_bytes + len(r.content), items + len(r.json()), r.headers.get("X-Next-Offset")
+            out["get_sensors_all_pages"] = {"pages": pages, "items": items, "bytes": total_bytes,
+                                            "s": round(time.perf_counter() - t + out["get_sensors"]["s"], 3)}
             t = time.perf_counter()
             r = http.get("/v2/health/ready")
             out["ready"] = {"status": r.status_code, "bytes": len(r.content), "s": round(time.perf_counter() - t, 3)}
