@@ -4,9 +4,10 @@
 
 Starts ``tactile-serve`` in a subprocess on 127.0.0.1 (the shipped default model, an empty store) and measures:
 
-* ``slow_body``: 64 and then 200 connections that send a ``POST /v1/predict`` head claiming a 1 MB body and one
-  byte of it, then nothing (slowloris). Meanwhile a normal predict every 0.25 s: its statuses and latency, and the
-  time from the flood until the first one is served again (the slots freed), capped at ``--slow-wait-s``.
+* ``slow_body``: 64 connections from one address (127.0.0.2), then 200 from eight (127.0.0.2-9), that send a
+  ``POST /v1/predict`` head claiming a 1 MB body and one byte of it, then nothing (slowloris). Meanwhile a normal
+  predict from 127.0.0.1 every 0.25 s: its statuses and latency, and the time from the flood until the first one is
+  served (the slots freed, or never held), capped at ``--slow-wait-s``.
 * ``websockets``: 1,000 stream sockets opened at once, from 16 loopback addresses (127.0.0.2-17); how many were
   accepted, how many refused and how (close code and reason, HTTP status, connection error); server RSS before,
   at the peak and after; and a normal 60 Hz stream's p50/p99 and drop rate meanwhile.
@@ -160,20 +161,20 @@ async def stream_60hz(url: str, frames: list[bytes], stop: asyncio.Event) -> dic
 # ------------------------------------------------------------------------------------------------ slow bodies
 
 
-def _slowloris(port: int, n: int) -> list[socket.socket]:
+def _slowloris(port: int, n: int, addresses: int) -> list[socket.socket]:
     socks = []
-    for _ in range(n):
-        s = socket.create_connection(("127.0.0.1", port), timeout=10)
+    for i in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(f"127.0.0.{2 + i % addresses}", 0))
         s.sendall(SLOW_HEAD)
         socks.append(s)
     return socks
 
 
-def probe_slow_body(srv: Server, frames: list[bytes], n: int, wait_s: float) -> dict:
+def probe_slow_body(srv: Server, frames: list[bytes], n: int, addresses: int, wait_s: float) -> dict:
     import httpx
 
     body = _predict_body(frames)
-    socks = _slowloris(srv.port, n)
+    socks = _slowloris(srv.port, n, addresses)
     t0 = time.monotonic()
     statuses: dict[str, int] = {}
     lat: list[float] = []
@@ -202,7 +203,7 @@ def probe_slow_body(srv: Server, frames: list[bytes], n: int, wait_s: float) -> 
         key = head.split(b"\r\n", 1)[0].decode(errors="replace") or "no answer yet"
         answers[key] = answers.get(key, 0) + 1
         s.close()
-    return {"connections": n, "predict_statuses": statuses, "predict_p50_ms": pct_ms(lat, 50),
+    return {"connections": n, "from_addresses": addresses, "predict_statuses": statuses, "predict_p50_ms": pct_ms(lat, 50),
             "predict_p99_ms": pct_ms(lat, 99), "slots_freed_after_s": freed_s, "capped_at_s": wait_s,
             "slow_sockets_got": answers}
 
@@ -394,7 +395,7 @@ def _table(res: dict) -> str:
     for key in ("slow_body_64", "slow_body_200"):
         if key in res:
             r = res[key]
-            rows.append((key, f"predicts {r['predict_statuses']}, p50 {r['predict_p50_ms']} ms; slots freed after "
+            rows.append((f"{key} ({r['from_addresses']} addr)", f"predicts {r['predict_statuses']}, p50 {r['predict_p50_ms']} ms; slots freed after "
                               f"{r['slots_freed_after_s']} s (cap {r['capped_at_s']} s); slow sockets got {r['slow_sockets_got']}"))
     if "websockets" in res:
         r = res["websockets"]
@@ -449,9 +450,9 @@ def main() -> int:
         try:
             srv.wait_ready()
             if "slow_body" in args.cases:
-                res["slow_body_64"] = probe_slow_body(srv, frames, 64, args.slow_wait_s)
+                res["slow_body_64"] = probe_slow_body(srv, frames, 64, 1, args.slow_wait_s)
                 time.sleep(1)
-                res["slow_body_200"] = probe_slow_body(srv, frames, 200, args.slow_wait_s)
+                res["slow_body_200"] = probe_slow_body(srv, frames, 200, 8, args.slow_wait_s)
                 print("slow_body done", flush=True)
                 time.sleep(1)
             asyncio.run(_async_cases(srv, frames, args, res))

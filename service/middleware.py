@@ -351,8 +351,9 @@ class BodyBudget:
 
 
 class AdmissionMiddleware:
-    """Sheds inference requests before their bodies are read once ``max_inflight_requests`` are in flight, or once
-    their bodies would take the in-flight body bytes past ``max_inflight_body_bytes``.
+    """Sheds inference requests before their bodies are read once ``max_inflight_requests`` are in flight (or
+    ``max_inflight_requests_per_client`` from the request's client address), or once their bodies would take the
+    in-flight body bytes past ``max_inflight_body_bytes``.
 
     The batch queue already bounds the frames waiting for a model, but a request only reaches it after its body
     was received, parsed and decoded; under a flood of concurrent requests that work, spent on requests the queue
@@ -368,6 +369,7 @@ class AdmissionMiddleware:
         self.metrics = metrics
         self.budget = budget
         self.inflight = 0
+        self.per_client: dict[str, int] = {}
 
     @staticmethod
     def endpoint(scope: Scope) -> str | None:
@@ -390,6 +392,12 @@ class AdmissionMiddleware:
         limit = self.settings.max_inflight_requests
         if self.inflight >= limit:
             await self._shed(send, endpoint, f"the service is overloaded: {self.inflight} inference requests in flight, the limit")
+            return
+        client = (scope.get("client") or ("?", 0))[0]
+        mine = self.per_client.get(client, 0)
+        if mine >= self.settings.max_inflight_requests_per_client:
+            await self._shed(send, endpoint, f"the service is overloaded: {mine} inference requests from {client} in "
+                             "flight, the per-client limit (TACTILE_MAX_INFLIGHT_REQUESTS_PER_CLIENT)")
             return
         length = _content_length(scope)
         held = max(length or 0, 0)
@@ -414,10 +422,16 @@ class AdmissionMiddleware:
             return message
 
         self.inflight += 1
+        self.per_client[client] = mine + 1
         try:
             await self.app(scope, counted_receive, send)
         finally:
             self.inflight -= 1
+            left = self.per_client[client] - 1
+            if left:
+                self.per_client[client] = left
+            else:
+                del self.per_client[client]
             budget.release(held)
 
 

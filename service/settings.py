@@ -78,6 +78,9 @@ class Settings(BaseSettings):
     # 64 is 8x the closed-loop clients that saturate the 2-core box, so ordinary load never meets it, while a
     # flood's extra requests cost the event loop only their headers.
     max_inflight_requests: int = Field(64, ge=1)
+    # Of those, at most this many from one client address: half, so one client (a slowloris holding its bodies
+    # back until TACTILE_BODY_TIMEOUT_S cuts them off, or a runaway script) leaves the other half to everyone else.
+    max_inflight_requests_per_client: int = Field(32, ge=1)
     # Bytes of inference request bodies being received or decoded at once, over the whole process (from each
     # request's Content-Length, or counted as a chunked body arrives). Beyond it a new inference request gets 503
     # overloaded with Retry-After before its body is read. 256 MiB is 32 full 8 MiB frames, or 4x the largest

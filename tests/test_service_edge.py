@@ -92,14 +92,17 @@ def _predict(base: str, timeout: float = 5.0) -> httpx.Response:
     return httpx.post(base + "/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR[:1])}, timeout=timeout)
 
 
+SLOW_HEAD = (b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+             b"Content-Length: 1000000\r\n\r\n{")
+
+
 def _slow_body_sockets(port: int, n: int) -> list[socket.socket]:
-    """``n`` connections that send a predict's head claiming a 1 MB body, one byte of it, then nothing."""
+    """``n`` connections from 127.0.0.3 and .4 that send a predict's head claiming a 1 MB body, one byte of it, then
+    nothing (two addresses: each holds at most its per-client share of the admission slots)."""
     socks = []
-    head = (b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
-            b"Content-Length: 1000000\r\n\r\n{")
-    for _ in range(n):
-        s = socket.create_connection(("127.0.0.1", port), timeout=10)
-        s.sendall(head)
+    for i in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(f"127.0.0.{3 + i % 2}", 0))
+        s.sendall(SLOW_HEAD)
         socks.append(s)
     return socks
 
@@ -134,6 +137,27 @@ def test_slow_bodies_are_cut_off_and_free_their_admission_slots(tmp_path, defaul
                 s.close()
     assert freed_s < 4, freed_s
     assert all(a.startswith(b"HTTP/1.1 408") and b"body_timeout" in a for a in answers), answers[:2]
+
+
+def test_one_client_holding_its_bodies_back_leaves_slots_to_the_others(tmp_path, default_dir):
+    # 8 slots, 4 per client: 8 slow bodies from 127.0.0.2 hold 4 (the rest are shed at the door), and a predict
+    # from 127.0.0.1 is served at once, long before the body timeout frees them. Before, they held all 8.
+    settings = make_settings(tmp_path, default_dir, max_inflight_requests=8, max_inflight_requests_per_client=4)
+    with LiveServer(settings) as srv:
+        socks = []
+        try:
+            for _ in range(8):
+                s = socket.create_connection(("127.0.0.1", srv.port), timeout=10, source_address=("127.0.0.2", 0))
+                s.sendall(SLOW_HEAD)
+                socks.append(s)
+            time.sleep(0.5)
+            r = _predict(srv.http)
+            shed = [_answer(s, 0.5) for s in socks]
+        finally:
+            for s in socks:
+                s.close()
+    assert r.status_code == 200, r.text
+    assert sum(a.startswith(b"HTTP/1.1 503") and b"per-client limit" in a for a in shed) == 4
 
 
 def test_a_trickled_body_below_the_minimum_rate_is_cut_off(tmp_path, default_dir):
