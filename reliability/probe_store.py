@@ -72,6 +72,10 @@ def _bulk_sensors(store, n: int) -> None:
     store.put_sensor(SensorRecord(id="tip_last", model="default"))
 
 
+def _count(root: Path) -> int:
+    return sum(1 for p in (root / "sensors").iterdir() if p.name.endswith(".json"))
+
+
 def _predict_status(http, sensor: str, frame_b64: str) -> int:
     try:
         return http.post("/v1/predict", json={"sensor": sensor, "frames": [frame_b64]}).status_code
@@ -106,7 +110,7 @@ def part_reload(default_dir: Path, work: Path, n: int) -> dict:
         reader.list_sensors()
         listing.append(round(time.perf_counter() - t0, 3))
     size = (store.root / "models" / "default" / "1" / "manifest.json").stat().st_size
-    return {"sensors": n + 4, "reload_resolve_per_sensor_s": per_sensor, "reload_resolve_per_reference_s": per_ref,
+    return {"sensors": _count(store.root), "reload_resolve_per_sensor_s": per_sensor, "reload_resolve_per_reference_s": per_ref,
             "list_sensors_s": listing, "manifest_bytes": size,
             "sensor_record_bytes": (store.root / "sensors" / "tip_00000.json").stat().st_size}
 
@@ -120,7 +124,7 @@ def part_scale(default_dir: Path, work: Path, n: int, reps: int, cap_s: float, f
     _bulk_sensors(store, n)
     t0 = time.perf_counter()
     server = rig.Server(store.root, default_dir, work / "scale.log")
-    out: dict = {"sensors": n + 4}
+    out: dict = {"sensors": _count(store.root)}
     try:
         server.wait_ready(timeout=max(120.0, cap_s))
         out["start_to_ready_s"] = round(time.perf_counter() - t0, 2)
