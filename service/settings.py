@@ -223,9 +223,9 @@ class Settings(BaseSettings):
             import resource
 
             soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+            if soft == resource.RLIM_INFINITY or soft <= 0:
+                soft = 65536
         except (ImportError, OSError, ValueError):
             soft = 1024
-        if soft == resource.RLIM_INFINITY or soft <= 0:
-            soft = 65536
         return max(16, soft - self.fd_reserve)
 
