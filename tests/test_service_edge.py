@@ -412,6 +412,15 @@ def test_multipart_sensor_registration_names_the_expected_fields_and_takes_sampl
     assert r.json()["shift"] is not None and r.json()["shift"]["frames"] == 4
 
 
+def test_a_misnamed_upload_or_calibration_field_lists_the_fields(client):
+    r = client.post("/v1/models/default/versions", files={"weights": ("m.safetensors", b"x"), "manifest": ("m.json", b"{}")},
+                    headers=AUTH)
+    assert r.status_code == 422 and "'weights'" in r.json()["error"] and "'file'" in r.json()["error"], r.text
+    r = client.post("/v1/sensors/sim_tip_0/calibrations", files={"labels": ("t.csv", b"sensor_image,pose_z\n")},
+                    headers=AUTH)
+    assert r.status_code == 422 and "'labels'" in r.json()["error"] and "'targets'" in r.json()["error"], r.text
+
+
 def test_replace_keeps_notes_overrides_and_reference_and_says_so(client):
     ref = base64.b64encode(FR[0]).decode()
     body = {"id": "rp_tip", "model": "default", "notes": "left index", "preprocess_overrides": {"input_mode": "raw"},

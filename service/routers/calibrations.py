@@ -16,7 +16,7 @@ from pydantic import BaseModel
 from starlette.datastructures import UploadFile
 
 from model_store import SensorRecord, StoreError
-from service.bodies import read_form
+from service.bodies import expect_fields, read_form
 from service.calibration import JobConflict, QueueFull
 from service.errors import ApiError, store_error, unavailable
 from service.deps import ApiKeyDep, RegistryDep, SettingsDep, StoreDep
@@ -87,6 +87,9 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
         raise _queue_full(settings)
     form = await read_form(request, max_files=settings.calibration_max_frames + 1, max_fields=8)
     try:
+        expect_fields(form, {"targets": "the CSV of labels (a file)",
+                             "frames": "one PNG/JPEG file per CSV row, named as its sensor_image",
+                             "seed": "an integer (text)"})
         targets = form.getlist("targets")
         if len(targets) != 1:
             raise ApiError(422, "multipart field 'targets' (the CSV) is required once", code="validation_error")
