@@ -328,8 +328,7 @@ class Registry:
             hit = resolved.get(rec.model)
             if hit is None:
                 try:
-                    info = store.resolve(rec.model)
-                    hit = ((info.name, str(info.version)), None)
+                    hit = (store.resolve_key(rec.model), None)  # no manifest read: loading checks the version
                 except Exception as e:
                     hit = (None, str(e))
                 resolved[rec.model] = hit

@@ -878,8 +878,8 @@ def calibrate_sensor(store, sensor_id: str, csv_text: bytes | str, frames: dict[
     """Calibrate a registered sensor: validate, fit, and when it helps publish the adapter and bind the sensor.
 
     Returns ``{"status": "succeeded" | "failed", "metrics", "model", "error"}``. The sensor's record keeps its
-    earlier binding in ``previous_model`` (for a rollback). ``on_published(ref)`` is called between publishing and
-    binding, so a caller that is killed there can tell an unbound adapter from a bound one.
+    earlier binding in ``previous_model`` (for a rollback). The adapter is published and the sensor bound to it in one
+    store change; ``on_published(ref)`` is called after it.
     """
     from model_store import SensorRecord
 
@@ -917,12 +917,17 @@ def calibrate_sensor(store, sensor_id: str, csv_text: bytes | str, frames: dict[
         return out
     blob = save({k: v.contiguous() for k, v in result.tensors.items()},
                 metadata={"format": "pt", "adapter": result.config["kind"]})
+
+    def rebind(ref: str) -> SensorRecord:
+        fresh = store.get_sensor(sensor_id)
+        return SensorRecord(**{**fresh.model_dump(), "model": ref, "previous_model": fresh.model})
+
+    # The adapter version and the sensor's new binding are one store change: on a full disk (or any failure)
+    # neither is made, never a served adapter the sensor does not use.
     info = store.publish(adapter_name(sensor_id), blob, manifest, parent=f"{pname}:{pversion}",
-                         aliases=("latest",), validate=validate_adapter(store))
+                         aliases=("latest",), validate=validate_adapter(store), bind=rebind)
     if on_published is not None:
         on_published(info.ref)
-    fresh = store.get_sensor(sensor_id)
-    store.put_sensor(SensorRecord(**{**fresh.model_dump(), "model": info.ref, "previous_model": fresh.model}))
     out.update(status="succeeded", model=info.ref)
     return out
 
@@ -933,7 +938,7 @@ def run_job(store_root: str, job_id: str, time_budget_s: float = 300.0, min_fram
 
     Lowers its own priority and uses ``threads`` torch threads, so a serving process on the same cores keeps its
     latency. Progress, the result or the error go to the job's record; nothing is left half-done in the store
-    (publishing is atomic, and the sensor is re-bound only after the adapter is published).
+    (the adapter version and the sensor's binding to it are one store change).
     """
     import os
 
@@ -972,7 +977,7 @@ def run_job(store_root: str, job_id: str, time_budget_s: float = 300.0, min_fram
             store, rec["sensor"], csv_bytes, frames,
             CalibrationOptions(seed=int(rec.get("seed") or 0), time_budget_s=time_budget_s),
             report=report, should_stop=lambda: cancelled[0],
-            on_published=lambda ref: jobs.update(job_id, model=ref, stage="binding"),
+            on_published=lambda ref: jobs.update(job_id, model=ref, stage="published"),
             min_frames=min_frames, max_frames=max_frames)
         jobs.update(job_id, status=out["status"], metrics=out["metrics"], model=out["model"], error=out["error"],
                     progress=1.0, eta_s=0.0, stage="done")

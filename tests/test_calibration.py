@@ -218,6 +218,31 @@ def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):
         load_version(store, bad.name, bad.version)
 
 
+def test_adapter_and_binding_are_one_store_change(tmp_path, monkeypatch):
+    """Publishing the adapter and re-binding the sensor used to be two changes: a failure between them (a full disk)
+    left a served adapter version the sensor did not use."""
+    from model_store.errors import StoreFullError
+
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(24, store, "base")
+    real_get = store.get_sensor
+    calls = []
+
+    def get_sensor(sid):
+        calls.append(sid)
+        if len(calls) > 1:  # the re-binding's read, inside the publish
+            raise StoreFullError("the model store's disk is full (injected); nothing was changed")
+        return real_get(sid)
+
+    monkeypatch.setattr(store, "get_sensor", get_sensor)
+    with pytest.raises(StoreFullError):
+        calibrate_sensor(store, "tip", _csv(names, labels), dict(zip(names, fr)))
+    monkeypatch.setattr(store, "get_sensor", real_get)
+    assert len(calls) == 2
+    assert store.list_models() == ["base"]  # no adapter model, no version of it
+    assert store.get_sensor("tip").model == "base"
+
+
 def test_calibration_that_cannot_help_is_refused_and_keeps_the_binding(tmp_path):
     store = _store_with_parent(tmp_path)
     names, fr, labels = _upload(24, store, "base", kind="exact")
