@@ -64,8 +64,9 @@ async def _store_call(fn, *args, **kwargs):
         raise scrubbed(store_error(e), getattr(fn, "__self__", None)) from None
 
 
-# GET /v1/sensors pages: a default a page of which is a few tens of KB, and a maximum that keeps one answer under
-# ~200 KB and ~0.1 s at 10,000 sensors (the whole list was 1.85 MB in 1.5 s, read from every record file).
+# GET /v1/sensors pages. At 10,000 sensors the whole list was 1.85 MB in 1.5 s, read from every record file
+# (83b99ae); from the loaded table a page of 100 is 24 KB and of 1000 (the maximum) 240 KB, each in ~7 ms through
+# the in-process test client (2026-12-15, the 2-core box).
 LIST_DEFAULT_LIMIT = 100
 LIST_MAX_LIMIT = 1000
 
