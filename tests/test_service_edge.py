@@ -279,6 +279,12 @@ def test_stream_sockets_beyond_the_per_client_and_total_limits_are_closed_with_1
         with c.websocket_connect("/v1/stream?sensor=sim_tip_0") as again:  # released when they closed
             again.send_bytes(FR[0])
             assert "Fz" in json.loads(again.receive_text())
+    with running(make_settings(tmp_path / "total", default_dir, ws_max_connections_per_client=8, ws_max_connections=2)) as c:
+        with c.websocket_connect("/v1/stream?sensor=sim_tip_0"), c.websocket_connect("/v1/stream?sensor=sim_tip_1"):
+            with c.websocket_connect("/v1/stream?sensor=sim_tip_2") as extra:
+                with pytest.raises(WebSocketDisconnect) as e:
+                    extra.receive_text()
+            assert e.value.code == 1013 and "TACTILE_WS_MAX_CONNECTIONS)" in e.value.reason
 
 
 # ------------------------------------------------------------------------------------------------ DNS rebinding
