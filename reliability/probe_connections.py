@@ -42,7 +42,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench.common import free_port, machine_facts, pct_ms  # noqa: E402
+from bench.common import free_port, machine_facts, pct_ms
 
 KEY = "probe-key-" + os.urandom(6).hex()
 SLOW_HEAD = (b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
@@ -347,7 +347,7 @@ def probe_fd_limit(tree: Path | None, tmp: Path, nofile: int, n: int) -> dict:
                 head = s.recv(256)
                 key = head.split(b"\r\n", 1)[0].decode(errors="replace") + (
                     " too_many_connections" if b"too_many_connections" in head else "") if head else "closed"
-            except socket.timeout:
+            except TimeoutError:
                 key = "held open"
             except OSError as e:
                 key = type(e).__name__

@@ -12,6 +12,7 @@ from fastapi import FastAPI
 
 import tactile
 from model_store import ModelStore
+from service.calibration import CalibrationManager
 from service.errors import error_response, install_error_handlers
 from service.inference import Inference
 from service.logs import get_logger
@@ -28,8 +29,16 @@ from service.middleware import (
     WebSocketLimitMiddleware,
 )
 from service.registry import Registry
-from service.calibration import CalibrationManager
-from service.routers import calibrations, health, metrics, models, oip, predict, sensors, stream
+from service.routers import (
+    calibrations,
+    health,
+    metrics,
+    models,
+    oip,
+    predict,
+    sensors,
+    stream,
+)
 from service.seed import seed_store_if_empty
 from service.settings import Settings
 

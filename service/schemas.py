@@ -55,7 +55,8 @@ def scrub_paths(text: str | None, *roots) -> str | None:
     if not text:
         return text
     for root in roots:
-        for form in {str(root), str(getattr(root, "resolve", lambda: root)())}:
+        resolved = root.resolve() if hasattr(root, "resolve") else root
+        for form in {str(root), str(resolved)}:
             if form and form != "/":
                 text = text.replace(form, "<store>")
     return text

@@ -203,7 +203,7 @@ class Settings(BaseSettings):
         return self._api_key_stripped
 
     @model_validator(mode="after")
-    def _limits_consistent(self) -> "Settings":
+    def _limits_consistent(self) -> Settings:
         if self.max_frames_per_request > self.queue_size:
             raise ValueError(
                 f"max_frames_per_request ({self.max_frames_per_request}) must not exceed queue_size "

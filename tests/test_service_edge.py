@@ -23,7 +23,16 @@ import httpx
 import numpy as np
 import pytest
 from starlette.websockets import WebSocketDisconnect
-from test_service_support import AUTH, KEY, LiveServer, b64, build_default_model, make_settings, running, wait_for
+from test_service_support import (
+    AUTH,
+    KEY,
+    LiveServer,
+    b64,
+    build_default_model,
+    make_settings,
+    running,
+    wait_for,
+)
 
 from service.testing import frames
 
@@ -67,7 +76,7 @@ class Serve:
         self.proc = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=self.log.open("ab"), preexec_fn=limit)
         self.http = f"http://127.0.0.1:{self.port}"
 
-    def __enter__(self) -> "Serve":
+    def __enter__(self) -> Serve:
         def ready():
             if self.proc.poll() is not None:
                 raise RuntimeError(self.log.read_text()[-2000:])
@@ -116,7 +125,7 @@ def _answer(s: socket.socket, timeout: float) -> bytes:
             if not more:
                 break
             got += more
-    except (socket.timeout, OSError):
+    except (TimeoutError, OSError):
         pass
     return got
 
@@ -174,7 +183,7 @@ def test_a_trickled_body_below_the_minimum_rate_is_cut_off(tmp_path, default_dir
                 try:
                     s.sendall(b" ")
                     got = s.recv(65536)
-                except socket.timeout:
+                except TimeoutError:
                     continue
                 except OSError:
                     break

@@ -18,8 +18,8 @@ from starlette.datastructures import UploadFile
 from model_store import SensorRecord, StoreError
 from service.bodies import expect_fields, read_form
 from service.calibration import JobConflict, QueueFull
-from service.errors import ApiError, store_error, unavailable
 from service.deps import ApiKeyDep, RegistryDep, SettingsDep, StoreDep
+from service.errors import ApiError, store_error, unavailable
 from service.routers.models import scrubbed
 from service.schemas import AUTH_ERRORS, ERRORS
 

@@ -22,11 +22,19 @@ from service.bodies import (
     validation_error,
 )
 from service.codec import check_frame_pixels, decode_base64_frames
-from service.routers.models import scrubbed
 from service.deps import ApiKeyDep, InferenceDep, RegistryDep, SettingsDep, StoreDep
 from service.errors import ApiError, frame_error, store_error
 from service.registry import Registry, SensorState
-from service.schemas import AUTH_ERRORS, ERRORS, SensorCreate, SensorCreated, SensorInfo, ShiftScore, scrub_paths
+from service.routers.models import scrubbed
+from service.schemas import (
+    AUTH_ERRORS,
+    ERRORS,
+    SensorCreate,
+    SensorCreated,
+    SensorInfo,
+    ShiftScore,
+    scrub_paths,
+)
 from tactile.checkpoint import CheckpointError
 from tactile.frames import FrameError, encode_png
 from tactile.preprocess import OverrideError, validate_overrides
