@@ -14,7 +14,6 @@ import tactile
 from model_store import ModelStore
 from service.calibration import CalibrationManager
 from service.errors import error_response, install_error_handlers
-from service.inference import Inference
 from service.logs import get_logger
 from service.metrics import Metrics
 from service.middleware import (
@@ -29,6 +28,7 @@ from service.middleware import (
     WebSocketLimitMiddleware,
 )
 from service.registry import Registry
+from service.served import FrameDecoder
 from service.routers import (
     calibrations,
     health,
@@ -52,11 +52,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         store = ModelStore(settings.store)
-        registry = Registry(store, settings, app_metrics)
-        inference = Inference(settings, app_metrics)
+        # One decoding pool for every transport and every served version (stream frames first, see workers.py).
+        decoder = FrameDecoder(settings.preprocess_threads, max_side=settings.max_frame_side,
+                               max_bytes=settings.max_frame_bytes, max_pixels=settings.max_frame_pixels)
+        registry = Registry(store, settings, app_metrics, decoder)
         app.state.store = store
         app.state.registry = registry
-        app.state.inference = inference
+        app.state.decoder = decoder
         # Calibration jobs run in a worker process; after one ends the registry reloads the sensor's binding.
         app.state.calibrations = CalibrationManager(store, settings, on_change=registry.poke)
         log.info(
@@ -76,7 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             await app.state.calibrations.stop()
             await registry.stop()
-            inference.close()
+            decoder.close()
 
     app = FastAPI(
         title="tactile-serve",

@@ -9,9 +9,9 @@ from starlette.requests import HTTPConnection, Request
 
 from model_store import ModelStore
 from service.auth import check_api_key
-from service.inference import Inference
 from service.metrics import Metrics
 from service.registry import Registry
+from service.served import FrameDecoder
 from service.settings import Settings
 
 
@@ -27,8 +27,8 @@ def get_registry(conn: HTTPConnection) -> Registry:
     return conn.app.state.registry
 
 
-def get_inference(conn: HTTPConnection) -> Inference:
-    return conn.app.state.inference
+def get_decoder(conn: HTTPConnection) -> FrameDecoder:
+    return conn.app.state.decoder
 
 
 def get_metrics(conn: HTTPConnection) -> Metrics:
@@ -38,7 +38,7 @@ def get_metrics(conn: HTTPConnection) -> Metrics:
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[ModelStore, Depends(get_store)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
-InferenceDep = Annotated[Inference, Depends(get_inference)]
+DecoderDep = Annotated[FrameDecoder, Depends(get_decoder)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 
 
@@ -47,8 +47,3 @@ def require_api_key(request: Request, settings: SettingsDep) -> None:
 
 
 ApiKeyDep = Annotated[None, Depends(require_api_key)]
-
-
-def tag_model(request: Request, model_label: str) -> None:
-    """Name the model a request used, for the per-model request metrics."""
-    request.scope["tactile.model"] = model_label

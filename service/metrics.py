@@ -53,3 +53,10 @@ class Metrics:
             "tactile_refused_connections", "Stream sockets refused at a connection limit (ws_total, ws_per_client)",
             ["limit"], registry=r,
         )
+
+    def answered(self, endpoint: str, method: str, status: int, seconds: float | None = None) -> None:
+        """One HTTP request or one stream frame answered: the request metrics, labelled by the matched route's
+        template (``method`` "WS" for a stream frame), the method and the status; latency for answers only."""
+        self.requests.labels(endpoint, method, str(status)).inc()
+        if seconds is not None:
+            self.latency.labels(endpoint, method).observe(seconds)

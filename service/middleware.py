@@ -474,6 +474,4 @@ class MetricsMiddleware:
             # "unmatched" (so a scan of random paths adds one series, not one per path).
             endpoint = route_path(scope) or "unmatched"
             if endpoint != "/metrics":
-                method = scope.get("method", "")
-                self.metrics.requests.labels(endpoint, method, str(status["code"])).inc()
-                self.metrics.latency.labels(endpoint, method).observe(time.perf_counter() - t0)
+                self.metrics.answered(endpoint, scope.get("method", ""), status["code"], time.perf_counter() - t0)

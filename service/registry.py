@@ -89,7 +89,8 @@ class Registry:
         self.metrics = metrics
         self._own_decoder = decoder is None
         self.decoder = decoder or FrameDecoder(
-            settings.preprocess_threads, max_side=settings.max_frame_side, max_bytes=settings.max_frame_bytes
+            settings.preprocess_threads, max_side=settings.max_frame_side, max_bytes=settings.max_frame_bytes,
+            max_pixels=settings.max_frame_pixels,
         )
         self._snapshot = Snapshot()
         self._initial_done = False

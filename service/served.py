@@ -58,9 +58,10 @@ class InferenceResult:
 class FrameDecoder:
     """Frame bytes -> a model's processed input, off the event loop, in the shared priority pool."""
 
-    def __init__(self, threads: int, *, max_side: int, max_bytes: int):
+    def __init__(self, threads: int, *, max_side: int, max_bytes: int, max_pixels: int | None = None):
         self.max_side = max_side
         self.max_bytes = max_bytes
+        self.max_pixels = max_pixels  # width x height, from the header: decoding costs time in proportion
         # Stream frames are decoded before HTTP frames waiting in the same pool (service/workers.py).
         self._pool = PriorityPool(threads, "preprocess")
 
@@ -68,7 +69,7 @@ class FrameDecoder:
         self._pool.shutdown()
 
     def _prepare(self, predictor, overrides: dict | None, data: bytes) -> np.ndarray:
-        image = decode_frame(data, max_side=self.max_side, max_bytes=self.max_bytes)
+        image = decode_frame(data, max_side=self.max_side, max_bytes=self.max_bytes, max_pixels=self.max_pixels)
         return predictor.preprocess(image, overrides)
 
     async def prepare(self, predictor, overrides: dict | None, frames: list[bytes],

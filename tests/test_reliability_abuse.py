@@ -222,14 +222,14 @@ def test_huge_and_malformed_bodies_are_refused_without_reading_them(server):
     with PeakRss() as mem:
         # A multipart body claiming 10 GiB: refused from the header, the body is never read.
         head = (
-            b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=XyZ\r\n"
+            b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: multipart/form-data; boundary=XyZ\r\n"
             b"Content-Length: 10737418240\r\n\r\n"
         )
         status, body, secs = _raw_http(port, head, [b"--XyZ\r\n"])
         assert status == 413 and b"limit" in body and secs < 2, (status, body, secs)
         # The same without a Content-Length (chunked): counted as it streams and cut off at the limit.
         part = b"--XyZ\r\nContent-Disposition: form-data; name=\"frames\"; filename=\"f.png\"\r\n\r\n"
-        head = b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=XyZ\r\nTransfer-Encoding: chunked\r\n\r\n"
+        head = b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: multipart/form-data; boundary=XyZ\r\nTransfer-Encoding: chunked\r\n\r\n"
         block = b"\x00" * MiB
         chunks = [b"%x\r\n%s\r\n" % (len(part), part)] + [b"%x\r\n%s\r\n" % (len(block), block)] * (limit // MiB + 16)
         t0 = time.perf_counter()

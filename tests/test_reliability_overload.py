@@ -13,7 +13,7 @@ import time
 import pytest
 from test_service_support import b64, build_default_model, make_settings, running
 
-from service.inference import Inference
+from service.served import FrameDecoder
 from service.testing import frames
 
 FR = frames(1, seed=3)
@@ -24,7 +24,7 @@ pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
 def test_requests_beyond_the_queue_are_refused_before_decoding(tmp_path, monkeypatch):
-    original = Inference._prepare
+    original = FrameDecoder._prepare
     preparing = {"now": 0, "max": 0}
     lock = threading.Lock()
 
@@ -39,7 +39,7 @@ def test_requests_beyond_the_queue_are_refused_before_decoding(tmp_path, monkeyp
             with lock:
                 preparing["now"] -= 1
 
-    monkeypatch.setattr(Inference, "_prepare", slow_prepare)
+    monkeypatch.setattr(FrameDecoder, "_prepare", slow_prepare)
     settings = make_settings(
         tmp_path, build_default_model(tmp_path / "default_model"), queue_size=8, max_frames_per_request=4, preprocess_threads=1
     )
@@ -82,7 +82,7 @@ def test_requests_beyond_the_in_flight_limit_are_shed_at_the_door_without_readin
             for _ in range(2):
                 s = socket.create_connection(("127.0.0.1", server.port), timeout=10)
                 s.sendall(
-                    b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                    b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
                     b"Content-Length: %d\r\n\r\n" % (len(body) + 10) + body
                 )
                 held.append(s)
@@ -98,7 +98,7 @@ def test_requests_beyond_the_in_flight_limit_are_shed_at_the_door_without_readin
                 assert http.get("/v2/health/ready").status_code == 200
                 metrics = http.get("/metrics").text
                 assert 'tactile_shed_requests_total{endpoint="/v1/predict"} 1.0' in metrics
-                assert 'tactile_requests_total{endpoint="/v1/predict",model="",status="503"} 1.0' in metrics
+                assert 'tactile_requests_total{endpoint="/v1/predict",method="POST",status="503"} 1.0' in metrics
                 # The held clients go away: their slots free, the next request is served.
                 for s in held:
                     s.close()

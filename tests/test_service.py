@@ -522,9 +522,9 @@ def test_metrics_exposes_requests_batches_versions(client):
     client.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR[:2])})
     client.post("/v1/predict", json={"sensor": "ghost", "frames": b64(FR[:1])})
     text = client.get("/metrics").text
-    assert 'tactile_requests_total{endpoint="/v1/predict",model="default:1",status="200"} 1.0' in text
-    assert 'tactile_requests_total{endpoint="/v1/predict",model="",status="404"} 1.0' in text
-    assert 'tactile_request_latency_seconds_count{endpoint="/v1/predict",model="default:1"} 1.0' in text
+    assert 'tactile_requests_total{endpoint="/v1/predict",method="POST",status="200"} 1.0' in text
+    assert 'tactile_requests_total{endpoint="/v1/predict",method="POST",status="404"} 1.0' in text
+    assert 'tactile_request_latency_seconds_count{endpoint="/v1/predict",method="POST"} 2.0' in text
     assert 'tactile_batch_size_count{model="default:1"}' in text
     assert 'tactile_frames_total{model="default:1",priority="batch"} 2.0' in text
     assert 'tactile_model_loaded_info{model="default",version="1"} 1.0' in text

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Request
 import tactile
 from model_store import StoreError
 from service.codec import check_frame_count, decode_base64_frames
-from service.deps import RegistryDep, SettingsDep, StoreDep, tag_model
+from service.deps import RegistryDep, SettingsDep, StoreDep
 from service.domain import Priority
 from service.errors import bad_request, store_error
 from service.registry import Registry, Route
@@ -66,7 +66,6 @@ def _frames_of(body: InferRequest, settings) -> list[bytes]:
 async def _infer(name: str, version: str | None, body: InferRequest, request: Request, registry, settings):
     frames = _frames_of(body, settings)
     route = await _route(registry, name, version, body.parameters)
-    tag_model(request, route.version.label)
     known = [*route.version.predictor.target_names, *TRUST_OUTPUTS]
     wanted = [o.name for o in body.outputs] if body.outputs else known
     unknown = [w for w in wanted if w not in known]

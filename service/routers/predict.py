@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
-from service.bodies import content_kind, form_files, form_text, json_body_doc, read_form, read_json
-from service.codec import check_frame_count, decode_base64_frames
-from service.deps import RegistryDep, SettingsDep, tag_model
+from service.bodies import content_kind, expect_fields, form_files, form_text, json_body_doc, read_form, read_json
+from service.codec import check_frame_count, check_frame_pixels, decode_base64_frames
+from service.deps import RegistryDep, SettingsDep
 from service.domain import Priority
 from service.schemas import ERRORS, PredictRequest, PredictResponse
 
@@ -35,13 +35,14 @@ async def predict(request: Request, registry: RegistryDep, settings: SettingsDep
     else:
         form = await read_form(request, max_files=settings.max_frames_per_request, max_fields=8)
         try:
+            expect_fields(form, {"sensor": "the sensor id (text)", "frames": "PNG/JPEG files, one part per frame"})
             sensor = form_text(form, "sensor", required=True)
             check_frame_count(len(form.getlist("frames")), settings)
             frames = await form_files(form, "frames", settings.max_frame_bytes)
+            check_frame_pixels(frames, settings)
         finally:
             await form.close()
     route = await registry.route_for_sensor(sensor)
-    tag_model(request, route.version.label)
     result = await route.infer(frames, Priority.BATCH)
     return PredictResponse(
         sensor=sensor,

@@ -22,8 +22,9 @@ from service.bodies import (
     validation_error,
 )
 from service.codec import check_frame_pixels, decode_base64_frames
-from service.deps import ApiKeyDep, InferenceDep, RegistryDep, SettingsDep, StoreDep
-from service.errors import ApiError, frame_error, store_error
+from service.deps import ApiKeyDep, DecoderDep, RegistryDep, SettingsDep, StoreDep
+from service.domain import BadFrame
+from service.errors import ApiError, store_error
 from service.registry import Registry, SensorState
 from service.routers.models import scrubbed
 from service.schemas import (
@@ -36,7 +37,7 @@ from service.schemas import (
     scrub_paths,
 )
 from tactile.checkpoint import CheckpointError
-from tactile.frames import FrameError, encode_png
+from tactile.frames import encode_png
 from tactile.preprocess import OverrideError, validate_overrides
 
 router = APIRouter(tags=["sensors"])
@@ -179,7 +180,7 @@ async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[
     openapi_extra=json_body_doc(SensorCreate, multipart=_SENSOR_MULTIPART),
 )
 async def register_sensor(
-    request: Request, _: ApiKeyDep, store: StoreDep, registry: RegistryDep, inference: InferenceDep, settings: SettingsDep
+    request: Request, _: ApiKeyDep, store: StoreDep, registry: RegistryDep, decoder: DecoderDep, settings: SettingsDep
 ):
     """Register a fingertip bound to a model reference. With sample frames, the answer carries a
     distribution-shift score of those frames against the model's training data."""
@@ -223,17 +224,12 @@ async def register_sensor(
     if reference is not None:
         # Stored processed, exactly as the model's input is made for this sensor: the contact flag compares the two.
         try:
-            processed = await inference.prepare_frames(predictor, overrides or None, [reference])
-        except ApiError as e:
-            raise ApiError(e.status, f"reference_frame: {e.message}", code=e.code, headers=e.headers) from None
+            processed = await decoder.prepare(predictor, overrides or None, [reference])
+        except BadFrame as e:
+            raise BadFrame(f"reference_frame: {e.message}", code=e.code) from None
         reference_text = base64.b64encode(encode_png(processed[0])).decode("ascii")
     if frames:
-        try:
-            processed = await inference.prepare_frames(predictor, overrides or None, frames)
-        except ApiError:
-            raise
-        except FrameError as e:
-            raise frame_error(e) from None
+        processed = await decoder.prepare(predictor, overrides or None, frames)
         try:
             result = await asyncio.to_thread(predictor.shift_score, processed)
         except CheckpointError as e:  # e.g. a checkpoint trained before shift references existed

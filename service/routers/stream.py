@@ -65,6 +65,9 @@ class StreamSession:
         self.lanes: dict[str, Lane] = {}
         self.outbox: asyncio.Queue[str | None] = asyncio.Queue(maxsize=settings.ws_send_buffer)
         self.closed = False
+        # Pending frames hold their bytes against the process's in-flight budget (TACTILE_MAX_INFLIGHT_BODY_BYTES),
+        # shared with HTTP bodies: many hand sockets with big frames cannot grow the process without bound.
+        self.budget = getattr(ws.app.state, "body_budget", None)
 
     # ---- sending: one task, so answers are never interleaved and a slow reader only blocks its own socket ----
 
@@ -113,7 +116,7 @@ class StreamSession:
                     return
                 if self.single is not None:
                     await self._pace(self.lanes[self.single])
-                    self._push(self.lanes[self.single], data)
+                    await self._push(self.lanes[self.single], data)
                     continue
                 parsed = self._split_hand_message(data)
                 if isinstance(parsed, dict):
@@ -135,7 +138,7 @@ class StreamSession:
                         continue
                     lane = self.lanes[sensor]
                 await self._pace(lane)
-                self._push(lane, frame)
+                await self._push(lane, frame)
         except WebSocketDisconnect:
             pass
         except RuntimeError as e:  # receive() after the connection went away
@@ -147,6 +150,10 @@ class StreamSession:
                     lane.task.cancel()
             sender.cancel()
             await asyncio.gather(sender, *(lane.task for lane in self.lanes.values() if lane.task), return_exceptions=True)
+            for lane in self.lanes.values():
+                for _, frame, _ in lane.pending:
+                    self._release(frame)
+                lane.pending.clear()
 
     async def _drain_and_close(self, sender: asyncio.Task, code: int) -> None:
         await self.outbox.put(None)
@@ -211,9 +218,20 @@ class StreamSession:
             lane.tokens, lane.refilled = 1.0, time.monotonic()
         lane.tokens -= 1.0
 
-    def _push(self, lane: Lane, frame: bytes) -> None:
+    def _release(self, frame: bytes) -> None:
+        if self.budget is not None:
+            self.budget.release(len(frame))
+
+    async def _push(self, lane: Lane, frame: bytes) -> None:
+        if self.budget is not None and not self.budget.try_acquire(len(frame)):
+            seq, lane.seq = lane.seq, lane.seq + 1
+            self.metrics.answered(ENDPOINT, "WS", 503)
+            await self.emit({"seq": seq, "sensor": lane.sensor, "code": "overloaded",
+                             "error": "the service holds its limit of frame bytes in flight; this frame was not taken"})
+            return
         if len(lane.pending) >= lane.capacity:
-            lane.pending.popleft()  # drop the oldest unprocessed frame, keep the newest
+            _, old, _ = lane.pending.popleft()  # drop the oldest unprocessed frame, keep the newest
+            self._release(old)
             lane.dropped += 1
             self.metrics.dropped.labels(lane.sensor).inc()
         lane.pending.append((lane.seq, frame, time.perf_counter()))
@@ -229,19 +247,20 @@ class StreamSession:
                 await lane.wake.wait()
                 continue
             seq, frame, t0 = lane.pending.popleft()
-            await self.emit(await self._answer(lane, seq, frame, t0))
+            try:
+                answer = await self._answer(lane, seq, frame, t0)
+            finally:
+                self._release(frame)
+            await self.emit(answer)
 
     async def _answer(self, lane: Lane, seq: int, frame: bytes, t0: float) -> dict:
-        model_label = ""
         try:
             try:
                 route = await self.registry.route_for_sensor(lane.sensor, ask_store=self.single is not None)
-                model_label = route.version.label
                 result = await route.infer([frame], Priority.STREAM)
             except Reloaded:
                 # The version was swapped out under this frame: route it again, to the new one (once).
                 route = await self.registry.route_for_sensor(lane.sensor, ask_store=self.single is not None)
-                model_label = route.version.label
                 result = await route.infer([frame], Priority.STREAM)
         except asyncio.CancelledError:
             raise
@@ -249,13 +268,12 @@ class StreamSession:
             answer = stream_answer(e, self.settings.retry_after_s)
             if answer is None:  # a bug, not the client's fault: report it on this frame and keep streaming
                 log.exception("stream frame failed", extra={"sensor": lane.sensor, "seq": seq})
-                self.metrics.requests.labels(ENDPOINT, model_label, "500").inc()
+                self.metrics.answered(ENDPOINT, "WS", 500)
                 return {"seq": seq, "sensor": lane.sensor, "error": f"internal error: {type(e).__name__}", "code": "internal_error"}
-            self.metrics.requests.labels(ENDPOINT, model_label, str(answer.status)).inc()
+            self.metrics.answered(ENDPOINT, "WS", answer.status)
             return {"seq": seq, "sensor": lane.sensor, "error": answer.message, "code": answer.code}
         latency = time.perf_counter() - t0
-        self.metrics.requests.labels(ENDPOINT, model_label, "200").inc()
-        self.metrics.latency.labels(ENDPOINT, model_label).observe(latency)
+        self.metrics.answered(ENDPOINT, "WS", 200, latency)
         return {
             "seq": seq,
             "sensor": lane.sensor,
