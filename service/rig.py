@@ -235,9 +235,14 @@ async def stream(url: str, tips: list[Fingertip], rate: float, seconds: float, m
 def _default_sensors(url: str) -> list[str]:
     import httpx
 
-    r = httpx.get(url.rstrip("/") + "/v1/sensors", timeout=10)
-    r.raise_for_status()
-    return sorted(s["id"] for s in r.json() if str(s["id"]).startswith("sim_tip_"))
+    ids: list[str] = []
+    offset: str | None = "0"
+    while offset is not None:  # GET /v1/sensors is paged (X-Next-Offset while more follow)
+        r = httpx.get(url.rstrip("/") + "/v1/sensors", params={"limit": 1000, "offset": offset}, timeout=10)
+        r.raise_for_status()
+        ids += [s["id"] for s in r.json()]
+        offset = r.headers.get("x-next-offset")
+    return sorted(i for i in ids if str(i).startswith("sim_tip_"))
 
 
 @app.command()

@@ -69,17 +69,20 @@ class LiveResponse(BaseModel):
     live: bool = True
 
 
-class ServedVersion(BaseModel):
+class ReadyVersion(BaseModel):
     model: str
     version: str
-    refs: list[str]
+    refs: list[str] = Field(description="The model references it serves (name, name:alias)")
+    # A count, not a list: with 10,000 sensors the list made readiness 190 KB (GET /v1/sensors pages them).
+    sensors: int = Field(0, description="How many sensors it serves")
 
 
 class ReadyResponse(BaseModel):
     ready: bool
-    models: list[ServedVersion]
+    models: list[ReadyVersion]
     loading: list[str] = Field(description="name:version being loaded now")
-    failed: list[str] = Field(description="name:version that could not be loaded (see GET /v1/models/{name})")
+    failed: list[str] = Field(description="name:version that could not be loaded, and 'name (unresolvable: why)' for a "
+                              "model whose default reference points at nothing (see GET /v1/models/{name})")
     seconds_to_ready: float | None = None
     error: str | None = None
 
@@ -157,7 +160,8 @@ class ServerMetadataResponse(BaseModel):
 
 
 class LoadError(BaseModel):
-    version: str
+    version: str | None = Field(None, description="The version that failed to load; null when the reference itself "
+                                "could not be resolved")
     message: str
     at: float = Field(description="Unix time of the failed load")
 
@@ -189,7 +193,8 @@ class ModelSummary(BaseModel):
     versions: list[str]
     aliases: dict[str, str]
     default_version: str | None = Field(None, description="What the bare name resolves to (production, else latest)")
-    status: Literal["ready", "loading", "failed", "not_served"]
+    # unresolvable: the default reference (production, else latest) points at a version the store does not have.
+    status: Literal["ready", "loading", "failed", "not_served", "unresolvable"]
     loaded: list[LoadedVersion]
     last_error: LoadError | None = None
 

@@ -173,7 +173,11 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
         x0, y0, x1, y1 = params.bbox
         h, w = grey.shape
         if x1 > w or y1 > h:
-            raise FrameError(f"frame is {w}x{h} but the sensor's crop box {list(params.bbox)} needs at least {x1}x{y1}")
+            raise FrameError(
+                f"frame is {w}x{h} but the sensor's crop box {list(params.bbox)} needs at least {x1}x{y1}; if it is an "
+                "already-processed (thresholded) frame saved as JPEG (no longer exactly black and white, so taken for a "
+                'raw camera frame), send it as PNG or set preprocess_overrides {"input_mode": "processed"}'
+            )
         grey = grey[y0:y1, x0:x1]
     crop_w = grey.shape[1]
     out = cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)

@@ -16,7 +16,7 @@ import json
 import numpy as np
 import pytest
 from safetensors.torch import load_file, save_file
-from test_service_support import AUTH, b64, make_settings, running, wait_for
+from test_service_support import AUTH, SENSORS, b64, make_settings, running, wait_for
 
 from model_store import ModelStore, SensorRecord
 from service.batcher import Batcher
@@ -33,6 +33,12 @@ FR = frames(2, seed=3)
 def _publish(store: ModelStore, ckpt, name="default", aliases=("latest",), validate=validate_checkpoint):
     manifest = json.loads((ckpt / "manifest.json").read_text())
     return store.publish(name, ckpt / "model.safetensors", manifest, aliases=aliases, validate=validate)
+
+
+def test_readiness_counts_the_sensors_of_a_version_instead_of_listing_them(tmp_path, default_dir):
+    with running(make_settings(tmp_path, default_dir)) as c:
+        (served,) = c.get("/v2/health/ready").json()["models"]
+        assert served["sensors"] == len(SENSORS) and not any(r.startswith("sensor:") for r in served["refs"]), served
 
 
 def _served(client) -> set[tuple[str, str]]:
@@ -120,6 +126,8 @@ def test_an_alias_at_a_missing_version_is_unresolvable_not_loading(tmp_path, def
         assert ready.status_code == 503 and ready.json()["status"] != "ready", ready.json()
         health = c.get("/v2/health/ready").json()
         assert any(f.startswith("default (unresolvable") for f in health["failed"]), health
+        model = c.get("/v1/models/default").json()
+        assert model["status"] == "unresolvable" and "7" in model["last_error"]["message"], model
         # default:latest still resolves and is served by its explicit reference.
         assert ("default", "1") in _served(c)
 

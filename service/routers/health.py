@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 
 from service.deps import RegistryDep
 from service.registry import label
-from service.schemas import ErrorResponse, LiveResponse, ModelReadyResponse, ReadyResponse, ServedVersion
+from service.schemas import ErrorResponse, LiveResponse, ModelReadyResponse, ReadyResponse, ReadyVersion
 
 router = APIRouter(tags=["health"])
 
@@ -22,11 +22,14 @@ async def live() -> LiveResponse:
 async def ready(registry: RegistryDep):
     """200 once every served model is loaded and warmed, 503 before."""
     snap = registry.snapshot
+    users: dict = {}
+    for s in snap.sensors.values():
+        if s.serving is not None:
+            users[s.serving] = users.get(s.serving, 0) + 1
     served = []
     for key in sorted(snap.models):
         refs = sorted(r for r, k in snap.refs.items() if k == key)
-        refs += sorted(f"sensor:{s.id}" for s in snap.sensors.values() if s.serving == key)
-        served.append(ServedVersion(model=key[0], version=key[1], refs=refs))
+        served.append(ReadyVersion(model=key[0], version=key[1], refs=refs, sensors=users.get(key, 0)))
     body = ReadyResponse(
         ready=registry.ready,
         models=served,
