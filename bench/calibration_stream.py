@@ -71,7 +71,15 @@ def main() -> None:
     env = {**os.environ, "TACTILE_LOG_LEVEL": "WARNING", "TACTILE_API_KEY": KEY}
     if args.default_model:
         env["TACTILE_DEFAULT_MODEL_DIR"] = args.default_model
-    cmd = [sys.executable, "-c", "from service.cli import main; main()", "--port", str(port), "--store", str(work / "store")]
+    cmd = [
+        sys.executable,
+        "-c",
+        "from service.cli import main; main()",
+        "--port",
+        str(port),
+        "--store",
+        str(work / "store"),
+    ]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sensors = [f"sim_tip_{i}" for i in range(args.jobs + 1)]
     tips = {t.sensor: t for t in build_fingertips(sensors, max(64, args.frames), 0, 5)}
@@ -98,8 +106,16 @@ def main() -> None:
                             break
                         time.sleep(0.1)
                     running.clear()
-                    job_log.append({"sensor": s, "status": j["status"], "wall_s": round(time.perf_counter() - t, 1),
-                                    "metrics": {k: (j.get("metrics") or {}).get(k) for k in ("score_before", "score_after", "method")}})
+                    job_log.append(
+                        {
+                            "sensor": s,
+                            "status": j["status"],
+                            "wall_s": round(time.perf_counter() - t, 1),
+                            "metrics": {
+                                k: (j.get("metrics") or {}).get(k) for k in ("score_before", "score_after", "method")
+                            },
+                        }
+                    )
             jobs_done.set()
 
         tip = tips["sim_tip_0"]
@@ -141,13 +157,24 @@ def main() -> None:
             stop.set()
             rd.join(30)
         dropped = answers[-1]["dropped"] if answers else 0
-        out = {"rate_hz": args.rate, "sent": i, "answered": len(answers), "dropped": dropped, "jobs": job_log,
-               "phases": {}}
+        out = {
+            "rate_hz": args.rate,
+            "sent": i,
+            "answered": len(answers),
+            "dropped": dropped,
+            "jobs": job_log,
+            "phases": {},
+        }
         for phase in ("none", "during"):
             lat = [d for p, d in samples if p == phase]
             sent = sum(1 for s, p in sent_at.values() if p == phase)
-            out["phases"][phase] = {"sent": sent, "answered": len(lat), "p50_ms": pct(lat, 50), "p99_ms": pct(lat, 99),
-                                    "max_ms": pct(lat, 100)}
+            out["phases"][phase] = {
+                "sent": sent,
+                "answered": len(lat),
+                "p50_ms": pct(lat, 50),
+                "p99_ms": pct(lat, 99),
+                "max_ms": pct(lat, 100),
+            }
     finally:
         proc.terminate()
         proc.wait(20)

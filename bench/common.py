@@ -14,16 +14,21 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+# The shared test helpers (tiny checkpoints, synthetic frames) live in tests/support.py, importable from the repo root.
+if str(Path(__file__).resolve().parents[1]) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(os.environ.get("TACTILE_REAL_DATA", REPO.parent / "shared" / "data" / "tactip_real"))
 
 
 # ---- machine facts --------------------------------------------------------------------------------------------
+
 
 def cpu_model() -> str:
     try:
@@ -115,6 +120,7 @@ def wait_ready(base_url: str, proc: subprocess.Popen, timeout_s: float = 120.0, 
 
 # ---- frames and checkpoints -----------------------------------------------------------------------------------
 
+
 def bench_frames(n: int = 64, seed: int = 0) -> tuple[list[bytes], str]:
     """PNG frames to send: real TacTip processed images when the data folder is there, else the simulated hand's
     raw camera frames (fingertip ``sim_tip_0`` through the rig's contact loop), which the shipped default model
@@ -145,7 +151,7 @@ def make_bench_checkpoint(out_dir: Path, arch: str, size: int, seed: int = 0) ->
     from tactile.models import create_model
     from tactile.preprocess import PreprocessParams
     from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec
-    from service.testing import RANGES
+    from tests.support import RANGES
 
     torch.manual_seed(seed)
     config = {"image_size": size}
@@ -167,6 +173,7 @@ def make_bench_checkpoint(out_dir: Path, arch: str, size: int, seed: int = 0) ->
 
 
 # ---- server processes -----------------------------------------------------------------------------------------
+
 
 @dataclass
 class Server:
@@ -201,7 +208,9 @@ class Server:
             except httpx.HTTPError:
                 pass
             if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with {self.proc.returncode} before it was ready (log: {self.log_path})")
+                raise RuntimeError(
+                    f"{self.name} exited with {self.proc.returncode} before it was ready (log: {self.log_path})"
+                )
             if time.perf_counter() - t0 > timeout_s:
                 self.stop()
                 raise RuntimeError(f"{self.name} not ready after {timeout_s:.0f} s (log: {self.log_path})")
@@ -290,6 +299,7 @@ class ResourceMeter:
 
 # ---- load drivers ---------------------------------------------------------------------------------------------
 
+
 @dataclass
 class HttpClientSpec:
     """How to post a batch of frames to one server: a URL and a function frames -> (json body)."""
@@ -299,8 +309,17 @@ class HttpClientSpec:
     count: object  # callable(response json) -> number of predictions answered
 
 
-def http_load(spec: HttpClientSpec, payloads: list[str], *, clients: int, batch: int, duration_s: float,
-              max_requests: int, timeout_s: float = 120.0, seed: int = 0) -> dict:
+def http_load(
+    spec: HttpClientSpec,
+    payloads: list[str],
+    *,
+    clients: int,
+    batch: int,
+    duration_s: float,
+    max_requests: int,
+    timeout_s: float = 120.0,
+    seed: int = 0,
+) -> dict:
     """``clients`` threads each posting ``batch`` frames per request, closed loop, until ``duration_s`` or
     ``max_requests`` in all. A request started before the deadline is waited for (bounded by ``timeout_s``)."""
     import httpx
@@ -347,15 +366,29 @@ def http_load(spec: HttpClientSpec, payloads: list[str], *, clients: int, batch:
         th.join()
     wall = time.perf_counter() - t0
     return {
-        "shape": "http", "clients": clients, "batch": batch, "requests": len(lat), "frames": frames_done[0],
-        "wall_s": round(wall, 2), "frames_per_s": round(frames_done[0] / wall, 2) if wall else None,
-        "p50_ms": pct_ms(lat, 50), "p99_ms": pct_ms(lat, 99), "errors": len(errors),
+        "shape": "http",
+        "clients": clients,
+        "batch": batch,
+        "requests": len(lat),
+        "frames": frames_done[0],
+        "wall_s": round(wall, 2),
+        "frames_per_s": round(frames_done[0] / wall, 2) if wall else None,
+        "p50_ms": pct_ms(lat, 50),
+        "p99_ms": pct_ms(lat, 99),
+        "errors": len(errors),
         "error_kinds": sorted(set(errors))[:5],
     }
 
 
-def http_streams(spec: HttpClientSpec, payloads: list[str], *, streams: int, rate_hz: float, duration_s: float,
-                 timeout_s: float = 10.0) -> dict:
+def http_streams(
+    spec: HttpClientSpec,
+    payloads: list[str],
+    *,
+    streams: int,
+    rate_hz: float,
+    duration_s: float,
+    timeout_s: float = 10.0,
+) -> dict:
     """Fingertip streams for servers without WebSockets: each stream posts one frame per tick (closed loop, one
     request in flight); a tick that comes while the previous frame is still in flight is dropped, as a rig would."""
     import httpx
@@ -404,14 +437,31 @@ def http_streams(spec: HttpClientSpec, payloads: list[str], *, streams: int, rat
     total = streams * ticks
     answered = len(lat)
     return {
-        "shape": "streams", "transport": "http", "streams": streams, "rate_hz": rate_hz, "duration_s": duration_s,
-        "offered": total, "sent": sum(sent), "answered": answered, "dropped": total - answered,
-        "answered_per_s": round(answered / duration_s, 2), "p50_ms": pct_ms(lat, 50), "p99_ms": pct_ms(lat, 99),
+        "shape": "streams",
+        "transport": "http",
+        "streams": streams,
+        "rate_hz": rate_hz,
+        "duration_s": duration_s,
+        "offered": total,
+        "sent": sum(sent),
+        "answered": answered,
+        "dropped": total - answered,
+        "answered_per_s": round(answered / duration_s, 2),
+        "p50_ms": pct_ms(lat, 50),
+        "p99_ms": pct_ms(lat, 99),
     }
 
 
-def ws_streams(port: int, sensors: list[str], payloads: list[bytes], *, streams: int, rate_hz: float,
-               duration_s: float, hand_socket: bool = False) -> dict:
+def ws_streams(
+    port: int,
+    sensors: list[str],
+    payloads: list[bytes],
+    *,
+    streams: int,
+    rate_hz: float,
+    duration_s: float,
+    hand_socket: bool = False,
+) -> dict:
     """``streams`` fingertips at ``rate_hz`` on ``WS /v1/stream``: one socket per fingertip (or one hand socket),
     a sender paced by the clock and a reader per socket; end-to-end latency from client-side timestamps.
     Every frame sent is answered or counted in the server's ``dropped``."""
@@ -438,6 +488,7 @@ def ws_streams(port: int, sensors: list[str], payloads: list[bytes], *, streams:
         # Socket-local seq per fingertip: with several streams on one sensor id over a hand socket the server
         # keys its seq by sensor, so stream k uses its own sensor id (sensors are reused only across sockets).
         with connect(url, max_size=None, open_timeout=30) as ws:
+
             def reader():
                 seen = 0
                 while True:
@@ -472,7 +523,7 @@ def ws_streams(port: int, sensors: list[str], payloads: list[bytes], *, streams:
             rd.start()
             seq = {tip_id(k): 0 for k in tips}
             for i in range(ticks):
-                for j, k in enumerate(tips):
+                for k in tips:
                     t_tick = start + i * period + k * period / max(streams, 1)
                     now = time.perf_counter()
                     if now < t_tick:
@@ -501,12 +552,24 @@ def ws_streams(port: int, sensors: list[str], payloads: list[bytes], *, streams:
     total = streams * ticks
     n_dropped = sum(dropped.values())
     return {
-        "shape": "streams", "transport": "ws-hand" if hand_socket else "ws", "streams": streams, "rate_hz": rate_hz,
-        "duration_s": duration_s, "offered": total, "sent": total, "answered": answered[0], "dropped": n_dropped,
-        "lost": total - answered[0] - n_dropped, "late_sends": late_sends[0],
-        "answered_per_s": round(answered[0] / duration_s, 2), "p50_ms": pct_ms(lat, 50), "p99_ms": pct_ms(lat, 99),
-        "max_ms": pct_ms(lat, 100), "server_p50_ms": pct_ms([x for x in server_lat if x == x], 50),
-        "errors": len(errors), "error_kinds": sorted(set(errors))[:5],
+        "shape": "streams",
+        "transport": "ws-hand" if hand_socket else "ws",
+        "streams": streams,
+        "rate_hz": rate_hz,
+        "duration_s": duration_s,
+        "offered": total,
+        "sent": total,
+        "answered": answered[0],
+        "dropped": n_dropped,
+        "lost": total - answered[0] - n_dropped,
+        "late_sends": late_sends[0],
+        "answered_per_s": round(answered[0] / duration_s, 2),
+        "p50_ms": pct_ms(lat, 50),
+        "p99_ms": pct_ms(lat, 99),
+        "max_ms": pct_ms(lat, 100),
+        "server_p50_ms": pct_ms([x for x in server_lat if x == x], 50),
+        "errors": len(errors),
+        "error_kinds": sorted(set(errors))[:5],
     }
 
 

@@ -116,23 +116,35 @@ def summarise_gaps(raw: dict, deadline_ms: float) -> dict:
     if len(spans) == 2:
         a, b = spans.values()
         both = sum(1 for x in a if any(min(x[1], y[1]) - max(x[0], y[0]) > 0.005 for y in b))
-    return {"seconds": raw["seconds"], "steal_s": raw["steal_s"], "deadline_ms": deadline_ms, "per_cpu": per_cpu,
-            "long_gaps_on_all_cpus_at_once": both}
+    return {
+        "seconds": raw["seconds"],
+        "steal_s": raw["steal_s"],
+        "deadline_ms": deadline_ms,
+        "per_cpu": per_cpu,
+        "long_gaps_on_all_cpus_at_once": both,
+    }
 
 
 def echo_rig(rig_s: float, payloads: list[bytes], sensors: list[str]) -> dict:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, str(REPO / "bench" / "echo_server.py"), "--port", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "bench" / "echo_server.py"), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         wait_port(port, 30)
-        return ws_streams(port, sensors, payloads, streams=len(sensors), rate_hz=60.0, duration_s=rig_s, hand_socket=True)
+        return ws_streams(
+            port, sensors, payloads, streams=len(sensors), rate_hz=60.0, duration_s=rig_s, hand_socket=True
+        )
     finally:
         proc.terminate()
         proc.wait(10)
 
 
-def measure(seconds: float = 8.0, rig_s: float = 10.0, deadline_ms: float = 20.0, payloads: list[bytes] | None = None) -> dict:
+def measure(
+    seconds: float = 8.0, rig_s: float = 10.0, deadline_ms: float = 20.0, payloads: list[bytes] | None = None
+) -> dict:
     """The whole floor: CPU gaps (and what they imply) and the echo rig; what ``bench/run.py`` records."""
     from bench.common import bench_frames
 
@@ -151,12 +163,15 @@ def describe(floor: dict) -> str:
         lines.append(
             f"  CPU {cpu}: {s['gaps_over_2ms']} gaps > 2 ms, {s['gaps_over_20ms']} > 20 ms, longest {s['max_gap_ms']} ms, "
             f"{s['time_lost_pct']} % of the time lost; frames that would wait > {g['deadline_ms']:g} ms: "
-            f"{s['frames_over_deadline_pct']} %, implied p99 {s['implied_p99_ms']} ms")
+            f"{s['frames_over_deadline_pct']} %, implied p99 {s['implied_p99_ms']} ms"
+        )
     if g["long_gaps_on_all_cpus_at_once"] is not None:
         lines.append(f"  gaps > 20 ms on both CPUs at the same moment: {g['long_gaps_on_all_cpus_at_once']}")
     e = floor["echo_rig_5x60Hz"]
-    lines.append(f"  echo server (no work) under the 5 x 60 Hz rig: {e['answered']}/{e['sent']} answered, "
-                 f"p50 {e['p50_ms']} / p99 {e['p99_ms']} / max {e['max_ms']} ms")
+    lines.append(
+        f"  echo server (no work) under the 5 x 60 Hz rig: {e['answered']}/{e['sent']} answered, "
+        f"p50 {e['p50_ms']} / p99 {e['p99_ms']} / max {e['max_ms']} ms"
+    )
     return "\n".join(lines)
 
 

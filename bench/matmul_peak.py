@@ -69,9 +69,13 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     print(f"{cpu_model()}, torch {torch.__version__}, {torch.get_num_threads()} threads")
     rows = tokens = args.batch * TOKENS  # every linear layer sees (frames x tokens) rows
-    shapes = {"4096 x 4096 x 4096": (4096, 4096, 4096), f"QKV {rows} x 768 x 2304": (tokens, WIDTH, 3 * WIDTH),
-              f"proj {rows} x 768 x 768": (tokens, WIDTH, WIDTH), f"MLP up {rows} x 768 x 3072": (tokens, WIDTH, MLP),
-              f"MLP down {rows} x 3072 x 768": (tokens, MLP, WIDTH)}
+    shapes = {
+        "4096 x 4096 x 4096": (4096, 4096, 4096),
+        f"QKV {rows} x 768 x 2304": (tokens, WIDTH, 3 * WIDTH),
+        f"proj {rows} x 768 x 768": (tokens, WIDTH, WIDTH),
+        f"MLP up {rows} x 768 x 3072": (tokens, WIDTH, MLP),
+        f"MLP down {rows} x 3072 x 768": (tokens, MLP, WIDTH),
+    }
     print(f"{'matmul':<28} {'fp32 TFLOP/s':>13} {'bf16 TFLOP/s':>13}")
     linear_s = 0.0  # one frame's linear layers, all 12 blocks, at the measured bf16 rates
     for name, (m, k, n) in shapes.items():
@@ -80,8 +84,10 @@ def main() -> None:
         print(f"{name:<28} {f32:>13.2f} {b16:>13.2f}")
         if m == tokens:
             linear_s += DEPTH * 2 * TOKENS * k * n / (b16 * 1e12)
-    print(f"ViT-B's linear layers alone at these bf16 rates: {1 / linear_s:.0f} frames/s at most "
-          "(attention, GELU, layer norms and the rest taken as free)")
+    print(
+        f"ViT-B's linear layers alone at these bf16 rates: {1 / linear_s:.0f} frames/s at most "
+        "(attention, GELU, layer norms and the rest taken as free)"
+    )
 
     folder = make_bench_checkpoint(Path(tempfile.mkdtemp(prefix="bench-peak-")) / "ckpt", "tacvit_b16_224", 224)
     predictor = Predictor.from_files(folder / "model.safetensors", folder / "manifest.json", precision="bf16-weights")
@@ -91,8 +97,10 @@ def main() -> None:
     s = timed(lambda: predictor.predict_processed(images), args.seconds * 2)
     fps = args.batch / s
     gflop = vit_b_gflop_per_frame()
-    print(f"TacViT ViT-B/16-224, bf16 weights, batch {args.batch}: {fps:.1f} frames/s = "
-          f"{fps * gflop / 1000:.2f} TFLOP/s ({gflop:.1f} GFLOP a frame); 60 frames/s would need {60 * gflop / 1000:.2f} TFLOP/s")
+    print(
+        f"TacViT ViT-B/16-224, bf16 weights, batch {args.batch}: {fps:.1f} frames/s = "
+        f"{fps * gflop / 1000:.2f} TFLOP/s ({gflop:.1f} GFLOP a frame); 60 frames/s would need {60 * gflop / 1000:.2f} TFLOP/s"
+    )
 
 
 if __name__ == "__main__":

@@ -65,8 +65,13 @@ def build_predictor(folder: Path, spec: dict):
         model = torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
     if spec.get("openvino"):
         return OpenVINOPredictor(model, meta, spec["openvino"])
-    return Predictor(model, meta, precision=spec["precision"], channels_last=spec.get("channels_last", False),
-                     compile=spec.get("compile", False))
+    return Predictor(
+        model,
+        meta,
+        precision=spec["precision"],
+        channels_last=spec.get("channels_last", False),
+        compile=spec.get("compile", False),
+    )
 
 
 class OpenVINOPredictor:
@@ -84,8 +89,9 @@ class OpenVINOPredictor:
         self.model = model
         s = meta.preprocess.size
         ov_model = ov.convert_model(model, example_input=torch.zeros(1, 1, s, s), input=[(-1, 1, s, s)])
-        self._compiled = ov.Core().compile_model(ov_model, "CPU", {"INFERENCE_PRECISION_HINT": precision,
-                                                                   "PERFORMANCE_HINT": "LATENCY"})
+        self._compiled = ov.Core().compile_model(
+            ov_model, "CPU", {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
+        )
         self._request = self._compiled.create_infer_request()
 
     def predict_processed(self, images):
@@ -108,8 +114,11 @@ class SkipCorners:
 
         cfg = model.config
         size, patch = cfg["image_size"], cfg["patch_size"]
-        radius = size / 2 if params.circle_mask_radius is None else params.circle_mask_radius * size / (
-            (params.bbox[2] - params.bbox[0]) if params.bbox else size)
+        radius = (
+            size / 2
+            if params.circle_mask_radius is None
+            else params.circle_mask_radius * size / ((params.bbox[2] - params.bbox[0]) if params.bbox else size)
+        )
         c = (size - 1) / 2.0
         keep = [0]
         g = size // patch
@@ -173,19 +182,29 @@ def time_variant(pred, images: np.ndarray, batch: int, seconds: float, max_calls
         per_call.append(time.perf_counter() - t)
         calls += 1
     wall = time.perf_counter() - t0
-    return {"batch": batch, "calls": calls, "frames_per_s": round(calls * batch / wall, 2),
-            "p50_ms_per_call": round(float(np.median(per_call)) * 1000, 2)}
+    return {
+        "batch": batch,
+        "calls": calls,
+        "frames_per_s": round(calls * batch / wall, 2),
+        "p50_ms_per_call": round(float(np.median(per_call)) * 1000, 2),
+    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--arch", help="build an untrained checkpoint of this architecture (e.g. tacvit_b16_224, simple_cnn)")
+    ap.add_argument(
+        "--arch", help="build an untrained checkpoint of this architecture (e.g. tacvit_b16_224, simple_cnn)"
+    )
     ap.add_argument("--size", type=int, help="input size of the built checkpoint (default: the architecture's)")
     ap.add_argument("--checkpoint", help="a checkpoint folder (model.safetensors + manifest.json)")
     ap.add_argument("--data", help="the sensor folder it was trained on: MAE of each variant on its held-back split")
     ap.add_argument("--val-fraction", type=float, default=0.2)
-    ap.add_argument("--frames", metavar="A:B", help="held-back frames by index instead of the seeded split, e.g. 500:1100 "
-                    "for a model the experiments trained on the first 500 frames (it never saw these)")
+    ap.add_argument(
+        "--frames",
+        metavar="A:B",
+        help="held-back frames by index instead of the seeded split, e.g. 500:1100 "
+        "for a model the experiments trained on the first 500 frames (it never saw these)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--variants", help="comma-separated subset of: " + ", ".join(VARIANTS))
     ap.add_argument("--batches", default="1,16", help="batch sizes to time (default 1,16)")
@@ -213,9 +232,11 @@ def main() -> None:
         folder = Path(args.checkpoint)
     meta = read_manifest(folder / "manifest.json")
     is_cnn = meta.arch.startswith("simple_cnn")
-    names = args.variants.split(",") if args.variants else [
-        v for v in VARIANTS if not (v in CNN_ONLY and not is_cnn) and not (v in VIT_ONLY and is_cnn)
-    ]
+    names = (
+        args.variants.split(",")
+        if args.variants
+        else [v for v in VARIANTS if not (v in CNN_ONLY and not is_cnn) and not (v in VIT_ONLY and is_cnn)]
+    )
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
         ap.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
@@ -261,9 +282,14 @@ def main() -> None:
             results.append({"variant": name, "error": f"{type(e).__name__}: {e}"[:300]})
             continue
         ready_s = round(time.perf_counter() - t, 2)
-        row = {"variant": name, "ready_s": ready_s,
-               **({"tokens": [pred.model.kept_tokens, pred.model.all_tokens]} if spec.get("skip_corners") else {}), "threads": torch.get_num_threads(), "loadavg": facts["loadavg"],
-               "max_abs_delta_normalised": None}
+        row = {
+            "variant": name,
+            "ready_s": ready_s,
+            **({"tokens": [pred.model.kept_tokens, pred.model.all_tokens]} if spec.get("skip_corners") else {}),
+            "threads": torch.get_num_threads(),
+            "loadavg": facts["loadavg"],
+            "max_abs_delta_normalised": None,
+        }
         # Output drift relative to fp32, in each target's normalised [-1, 1]-ish units.
         span = np.asarray([meta.targets.ranges[n][1] - meta.targets.ranges[n][0] for n in meta.targets.names])
         row["max_abs_delta_normalised"] = float(np.max(np.abs(out - ref) / span))
@@ -275,7 +301,10 @@ def main() -> None:
             # The bound: how far the variant's predictions move, as a fraction of the fp32 model's MAE.
             moved = np.abs(held_back_predictions(pred, val) - fp32_pred)
             row["pred_change_pct_of_fp32_mae"] = {
-                n: round(100.0 * float(np.mean(moved[:, j])) / fp32_mae[n], 3) for j, n in enumerate(val.spec.names) if n in fp32_mae}
+                n: round(100.0 * float(np.mean(moved[:, j])) / fp32_mae[n], 3)
+                for j, n in enumerate(val.spec.names)
+                if n in fp32_mae
+            }
             row["worst_pred_change_pct"] = max(row["pred_change_pct_of_fp32_mae"].values())
         for b in batches:
             row[f"b{b}"] = time_variant(pred, images, b, seconds, max_calls=2000)
@@ -285,9 +314,16 @@ def main() -> None:
     torch.set_num_threads(default_threads)
 
     base_row = next((r for r in results if r["variant"] == "fp32" and "error" not in r), None)
-    print(f"\n{meta.arch} ({meta.preprocess.size} px), machine: {facts['cpu_model']}, {facts['cpus']} CPUs, "
-          f"torch {facts['torch']}, load average at start {facts['loadavg']}")
-    hdr = ["variant", "ready s"] + [f"b{b} fr/s" for b in batches] + [f"b{b} x fp32" for b in batches] + ["max |d| norm", "MAE d % fp32", "pred moved % fp32 MAE"]
+    print(
+        f"\n{meta.arch} ({meta.preprocess.size} px), machine: {facts['cpu_model']}, {facts['cpus']} CPUs, "
+        f"torch {facts['torch']}, load average at start {facts['loadavg']}"
+    )
+    hdr = (
+        ["variant", "ready s"]
+        + [f"b{b} fr/s" for b in batches]
+        + [f"b{b} x fp32" for b in batches]
+        + ["max |d| norm", "MAE d % fp32", "pred moved % fp32 MAE"]
+    )
     print(" | ".join(hdr))
     for r in results:
         if "error" in r:
@@ -295,13 +331,27 @@ def main() -> None:
             continue
         cells = [r["variant"], str(r["ready_s"])]
         cells += [str(r[f"b{b}"]["frames_per_s"]) for b in batches]
-        cells += [f"{r[f'b{b}']['frames_per_s'] / base_row[f'b{b}']['frames_per_s']:.2f}" if base_row else "-" for b in batches]
-        cells += [f"{r['max_abs_delta_normalised']:.2e}", str(r.get("worst_abs_mae_delta_pct", "-")),
-                  str(r.get("worst_pred_change_pct", "-"))]
+        cells += [
+            f"{r[f'b{b}']['frames_per_s'] / base_row[f'b{b}']['frames_per_s']:.2f}" if base_row else "-"
+            for b in batches
+        ]
+        cells += [
+            f"{r['max_abs_delta_normalised']:.2e}",
+            str(r.get("worst_abs_mae_delta_pct", "-")),
+            str(r.get("worst_pred_change_pct", "-")),
+        ]
         print(" | ".join(cells))
-    out = {"machine": facts, "arch": meta.arch, "size": meta.preprocess.size, "checkpoint": str(folder),
-           "data": args.data, "frames": args.frames, "fp32_mae": fp32_mae, "held_back_frames": None if val is None else len(val),
-           "results": results}
+    out = {
+        "machine": facts,
+        "arch": meta.arch,
+        "size": meta.preprocess.size,
+        "checkpoint": str(folder),
+        "data": args.data,
+        "frames": args.frames,
+        "fp32_mae": fp32_mae,
+        "held_back_frames": None if val is None else len(val),
+        "results": results,
+    }
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n")

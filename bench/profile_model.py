@@ -1,6 +1,6 @@
 """Where a model's time goes: torch.profiler's top operators for one serving variant.
 
-    python bench/profile_model.py --arch tacvit_b16_224 --precision bf16-weights --threads 1 --batch 8
+python bench/profile_model.py --arch tacvit_b16_224 --precision bf16-weights --threads 1 --batch 8
 """
 
 from __future__ import annotations
@@ -48,8 +48,10 @@ def main() -> None:
         for _ in range(args.calls):
             pred.predict_processed(x)
     wall = time.perf_counter() - t
-    print(f"{args.arch} {args.precision}, {torch.get_num_threads()} threads, batch {args.batch}: "
-          f"{args.calls * args.batch / wall:.2f} frames/s under the profiler (load average {la})")
+    print(
+        f"{args.arch} {args.precision}, {torch.get_num_threads()} threads, batch {args.batch}: "
+        f"{args.calls * args.batch / wall:.2f} frames/s under the profiler (load average {la})"
+    )
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.top))
 
 

@@ -43,11 +43,22 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import (  # noqa: E402
-    REPO, HttpClientSpec, ResourceMeter, Server, b64, bench_frames, free_port, http_load, http_streams, loadavg,
-    machine_facts, make_bench_checkpoint, ws_streams,
-)
 from bench import jitter  # noqa: E402
+from bench.common import (  # noqa: E402
+    REPO,
+    HttpClientSpec,
+    ResourceMeter,
+    Server,
+    b64,
+    bench_frames,
+    free_port,
+    http_load,
+    http_streams,
+    loadavg,
+    machine_facts,
+    make_bench_checkpoint,
+    ws_streams,
+)
 from service.settings import usable_cpus  # noqa: E402
 
 SERVERS = ("naive", "litserve", "tactile-serve", "tactile-serve-fast")
@@ -68,6 +79,8 @@ def fast_env(ckpt: Path) -> dict:
     if os.environ.get("BENCH_FAST_THREADS"):
         env["TACTILE_TORCH_THREADS"] = os.environ["BENCH_FAST_THREADS"]
     return env
+
+
 SENSORS = [f"sim_tip_{i}" for i in range(5)]
 
 
@@ -80,7 +93,14 @@ def make_server(kind: str, ckpt: Path, work: Path, log_dir: Path) -> Server:
         cmd = [sys.executable, str(REPO / "bench" / "naive_server.py"), "--checkpoint", str(ckpt), "--port", str(port)]
         return Server(kind, cmd, env, port, "/health", log_path=log)
     if kind == "litserve":
-        cmd = [sys.executable, str(REPO / "bench" / "litserve_server.py"), "--checkpoint", str(ckpt), "--port", str(port)]
+        cmd = [
+            sys.executable,
+            str(REPO / "bench" / "litserve_server.py"),
+            "--checkpoint",
+            str(ckpt),
+            "--port",
+            str(port),
+        ]
         return Server(kind, cmd, env, port, "/health", log_path=log)
     store = Path(tempfile.mkdtemp(prefix="store-", dir=work))
     env.update(TACTILE_DEFAULT_MODEL_DIR=str(ckpt), TACTILE_SHIPPED_MODELS="{}", TACTILE_LOG_LEVEL="WARNING")
@@ -94,8 +114,11 @@ def make_server(kind: str, ckpt: Path, work: Path, log_dir: Path) -> Server:
 
 def client_spec(kind: str, server: Server) -> HttpClientSpec:
     if kind.startswith("tactile"):
-        return HttpClientSpec(server.base + "/v1/predict", lambda fr: {"sensor": SENSORS[0], "frames": fr},
-                              lambda js: len(js["predictions"]))
+        return HttpClientSpec(
+            server.base + "/v1/predict",
+            lambda fr: {"sensor": SENSORS[0], "frames": fr},
+            lambda js: len(js["predictions"]),
+        )
     return HttpClientSpec(server.base + "/predict", lambda fr: {"frames": fr}, lambda js: len(js["predictions"]))
 
 
@@ -118,9 +141,12 @@ def _in_process(ckpt: Path, frames: list[bytes], env: dict, seconds: float, batc
     from tactile.frames import decode_frame
     from tactile.predictor import Predictor
 
-    pred = Predictor.from_files(ckpt / "model.safetensors", ckpt / "manifest.json",
-                                precision=env.get("TACTILE_PRECISION", "fp32"),
-                                channels_last=env.get("TACTILE_CHANNELS_LAST", "false") == "true")
+    pred = Predictor.from_files(
+        ckpt / "model.safetensors",
+        ckpt / "manifest.json",
+        precision=env.get("TACTILE_PRECISION", "fp32"),
+        channels_last=env.get("TACTILE_CHANNELS_LAST", "false") == "true",
+    )
     pred.warmup((1, batch))
     rng = np.random.default_rng(0)
     out = {"batch": batch, "loadavg": loadavg(), "settings": env, "threads": torch.get_num_threads()}
@@ -139,7 +165,9 @@ def _in_process(ckpt: Path, frames: list[bytes], env: dict, seconds: float, batc
     return out
 
 
-def run_server(kind: str, model: str, ckpt: Path, frames: list[bytes], cfg: dict, work: Path, out_dir: Path) -> list[dict]:
+def run_server(
+    kind: str, model: str, ckpt: Path, frames: list[bytes], cfg: dict, work: Path, out_dir: Path
+) -> list[dict]:
     from tqdm import tqdm
 
     server = make_server(kind, ckpt, work, out_dir / "logs")
@@ -161,14 +189,23 @@ def run_server(kind: str, model: str, ckpt: Path, frames: list[bytes], cfg: dict
         for clients, batch in tqdm(cells, desc=f"{model} {kind} http", unit="cell", leave=False):
             la = loadavg()
             with ResourceMeter(server) as m:
-                r = http_load(spec, payloads, clients=clients, batch=batch, duration_s=cfg["cell_s"],
-                              max_requests=cfg["max_requests"], timeout_s=cfg["cell_s"] + cfg["grace_s"])
+                r = http_load(
+                    spec,
+                    payloads,
+                    clients=clients,
+                    batch=batch,
+                    duration_s=cfg["cell_s"],
+                    max_requests=cfg["max_requests"],
+                    timeout_s=cfg["cell_s"] + cfg["grace_s"],
+                )
             rows.append({**base, **r, "cpu_pct": m.cpu_pct, "rss_mb": m.rss_mb, "loadavg": la})
         # The hand rig: 5 fingertips at 60 Hz.
         la = loadavg()
         with ResourceMeter(server) as m:
             if kind.startswith("tactile"):
-                r = ws_streams(server.port, SENSORS, frames, streams=5, rate_hz=60.0, duration_s=cfg["rig_s"], hand_socket=True)
+                r = ws_streams(
+                    server.port, SENSORS, frames, streams=5, rate_hz=60.0, duration_s=cfg["rig_s"], hand_socket=True
+                )
             else:
                 r = http_streams(spec, payloads, streams=5, rate_hz=60.0, duration_s=cfg["rig_s"])
         rows.append({**base, **r, "shape": "rig", "cpu_pct": m.cpu_pct, "rss_mb": m.rss_mb, "loadavg": la})
@@ -201,12 +238,20 @@ def table(rows: list[dict], inproc: dict) -> str:
         lines.append(f"\n## {model}")
         ip = inproc.get(model, {})
         for variant, v in ip.items():
-            lines.append(f"in-process ({variant}, batch {v['batch']}): decode+preprocess+model {v['end_to_end_frames_per_s']} fr/s, "
-                         f"model alone {v['model_only_frames_per_s']} fr/s (load {v['loadavg']})")
+            lines.append(
+                f"in-process ({variant}, batch {v['batch']}): decode+preprocess+model {v['end_to_end_frames_per_s']} fr/s, "
+                f"model alone {v['model_only_frames_per_s']} fr/s (load {v['loadavg']})"
+            )
         lines.append("| load | " + " | ".join(servers) + " |")
         lines.append("| --- | " + " | ".join("---" for _ in servers) + " |")
         starts = {r["server"]: r for r in rows if r["model"] == model and r["shape"] == "start"}
-        lines.append("| ready s | " + " | ".join(str(starts.get(s, {}).get("ready_s", starts.get(s, {}).get("error", "-")))[:40] for s in servers) + " |")
+        lines.append(
+            "| ready s | "
+            + " | ".join(
+                str(starts.get(s, {}).get("ready_s", starts.get(s, {}).get("error", "-")))[:40] for s in servers
+            )
+            + " |"
+        )
         keys = []
         for r in rows:
             if r["model"] != model or r["shape"] == "start":
@@ -216,22 +261,38 @@ def table(rows: list[dict], inproc: dict) -> str:
                 keys.append(k)
         for k in keys:
             shape, c, b, n = k
-            label = f"HTTP {c} clients x {b} fr" if shape == "http" else ("rig 5 x 60 Hz" if shape == "rig" else f"{n} WS streams x 60 Hz")
+            label = (
+                f"HTTP {c} clients x {b} fr"
+                if shape == "http"
+                else ("rig 5 x 60 Hz" if shape == "rig" else f"{n} WS streams x 60 Hz")
+            )
             cells = []
             for s in servers:
-                r = next((r for r in rows if r["model"] == model and r["server"] == s and
-                          (r["shape"], r.get("clients"), r.get("batch"), r.get("streams")) == k), None)
+                r = next(
+                    (
+                        r
+                        for r in rows
+                        if r["model"] == model
+                        and r["server"] == s
+                        and (r["shape"], r.get("clients"), r.get("batch"), r.get("streams")) == k
+                    ),
+                    None,
+                )
                 if r is None:
                     cells.append("-")
                 elif shape == "http":
-                    cells.append(f"{r['frames_per_s']} fr/s ({per_cpu(r['frames_per_s'], r['cpu_pct'])} per CPU-s), "
-                                 f"p50 {r['p50_ms']} / p99 {r['p99_ms']} ms, CPU {r['cpu_pct']}%, "
-                                 f"{r['rss_mb']} MB" + (f", {r['errors']} err" if r["errors"] else ""))
+                    cells.append(
+                        f"{r['frames_per_s']} fr/s ({per_cpu(r['frames_per_s'], r['cpu_pct'])} per CPU-s), "
+                        f"p50 {r['p50_ms']} / p99 {r['p99_ms']} ms, CPU {r['cpu_pct']}%, "
+                        f"{r['rss_mb']} MB" + (f", {r['errors']} err" if r["errors"] else "")
+                    )
                 else:
                     # "unanswered": the client stopped waiting (no answer for 15 s), not a frame the server lost.
-                    cells.append(f"{r['answered']}/{r['offered']} answered, {r['dropped']} dropped"
-                                 + (f", {r['lost']} unanswered" if r.get("lost") else "")
-                                 + f", p50 {r['p50_ms']} / p99 {r['p99_ms']} ms, CPU {r['cpu_pct']}%, {r['rss_mb']} MB")
+                    cells.append(
+                        f"{r['answered']}/{r['offered']} answered, {r['dropped']} dropped"
+                        + (f", {r['lost']} unanswered" if r.get("lost") else "")
+                        + f", p50 {r['p50_ms']} / p99 {r['p99_ms']} ms, CPU {r['cpu_pct']}%, {r['rss_mb']} MB"
+                    )
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -247,8 +308,10 @@ def plot(rows: list[dict], path: Path) -> None:
     for i, model in enumerate(models):
         ax, bx = axes[i]
         for s in ("tactile-serve", "tactile-serve-fast"):
-            sw = sorted((r for r in rows if r["model"] == model and r["server"] == s and r["shape"] == "sweep"),
-                        key=lambda r: r["streams"])
+            sw = sorted(
+                (r for r in rows if r["model"] == model and r["server"] == s and r["shape"] == "sweep"),
+                key=lambda r: r["streams"],
+            )
             if sw:
                 x = [r["streams"] for r in sw]
                 ax.plot(x, [r["answered_per_s"] for r in sw], "o-", label=f"{s} answered fr/s")
@@ -265,8 +328,11 @@ def plot(rows: list[dict], path: Path) -> None:
         if hasattr(ax, "_twin"):
             ax._twin.legend(loc="lower right", fontsize=7)
         for s in SERVERS:
-            pts = sorted(((r["batch"], r["frames_per_s"], r["p99_ms"]) for r in rows
-                          if r["model"] == model and r["server"] == s and r["shape"] == "http" and r["clients"] == 4))
+            pts = sorted(
+                (r["batch"], r["frames_per_s"], r["p99_ms"])
+                for r in rows
+                if r["model"] == model and r["server"] == s and r["shape"] == "http" and r["clients"] == 4
+            )
             if pts:
                 bx.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=s)
         bx.set_xscale("log", base=2)
@@ -285,7 +351,10 @@ def main() -> None:
     ap.add_argument("--out", default=str(REPO / "bench" / "results"), help="where results.json/csv and sweep.png go")
     ap.add_argument("--models", default="vit_b16_224,default", help="vit_b16_224 and/or default")
     ap.add_argument("--servers", default=",".join(SERVERS), help="subset of " + ",".join(SERVERS))
-    ap.add_argument("--default-model", help="checkpoint folder for 'default' (default: service/default_model/ or an untrained simple_cnn 128)")
+    ap.add_argument(
+        "--default-model",
+        help="checkpoint folder for 'default' (default: service/default_model/ or an untrained simple_cnn 128)",
+    )
     ap.add_argument("--from-json", help="only render table.md and sweep.png again from an earlier results.json")
     args = ap.parse_args()
     if args.from_json:
@@ -299,7 +368,9 @@ def main() -> None:
             f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs, torch {facts['torch']}, load average at start "
             f"{facts['loadavg']}, at end {res['loadavg_end']}; {res['elapsed_s']} s; frames: {res['frames']}\n"
             f"models: {json.dumps(res['models'])}\nfast settings: {json.dumps(res['fast_settings'])}\n"
-        + (jitter.describe(res["noise_floor"]) + "\n" if res.get("noise_floor") else "") + f"{text}\n")
+            + (jitter.describe(res["noise_floor"]) + "\n" if res.get("noise_floor") else "")
+            + f"{text}\n"
+        )
         print(text)
         return
     servers = args.servers.split(",")
@@ -307,19 +378,40 @@ def main() -> None:
     if bad:
         ap.error(f"unknown servers {bad}")
     if args.quick:
-        cfg = dict(cell_s=3.0, grace_s=20.0, max_requests=400, rig_s=4.0, sweep_s=3.0, sweep_streams=[1, 5, 10],
-                   http_cells=[(1, 1), (8, 1), (4, 16)], http_cells_tactile=[], inproc_s=3.0, ready_timeout_s=300)
+        cfg = dict(
+            cell_s=3.0,
+            grace_s=20.0,
+            max_requests=400,
+            rig_s=4.0,
+            sweep_s=3.0,
+            sweep_streams=[1, 5, 10],
+            http_cells=[(1, 1), (8, 1), (4, 16)],
+            http_cells_tactile=[],
+            inproc_s=3.0,
+            ready_timeout_s=300,
+        )
     else:
-        cfg = dict(cell_s=5.0, grace_s=30.0, max_requests=2000, rig_s=10.0, sweep_s=5.0, sweep_streams=[1, 2, 5, 10, 20],
-                   http_cells=[(1, 1), (4, 1), (8, 1), (1, 16), (4, 16)], http_cells_tactile=[(4, 4)],
-                   inproc_s=5.0, ready_timeout_s=400)
+        cfg = dict(
+            cell_s=5.0,
+            grace_s=30.0,
+            max_requests=2000,
+            rig_s=10.0,
+            sweep_s=5.0,
+            sweep_streams=[1, 2, 5, 10, 20],
+            http_cells=[(1, 1), (4, 1), (8, 1), (1, 16), (4, 16)],
+            http_cells_tactile=[(4, 4)],
+            inproc_s=5.0,
+            ready_timeout_s=400,
+        )
     out = Path(args.out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="tactile-bench-"))
     facts = machine_facts()
     frames, frame_source = bench_frames(64)
-    print(f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs (AMX bf16: {facts['amx_bf16']}), torch {facts['torch']} "
-          f"({facts['torch_threads']} threads), load average {facts['loadavg']}\nframes: {frame_source}")
+    print(
+        f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs (AMX bf16: {facts['amx_bf16']}), torch {facts['torch']} "
+        f"({facts['torch_threads']} threads), load average {facts['loadavg']}\nframes: {frame_source}"
+    )
 
     ckpts: dict[str, Path] = {}
     for model in args.models.split(","):
@@ -336,8 +428,12 @@ def main() -> None:
     model_desc = {}
     for m, p in ckpts.items():
         man = json.loads((p / "manifest.json").read_text())["checkpoint"]
-        model_desc[m] = {"checkpoint": str(p), "arch": man["arch"], "size": man["preprocess"]["size"],
-                         "trained": bool(man.get("metrics", {}).get("val_mae")) and "untrained" not in str(man.get("provenance"))}
+        model_desc[m] = {
+            "checkpoint": str(p),
+            "arch": man["arch"],
+            "size": man["preprocess"]["size"],
+            "trained": bool(man.get("metrics", {}).get("val_mae")) and "untrained" not in str(man.get("provenance")),
+        }
 
     rows: list[dict] = []
     inproc: dict = {}
@@ -354,13 +450,43 @@ def main() -> None:
             rows.extend(run_server(kind, model, ckpt, frames, cfg, work, out))
     elapsed = round(time.perf_counter() - t_start, 1)
 
-    result = {"machine": facts, "loadavg_end": loadavg(), "elapsed_s": elapsed, "quick": args.quick, "config": cfg,
-              "frames": frame_source, "models": model_desc, "fast_settings": {m: fast_env(p) for m, p in ckpts.items()}, "noise_floor": floor, "in_process": inproc,
-              "rows": rows}
+    result = {
+        "machine": facts,
+        "loadavg_end": loadavg(),
+        "elapsed_s": elapsed,
+        "quick": args.quick,
+        "config": cfg,
+        "frames": frame_source,
+        "models": model_desc,
+        "fast_settings": {m: fast_env(p) for m, p in ckpts.items()},
+        "noise_floor": floor,
+        "in_process": inproc,
+        "rows": rows,
+    }
     (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
-    fields = ["model", "server", "shape", "transport", "clients", "batch", "streams", "rate_hz", "frames_per_s",
-              "answered_per_s", "offered", "answered", "dropped", "lost", "p50_ms", "p99_ms", "cpu_pct", "rss_mb",
-              "ready_s", "errors", "loadavg"]
+    fields = [
+        "model",
+        "server",
+        "shape",
+        "transport",
+        "clients",
+        "batch",
+        "streams",
+        "rate_hz",
+        "frames_per_s",
+        "answered_per_s",
+        "offered",
+        "answered",
+        "dropped",
+        "lost",
+        "p50_ms",
+        "p99_ms",
+        "cpu_pct",
+        "rss_mb",
+        "ready_s",
+        "errors",
+        "loadavg",
+    ]
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
@@ -372,10 +498,13 @@ def main() -> None:
         f"machine: {facts['cpu_model']}, {facts['cpus']} CPUs, torch {facts['torch']}, load average at start "
         f"{facts['loadavg']}, at end {result['loadavg_end']}; {elapsed} s; frames: {frame_source}\n"
         f"models: {json.dumps(model_desc)}\nfast settings: {json.dumps(result['fast_settings'])}\n"
-        f"{jitter.describe(floor)}\n{text}\n")
+        f"{jitter.describe(floor)}\n{text}\n"
+    )
     print(text)
-    print(f"\nwrote {out / 'results.json'}, {out / 'results.csv'}, {out / 'table.md'}, {out / 'sweep.png'} ({elapsed} s; "
-          f"load average at end {result['loadavg_end']})")
+    print(
+        f"\nwrote {out / 'results.json'}, {out / 'results.csv'}, {out / 'table.md'}, {out / 'sweep.png'} ({elapsed} s; "
+        f"load average at end {result['loadavg_end']})"
+    )
 
 
 if __name__ == "__main__":

@@ -46,10 +46,15 @@ def prepare_default_model(args, work: Path) -> Path:
     shipped = Path(args.default_model) if args.default_model else REPO / "service" / "default_model"
     if (shipped / "model.safetensors").is_file() and not args.arch:
         return shipped
-    from service.testing import make_checkpoint
+    from tests.support import make_checkpoint
 
     arch = args.arch or "simple_cnn"
-    folder = make_checkpoint(work / "default_model", arch=arch, size=args.size, **({"filters": 32, "fc_units": 512} if arch == "simple_cnn" else {}))
+    folder = make_checkpoint(
+        work / "default_model",
+        arch=arch,
+        size=args.size,
+        **({"filters": 32, "fc_units": 512} if arch == "simple_cnn" else {}),
+    )
     (folder / "sensors.json").write_text(json.dumps([{"id": f"sim_tip_{i}", "model": "default"} for i in range(5)]))
     return folder
 
@@ -57,7 +62,9 @@ def prepare_default_model(args, work: Path) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--default-model", help="checkpoint folder with sensors.json (default: service/default_model)")
-    ap.add_argument("--arch", help="build an untrained checkpoint of this architecture instead (simple_cnn, tacvit_test, ...)")
+    ap.add_argument(
+        "--arch", help="build an untrained checkpoint of this architecture instead (simple_cnn, tacvit_test, ...)"
+    )
     ap.add_argument("--size", type=int, default=128, help="input size of a built checkpoint")
     ap.add_argument("--frame-side", type=int, default=240, help="side of the synthetic raw camera frames sent")
     ap.add_argument("--requests", type=int, default=60, help="HTTP requests per client")
@@ -65,21 +72,38 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=4, help="concurrent HTTP clients")
     ap.add_argument("--stream-frames", type=int, default=300, help="frames for each streaming run")
     ap.add_argument("--rate", type=float, default=60.0, help="frame rate of the paced streaming run (Hz)")
-    ap.add_argument("--frames", choices=("sim", "synthetic"), default=None,
-                    help="what to send: frames of the simulated fingertip the sensor is (default for the default model), "
-                         "or synthetic raw camera frames of --frame-side (default with --arch)")
+    ap.add_argument(
+        "--frames",
+        choices=("sim", "synthetic"),
+        default=None,
+        help="what to send: frames of the simulated fingertip the sensor is (default for the default model), "
+        "or synthetic raw camera frames of --frame-side (default with --arch)",
+    )
     ap.add_argument("--json", help="write the figures to this file too")
     args = ap.parse_args()
 
-    from service.testing import frames
+    from tests.support import frames
 
     work = Path(tempfile.mkdtemp(prefix="serve-bench-"))
     default_dir = prepare_default_model(args, work)
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_SHIPPED_MODELS": "{}", "TACTILE_LOG_LEVEL": "WARNING"}
+    env = {
+        **os.environ,
+        "TACTILE_DEFAULT_MODEL_DIR": str(default_dir),
+        "TACTILE_SHIPPED_MODELS": "{}",
+        "TACTILE_LOG_LEVEL": "WARNING",
+    }
     env.pop("TACTILE_API_KEY", None)
-    cmd = [sys.executable, "-c", "from service.cli import main; main()", "--port", str(port), "--store", str(work / "store")]
+    cmd = [
+        sys.executable,
+        "-c",
+        "from service.cli import main; main()",
+        "--port",
+        str(port),
+        "--store",
+        str(work / "store"),
+    ]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     out: dict = {"default_model": str(default_dir), "cpu_count": os.cpu_count()}
@@ -88,7 +112,11 @@ def main() -> None:
         out["ready_s"] = round(time.perf_counter() - t0, 2)
         sensors = [s["id"] for s in httpx.get(base + "/v1/sensors").json()]
         model = httpx.get(base + "/v1/models/default").json()
-        out["model"] = {"arch": model["architecture"]["arch"], "input": model["preprocess"]["size"], "version": model["default_version"]}
+        out["model"] = {
+            "arch": model["architecture"]["arch"],
+            "input": model["preprocess"]["size"],
+            "version": model["default_version"],
+        }
         sensor = sensors[0]
         kind = args.frames or ("synthetic" if args.arch else "sim")
         if kind == "sim":  # what a hand rig sends: processed frames of that very fingertip
@@ -149,8 +177,12 @@ def main() -> None:
                 ws.send(pool[i % len(pool)])
                 json.loads(ws.recv(timeout=30))
                 rtts.append(time.perf_counter() - t)
-        out["stream_closed_loop"] = {"frames": len(rtts), "p50_ms": pct(rtts[10:], 50), "p99_ms": pct(rtts[10:], 99),
-                                     "frames_per_s": round(len(rtts) / sum(rtts), 1)}
+        out["stream_closed_loop"] = {
+            "frames": len(rtts),
+            "p50_ms": pct(rtts[10:], 50),
+            "p99_ms": pct(rtts[10:], 99),
+            "frames_per_s": round(len(rtts) / sum(rtts), 1),
+        }
 
         # --- one socket at a fixed rate -----------------------------------------------------------------
         with connect(f"ws://127.0.0.1:{port}/v1/stream?sensor={sensor}", max_size=None) as ws:

@@ -55,8 +55,11 @@ def main() -> None:
         wait_ready(url, server, interval_s=0.5)
         ids = ["cr_tactip"] + [f"cr_tactip_{k}" for k in range(1, args.fingertips)]
         for sid in ids[1:]:
-            r = httpx.post(f"{url}/v1/sensors", headers={"X-API-Key": KEY},
-                           json={"id": sid, "model": "tactip:production", "notes": "bench: a copy of cr_tactip"})
+            r = httpx.post(
+                f"{url}/v1/sensors",
+                headers={"X-API-Key": KEY},
+                json={"id": sid, "model": "tactip:production", "notes": "bench: a copy of cr_tactip"},
+            )
             r.raise_for_status()
         while not all(httpx.get(f"{url}/v1/sensors/{s}").json().get("status") == "ready" for s in ids):
             time.sleep(0.3)
@@ -76,8 +79,10 @@ def main() -> None:
     tot = result["total"]
     print("| fingertips x rate | sent | answered | dropped | lost | answers/s | p50 ms | p99 ms |")
     print("|---|---|---|---|---|---|---|---|")
-    print(f"| {args.fingertips} x {args.rate:g} Hz, {args.seconds:g} s | {tot['sent']} | {tot['answered']} | {tot['dropped']} | "
-          f"{tot['lost']} | {tot['answered_per_s']:.1f} | {tot['p50_ms']:.1f} | {tot['p99_ms']:.1f} |")
+    print(
+        f"| {args.fingertips} x {args.rate:g} Hz, {args.seconds:g} s | {tot['sent']} | {tot['answered']} | {tot['dropped']} | "
+        f"{tot['lost']} | {tot['answered_per_s']:.1f} | {tot['p50_ms']:.1f} | {tot['p99_ms']:.1f} |"
+    )
     for row in result["fingertips"]:
         print(f"  {row['sensor']}: MAE " + "  ".join(f"{k} {v:.3g}" for k, v in row["mae"].items()))
     print(f"load average before {load0[0]:.2f}, after {result['loadavg_after'][0]:.2f} (2 cores)")

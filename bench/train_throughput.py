@@ -39,8 +39,13 @@ def prepare(arch: str, precision: str, batch_size: int, size: int | None = None)
         loss.backward()
         opt.step()
 
-    info = {"arch": arch, "size": size, "precision": precision, "batch": batch_size,
-            "params_m": sum(p.numel() for p in model.parameters()) / 1e6}
+    info = {
+        "arch": arch,
+        "size": size,
+        "precision": precision,
+        "batch": batch_size,
+        "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+    }
     return step, info
 
 
@@ -62,13 +67,17 @@ def main(argv=None) -> None:
     p.add_argument("--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--seconds", type=float, default=15.0, help="timed seconds per configuration (after warm-up)")
-    p.add_argument("--warmup", type=int, default=2, help="untimed steps first (oneDNN picks kernels on the first calls)")
+    p.add_argument(
+        "--warmup", type=int, default=2, help="untimed steps first (oneDNN picks kernels on the first calls)"
+    )
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--repeats", type=int, default=3, help="rounds over all configurations")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch_size}, "
-          f"{args.seconds:g} s per configuration and round; load average before: {os.getloadavg()[0]:.2f}")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch_size}, "
+        f"{args.seconds:g} s per configuration and round; load average before: {os.getloadavg()[0]:.2f}"
+    )
     configs = []
     for arch in args.arch:
         for prec in args.precision:
@@ -81,15 +90,20 @@ def main(argv=None) -> None:
     for r in range(args.repeats):
         for step, info, got in configs:
             got.append(timed(step, args.batch_size, args.seconds))
-            print(f"  round {r + 1}: {info['arch']} {info['precision']}: {got[-1]:.1f} img/s (load {os.getloadavg()[0]:.2f})", flush=True)
-    print(f"\n| architecture | input | params (M) | precision | img/s best | img/s median | best vs fp32 |")
+            print(
+                f"  round {r + 1}: {info['arch']} {info['precision']}: {got[-1]:.1f} img/s (load {os.getloadavg()[0]:.2f})",
+                flush=True,
+            )
+    print("\n| architecture | input | params (M) | precision | img/s best | img/s median | best vs fp32 |")
     print("|---|---|---|---|---|---|---|")
     best = {(i["arch"], i["precision"]): max(g) for _, i, g in configs}
     for _, i, got in configs:
         fp32 = best.get((i["arch"], "fp32"))
         rel = f"{max(got) / fp32:.2f}x" if fp32 else "-"
-        print(f"| {i['arch']} | {i['size']} px | {i['params_m']:.1f} | {i['precision']} | {max(got):.1f} | "
-              f"{statistics.median(got):.1f} | {rel} |")
+        print(
+            f"| {i['arch']} | {i['size']} px | {i['params_m']:.1f} | {i['precision']} | {max(got):.1f} | "
+            f"{statistics.median(got):.1f} | {rel} |"
+        )
     print(f"\nload average after: {os.getloadavg()[0]:.2f}")
 
 

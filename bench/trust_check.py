@@ -4,7 +4,7 @@ what the trust fields cost per model call.
     python bench/trust_check.py [--repeats 200]
 
 Scores: frames of the simulated hand (sim_tip_0..4, the contact loop tactile-rig sends and random contact poses)
-and black / white / uniform-noise / phone-like frames (service.testing.bad_frames), through the sensor's
+and black / white / uniform-noise / phone-like frames (tests.support.bad_frames), through the sensor's
 preprocessing, Predictor.serve_processed and tactile.trust.assess — what every transport runs.
 
 Cost: the model call the batcher made before (Predictor.predict_processed) against the one it makes now
@@ -17,10 +17,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+# The shared test helpers (tiny checkpoints, synthetic frames) live in tests/support.py, importable from the repo root.
+if str(Path(__file__).resolve().parents[1]) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,11 +39,11 @@ def main() -> None:
     import torch
 
     from service.rig import contact_loop
-    from service.testing import bad_frames
     from tactile.frames import decode_frame
     from tactile.predictor import Predictor
     from tactile.sim import hand_fingertips, render_frames, sample_poses
     from tactile.trust import assess
+    from tests.support import bad_frames
 
     torch.set_num_threads(1)
     d = REPO / "service" / "default_model"
@@ -54,17 +59,37 @@ def main() -> None:
 
     rows = []
     for tip in hand_fingertips(5, 0):
-        for kind, poses, seed in (("loop", contact_loop(64, phase=0.3), 123), ("random", sample_poses(np.random.default_rng(5), 64), 7)):
+        for kind, poses, seed in (
+            ("loop", contact_loop(64, phase=0.3), 123),
+            ("random", sample_poses(np.random.default_rng(5), 64), 7),
+        ):
             trust = trust_of(render_frames(tip, poses, rng=seed))
             scores = np.array([t.ood_score for t in trust])
             levels = {lv: sum(t.ood_level == lv for t in trust) for lv in ("in-distribution", "shifted", "far")}
-            rows.append({"frames": f"{tip.id} {kind}", "n": len(trust), "median": float(np.median(scores)),
-                         "max": float(scores.max()), "levels": levels,
-                         "out_of_range": sum(bool(t.out_of_range) for t in trust)})
+            rows.append(
+                {
+                    "frames": f"{tip.id} {kind}",
+                    "n": len(trust),
+                    "median": float(np.median(scores)),
+                    "max": float(scores.max()),
+                    "levels": levels,
+                    "out_of_range": sum(bool(t.out_of_range) for t in trust),
+                }
+            )
     for name, png in bad_frames().items():
         t = trust_of([decode_frame(png)])[0]
-        rows.append({"frames": name, "n": 1, "median": t.ood_score, "max": t.ood_score, "levels": {t.ood_level: 1},
-                     "white_fraction_z": t.white_fraction_z, "out_of_range": t.out_of_range, "contact": t.contact})
+        rows.append(
+            {
+                "frames": name,
+                "n": 1,
+                "median": t.ood_score,
+                "max": t.ood_score,
+                "levels": {t.ood_level: 1},
+                "white_fraction_z": t.white_fraction_z,
+                "out_of_range": t.out_of_range,
+                "contact": t.contact,
+            }
+        )
     for r in rows:
         print(json.dumps(r))
 
@@ -98,9 +123,11 @@ def main() -> None:
                 fn(b)
                 times[name].append(time.perf_counter() - t0)
         ms = {k: float(np.median(v)) * 1000 for k, v in times.items()}
-        print(f"batch {b:3d} (median of {args.repeats}): before {ms['before']:.3f} ms; serve_processed {ms['serve_processed']:.3f} ms; "
-              f"after (+ assess, to_dict) {ms['after']:.3f} ms, x{ms['after'] / ms['before']:.2f}; "
-              f"two model calls {ms['two_calls']:.3f} ms")
+        print(
+            f"batch {b:3d} (median of {args.repeats}): before {ms['before']:.3f} ms; serve_processed {ms['serve_processed']:.3f} ms; "
+            f"after (+ assess, to_dict) {ms['after']:.3f} ms, x{ms['after'] / ms['before']:.2f}; "
+            f"two model calls {ms['two_calls']:.3f} ms"
+        )
 
 
 if __name__ == "__main__":

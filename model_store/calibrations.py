@@ -47,7 +47,8 @@ def check_job_id(job_id: Any) -> str:
 def check_frame_name(name: Any) -> str:
     if not isinstance(name, str) or not _FRAME_RE.fullmatch(name) or ".." in name:
         raise InvalidReferenceError(
-            f"frame file name {name!r} is not a plain file name (1-128 of A-Z a-z 0-9 _ . -, no '..')")
+            f"frame file name {name!r} is not a plain file name (1-128 of A-Z a-z 0-9 _ . -, no '..')"
+        )
     return name
 
 
@@ -95,9 +96,22 @@ class CalibrationJobs:
                 _write_new_file(work / "targets.csv", csv_bytes, durable=False)
                 for name, data in frames.items():
                     _write_new_file(work / "frames" / name, data, durable=False)
-                record = {"id": job_id, "sensor": sensor, "status": "queued", "frames": len(frames), "progress": 0.0,
-                          "eta_s": None, "stage": "queued", "metrics": None, "model": None, "error": None,
-                          "created": _utcnow(), "started": None, "finished": None, **fields}
+                record = {
+                    "id": job_id,
+                    "sensor": sensor,
+                    "status": "queued",
+                    "frames": len(frames),
+                    "progress": 0.0,
+                    "eta_s": None,
+                    "stage": "queued",
+                    "metrics": None,
+                    "model": None,
+                    "error": None,
+                    "created": _utcnow(),
+                    "started": None,
+                    "finished": None,
+                    **fields,
+                }
                 self._write(work / "job.json", record)
                 os.rename(work, self.root / job_id)
             except BaseException:

@@ -10,8 +10,9 @@ from __future__ import annotations
 import contextlib
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any, Iterator, Optional
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -20,13 +21,13 @@ from rich.table import Table
 from model_store.errors import NotFoundError, StoreError
 from model_store.store import (
     ENV_ROOT,
-    default_root,
     MANIFEST_FILE,
     MAX_JSON_BYTES,
     WEIGHTS_FILE,
     ModelStore,
     SensorRecord,
     VersionInfo,
+    default_root,
     parse_ref,
 )
 
@@ -42,8 +43,13 @@ out = Console(highlight=False)
 err = Console(stderr=True, highlight=False)
 
 StoreOpt = Annotated[
-    Optional[Path],
-    typer.Option("--store", envvar=ENV_ROOT, help=f"store directory (default: ${ENV_ROOT}, else ~/.local/share/tactile/store)", show_default=False),
+    Path | None,
+    typer.Option(
+        "--store",
+        envvar=ENV_ROOT,
+        help=f"store directory (default: ${ENV_ROOT}, else ~/.local/share/tactile/store)",
+        show_default=False,
+    ),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON document for scripts")]
 
@@ -99,8 +105,13 @@ def _flat_metrics(metrics: Any, limit: int | None = None) -> list[tuple[str, Any
 def _version_row(info: VersionInfo) -> dict[str, Any]:
     ckpt = info.checkpoint
     return {
-        "name": info.name, "version": info.version, "created": info.created, "parent": info.parent,
-        "aliases": info.aliases, "arch": ckpt.get("arch"), "metrics": ckpt.get("metrics") or {},
+        "name": info.name,
+        "version": info.version,
+        "created": info.created,
+        "parent": info.parent,
+        "aliases": info.aliases,
+        "arch": ckpt.get("arch"),
+        "metrics": ckpt.get("metrics") or {},
     }
 
 
@@ -115,8 +126,9 @@ def list_cmd(store: StoreOpt = None, as_json: JsonOpt = False) -> None:
         models = []
         for name in s.list_models():
             try:
-                models.append({"name": name, "aliases": s.aliases(name),
-                               "versions": [_version_row(v) for v in s.versions(name)]})
+                models.append(
+                    {"name": name, "aliases": s.aliases(name), "versions": [_version_row(v) for v in s.versions(name)]}
+                )
             except NotFoundError:
                 continue  # its last version was removed while listing
         if as_json:
@@ -134,14 +146,24 @@ def list_cmd(store: StoreOpt = None, as_json: JsonOpt = False) -> None:
         for m in models:
             for row in m["versions"]:
                 metrics = ", ".join(f"{k}={_fmt(v)}" for k, v in _flat_metrics(row["metrics"], 4))
-                t.add_row(m["name"], row["version"], ", ".join(row["aliases"]), _fmt(row["arch"]), row["created"],
-                          _fmt(row["parent"]), metrics)
+                t.add_row(
+                    m["name"],
+                    row["version"],
+                    ", ".join(row["aliases"]),
+                    _fmt(row["arch"]),
+                    row["created"],
+                    _fmt(row["parent"]),
+                    metrics,
+                )
         out.print(t)
 
 
 @app.command("show")
-def show_cmd(ref: Annotated[str, typer.Argument(help="NAME, NAME:ALIAS or NAME:VERSION")],
-             store: StoreOpt = None, as_json: JsonOpt = False) -> None:
+def show_cmd(
+    ref: Annotated[str, typer.Argument(help="NAME, NAME:ALIAS or NAME:VERSION")],
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
     """A version's manifest: architecture, targets, metrics, provenance, files and hashes."""
     with _errors(as_json):
         s = _open(store)
@@ -193,9 +215,10 @@ def unalias_cmd(name: str, alias: str, store: StoreOpt = None, as_json: JsonOpt 
 
 @app.command("verify")
 def verify_cmd(
-    ref: Annotated[Optional[str], typer.Argument(help="NAME[:REF] to verify; everything if omitted")] = None,
+    ref: Annotated[str | None, typer.Argument(help="NAME[:REF] to verify; everything if omitted")] = None,
     fix: Annotated[bool, typer.Option("--fix", help="also delete leftovers of crashed publishes in .tmp/")] = False,
-    store: StoreOpt = None, as_json: JsonOpt = False,
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Recompute every sha256 and check every safetensors header; exit 1 naming each failure."""
     with _errors(as_json):
@@ -231,8 +254,10 @@ def verify_cmd(
             if cleaned:
                 out.print(f"removed {len(cleaned)} leftover(s) of crashed publishes from .tmp/")
             if pending:
-                out.print(f"{len(pending)} entr(y/ies) in .tmp/ (publishes in flight or crashed; "
-                          "`verify --fix` removes the crashed ones)")
+                out.print(
+                    f"{len(pending)} entr(y/ies) in .tmp/ (publishes in flight or crashed; "
+                    "`verify --fix` removes the crashed ones)"
+                )
             if not results:
                 out.print("nothing to verify")
             for r in failed:
@@ -244,9 +269,13 @@ def verify_cmd(
 
 
 @app.command("rm")
-def rm_cmd(name: str, version: str,
-           force: Annotated[bool, typer.Option("--force", help="remove even if aliases or sensors use it")] = False,
-           store: StoreOpt = None, as_json: JsonOpt = False) -> None:
+def rm_cmd(
+    name: str,
+    version: str,
+    force: Annotated[bool, typer.Option("--force", help="remove even if aliases or sensors use it")] = False,
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
     """Delete version VERSION of NAME (refused while an alias or sensor points at it, unless --force)."""
     with _errors(as_json):
         s = _open(store)
@@ -257,20 +286,29 @@ def rm_cmd(name: str, version: str,
         else:
             out.print(f"removed {name}:{version}" + (f" (dropped aliases: {', '.join(aliases)})" if aliases else ""))
             if sensors:
-                err.print(f"warning: sensors {', '.join(sensors)} pointed at it and now resolve elsewhere or not at all")
+                err.print(
+                    f"warning: sensors {', '.join(sensors)} pointed at it and now resolve elsewhere or not at all"
+                )
 
 
 @app.command("publish")
 def publish_cmd(
     name: str,
     folder: Annotated[Path, typer.Argument(help=f"checkpoint folder holding {WEIGHTS_FILE} and {MANIFEST_FILE}")],
-    alias: Annotated[list[str], typer.Option("--alias", help="alias to point at the new version (repeatable); "
-                                             "'latest' is always set")] = [],  # noqa: B006
-    parent: Annotated[Optional[str], typer.Option(help="parent version or reference")] = None,
-    validate: Annotated[bool, typer.Option(
-        "--validate/--no-validate",
-        help="rebuild the model from the manifest and load the weights strictly before publishing")] = True,
-    store: StoreOpt = None, as_json: JsonOpt = False,
+    alias: Annotated[
+        list[str],
+        typer.Option("--alias", help="alias to point at the new version (repeatable); 'latest' is always set"),
+    ] = [],  # noqa: B006
+    parent: Annotated[str | None, typer.Option(help="parent version or reference")] = None,
+    validate: Annotated[
+        bool,
+        typer.Option(
+            "--validate/--no-validate",
+            help="rebuild the model from the manifest and load the weights strictly before publishing",
+        ),
+    ] = True,
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Publish a checkpoint folder as the next version of NAME (validated unless --no-validate)."""
     with _errors(as_json):
@@ -295,8 +333,9 @@ def publish_cmd(
         if as_json:
             _emit(info.model_dump(mode="json"))
         else:
-            out.print(f"published {info.ref} (aliases: {', '.join(info.aliases)}; "
-                      f"sha256 {info.files[WEIGHTS_FILE][:12]}...)")
+            out.print(
+                f"published {info.ref} (aliases: {', '.join(info.aliases)}; sha256 {info.files[WEIGHTS_FILE][:12]}...)"
+            )
 
 
 @app.command("sensors")
@@ -324,8 +363,14 @@ def sensors_cmd(store: StoreOpt = None, as_json: JsonOpt = False) -> None:
         for col in ("id", "model", "resolves to", "overrides", "notes", "created"):
             t.add_column(col, overflow="fold")
         for r in rows:
-            t.add_row(r["id"], r["model"], r["resolves_to"] or f"[red]{r['problem']}[/]",
-                      _fmt(r["preprocess_overrides"] or None), r["notes"], r["created"])
+            t.add_row(
+                r["id"],
+                r["model"],
+                r["resolves_to"] or f"[red]{r['problem']}[/]",
+                _fmt(r["preprocess_overrides"] or None),
+                r["notes"],
+                r["created"],
+            )
         out.print(t)
 
 
@@ -334,9 +379,14 @@ def sensor_put_cmd(
     sensor_id: Annotated[str, typer.Argument(metavar="ID")],
     model: Annotated[str, typer.Argument(help="model reference: NAME, NAME:ALIAS or NAME:VERSION")],
     notes: Annotated[str, typer.Option(help="free text")] = "",
-    override: Annotated[list[str], typer.Option("--override", help="preprocess override KEY=JSON, e.g. "
-                                                "size=128 or 'bbox=[10,10,200,200]' (repeatable)")] = [],  # noqa: B006
-    store: StoreOpt = None, as_json: JsonOpt = False,
+    override: Annotated[
+        list[str],
+        typer.Option(
+            "--override", help="preprocess override KEY=JSON, e.g. size=128 or 'bbox=[10,10,200,200]' (repeatable)"
+        ),
+    ] = [],  # noqa: B006
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Create or replace a sensor record bound to a model reference."""
     with _errors(as_json):
@@ -358,8 +408,9 @@ def sensor_put_cmd(
 
 
 @app.command("sensor-rm")
-def sensor_rm_cmd(sensor_id: Annotated[str, typer.Argument(metavar="ID")],
-                  store: StoreOpt = None, as_json: JsonOpt = False) -> None:
+def sensor_rm_cmd(
+    sensor_id: Annotated[str, typer.Argument(metavar="ID")], store: StoreOpt = None, as_json: JsonOpt = False
+) -> None:
     """Delete a sensor record."""
     with _errors(as_json):
         s = _open(store)

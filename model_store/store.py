@@ -1,4 +1,4 @@
-"""The checkpoint registry: versioned, verified models and sensor records over a plain directory.
+"""The checkpoint store: versioned, verified models and sensor records over a plain directory.
 
 Layout (see docs/architecture.md and docs/store.md)::
 
@@ -68,6 +68,8 @@ def default_root() -> Path:
         return Path(env).expanduser()
     base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
     return Path(base) / "tactile" / "store"
+
+
 # Test hook: a publish calls os._exit at the named step (see _crash_point); unset in normal use.
 ENV_CRASH_AT = "TACTILE_STORE_CRASH_AT"
 CRASH_STEPS = ("copied", "validated", "locked", "manifest", "renamed", "aliased")
@@ -131,11 +133,9 @@ def check_version(value: Any) -> str:
 
 def check_file_name(value: Any, label: str) -> str:
     """A file listed in a manifest must be a plain name inside its version folder."""
-    if (not isinstance(value, str) or not _FILE_RE.fullmatch(value) or ".." in value
-            or value == MANIFEST_FILE):
+    if not isinstance(value, str) or not _FILE_RE.fullmatch(value) or ".." in value or value == MANIFEST_FILE:
         raise IntegrityError(
-            f"{label}: manifest lists file {value!r}, which is not a plain file name inside the version folder; "
-            "refused"
+            f"{label}: manifest lists file {value!r}, which is not a plain file name inside the version folder; refused"
         )
     return value
 
@@ -220,7 +220,7 @@ class _Change:
     recognises as dead.
     """
 
-    def __init__(self, store: "ModelStore", stage_dir: Path | None = None):
+    def __init__(self, store: ModelStore, stage_dir: Path | None = None):
         self.store = store
         self.stage_dir = stage_dir  # None: the store's .tmp/; else each file is staged beside its target
         self.tag = store._tag()
@@ -564,7 +564,7 @@ class SensorRecord(BaseModel):
 class VerifyResult(BaseModel):
     """One line of :meth:`ModelStore.verify_all`: what was checked and, if it failed, why."""
 
-    subject: str          # "name:version", "name (aliases)" or "sensor <id>"
+    subject: str  # "name:version", "name (aliases)" or "sensor <id>"
     ok: bool
     error: str | None = None
 
@@ -573,10 +573,11 @@ class VerifyResult(BaseModel):
 
 
 class ModelStore:
-    """A checkpoint registry over a directory. Safe for many reader and writer processes on one filesystem."""
+    """A checkpoint store over a directory. Safe for many reader and writer processes on one filesystem."""
 
-    def __init__(self, root: str | os.PathLike | None = None, *, create: bool = True,
-                 lock_timeout: float = LOCK_TIMEOUT_SECONDS):
+    def __init__(
+        self, root: str | os.PathLike | None = None, *, create: bool = True, lock_timeout: float = LOCK_TIMEOUT_SECONDS
+    ):
         if root is None:
             root = default_root()
         self.root = Path(root).expanduser().absolute()
@@ -588,9 +589,9 @@ class ModelStore:
         self._tls = threading.local()
         # Read caches (see "Reading at scale" in docs/store.md): each entry is checked against a stat of its file
         # on every use, so a change by any process is seen at once; only unchanged files are not parsed again.
-        self._aliases_cache = _LRU(256)      # aliases.json path -> (stat key, {alias: version})
-        self._manifest_cache = _LRU(32)      # manifest.json path -> (stat key, frozen manifest)
-        self._info_cache = _LRU(1024)        # (name, version) -> (manifest key, aliases key, VersionInfo)
+        self._aliases_cache = _LRU(256)  # aliases.json path -> (stat key, {alias: version})
+        self._manifest_cache = _LRU(32)  # manifest.json path -> (stat key, frozen manifest)
+        self._info_cache = _LRU(1024)  # (name, version) -> (manifest key, aliases key, VersionInfo)
         self._sensor_cache: dict[str, tuple[tuple, SensorRecord]] = {}
         self._sensor_lock = threading.Lock()
         if create:
@@ -728,10 +729,16 @@ class ModelStore:
         for d in folders:
             with contextlib.suppress(FileNotFoundError, NotADirectoryError):
                 for entry in os.scandir(d):
-                    staged = entry.name.startswith(".") and entry.name.count("--") >= 2 \
+                    staged = (
+                        entry.name.startswith(".")
+                        and entry.name.count("--") >= 2
                         and entry.name.endswith((".new", ".undo"))
-                    if staged and entry.is_file(follow_symlinks=False) \
-                            and self._tmp_entry_is_stale(Path(entry.path), max_age_s):
+                    )
+                    if (
+                        staged
+                        and entry.is_file(follow_symlinks=False)
+                        and self._tmp_entry_is_stale(Path(entry.path), max_age_s)
+                    ):
                         with contextlib.suppress(FileNotFoundError):
                             os.unlink(entry.path)
                             log.info("removed a crashed writer's staged file %s", entry.name)
@@ -790,8 +797,12 @@ class ModelStore:
         except FileNotFoundError:
             return {}, None
         if not isinstance(data, dict) or not all(
-            isinstance(k, str) and isinstance(v, str) and _NAME_RE.fullmatch(k) and not k.isdigit()
-            and _VERSION_RE.fullmatch(v) for k, v in data.items()
+            isinstance(k, str)
+            and isinstance(v, str)
+            and _NAME_RE.fullmatch(k)
+            and not k.isdigit()
+            and _VERSION_RE.fullmatch(v)
+            for k, v in data.items()
         ):
             raise IntegrityError(f"model {name!r}: {ALIASES_FILE} is malformed (expected {{alias: version}})")
         data = dict(sorted(data.items()))
@@ -844,8 +855,9 @@ class ModelStore:
             raise NotFoundError(f"model {name!r} has no version {version}")
         return vdir
 
-    def _build_info(self, name: str, version: str, vdir: Path, manifest: dict, aliases: dict[str, str],
-                    frozen: bool) -> VersionInfo:
+    def _build_info(
+        self, name: str, version: str, vdir: Path, manifest: dict, aliases: dict[str, str], frozen: bool
+    ) -> VersionInfo:
         label = f"{name}:{version}"
         files = manifest.get("files")
         if manifest.get("name") != name or str(manifest.get("version")) != version:
@@ -857,18 +869,28 @@ class ModelStore:
         created = manifest.get("created")
         parent = manifest.get("parent")
         fields = dict(
-            name=name, version=version, created=created if isinstance(created, str) else "",
+            name=name,
+            version=version,
+            created=created if isinstance(created, str) else "",
             parent=parent if isinstance(parent, str) else None,
             aliases=sorted(a for a, v in aliases.items() if v == version),
-            files=files, path=vdir, manifest=manifest,
+            files=files,
+            path=vdir,
+            manifest=manifest,
         )
         if frozen:  # shared between callers: nothing in it may be changed in place
             fields["aliases"] = _FrozenList(fields["aliases"])
             return VersionInfo.model_construct(**fields)
         return VersionInfo(**fields)
 
-    def _version_info(self, name: str, version: str, manifest: dict | None = None,
-                      aliases: dict[str, str] | None = None, fresh: bool = False) -> VersionInfo:
+    def _version_info(
+        self,
+        name: str,
+        version: str,
+        manifest: dict | None = None,
+        aliases: dict[str, str] | None = None,
+        fresh: bool = False,
+    ) -> VersionInfo:
         """``fresh``: read the manifest from disk (verification); else from the cache, as one shared, read-only
         VersionInfo per (name, version) while neither its manifest nor the model's aliases.json changes."""
         vdir = self._version_dir(name, version)
@@ -963,7 +985,6 @@ class ModelStore:
     def manifest(self, name: str, version: str | int) -> dict[str, Any]:
         """The version's manifest as a plain dict of the caller's own (a deep copy; change it freely)."""
         return thaw(self._version_info(name, check_version(version)).manifest)
-
 
     # ----------------------------------------------------------------------------------------- verification
 
@@ -1100,9 +1121,13 @@ class ModelStore:
                     results.append(VerifyResult(subject=f"{name}:{v}", ok=False, error=str(exc)))
             try:
                 dangling = [f"{a} -> {v}" for a, v in self._read_aliases(d, name).items() if v not in numbers]
-                results.append(VerifyResult(
-                    subject=f"{name} (aliases)", ok=not dangling,
-                    error=f"aliases point at missing versions: {', '.join(dangling)}" if dangling else None))
+                results.append(
+                    VerifyResult(
+                        subject=f"{name} (aliases)",
+                        ok=not dangling,
+                        error=f"aliases point at missing versions: {', '.join(dangling)}" if dangling else None,
+                    )
+                )
             except StoreError as exc:
                 results.append(VerifyResult(subject=f"{name} (aliases)", ok=False, error=str(exc)))
         for path in sorted(self._sensors.glob("*.json")):
@@ -1218,8 +1243,7 @@ class ModelStore:
             read_safetensors_header(weights_tmp, label=f"publish of {name!r}: {WEIGHTS_FILE}")
             for key in _RESERVED_KEYS:
                 body.pop(key, None)
-            full = {"name": name, "created": _utcnow(), "parent": parent_ref, "files": {WEIGHTS_FILE: digest},
-                    **body}
+            full = {"name": name, "created": _utcnow(), "parent": parent_ref, "files": {WEIGHTS_FILE: digest}, **body}
             if validate is not None:
                 try:
                     validate(weights_tmp, copy.deepcopy(full))
@@ -1334,9 +1358,7 @@ class ModelStore:
             aliases, sensors = self.users_of(name, version)
             if (aliases or sensors) and not force:
                 users = [f"alias {a}" for a in aliases] + [f"sensor {s}" for s in sensors]
-                raise ConflictError(
-                    f"{name}:{version} is in use by {', '.join(users)}; move them first or use force"
-                )
+                raise ConflictError(f"{name}:{version} is in use by {', '.join(users)}; move them first or use force")
             if aliases:
                 # Aliases first: a crash before the rename leaves a version no alias points at, never a dangling alias.
                 current = {a: v for a, v in self._read_aliases(d, name).items() if v != version}
@@ -1437,7 +1459,7 @@ class ModelStore:
         when their file's inode, size, mtime or ctime changes. Each call returns the caller's own copies."""
         ids = self.sensor_ids()
         whole = offset <= 0 and limit is None
-        page = ids[max(0, offset):] if limit is None else ids[max(0, offset):max(0, offset) + max(0, limit)]
+        page = ids[max(0, offset) :] if limit is None else ids[max(0, offset) : max(0, offset) + max(0, limit)]
         out = []
         for sid in page:
             try:

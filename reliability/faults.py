@@ -48,8 +48,13 @@ def _bad_hash_version(store_root: Path, version: str, src_dir: Path) -> None:
     weights = (src_dir / "model.safetensors").read_bytes()
     (vdir / "model.safetensors").write_bytes(weights)
     manifest = json.loads((src_dir / "manifest.json").read_text())
-    manifest.update(name="default", version=version, created="2026-01-01T00:00:00Z", parent=None,
-                    files={"model.safetensors": hashlib.sha256(weights + b"x").hexdigest()})
+    manifest.update(
+        name="default",
+        version=version,
+        created="2026-01-01T00:00:00Z",
+        parent=None,
+        files={"model.safetensors": hashlib.sha256(weights + b"x").hexdigest()},
+    )
     (vdir / "manifest.json").write_text(json.dumps(manifest))
 
 
@@ -67,15 +72,23 @@ async def engineer(server: rig.Server, ckpts: list[Path], every_s: float, stop: 
                 if kind == "bad-hash folder":
                     # The next free number (the store's next publish skips it: it takes max(folders) + 1).
                     mdir = server.store / "models" / "default"
-                    v = str(max([int(p.name) for p in mdir.iterdir() if p.name.isdigit()]
-                                + [int((mdir / ".last_version").read_text())]) + 1)
+                    v = str(
+                        max(
+                            [int(p.name) for p in mdir.iterdir() if p.name.isdigit()]
+                            + [int((mdir / ".last_version").read_text())]
+                        )
+                        + 1
+                    )
                     await asyncio.to_thread(_bad_hash_version, server.store, v, ck)
                 else:
-                    files = {"file": ("model.safetensors", (ck / "model.safetensors").read_bytes()),
-                             "manifest": ("manifest.json", (ck / "manifest.json").read_bytes())}
+                    files = {
+                        "file": ("model.safetensors", (ck / "model.safetensors").read_bytes()),
+                        "manifest": ("manifest.json", (ck / "manifest.json").read_bytes()),
+                    }
                     # A version to be corrupted is published with no alias, so nothing loads it before the tamper.
-                    r = await http.post("/v1/models/default/versions", files=files,
-                                        data={"aliases": "" if kind != "good" else "latest"})
+                    r = await http.post(
+                        "/v1/models/default/versions", files=files, data={"aliases": "" if kind != "good" else "latest"}
+                    )
                     if r.status_code != 201:
                         events.append((time.monotonic() - t0, "upload refused", r.status_code, r.text[:200]))
                         await asyncio.sleep(every_s)
@@ -94,6 +107,7 @@ async def flooder(url: str, frames: list[bytes], stop: asyncio.Event, stats: dic
     import websockets
 
     async with websockets.connect(url, max_size=None) as ws:
+
         async def reader():
             async for text in ws:
                 a = json.loads(text)
@@ -151,8 +165,12 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
     t0 = time.monotonic()
     stop_all, stop_faults = asyncio.Event(), asyncio.Event()
     streams = [rig.Stream(t) for t in rig.TIPS]
-    tips = [asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], args.rate / 5, stop_all))
-            for s in streams]
+    tips = [
+        asyncio.create_task(
+            rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], args.rate / 5, stop_all)
+        )
+        for s in streams
+    ]
     rss = []
     events: list = []
     slow = rig.Stream("slow_tip")
@@ -169,8 +187,28 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
     go = ctx.Event()
     results = {k: ctx.Queue() for k in ("slow", "flood")}
     procs = {
-        "slow": ctx.Process(target=_bad_client, args=("slow", f"{server.ws}/v1/stream?sensor=slow_tip", frames["sim_tip_0"], args.fault_s, results["slow"], go)),
-        "flood": ctx.Process(target=_bad_client, args=("flood", f"{server.ws}/v1/stream?sensor=flood_tip", frames["sim_tip_0"], args.fault_s, results["flood"], go)),
+        "slow": ctx.Process(
+            target=_bad_client,
+            args=(
+                "slow",
+                f"{server.ws}/v1/stream?sensor=slow_tip",
+                frames["sim_tip_0"],
+                args.fault_s,
+                results["slow"],
+                go,
+            ),
+        ),
+        "flood": ctx.Process(
+            target=_bad_client,
+            args=(
+                "flood",
+                f"{server.ws}/v1/stream?sensor=flood_tip",
+                frames["sim_tip_0"],
+                args.fault_s,
+                results["flood"],
+                go,
+            ),
+        ),
     }
     for p in procs.values():
         p.start()  # they import during the warm-up below and then wait for `go`
@@ -190,7 +228,11 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
             got = await asyncio.to_thread(results[k].get, True, 60)
         except Exception as e:  # noqa: BLE001
             got = {"error": f"no result ({type(e).__name__})"}
-        (slow.__dict__.update(sent=got.get("sent", 0), disconnects=got.get("disconnects", [])) if k == "slow" else flood.update(got))
+        (
+            slow.__dict__.update(sent=got.get("sent", 0), disconnects=got.get("disconnects", []))
+            if k == "slow"
+            else flood.update(got)
+        )
         await asyncio.to_thread(p.join, 30)
     stop_all.set()
     await asyncio.gather(*tips, sampler)
@@ -202,7 +244,9 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--warmup-s", type=float, default=10, help="streams run and helper processes start before the baseline")
+    ap.add_argument(
+        "--warmup-s", type=float, default=10, help="streams run and helper processes start before the baseline"
+    )
     ap.add_argument("--baseline-s", type=float, default=30)
     ap.add_argument("--fault-s", type=float, default=90)
     ap.add_argument("--rate", type=float, default=150, help="frames/s over the five fingertips")
@@ -212,19 +256,29 @@ def main() -> int:
     ap.add_argument("--figure", default=str(rig.FIGURES / "reliability_faults.png"))
     args = ap.parse_args()
 
-    from service.testing import make_checkpoint
+    from tests.support import make_checkpoint
 
     work = rig.workdir(None)
     default_dir, model_desc = rig.default_model_dir(work)
     manifest = json.loads((default_dir / "manifest.json").read_text())["checkpoint"]
     cfg = {k: v for k, v in manifest["config"].items() if k not in ("num_targets",)}
     if manifest["arch"] == "simple_cnn":
-        alternates = [make_checkpoint(work / f"alt{i}", arch="simple_cnn", size=manifest["preprocess"]["size"], seed=10 + i,
-                                      **{k: cfg[k] for k in ("filters", "fc_units")}) for i in range(2)]
+        alternates = [
+            make_checkpoint(
+                work / f"alt{i}",
+                arch="simple_cnn",
+                size=manifest["preprocess"]["size"],
+                seed=10 + i,
+                **{k: cfg[k] for k in ("filters", "fc_units")},
+            )
+            for i in range(2)
+        ]
     else:
         alternates = []  # the shipped model itself is re-published (same bytes, a new version each time)
     ckpts = [default_dir, *alternates]
-    server = rig.Server(work / "store", default_dir, work / "serve.log", TACTILE_RELOAD_POLL_S="0.5", TACTILE_UNLOAD_GRACE_S="2")
+    server = rig.Server(
+        work / "store", default_dir, work / "serve.log", TACTILE_RELOAD_POLL_S="0.5", TACTILE_UNLOAD_GRACE_S="2"
+    )
     try:
         server.wait_ready()
         frames = {t: rig.tip_frames(t, model_desc.startswith("service/default_model")) for t in rig.TIPS}
@@ -248,21 +302,36 @@ def main() -> int:
     bad_versions = {str(e[2]) for e in bad_kinds}
     rss_arr = np.array([r for _, r in rss])
     result = {
-        "command": " ".join(sys.argv), "model": model_desc,
+        "command": " ".join(sys.argv),
+        "model": model_desc,
         "phases_s": {"baseline": [0, t_f], "faults": [t_f, t_e]},
         "fingertips": per,
         "lost_total": sum(p["lost"] for p in per),
-        "latency_ms": {"baseline_p50": float(np.percentile(base, 50)), "baseline_p99": base_p99,
-                        "faults_p50": float(np.percentile(during, 50)), "faults_p99": fault_p99, "budget_p99": budget},
+        "latency_ms": {
+            "baseline_p50": float(np.percentile(base, 50)),
+            "baseline_p99": base_p99,
+            "faults_p50": float(np.percentile(during, 50)),
+            "faults_p99": fault_p99,
+            "budget_p99": budget,
+        },
         "events": events,
         "refused_loads": [{"version": x.get("version"), "error": str(x.get("error"))[:200]} for x in refused],
         "versions_served_to_fingertips": served,
         "slow_consumer": {"sent": slow.sent, "socket_end": slow.disconnects},
         "flooder": flood,
-        "rss_mib": {"min": float(rss_arr.min()), "max": float(rss_arr.max()), "baseline_end": float(np.median([r for t, r in rss if t < t_f][-5:])),
-                    "end": float(np.median(rss_arr[-5:]))},
+        "rss_mib": {
+            "min": float(rss_arr.min()),
+            "max": float(rss_arr.max()),
+            "baseline_end": float(np.median([r for t, r in rss if t < t_f][-5:])),
+            "end": float(np.median(rss_arr[-5:])),
+        },
         "server_5xx": fivexx,
-        "final_model_state": {"versions": model["versions"], "aliases": model["aliases"], "last_error": model["last_error"], "status": model["status"]},
+        "final_model_state": {
+            "versions": model["versions"],
+            "aliases": model["aliases"],
+            "last_error": model["last_error"],
+            "status": model["status"],
+        },
         "ready_at_end": ready.get("ready"),
     }
     plot(streams, rss, t0, t_f, t_e, events, budget, Path(args.figure), model_desc)
@@ -277,8 +346,27 @@ def main() -> int:
         "memory bounded (max RSS < 1.5 x baseline)": rss_arr.max() < 1.5 * result["rss_mib"]["baseline_end"],
         "still ready": bool(ready.get("ready")),
     }
-    print(json.dumps({k: result[k] for k in ("latency_ms", "lost_total", "versions_served_to_fingertips", "flooder", "slow_consumer", "rss_mib", "server_5xx")}, indent=1, default=float))
-    print(f"events: {len(events)} ({sum(e[1] == 'good' for e in events)} good, {len(bad_kinds)} corrupt), refused loads {len(refused)}")
+    print(
+        json.dumps(
+            {
+                k: result[k]
+                for k in (
+                    "latency_ms",
+                    "lost_total",
+                    "versions_served_to_fingertips",
+                    "flooder",
+                    "slow_consumer",
+                    "rss_mib",
+                    "server_5xx",
+                )
+            },
+            indent=1,
+            default=float,
+        )
+    )
+    print(
+        f"events: {len(events)} ({sum(e[1] == 'good' for e in events)} good, {len(bad_kinds)} corrupt), refused loads {len(refused)}"
+    )
     print(f"results: {path}; figure: {args.figure}")
     for name, ok in checks.items():
         print(f"  [{'ok' if ok else 'FAIL'}] {name}")
@@ -296,7 +384,9 @@ def plot(streams, rss, t0, t_f, t_e, events, budget, out: Path, model: str) -> N
     a1.plot([x[0] for x in w], [x[2] for x in w], color="tab:red", label="five fingertips p99 (2 s windows)")
     a1.plot([x[0] for x in w], [x[1] for x in w], color="tab:blue", label="p50")
     a1.axhline(budget, color="k", ls="--", lw=1, label="p99 budget")
-    a1.axvspan(t_f, t_e, color="orange", alpha=0.12, label="faults: publishes, corrupt versions, slow consumer, flooder")
+    a1.axvspan(
+        t_f, t_e, color="orange", alpha=0.12, label="faults: publishes, corrupt versions, slow consumer, flooder"
+    )
     for t, kind, *_ in events:
         a1.axvline(t, color="tab:purple" if kind != "good" else "tab:gray", lw=0.6, alpha=0.6)
     a1.set_yscale("log")

@@ -42,10 +42,16 @@ def multipart_bodies(frames, sensors, n_frames, count) -> list[bytes]:
     building a body per request would make the generator, not the service, the bottleneck of the overload."""
     out = []
     for i in range(count):
-        parts = [f'--{_BOUNDARY}\r\nContent-Disposition: form-data; name="sensor"\r\n\r\n{sensors[i % len(sensors)]}\r\n'.encode()]
+        parts = [
+            f'--{_BOUNDARY}\r\nContent-Disposition: form-data; name="sensor"\r\n\r\n{sensors[i % len(sensors)]}\r\n'.encode()
+        ]
         for j in range(n_frames):
-            parts.append(f'--{_BOUNDARY}\r\nContent-Disposition: form-data; name="frames"; filename="{j}.png"\r\n'
-                         "Content-Type: image/png\r\n\r\n".encode() + frames[(i + j) % len(frames)] + b"\r\n")
+            parts.append(
+                f'--{_BOUNDARY}\r\nContent-Disposition: form-data; name="frames"; filename="{j}.png"\r\n'
+                "Content-Type: image/png\r\n\r\n".encode()
+                + frames[(i + j) % len(frames)]
+                + b"\r\n"
+            )
         parts.append(f"--{_BOUNDARY}--\r\n".encode())
         out.append(b"".join(parts))
     return out
@@ -83,7 +89,9 @@ async def run(server: rig.Server, args, frames):
             nonlocal done
             i = k
             while time.monotonic() < t_end:
-                r = await http.post("/v1/predict", content=measure_bodies[i % len(measure_bodies)], headers=body_headers)
+                r = await http.post(
+                    "/v1/predict", content=measure_bodies[i % len(measure_bodies)], headers=body_headers
+                )
                 if r.status_code == 200:
                     done += args.frames
                 i += 1
@@ -106,8 +114,12 @@ async def run(server: rig.Server, args, frames):
         streams = [rig.Stream(rig.TIPS[k % len(rig.TIPS)]) for k in range(args.ws_sockets)]
         bodies = multipart_bodies(frames, rig.TIPS, args.load_frames, 64)
         t_load = time.monotonic()
-        ws_tasks = [asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames,
-                                                       target / 2 / len(streams), stop)) for s in streams]
+        ws_tasks = [
+            asyncio.create_task(
+                rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames, target / 2 / len(streams), stop)
+            )
+            for s in streams
+        ]
         inflight: set = set()
 
         async def one(i):
@@ -116,8 +128,13 @@ async def run(server: rig.Server, args, frames):
             except httpx.HTTPError as e:
                 statuses[type(e).__name__] = statuses.get(type(e).__name__, 0) + 1
                 # When and how, to tell a keep-alive race or a refused body from a server fault.
-                client_errors.append({"t_s": round(time.monotonic() - t_load, 3), "type": type(e).__name__,
-                                      "message": str(e) or repr(e.__cause__ or e.__context__)})
+                client_errors.append(
+                    {
+                        "t_s": round(time.monotonic() - t_load, 3),
+                        "type": type(e).__name__,
+                        "message": str(e) or repr(e.__cause__ or e.__context__),
+                    }
+                )
                 return
             statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
             if r.status_code == 503:
@@ -153,7 +170,9 @@ async def run(server: rig.Server, args, frames):
                 task.add_done_callback(inflight.discard)
                 sent_requests += 1
             else:
-                statuses["client-side skipped (max in flight)"] = statuses.get("client-side skipped (max in flight)", 0) + 1
+                statuses["client-side skipped (max in flight)"] = (
+                    statuses.get("client-side skipped (max in flight)", 0) + 1
+                )
             i += 1
             t_next += 1.0 / http_rate
         stop.set()
@@ -187,10 +206,22 @@ async def run(server: rig.Server, args, frames):
         samp.cancel()
         fivexx = rig.server_5xx(server.metrics())
     return {
-        "idle": idle, "sustainable_fps": sustainable, "target_fps": target, "statuses": statuses, "retry_after": retry_after,
-        "depth": depth, "streams": streams, "recovery": recovery, "recovered_at_s": recovered_at, "threshold_ms": threshold,
-        "offered_http_fps": offered_http_frames / args.load_s, "t_load": t_load, "fivexx": fivexx,
-        "http_outstanding_at_stop": outstanding_at_stop, "refusals": refusals, "client_errors": client_errors,
+        "idle": idle,
+        "sustainable_fps": sustainable,
+        "target_fps": target,
+        "statuses": statuses,
+        "retry_after": retry_after,
+        "depth": depth,
+        "streams": streams,
+        "recovery": recovery,
+        "recovered_at_s": recovered_at,
+        "threshold_ms": threshold,
+        "offered_http_fps": offered_http_frames / args.load_s,
+        "t_load": t_load,
+        "fivexx": fivexx,
+        "http_outstanding_at_stop": outstanding_at_stop,
+        "refusals": refusals,
+        "client_errors": client_errors,
     }
 
 
@@ -207,7 +238,9 @@ def main() -> int:
     ap.add_argument("--load-frames", type=int, default=64, help="frames per HTTP request during the overload")
     ap.add_argument("--max-inflight", type=int, default=300, help="HTTP requests the load generator keeps open at most")
     # 20: each socket's share of 10x stays under the service's 250 frames/s per-sensor limit.
-    ap.add_argument("--ws-sockets", type=int, default=20, help="WebSocket fingertip streams (over the five fingertip ids)")
+    ap.add_argument(
+        "--ws-sockets", type=int, default=20, help="WebSocket fingertip streams (over the five fingertip ids)"
+    )
     ap.add_argument("--recovery-max-s", type=float, default=60)
     ap.add_argument("--figure", default=str(rig.FIGURES / "reliability_overload.png"))
     args = ap.parse_args()
@@ -234,17 +267,28 @@ def main() -> int:
     statuses = res["statuses"]
     n503 = statuses.get(503, 0)
     result = {
-        "command": " ".join(sys.argv), "model": model,
+        "command": " ".join(sys.argv),
+        "model": model,
         "idle_latency_ms": {"p50": float(np.median(idle)), "p99": float(np.percentile(idle, 99))},
-        "sustainable_fps": res["sustainable_fps"], "target_fps": res["target_fps"],
-        "offered_http_fps": res["offered_http_fps"], "offered_ws_fps": ws_sent / args.load_s,
-        "http_statuses": {str(k): v for k, v in statuses.items()}, "retry_after_on_503": res["retry_after"],
-        "http_503_codes": res["refusals"], "http_client_errors": res["client_errors"],
-        "queue_depth_max": max_depth, "queue_size": queue_size,
-        "streams": per, "ws_lost": sum(p["lost"] for p in per), "ws_dropped": sum(p["dropped"] for p in per),
+        "sustainable_fps": res["sustainable_fps"],
+        "target_fps": res["target_fps"],
+        "offered_http_fps": res["offered_http_fps"],
+        "offered_ws_fps": ws_sent / args.load_s,
+        "http_statuses": {str(k): v for k, v in statuses.items()},
+        "retry_after_on_503": res["retry_after"],
+        "http_503_codes": res["refusals"],
+        "http_client_errors": res["client_errors"],
+        "queue_depth_max": max_depth,
+        "queue_size": queue_size,
+        "streams": per,
+        "ws_lost": sum(p["lost"] for p in per),
+        "ws_dropped": sum(p["dropped"] for p in per),
         "http_outstanding_at_stop": res["http_outstanding_at_stop"],
-        "recovery_threshold_ms": res["threshold_ms"], "recovery_s": res["recovered_at_s"],
-        "recovery_probes": res["recovery"], "server_5xx": res["fivexx"], "server_rss_mib_end": rss,
+        "recovery_threshold_ms": res["threshold_ms"],
+        "recovery_s": res["recovered_at_s"],
+        "recovery_probes": res["recovery"],
+        "server_5xx": res["fivexx"],
+        "server_rss_mib_end": rss,
     }
     offered = result["offered_http_fps"] + result["offered_ws_fps"]
     result["offered_factor"] = offered / res["sustainable_fps"]
@@ -259,12 +303,18 @@ def main() -> int:
         "recovered within 10 s": res["recovered_at_s"] is not None and res["recovered_at_s"] <= 10,
         f"offered >= 90 % of {args.factor:g} x the sustainable rate": offered >= 0.9 * res["target_fps"],
     }
-    print(f"idle p50 {result['idle_latency_ms']['p50']:.1f} ms, sustainable {res['sustainable_fps']:.0f} frames/s, "
-          f"offered {offered:.0f} frames/s = {offered / res['sustainable_fps']:.1f} x "
-          f"(HTTP {result['offered_http_fps']:.0f}, WS {result['offered_ws_fps']:.0f})")
-    print(f"HTTP statuses {statuses} (503 codes {res['refusals']}); Retry-After {res['retry_after']}; "
-          f"max queue depth {max_depth:.0f}/{queue_size}")
-    print(f"WS sent {ws_sent}, answered {sum(p['answered'] for p in per)}, dropped {result['ws_dropped']}, lost {result['ws_lost']}")
+    print(
+        f"idle p50 {result['idle_latency_ms']['p50']:.1f} ms, sustainable {res['sustainable_fps']:.0f} frames/s, "
+        f"offered {offered:.0f} frames/s = {offered / res['sustainable_fps']:.1f} x "
+        f"(HTTP {result['offered_http_fps']:.0f}, WS {result['offered_ws_fps']:.0f})"
+    )
+    print(
+        f"HTTP statuses {statuses} (503 codes {res['refusals']}); Retry-After {res['retry_after']}; "
+        f"max queue depth {max_depth:.0f}/{queue_size}"
+    )
+    print(
+        f"WS sent {ws_sent}, answered {sum(p['answered'] for p in per)}, dropped {result['ws_dropped']}, lost {result['ws_lost']}"
+    )
     print(f"recovery to <= {res['threshold_ms']:.0f} ms: {res['recovered_at_s']} s after the load stopped")
     print(f"results: {path}; figure: {args.figure}")
     for name, ok in checks.items():
@@ -286,7 +336,9 @@ def plot(res, out: Path, model: str, args) -> None:
     a1.set_ylabel("queued frames")
     a1.set_xlabel("seconds from the start of the overload")
     a1.legend(fontsize=8)
-    a1.set_title(f"overload ({model}): sustainable {res['sustainable_fps']:.0f} frames/s, offered {args.factor:g}x", fontsize=8)
+    a1.set_title(
+        f"overload ({model}): sustainable {res['sustainable_fps']:.0f} frames/s, offered {args.factor:g}x", fontsize=8
+    )
     rec = res["recovery"]
     a2.plot([t for t, _ in rec], [v for _, v in rec], ".-", color="tab:blue", label="single-frame probe latency")
     a2.axhline(res["threshold_ms"], color="k", ls="--", lw=1, label="recovered threshold")

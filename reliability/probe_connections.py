@@ -45,8 +45,10 @@ sys.path.insert(0, str(REPO))
 from bench.common import free_port, machine_facts, pct_ms
 
 KEY = "probe-key-" + os.urandom(6).hex()
-SLOW_HEAD = (b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
-             b"Content-Length: 1000000\r\n\r\n{")
+SLOW_HEAD = (
+    b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+    b"Content-Length: 1000000\r\n\r\n{"
+)
 
 
 class Server:
@@ -54,8 +56,12 @@ class Server:
         self.port = free_port()
         self.log = tmp / f"serve-{self.port}.log"
         e = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
-        e.update(TACTILE_SHIPPED_MODELS="{}", TACTILE_API_KEY=KEY, TACTILE_LOG_LEVEL="WARNING",
-                 TACTILE_DEFAULT_MODEL_DIR=str(REPO / "service" / "default_model"))
+        e.update(
+            TACTILE_SHIPPED_MODELS="{}",
+            TACTILE_API_KEY=KEY,
+            TACTILE_LOG_LEVEL="WARNING",
+            TACTILE_DEFAULT_MODEL_DIR=str(REPO / "service" / "default_model"),
+        )
         e.update({f"TACTILE_{k.upper()}": str(v) for k, v in env.items()})
         if tree is not None:
             e["PYTHONPATH"] = str(tree)
@@ -66,8 +72,9 @@ class Server:
             if nofile is not None:
                 resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
 
-        self.proc = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=self.log.open("ab"), preexec_fn=limit,
-                                     cwd=str(tree or REPO))
+        self.proc = subprocess.Popen(
+            cmd, env=e, stdout=subprocess.DEVNULL, stderr=self.log.open("ab"), preexec_fn=limit, cwd=str(tree or REPO)
+        )
         self.http = f"http://127.0.0.1:{self.port}"
         self.ws = f"ws://127.0.0.1:{self.port}"
 
@@ -107,7 +114,7 @@ class Server:
 
 
 def _frames() -> list[bytes]:
-    from service.testing import frames
+    from tests.support import frames
 
     return frames(8, side=640, seed=0)  # at least the shipped sensors' crop box (538x452)
 
@@ -127,6 +134,7 @@ async def stream_60hz(url: str, frames: list[bytes], stop: asyncio.Event) -> dic
     out = {"sent": 0, "answered": 0, "errors": 0, "dropped": 0}
     try:
         async with websockets.connect(url + "/v1/stream?sensor=sim_tip_0", max_size=None, open_timeout=20) as ws:
+
             async def reader():
                 async for text in ws:
                     a = json.loads(text)
@@ -164,7 +172,9 @@ async def stream_60hz(url: str, frames: list[bytes], stop: asyncio.Event) -> dic
 def _slowloris(port: int, n: int, addresses: int) -> list[socket.socket]:
     socks = []
     for i in range(n):
-        s = socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(f"127.0.0.{2 + i % addresses}", 0))
+        s = socket.create_connection(
+            ("127.0.0.1", port), timeout=10, source_address=(f"127.0.0.{2 + i % addresses}", 0)
+        )
         s.sendall(SLOW_HEAD)
         socks.append(s)
     return socks
@@ -203,9 +213,16 @@ def probe_slow_body(srv: Server, frames: list[bytes], n: int, addresses: int, wa
         key = head.split(b"\r\n", 1)[0].decode(errors="replace") or "no answer yet"
         answers[key] = answers.get(key, 0) + 1
         s.close()
-    return {"connections": n, "from_addresses": addresses, "predict_statuses": statuses, "predict_p50_ms": pct_ms(lat, 50),
-            "predict_p99_ms": pct_ms(lat, 99), "slots_freed_after_s": freed_s, "capped_at_s": wait_s,
-            "slow_sockets_got": answers}
+    return {
+        "connections": n,
+        "from_addresses": addresses,
+        "predict_statuses": statuses,
+        "predict_p50_ms": pct_ms(lat, 50),
+        "predict_p99_ms": pct_ms(lat, 99),
+        "slots_freed_after_s": freed_s,
+        "capped_at_s": wait_s,
+        "slow_sockets_got": answers,
+    }
 
 
 # ------------------------------------------------------------------------------------------------ 1,000 sockets
@@ -264,9 +281,14 @@ async def probe_websockets(srv: Server, frames: list[bytes], n: int) -> dict:
     for ws in opened["held"]:
         await ws.close()
     await asyncio.sleep(1.0)
-    return {"sockets": n, "from_addresses": 16, "outcomes": opened["results"], "open_all_s": round(open_s, 2),
-            "rss_mib": {"before": round(rss_before), "with_sockets": round(rss_peak), "after": round(srv.rss_mib())},
-            "stream_60hz": s}
+    return {
+        "sockets": n,
+        "from_addresses": 16,
+        "outcomes": opened["results"],
+        "open_all_s": round(open_s, 2),
+        "rss_mib": {"before": round(rss_before), "with_sockets": round(rss_peak), "after": round(srv.rss_mib())},
+        "stream_60hz": s,
+    }
 
 
 # ------------------------------------------------------------------------------------------------ decode bomb
@@ -345,8 +367,12 @@ def probe_fd_limit(tree: Path | None, tmp: Path, nofile: int, n: int) -> dict:
             s.settimeout(0.02)
             try:
                 head = s.recv(256)
-                key = head.split(b"\r\n", 1)[0].decode(errors="replace") + (
-                    " too_many_connections" if b"too_many_connections" in head else "") if head else "closed"
+                key = (
+                    head.split(b"\r\n", 1)[0].decode(errors="replace")
+                    + (" too_many_connections" if b"too_many_connections" in head else "")
+                    if head
+                    else "closed"
+                )
             except TimeoutError:
                 key = "held open"
             except OSError as e:
@@ -380,9 +406,16 @@ def probe_fd_limit(tree: Path | None, tmp: Path, nofile: int, n: int) -> dict:
         except httpx.HTTPError as e:
             after = type(e).__name__
         log = srv.log.read_text(errors="replace")
-        return {"ulimit_n": nofile, "connections_tried": n, "connect_failed": refused_connect, "answers": got,
-                "store_reads_meanwhile": reads, "hot_reload": reload, "store_read_after": after,
-                "emfile_in_log": log.count("Too many open files")}
+        return {
+            "ulimit_n": nofile,
+            "connections_tried": n,
+            "connect_failed": refused_connect,
+            "answers": got,
+            "store_reads_meanwhile": reads,
+            "hot_reload": reload,
+            "store_read_after": after,
+            "emfile_in_log": log.count("Too many open files"),
+        }
     finally:
         srv.stop()
 
@@ -395,24 +428,44 @@ def _table(res: dict) -> str:
     for key in ("slow_body_64", "slow_body_200"):
         if key in res:
             r = res[key]
-            rows.append((f"{key} ({r['from_addresses']} addr)", f"predicts {r['predict_statuses']}, p50 {r['predict_p50_ms']} ms; slots freed after "
-                              f"{r['slots_freed_after_s']} s (cap {r['capped_at_s']} s); slow sockets got {r['slow_sockets_got']}"))
+            rows.append(
+                (
+                    f"{key} ({r['from_addresses']} addr)",
+                    f"predicts {r['predict_statuses']}, p50 {r['predict_p50_ms']} ms; slots freed after "
+                    f"{r['slots_freed_after_s']} s (cap {r['capped_at_s']} s); slow sockets got {r['slow_sockets_got']}",
+                )
+            )
     if "websockets" in res:
         r = res["websockets"]
         s = r["stream_60hz"]
-        rows.append(("websockets_1000", f"{r['outcomes']} in {r['open_all_s']} s; RSS {r['rss_mib']} MiB; 60 Hz stream "
-                                        f"p50 {s['p50_ms']} / p99 {s['p99_ms']} ms, dropped {s['drop_rate']}"))
+        rows.append(
+            (
+                "websockets_1000",
+                f"{r['outcomes']} in {r['open_all_s']} s; RSS {r['rss_mib']} MiB; 60 Hz stream "
+                f"p50 {s['p50_ms']} / p99 {s['p99_ms']} ms, dropped {s['drop_rate']}",
+            )
+        )
     if "decode_bomb" in res:
         r = res["decode_bomb"]
         a, b = r["stream_alone"], r["stream_with_bombs"]
-        rows.append(("decode_bomb", f"{r['bomb_statuses']}, {r['cpu_s_per_bomb']} CPU s each ({r['server_cpu_s']} s in "
-                                    f"{r['wall_s']} s); 60 Hz stream dropped {a['drop_rate']} alone, {b['drop_rate']} "
-                                    f"with bombs (p99 {a['p99_ms']} -> {b['p99_ms']} ms)"))
+        rows.append(
+            (
+                "decode_bomb",
+                f"{r['bomb_statuses']}, {r['cpu_s_per_bomb']} CPU s each ({r['server_cpu_s']} s in "
+                f"{r['wall_s']} s); 60 Hz stream dropped {a['drop_rate']} alone, {b['drop_rate']} "
+                f"with bombs (p99 {a['p99_ms']} -> {b['p99_ms']} ms)",
+            )
+        )
     if "fd_limit" in res:
         r = res["fd_limit"]
-        rows.append(("fd_limit", f"ulimit -n {r['ulimit_n']}: {r['connections_tried']} tried, connect failed "
-                                 f"{r['connect_failed']}, answers {r['answers']}; store reads {r['store_reads_meanwhile']}; "
-                                 f"hot reload {r['hot_reload']}; read after {r['store_read_after']}; EMFILE in log {r['emfile_in_log']}"))
+        rows.append(
+            (
+                "fd_limit",
+                f"ulimit -n {r['ulimit_n']}: {r['connections_tried']} tried, connect failed "
+                f"{r['connect_failed']}, answers {r['answers']}; store reads {r['store_reads_meanwhile']}; "
+                f"hot reload {r['hot_reload']}; read after {r['store_read_after']}; EMFILE in log {r['emfile_in_log']}",
+            )
+        )
     width = max(len(k) for k, _ in rows) if rows else 0
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
@@ -439,10 +492,18 @@ def main() -> int:
     args = p.parse_args()
     args.cases = set(args.cases.split(","))
     frames = _frames()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=args.tree or REPO, capture_output=True,
-                            text=True).stdout.strip() or None
-    res: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "tree": str(args.tree or REPO),
-                 "commit": commit, "machine": machine_facts()}
+    commit = (
+        subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=args.tree or REPO, capture_output=True, text=True
+        ).stdout.strip()
+        or None
+    )
+    res: dict = {
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "tree": str(args.tree or REPO),
+        "commit": commit,
+        "machine": machine_facts(),
+    }
     t_all = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="probe-connections-") as tmp:
         tmp = Path(tmp)

@@ -68,7 +68,8 @@ def _bulk_sensors(store, n: int) -> None:
     for i in range(n):
         rec = SensorRecord(id=f"tip_{i:05d}", model="default:production" if i % 2 else "default", notes="probe")
         (store.root / "sensors" / f"{rec.id}.json").write_text(
-            json.dumps(rec.model_dump(mode="json"), indent=2, sort_keys=True) + "\n")
+            json.dumps(rec.model_dump(mode="json"), indent=2, sort_keys=True) + "\n"
+        )
     store.put_sensor(SensorRecord(id="tip_last", model="default"))
 
 
@@ -110,9 +111,14 @@ def part_reload(default_dir: Path, work: Path, n: int) -> dict:
         reader.list_sensors()
         listing.append(round(time.perf_counter() - t0, 3))
     size = (store.root / "models" / "default" / "1" / "manifest.json").stat().st_size
-    return {"sensors": _count(store.root), "reload_resolve_per_sensor_s": per_sensor, "reload_resolve_per_reference_s": per_ref,
-            "list_sensors_s": listing, "manifest_bytes": size,
-            "sensor_record_bytes": (store.root / "sensors" / "tip_00000.json").stat().st_size}
+    return {
+        "sensors": _count(store.root),
+        "reload_resolve_per_sensor_s": per_sensor,
+        "reload_resolve_per_reference_s": per_ref,
+        "list_sensors_s": listing,
+        "manifest_bytes": size,
+        "sensor_record_bytes": (store.root / "sensors" / "tip_00000.json").stat().st_size,
+    }
 
 
 def part_scale(default_dir: Path, work: Path, n: int, reps: int, cap_s: float, frame_b64: str) -> dict:
@@ -131,16 +137,35 @@ def part_scale(default_dir: Path, work: Path, n: int, reps: int, cap_s: float, f
         with httpx.Client(base_url=server.http, timeout=120, headers=HEADERS) as http:
             t = time.perf_counter()
             r = http.get("/v1/sensors")
-            out["get_sensors"] = {"status": r.status_code, "bytes": len(r.content), "s": round(time.perf_counter() - t, 3),
-                                  "items": len(r.json()) if r.status_code == 200 else None,
-                                  "total_header": r.headers.get("X-Total-Count")}
+            out["get_sensors"] = {
+                "status": r.status_code,
+                "bytes": len(r.content),
+                "s": round(time.perf_counter() - t, 3),
+                "items": len(r.json()) if r.status_code == 200 else None,
+                "total_header": r.headers.get("X-Total-Count"),
+            }
             # Every page, where the listing is paged (X-Next-Offset): what a client reading the whole table pays.
-            t, pages, total_bytes, items, nxt = time.perf_counter(), 1, len(r.content), len(r.json()), r.headers.get("X-Next-Offset")
+            t, pages, total_bytes, items, nxt = (
+                time.perf_counter(),
+                1,
+                len(r.content),
+                len(r.json()),
+                r.headers.get("X-Next-Offset"),
+            )
             while nxt is not None and r.status_code == 200 and pages < 10_000:
                 r = http.get("/v1/sensors", params={"offset": nxt, "limit": 1000})
-                pages, total_bytes, items, nxt = pages + 1, total_bytes + len(r.content), items + len(r.json()), r.headers.get("X-Next-Offset")
-            out["get_sensors_all_pages"] = {"pages": pages, "items": items, "bytes": total_bytes,
-                                            "s": round(time.perf_counter() - t + out["get_sensors"]["s"], 3)}
+                pages, total_bytes, items, nxt = (
+                    pages + 1,
+                    total_bytes + len(r.content),
+                    items + len(r.json()),
+                    r.headers.get("X-Next-Offset"),
+                )
+            out["get_sensors_all_pages"] = {
+                "pages": pages,
+                "items": items,
+                "bytes": total_bytes,
+                "s": round(time.perf_counter() - t + out["get_sensors"]["s"], 3),
+            }
             t = time.perf_counter()
             r = http.get("/v2/health/ready")
             out["ready"] = {"status": r.status_code, "bytes": len(r.content), "s": round(time.perf_counter() - t, 3)}
@@ -196,7 +221,9 @@ def part_full(default_dir: Path, work: Path, size_mb: int) -> dict:
 
     mnt = work / "small"
     mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(mnt)], capture_output=True, text=True
+    )
     if r.returncode != 0:
         return {"skipped": f"cannot mount a tmpfs: {r.stderr.strip() or r.returncode}"}
     out: dict = {"tmpfs_mb": size_mb}
@@ -205,8 +232,10 @@ def part_full(default_dir: Path, work: Path, size_mb: int) -> dict:
         store = _seeded_store(mnt / "store", default_dir)
         server = rig.Server(store.root, default_dir, work / "full.log")
         server.wait_ready()
-        ckpt = {"file": ("model.safetensors", (default_dir / "model.safetensors").read_bytes()),
-                "manifest": ("manifest.json", (default_dir / "manifest.json").read_bytes())}
+        ckpt = {
+            "file": ("model.safetensors", (default_dir / "model.safetensors").read_bytes()),
+            "manifest": ("manifest.json", (default_dir / "manifest.json").read_bytes()),
+        }
 
         def requests(http) -> dict:
             res = {}
@@ -217,7 +246,10 @@ def part_full(default_dir: Path, work: Path, size_mb: int) -> dict:
             r = http.post("/v1/models/default/versions", files=ckpt, data={"aliases": "latest"})
             res["POST upload version"] = (r.status_code, r.json().get("code") if r.status_code >= 400 else None)
             r = http.delete("/v1/sensors/sim_tip_1")
-            res["DELETE /v1/sensors/sim_tip_1"] = (r.status_code, r.json().get("code") if r.status_code >= 400 else None)
+            res["DELETE /v1/sensors/sim_tip_1"] = (
+                r.status_code,
+                r.json().get("code") if r.status_code >= 400 else None,
+            )
             res["GET /v2/health/ready"] = (http.get("/v2/health/ready").status_code, None)
             return res
 
@@ -230,7 +262,12 @@ def part_full(default_dir: Path, work: Path, size_mb: int) -> dict:
             out["while_full_example_body"] = r.json()
             after = _snapshot(store.root)
             out["store_changed_while_full"] = sorted(
-                {k for k in before["files"].keys() | after["files"].keys() if before["files"].get(k) != after["files"].get(k)})
+                {
+                    k
+                    for k in before["files"].keys() | after["files"].keys()
+                    if before["files"].get(k) != after["files"].get(k)
+                }
+            )
             out["generation_changed_while_full"] = before["generation"] != after["generation"]
             filler.unlink()
             out["after_freeing_space"] = requests(http)
@@ -244,19 +281,22 @@ def part_full(default_dir: Path, work: Path, size_mb: int) -> dict:
 def part_remove(default_dir: Path, work: Path, cap_s: float, frame_b64: str) -> dict:
     import httpx
 
-    from model_store import ModelStore, SensorRecord
+    from model_store import SensorRecord
 
     store = _seeded_store(work / "remove-store", default_dir)
     manifest = json.loads((default_dir / "manifest.json").read_text())
     store.publish("default", default_dir / "model.safetensors", manifest, aliases=("latest", "production"))
     store.put_sensor(SensorRecord(id="pinned_v2", model="default:2"))
-    server = rig.Server(store.root, default_dir, work / "remove.log", TACTILE_RELOAD_POLL_S="1", TACTILE_UNLOAD_GRACE_S="2")
+    server = rig.Server(
+        store.root, default_dir, work / "remove.log", TACTILE_RELOAD_POLL_S="1", TACTILE_UNLOAD_GRACE_S="2"
+    )
     oip = {"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": [frame_b64]}]}
     out: dict = {}
     cli = Path(sys.executable).with_name("tactile-store")
     try:
         server.wait_ready()
         with httpx.Client(base_url=server.http, timeout=60, headers=HEADERS) as http:
+
             def probe() -> dict:
                 p = http.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": [frame_b64]})
                 ready = http.get("/v2/health/ready").json()
@@ -271,7 +311,9 @@ def part_remove(default_dir: Path, work: Path, cap_s: float, frame_b64: str) -> 
                     "sim_tip_0_error": p.json().get("error", "")[:120] if p.status_code != 200 else None,
                     "ready_status": "ready" if ready.get("ready") else "not ready",
                     "ready_lists": sorted(f"{m.get('model')}:{m.get('version')}" for m in ready.get("models", [])),
-                    "v1_models_versions": {m["name"]: m["versions"] for m in models} if isinstance(models, list) else models,
+                    "v1_models_versions": {m["name"]: m["versions"] for m in models}
+                    if isinstance(models, list)
+                    else models,
                 }
 
             _until(lambda: probe()["sim_tip_0_version"] == "2", 30, 0.2)
@@ -292,9 +334,13 @@ def part_remove(default_dir: Path, work: Path, cap_s: float, frame_b64: str) -> 
                     if len(changes) == len(first):
                         break
                     time.sleep(0.1)
-                out[label] = {"cli": f"{r.returncode} {r.stderr.strip()[:160]}", "right_after": first,
-                              "changed_after_s": changes, "after_cap_or_all_changed": last,
-                              "watched_s": round(time.perf_counter() - t0, 1)}
+                out[label] = {
+                    "cli": f"{r.returncode} {r.stderr.strip()[:160]}",
+                    "right_after": first,
+                    "changed_after_s": changes,
+                    "after_cap_or_all_changed": last,
+                    "watched_s": round(time.perf_counter() - t0, 1),
+                }
 
             watch("rm default 2 --force", ["rm", "default", "2", "--force"])
             watch("rm default 1 --force (no versions left)", ["rm", "default", "1", "--force"])
@@ -314,7 +360,9 @@ def table(result: dict) -> str:
                     lines.append(f"| {part} | {k}: cli | {v['cli']} |")
                     lines.append(f"| {part} | {k}: right after | {json.dumps(v['right_after'])} |")
                     lines.append(f"| {part} | {k}: first change after (s) | {json.dumps(v['changed_after_s'])} |")
-                    lines.append(f"| {part} | {k}: at end ({v['watched_s']} s) | {json.dumps(v['after_cap_or_all_changed'])} |")
+                    lines.append(
+                        f"| {part} | {k}: at end ({v['watched_s']} s) | {json.dumps(v['after_cap_or_all_changed'])} |"
+                    )
                 else:
                     lines.append(f"| {part} | {k} | {json.dumps(v)} |")
                 continue
@@ -337,14 +385,18 @@ def main() -> int:
     default_dir, model_desc = rig.default_model_dir(work)
     frame = rig.tip_frames("sim_tip_0", model_desc.startswith("service/default_model"), n=1)[0]
     frame_b64 = base64.b64encode(frame).decode()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=rig.REPO, capture_output=True, text=True).stdout.strip()
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=rig.REPO, capture_output=True, text=True
+    ).stdout.strip()
     result = {"command": " ".join(sys.argv), "commit": commit, "model": model_desc, "parts": {}}
     t_all = time.perf_counter()
     try:
-        for name, fn in (("reload", lambda: part_reload(default_dir, work, args.sensors)),
-                         ("scale", lambda: part_scale(default_dir, work, args.sensors, args.reps, args.cap_s, frame_b64)),
-                         ("full", lambda: part_full(default_dir, work, args.tmpfs_mb)),
-                         ("remove", lambda: part_remove(default_dir, work, args.cap_s, frame_b64))):
+        for name, fn in (
+            ("reload", lambda: part_reload(default_dir, work, args.sensors)),
+            ("scale", lambda: part_scale(default_dir, work, args.sensors, args.reps, args.cap_s, frame_b64)),
+            ("full", lambda: part_full(default_dir, work, args.tmpfs_mb)),
+            ("remove", lambda: part_remove(default_dir, work, args.cap_s, frame_b64)),
+        ):
             if name in skip:
                 continue
             t = time.perf_counter()

@@ -42,7 +42,7 @@ def default_model_dir(workdir: Path) -> tuple[Path, str]:
         shutil.copytree(shipped, folder)
         _write_sensors(folder)
         return folder, f"service/default_model ({ckpt.get('arch')}, {ckpt.get('preprocess', {}).get('size')} px)"
-    from service.testing import make_checkpoint
+    from tests.support import make_checkpoint
 
     folder = make_checkpoint(workdir / "default_model", arch="simple_cnn", size=128, filters=32, fc_units=512)
     _write_sensors(folder)
@@ -75,7 +75,12 @@ class Server:
         self.store = store
         self.log = log
         e = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
-        e.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_SHIPPED_MODELS="{}", TACTILE_API_KEY=KEY, TACTILE_LOG_LEVEL="WARNING")
+        e.update(
+            TACTILE_DEFAULT_MODEL_DIR=str(default_dir),
+            TACTILE_SHIPPED_MODELS="{}",
+            TACTILE_API_KEY=KEY,
+            TACTILE_LOG_LEVEL="WARNING",
+        )
         e.update({k: str(v) for k, v in env.items()})
         exe = Path(sys.executable).with_name("tactile-serve")
         cmd = [str(exe), "--host", "127.0.0.1", "--port", str(self.port), "--store", str(store)]
@@ -129,19 +134,21 @@ class Server:
 def server_5xx(metrics_text: str) -> dict[str, float]:
     """``tactile_requests_total`` samples with a 5xx status (HTTP requests and WebSocket frames)."""
     out = {}
-    for m in re.finditer(r'^tactile_requests_total\{([^}]*)\} (\S+)$', metrics_text, re.M):
+    for m in re.finditer(r"^tactile_requests_total\{([^}]*)\} (\S+)$", metrics_text, re.M):
         labels = dict(re.findall(r'(\w+)="([^"]*)"', m.group(1)))
         # Readiness answers 503 until the models are loaded, by design: not a failure.
         if labels.get("endpoint", "").endswith("/ready"):
             continue
         if labels.get("status", "").startswith("5") and float(m.group(2)) > 0:
-            out[f"{labels.get('endpoint')} {labels.get('status')}"] = out.get(f"{labels.get('endpoint')} {labels.get('status')}", 0) + float(m.group(2))
+            out[f"{labels.get('endpoint')} {labels.get('status')}"] = out.get(
+                f"{labels.get('endpoint')} {labels.get('status')}", 0
+            ) + float(m.group(2))
     return out
 
 
 def raw_frames(n: int = 16, side: int = 240, seed: int = 0) -> list[bytes]:
     """Raw-camera-like grey frames (the whole pipeline runs: decode, threshold, mask, resize)."""
-    from service.testing import frames
+    from tests.support import frames
 
     return frames(n, side=side, seed=seed)
 
@@ -179,15 +186,31 @@ class Stream:
     def summary(self) -> dict:
         lat = np.array([x[1] for x in self.latencies]) * 1000 if self.latencies else np.array([np.nan])
         return {
-            "sensor": self.sensor, "sent": self.sent, "answered": self.answered, "errors": dict(self.errors),
-            "dropped": self.dropped, "lost": self.lost, "p50_ms": float(np.nanpercentile(lat, 50)),
-            "p99_ms": float(np.nanpercentile(lat, 99)), "versions": dict(self.versions),
-            "error_examples": dict(self.error_examples), "disconnects": [r for _, r in self.disconnects], "unanswered_at_disconnect": self.unanswered_at_disconnect,
+            "sensor": self.sensor,
+            "sent": self.sent,
+            "answered": self.answered,
+            "errors": dict(self.errors),
+            "dropped": self.dropped,
+            "lost": self.lost,
+            "p50_ms": float(np.nanpercentile(lat, 50)),
+            "p99_ms": float(np.nanpercentile(lat, 99)),
+            "versions": dict(self.versions),
+            "error_examples": dict(self.error_examples),
+            "disconnects": [r for _, r in self.disconnects],
+            "unanswered_at_disconnect": self.unanswered_at_disconnect,
         }
 
 
-async def run_stream(url: str, stream: Stream, frames: list[bytes], rate_hz: float, stop: asyncio.Event, *,
-                     read: bool = True, drain_s: float = 15.0) -> None:
+async def run_stream(
+    url: str,
+    stream: Stream,
+    frames: list[bytes],
+    rate_hz: float,
+    stop: asyncio.Event,
+    *,
+    read: bool = True,
+    drain_s: float = 15.0,
+) -> None:
     """Send frames at ``rate_hz`` on a fixed schedule (open loop: never waits for answers) until ``stop``; read the
     answers concurrently (unless ``read`` is False: a slow consumer); then wait up to ``drain_s`` for the tail.
     A connection that dies is recorded (with the frames it left unanswered, which then count as lost) and reopened."""
@@ -201,12 +224,17 @@ async def run_stream(url: str, stream: Stream, frames: list[bytes], rate_hz: flo
         send_times: dict[int, float] = {}
         try:
             # No client keepalive pings: a starved client must not close a healthy socket (the server pings).
-            async with websockets.connect(url, max_size=None, open_timeout=30, close_timeout=2, ping_interval=None) as ws:
+            async with websockets.connect(
+                url, max_size=None, open_timeout=30, close_timeout=2, ping_interval=None
+            ) as ws:
                 done_sending = asyncio.Event()
 
                 async def receiver():
                     while True:
-                        if done_sending.is_set() and conn["answered"] + conn["errors"] + conn["dropped"] >= conn["sent"]:
+                        if (
+                            done_sending.is_set()
+                            and conn["answered"] + conn["errors"] + conn["dropped"] >= conn["sent"]
+                        ):
                             return
                         try:
                             text = await asyncio.wait_for(ws.recv(), timeout=1.0)

@@ -35,7 +35,9 @@ async def soak(server: rig.Server, minutes: float, rate: float, sample_s: float,
     http_status: dict[int, int] = {}
     t0 = time.monotonic()
     tasks = [
-        asyncio.create_task(rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], per_tip, stop))
+        asyncio.create_task(
+            rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], per_tip, stop)
+        )
         for s in streams
     ]
 
@@ -60,7 +62,9 @@ async def soak(server: rig.Server, minutes: float, rate: float, sample_s: float,
             rss.append((elapsed, server.rss_mib()))
             sent = sum(s.sent for s in streams)
             answered = sum(s.answered for s in streams)
-            bar.set_postfix(sent=sent, answered=answered, dropped=sum(s.dropped for s in streams), rss=f"{rss[-1][1]:.0f}M")
+            bar.set_postfix(
+                sent=sent, answered=answered, dropped=sum(s.dropped for s in streams), rss=f"{rss[-1][1]:.0f}M"
+            )
             await asyncio.sleep(sample_s)
             bar.n = min(int(time.monotonic() - t0), int(total))
             bar.refresh()
@@ -100,7 +104,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--rate", type=float, default=150.0, help="frames/s over all five fingertips")
-    ap.add_argument("--warmup-minutes", type=float, default=None, help="RSS growth is measured after this (default 10%% of the run, at least 1 min)")
+    ap.add_argument(
+        "--warmup-minutes",
+        type=float,
+        default=None,
+        help="RSS growth is measured after this (default 10%% of the run, at least 1 min)",
+    )
     ap.add_argument("--sample-s", type=float, default=3.0, help="RSS sampling period")
     ap.add_argument("--store", help="store folder (default: a new temporary one)")
     ap.add_argument("--figure", default=str(rig.FIGURES / "reliability_soak.png"))
@@ -146,18 +155,31 @@ def main() -> int:
         "achieved_send_fps": totals["sent"] / rss[-1][0],
         "answered_fps": totals["answered"] / rss[-1][0],
         "per_fingertip": per,
-        "latency_ms": {"p50": float(np.percentile(all_lat, 50)), "p99": float(np.percentile(all_lat, 99)),
-                        "max": float(all_lat.max()), "p99_of_10s_windows_max": max(x[2] for x in w),
-                        "server_side_p50": float(np.percentile(srv_lat, 50)), "server_side_p99": float(np.percentile(srv_lat, 99))},
+        "latency_ms": {
+            "p50": float(np.percentile(all_lat, 50)),
+            "p99": float(np.percentile(all_lat, 99)),
+            "max": float(all_lat.max()),
+            "p99_of_10s_windows_max": max(x[2] for x in w),
+            "server_side_p50": float(np.percentile(srv_lat, 50)),
+            "server_side_p99": float(np.percentile(srv_lat, 99)),
+        },
         "http_probe_status": {str(k2): v for k2, v in http_status.items()},
         "server_5xx": fivexx,
-        "rss_mib": {"warmup_min": warm, "start_after_warmup": start_rss, "end": end_rss, "max": float(max(r for _, r in rss)),
-                    "growth_pct": growth, "samples": [(round(t, 1), round(r, 1)) for t, r in rss]},
+        "rss_mib": {
+            "warmup_min": warm,
+            "start_after_warmup": start_rss,
+            "end": end_rss,
+            "max": float(max(r for _, r in rss)),
+            "growth_pct": growth,
+            "samples": [(round(t, 1), round(r, 1)) for t, r in rss],
+        },
         "p99_windows": w,
     }
-    title = (f"soak: 5 fingertips x {args.rate / 5:.0f} Hz, {args.minutes:g} min, {model}\n"
-             f"sent {totals['sent']}, answered {totals['answered']}, dropped {totals['dropped']}, lost {totals['lost']}; "
-             f"RSS growth after warm-up {growth:+.1f} %")
+    title = (
+        f"soak: 5 fingertips x {args.rate / 5:.0f} Hz, {args.minutes:g} min, {model}\n"
+        f"sent {totals['sent']}, answered {totals['answered']}, dropped {totals['dropped']}, lost {totals['lost']}; "
+        f"RSS growth after warm-up {growth:+.1f} %"
+    )
     plot(streams, rss, t0, Path(args.figure), title)
     path = rig.save_json("soak.json", result)
     checks = {
@@ -167,11 +189,15 @@ def main() -> int:
         "no internal errors": "internal_error" not in totals["errors"],
         "no dropped connections": totals["disconnects"] == 0,
     }
-    print(f"sent {totals['sent']}  answered {totals['answered']}  dropped {totals['dropped']}  lost {totals['lost']}  "
-          f"errors {totals['errors']}  disconnects {totals['disconnects']}")
-    print(f"latency p50 {result['latency_ms']['p50']:.1f} ms  p99 {result['latency_ms']['p99']:.1f} ms; "
-          f"RSS {start_rss:.0f} -> {end_rss:.0f} MiB ({growth:+.2f} %), max {result['rss_mib']['max']:.0f} MiB; 5xx {fivexx or 0}; "
-          f"http probe {http_status}")
+    print(
+        f"sent {totals['sent']}  answered {totals['answered']}  dropped {totals['dropped']}  lost {totals['lost']}  "
+        f"errors {totals['errors']}  disconnects {totals['disconnects']}"
+    )
+    print(
+        f"latency p50 {result['latency_ms']['p50']:.1f} ms  p99 {result['latency_ms']['p99']:.1f} ms; "
+        f"RSS {start_rss:.0f} -> {end_rss:.0f} MiB ({growth:+.2f} %), max {result['rss_mib']['max']:.0f} MiB; 5xx {fivexx or 0}; "
+        f"http probe {http_status}"
+    )
     print(f"results: {path}; figure: {args.figure}")
     for name, ok in checks.items():
         print(f"  [{'ok' if ok else 'FAIL'}] {name}")

@@ -65,8 +65,16 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="tactip_build_"))
     try:
         sim_root = work / "sim"
-        generate(sim_root, n_sensors=args.sim_fingertips, per_sensor=args.sim_frames, seed=args.seed + 7, spread=1.5,
-                 prefix="rand_tip", overwrite=True, progress=True)
+        generate(
+            sim_root,
+            n_sensors=args.sim_fingertips,
+            per_sensor=args.sim_frames,
+            seed=args.seed + 7,
+            spread=1.5,
+            prefix="rand_tip",
+            overwrite=True,
+            progress=True,
+        )
         sim_dirs = sorted(p for p in sim_root.iterdir() if (p / "targets_images.csv").is_file())
         cr = read_sensor_folder(real, size=args.size)
         sims = [read_sensor_folder(d, size=args.size) for d in sim_dirs]
@@ -75,10 +83,20 @@ def main() -> None:
         train_parts = [(cr, split.train)] + [(f, np.arange(len(f))) for f in sims]
         val_parts = [(cr, split.val)]
         model = {"image_size": args.size, **({"filters": args.filters} if args.filters else {})}
-        cfg = TrainConfig(arch=args.arch, model=model, epochs=args.epochs, batch_size=args.batch_size,
-                          precision=args.precision,
-                          lr=1e-3, lr_schedule="cosine", patience=args.epochs, max_shift=2, seed=args.seed,
-                          val_fraction=args.val_fraction, threads=args.threads)
+        cfg = TrainConfig(
+            arch=args.arch,
+            model=model,
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            precision=args.precision,
+            lr=1e-3,
+            lr_schedule="cosine",
+            patience=args.epochs,
+            max_shift=2,
+            seed=args.seed,
+            val_fraction=args.val_fraction,
+            threads=args.threads,
+        )
         params = cr.preprocess.with_overrides(size=args.size)
         result = fit(cfg, train_parts, val_parts, spec, params)
         predictor = Predictor(result.model, result.meta)
@@ -89,28 +107,52 @@ def main() -> None:
         if (franka_dir / "targets_images.csv").is_file():
             fr = read_sensor_folder(franka_dir, size=args.size)
             ds = TactileDataset([(fr, np.arange(len(fr)))], spec, fr.preprocess.with_overrides(size=args.size))
-            zero_shot = {"sensor": NEW_FINGERTIP, "frames": len(fr), "mae": evaluate(predictor, ds).mae,
-                         "note": "never trained on; recorded only, nothing was chosen on it"}
+            zero_shot = {
+                "sensor": NEW_FINGERTIP,
+                "frames": len(fr),
+                "mae": evaluate(predictor, ds).mae,
+                "note": "never trained on; recorded only, nothing was chosen on it",
+            }
         metrics = {
             **result.meta.metrics,
             "test_mae": test,
-            "test": {"sensor": TRAIN_SENSOR, "frames": int(len(split.test)), "split_seed": args.seed,
-                     "test_fraction": args.test_fraction, "val_fraction": args.val_fraction},
+            "test": {
+                "sensor": TRAIN_SENSOR,
+                "frames": int(len(split.test)),
+                "split_seed": args.seed,
+                "test_fraction": args.test_fraction,
+                "val_fraction": args.val_fraction,
+            },
             "zero_shot": zero_shot,
         }
-        provenance = {**result.meta.provenance, "built_by": "scripts/build_tactip_model.py",
-                      "sim": {"fingertips": args.sim_fingertips, "frames_per_fingertip": args.sim_frames,
-                              "seed": args.seed + 7, "spread": 1.5, "prefix": "rand_tip"},
-                      "excluded": [NEW_FINGERTIP]}
+        provenance = {
+            **result.meta.provenance,
+            "built_by": "scripts/build_tactip_model.py",
+            "sim": {
+                "fingertips": args.sim_fingertips,
+                "frames_per_fingertip": args.sim_frames,
+                "seed": args.seed + 7,
+                "spread": 1.5,
+                "prefix": "rand_tip",
+            },
+            "excluded": [NEW_FINGERTIP],
+        }
         # Temp sim folders are gone after the build; say what they were instead of where.
         for rec in provenance.get("data", []):
             if rec.get("sensor_id", "").startswith("rand_tip"):
-                rec["path"] = f"tactile-sim generate --prefix rand_tip --seed {args.seed + 7} --spread 1.5 ({rec['sensor_id']})"
+                rec["path"] = (
+                    f"tactile-sim generate --prefix rand_tip --seed {args.seed + 7} --spread 1.5 ({rec['sensor_id']})"
+                )
         meta = result.meta.model_copy(update={"metrics": metrics, "provenance": provenance})
         staged = work / "ckpt"
         save_checkpoint(result.model, meta, staged)
-        sensors = [{"id": TRAIN_SENSOR, "model": "tactip:production",
-                    "notes": "the real midi TacTip on the CR arm (dexterousrobot tactile_data_shear); processed frames"}]
+        sensors = [
+            {
+                "id": TRAIN_SENSOR,
+                "model": "tactip:production",
+                "notes": "the real midi TacTip on the CR arm (dexterousrobot tactile_data_shear); processed frames",
+            }
+        ]
         (staged / "sensors.json").write_text(json.dumps(sensors, indent=2) + "\n")
         new = args.out.with_name(args.out.name + ".new")
         shutil.rmtree(new, ignore_errors=True)
@@ -121,8 +163,17 @@ def main() -> None:
         new.rename(args.out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    print(json.dumps({"test_mae": test, "zero_shot": zero_shot and zero_shot["mae"], "wall_s": round(time.time() - t0, 1),
-                      "best_epoch": result.best_epoch}, indent=1))
+    print(
+        json.dumps(
+            {
+                "test_mae": test,
+                "zero_shot": zero_shot and zero_shot["mae"],
+                "wall_s": round(time.time() - t0, 1),
+                "best_epoch": result.best_epoch,
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -18,7 +18,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", help="an existing tactile-sim --seed 0 hand (default: generate one in a temporary folder)")
+    ap.add_argument(
+        "--data", help="an existing tactile-sim --seed 0 hand (default: generate one in a temporary folder)"
+    )
     args = ap.parse_args()
 
     import numpy as np
@@ -44,13 +46,20 @@ def main() -> None:
         tr, va = split_indices(len(f), ck["training"]["val_fraction"], ck["training"]["seed"])
         train.append(load_processed_frames(f, p.params, tr))
         held.append(load_processed_frames(f, p.params, va))
-    ref = p.build_reference(np.concatenate(train), np.concatenate(held), max_frames=ck["reference"]["train_frames"],
-                            seed=ck["training"]["seed"])
+    ref = p.build_reference(
+        np.concatenate(train),
+        np.concatenate(held),
+        max_frames=ck["reference"]["train_frames"],
+        seed=ck["training"]["seed"],
+    )
     old = ck["reference"]
     for k, v in old.items():
         if k in ("white_fraction", "residual_variance", "variances"):
-            assert np.allclose(np.asarray(ref[k] if k != "white_fraction" else list(ref[k].values())),
-                               np.asarray(v if k != "white_fraction" else list(v.values())), rtol=1e-4), k
+            assert np.allclose(
+                np.asarray(ref[k] if k != "white_fraction" else list(ref[k].values())),
+                np.asarray(v if k != "white_fraction" else list(v.values())),
+                rtol=1e-4,
+            ), k
         elif k in ("mean", "std", "components", "heldout_distances"):
             assert np.allclose(np.asarray(ref[k]), np.asarray(v), rtol=1e-3, atol=1e-5), k
         else:

@@ -29,7 +29,9 @@ REPO = Path(__file__).resolve().parents[1]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True, help="a checkpoint folder trained on cr_tactip")
-    ap.add_argument("--data", default=os.environ.get("TACTILE_REAL_DATA", str(REPO.parent / "shared" / "data" / "tactip_real")))
+    ap.add_argument(
+        "--data", default=os.environ.get("TACTILE_REAL_DATA", str(REPO.parent / "shared" / "data" / "tactip_real"))
+    )
     ap.add_argument("--sizes", default="4,16,64")
     ap.add_argument("--samples", type=int, default=20, help="random samples per sensor and size")
     args = ap.parse_args()
@@ -54,25 +56,48 @@ def main() -> None:
     x_fr = load_processed_frames(fr, p.params)
     ref = p.build_reference(x_train, x_ref, seed=seed)
     new = Predictor(p.model, p.meta.model_copy(update={"reference": ref}))
-    old = Predictor(p.model, p.meta.model_copy(update={"reference": {k: v for k, v in ref.items() if k != "mean_embedding_null"}}))
+    old = Predictor(
+        p.model, p.meta.model_copy(update={"reference": {k: v for k, v in ref.items() if k != "mean_embedding_null"}})
+    )
 
     def mae(x, folder, idx):
         pred = p.predict_processed(x)
         truth = folder.values[idx]
         return {n: round(float(np.nanmean(np.abs(pred[:, j] - truth[:, j]))), 3) for j, n in enumerate(names)}
 
-    print(json.dumps({"checkpoint": str(ck), "train_frames": len(x_train), "reference_heldout": len(x_ref),
-                      "cr_heldout_frames": len(x_cr), "franka_frames": len(x_fr)}))
+    print(
+        json.dumps(
+            {
+                "checkpoint": str(ck),
+                "train_frames": len(x_train),
+                "reference_heldout": len(x_ref),
+                "cr_heldout_frames": len(x_cr),
+                "franka_frames": len(x_fr),
+            }
+        )
+    )
     print(json.dumps({"mae_cr_heldout": mae(x_cr, cr, test_half), "mae_franka": mae(x_fr, fr, np.arange(len(fr)))}))
     # Per frame (what every prediction carries): held-out cr frames vs 300 random franka frames.
     from tactile.trust import assess
 
-    for sensor, x in (("cr_tactip held-out", x_cr), ("franka_tactip_1", x_fr[np.sort(np.random.default_rng(0).choice(len(x_fr), 300, replace=False))])):
+    for sensor, x in (
+        ("cr_tactip held-out", x_cr),
+        ("franka_tactip_1", x_fr[np.sort(np.random.default_rng(0).choice(len(x_fr), 300, replace=False))]),
+    ):
         out = new.serve_processed(x)
-        trust = assess(new, x, out[:, :len(names)], out[:, len(names)])
-        print(json.dumps({"per_frame": sensor, "frames": len(x),
-                          "levels": {lv: sum(t.ood_level == lv for t in trust) for lv in ("in-distribution", "shifted", "far")},
-                          "out_of_range": sum(bool(t.out_of_range) for t in trust)}))
+        trust = assess(new, x, out[:, : len(names)], out[:, len(names)])
+        print(
+            json.dumps(
+                {
+                    "per_frame": sensor,
+                    "frames": len(x),
+                    "levels": {
+                        lv: sum(t.ood_level == lv for t in trust) for lv in ("in-distribution", "shifted", "far")
+                    },
+                    "out_of_range": sum(bool(t.out_of_range) for t in trust),
+                }
+            )
+        )
     rng = np.random.default_rng(0)
     for n in [int(v) for v in args.sizes.split(",")]:
         for sensor, x in (("cr_tactip held-out", x_cr), ("franka_tactip_1", x_fr)):
@@ -81,9 +106,20 @@ def main() -> None:
                 res = [pred.shift_score(x[np.sort(i)]) for i in draws]
                 scores = np.array([r["score"] for r in res])
                 levels = {lv: sum(r["level"] == lv for r in res) for lv in ("in-distribution", "shifted", "far")}
-                print(json.dumps({"n": n, "sensor": sensor, "score": label, "median": round(float(np.median(scores)), 3),
-                                  "min": round(float(scores.min()), 3), "max": round(float(scores.max()), 3),
-                                  "shifted_above": round(res[0]["details"]["thresholds"]["shifted"], 3), "levels": levels}))
+                print(
+                    json.dumps(
+                        {
+                            "n": n,
+                            "sensor": sensor,
+                            "score": label,
+                            "median": round(float(np.median(scores)), 3),
+                            "min": round(float(scores.min()), 3),
+                            "max": round(float(scores.max()), 3),
+                            "shifted_above": round(res[0]["details"]["thresholds"]["shifted"], 3),
+                            "levels": levels,
+                        }
+                    )
+                )
     print(json.dumps({"wall_s": round(time.perf_counter() - t0, 1)}))
 
 

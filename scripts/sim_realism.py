@@ -82,7 +82,9 @@ def calm_pairs(poses: np.ndarray, max_pairs: int = 40) -> tuple[int, np.ndarray]
     ref = idx[np.argmin(poses[idx, 0])]
     dz = poses[idx, 0] - poses[ref, 0]
     others = idx[(dz > 0.25) & (dz <= 1.75)]
-    return ref, others[np.linspace(0, len(others) - 1, min(max_pairs, len(others))).astype(int)] if len(others) else others
+    return ref, others[np.linspace(0, len(others) - 1, min(max_pairs, len(others))).astype(int)] if len(
+        others
+    ) else others
 
 
 def slide_pairs(poses: np.ndarray, max_pairs: int = 40) -> np.ndarray:
@@ -90,8 +92,13 @@ def slide_pairs(poses: np.ndarray, max_pairs: int = 40) -> np.ndarray:
     pairs = []
     for i in range(len(poses)):
         d = poses - poses[i]
-        ok = ((np.abs(d[:, 0]) < 0.2) & (np.hypot(d[:, 1], d[:, 2]) < 4) & (np.abs(d[:, 5]) < 1.5)
-              & (np.hypot(d[:, 3], d[:, 4]) > 0.3) & (np.hypot(d[:, 3], d[:, 4]) < 1.5))
+        ok = (
+            (np.abs(d[:, 0]) < 0.2)
+            & (np.hypot(d[:, 1], d[:, 2]) < 4)
+            & (np.abs(d[:, 5]) < 1.5)
+            & (np.hypot(d[:, 3], d[:, 4]) > 0.3)
+            & (np.hypot(d[:, 3], d[:, 4]) < 1.5)
+        )
         pairs += [(i, j) for j in np.flatnonzero(ok) if j > i]
         if len(pairs) >= max_pairs:
             break
@@ -205,8 +212,14 @@ def markdown_table(rows: list[dict], bands: dict, r2: tuple | None, meta: str) -
             "|---|---|" + "---:|" * len(names),
         ]
         for feature, within, held in r2:
-            lines.append(f"| {feature} | random 80/20 over all fingertips | " + " | ".join(f"{v:.2f}" for v in within) + " |")
-            lines.append(f"| {feature} | train on 4, test the 5th (median over the 5) | " + " | ".join(f"{v:.2f}" for v in held) + " |")
+            lines.append(
+                f"| {feature} | random 80/20 over all fingertips | " + " | ".join(f"{v:.2f}" for v in within) + " |"
+            )
+            lines.append(
+                f"| {feature} | train on 4, test the 5th (median over the 5) | "
+                + " | ".join(f"{v:.2f}" for v in held)
+                + " |"
+            )
     return "\n".join(lines)
 
 
@@ -255,7 +268,9 @@ def draw_figure(path: Path, real: dict, tips, seed: int) -> None:
             ax.set_title(f"[{label}]\n{title}" if r == 0 else title, fontsize=8)
             if c == 0:
                 ax.set_ylabel(f"{name}\n({kind})", fontsize=8)
-    fig.suptitle("Real sensors (rows 1-2: nearest real frame to each state) vs the five simulated fingertips", fontsize=10)
+    fig.suptitle(
+        "Real sensors (rows 1-2: nearest real frame to each state) vs the five simulated fingertips", fontsize=10
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.98))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -269,8 +284,12 @@ def draw_motion(path: Path, tip) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    states = [("press z 4", (4, 0, 0, 0, 0, 0)), ("tilt Rx 20, z 3", (3, 20, 0, 0, 0, 0)),
-              ("slide x 4 mm, z 3", (3, 0, 0, 4, 0, 0)), ("twist 5 deg, z 3", (3, 0, 0, 0, 0, 5))]
+    states = [
+        ("press z 4", (4, 0, 0, 0, 0, 0)),
+        ("tilt Rx 20, z 3", (3, 20, 0, 0, 0, 0)),
+        ("slide x 4 mm, z 3", (3, 0, 0, 4, 0, 0)),
+        ("twist 5 deg, z 3", (3, 0, 0, 0, 0, 5)),
+    ]
     rest = pin_ellipses(tip, np.array([[-2.0, 0, 0, 0, 0, 0]]))["centre"][0]
     fig, axes = plt.subplots(1, len(states), figsize=(3.2 * len(states), 3.4), dpi=72)
     for ax, (label, pose) in zip(axes, states):
@@ -278,8 +297,18 @@ def draw_motion(path: Path, tip) -> None:
         moved = pin_ellipses(tip, p)["centre"][0]
         d = moved - rest
         f = contact_forces(tip, p)[0]
-        ax.quiver(rest[:, 0], rest[:, 1], d[:, 0], d[:, 1], np.hypot(d[:, 0], d[:, 1]), angles="xy",
-                  scale_units="xy", scale=1 / 3, width=0.004, cmap="viridis")
+        ax.quiver(
+            rest[:, 0],
+            rest[:, 1],
+            d[:, 0],
+            d[:, 1],
+            np.hypot(d[:, 0], d[:, 1]),
+            angles="xy",
+            scale_units="xy",
+            scale=1 / 3,
+            width=0.004,
+            cmap="viridis",
+        )
         ax.set_xlim(0, tip.frame_width)
         ax.set_ylim(tip.frame_height, 0)
         ax.set_aspect("equal")
@@ -298,7 +327,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--real-frames", type=int, default=300, help="real frames measured per sensor (evenly spaced)")
     ap.add_argument("--sim-frames", type=int, default=200, help="simulated frames measured per fingertip")
-    ap.add_argument("--learn-frames", type=int, default=400, help="frames per fingertip for the learnability check (0 = skip)")
+    ap.add_argument(
+        "--learn-frames", type=int, default=400, help="frames per fingertip for the learnability check (0 = skip)"
+    )
     ap.add_argument("--doc", type=Path, default=REPO / "docs" / "sim.md")
     ap.add_argument("--figure", type=Path, default=REPO / "docs" / "figures" / "sim_vs_real.png")
     ap.add_argument("--no-write", action="store_true", help="print the table only")
@@ -314,18 +345,23 @@ def main() -> None:
 
     rows = []
     calm, slides = {}, {}
-    for name, (folder, idx, frames) in real.items():
+    for name, (folder, _idx, frames) in real.items():
         row = {"name": name, "kind": "real", **summarise(frames)}
         ref, others = calm_pairs(folder.values)
         calm[name] = (folder.values[ref], folder.values[others])
-        row["shift"] = shift_slope(read_frame_file(folder.frame_paths[ref]), [read_frame_file(folder.frame_paths[k]) for k in others],
-                                   folder.values[others, 0] - folder.values[ref, 0])
+        row["shift"] = shift_slope(
+            read_frame_file(folder.frame_paths[ref]),
+            [read_frame_file(folder.frame_paths[k]) for k in others],
+            folder.values[others, 0] - folder.values[ref, 0],
+        )
         pairs = slide_pairs(folder.values)
         pa, pb = folder.values[pairs[:, 0]], folder.values[pairs[:, 1]]
         slides[name] = (pa, pb)
-        row["slide_shift"] = pair_slope([read_frame_file(folder.frame_paths[k]) for k in pairs[:, 0]],
-                                        [read_frame_file(folder.frame_paths[k]) for k in pairs[:, 1]],
-                                        np.hypot(*(pa[:, 3:5] - pb[:, 3:5]).T))
+        row["slide_shift"] = pair_slope(
+            [read_frame_file(folder.frame_paths[k]) for k in pairs[:, 0]],
+            [read_frame_file(folder.frame_paths[k]) for k in pairs[:, 1]],
+            np.hypot(*(pa[:, 3:5] - pb[:, 3:5]).T),
+        )
         rows.append(row)
     sim_all = []
     for i, tip in enumerate(tips):
@@ -341,19 +377,25 @@ def main() -> None:
         slopes = []
         for pa, pb in slides.values():
             f = render_frames(tip, np.vstack([pa, pb]), np.random.default_rng([args.seed, i, 5]))
-            slopes.append(pair_slope(f[: len(pa)], f[len(pa):], np.hypot(*(pa[:, 3:5] - pb[:, 3:5]).T)))
+            slopes.append(pair_slope(f[: len(pa)], f[len(pa) :], np.hypot(*(pa[:, 3:5] - pb[:, 3:5]).T)))
         row["slide_shift"] = float(np.mean(slopes))
         rows.append(row)
-    sim_row = {"name": f"all {len(tips)} simulated", "kind": "sim", **summarise(sim_all),
-               "shift": float(np.mean([r["shift"] for r in rows if r["kind"] == "sim"])),
-               "slide_shift": float(np.mean([r["slide_shift"] for r in rows if r["kind"] == "sim"]))}
+    sim_row = {
+        "name": f"all {len(tips)} simulated",
+        "kind": "sim",
+        **summarise(sim_all),
+        "shift": float(np.mean([r["shift"] for r in rows if r["kind"] == "sim"])),
+        "slide_shift": float(np.mean([r["slide_shift"] for r in rows if r["kind"] == "sim"])),
+    }
     rows.append(sim_row)
     real_rows = [r for r in rows if r["kind"] == "real"]
     bands = {k: band(real_rows, k) for k in ("blobs", "pin_area", "white")}
     r2 = learnability(tips, args.seed, args.learn_frames) if args.learn_frames else None
-    meta = (f"Measured by `python scripts/sim_realism.py --seed {args.seed}` ({args.real_frames} real frames per sensor, "
-            f"evenly spaced; {args.sim_frames} simulated frames per fingertip from the generator's pose stream; "
-            f"fingertips of `tactile-sim generate --seed {args.seed}`).")
+    meta = (
+        f"Measured by `python scripts/sim_realism.py --seed {args.seed}` ({args.real_frames} real frames per sensor, "
+        f"evenly spaced; {args.sim_frames} simulated frames per fingertip from the generator's pose stream; "
+        f"fingertips of `tactile-sim generate --seed {args.seed}`)."
+    )
     table = markdown_table(rows, bands, r2, meta)
     print(table)
     if not args.no_write:

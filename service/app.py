@@ -27,8 +27,6 @@ from service.middleware import (
     RouteMatchMiddleware,
     WebSocketLimitMiddleware,
 )
-from service.registry import Registry
-from service.served import FrameDecoder
 from service.routers import (
     calibrations,
     health,
@@ -40,6 +38,8 @@ from service.routers import (
     stream,
 )
 from service.seed import seed_store_if_empty
+from service.served import FrameDecoder
+from service.serving_table import ServingTable
 from service.settings import Settings
 
 log = get_logger("app")
@@ -53,31 +53,44 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         store = ModelStore(settings.store)
         # One decoding pool for every transport and every served version (stream frames first, see workers.py).
-        decoder = FrameDecoder(settings.preprocess_threads, max_side=settings.max_frame_side,
-                               max_bytes=settings.max_frame_bytes, max_pixels=settings.max_frame_pixels)
-        registry = Registry(store, settings, app_metrics, decoder)
+        decoder = FrameDecoder(
+            settings.preprocess_threads,
+            max_side=settings.max_frame_side,
+            max_bytes=settings.max_frame_bytes,
+            max_pixels=settings.max_frame_pixels,
+        )
+        table = ServingTable(store, settings, app_metrics, decoder)
         app.state.store = store
-        app.state.registry = registry
+        app.state.table = table
         app.state.decoder = decoder
-        # Calibration jobs run in a worker process; after one ends the registry reloads the sensor's binding.
-        app.state.calibrations = CalibrationManager(store, settings, on_change=registry.poke)
+        # Calibration jobs run in a worker process; after one ends the serving table reloads the sensor's binding.
+        app.state.calibrations = CalibrationManager(store, settings, on_change=table.poke)
         log.info(
             "starting",
-            extra={"store": str(store.root), "api_key_configured": settings.api_key_configured, "precision": settings.precision},
+            extra={
+                "store": str(store.root),
+                "api_key_configured": settings.api_key_configured,
+                "precision": settings.precision,
+            },
         )
         if settings.api_key_was_stripped:
-            log.warning("TACTILE_API_KEY had surrounding whitespace (e.g. a trailing newline); it was removed: "
-                        "clients send the key without it")
+            log.warning(
+                "TACTILE_API_KEY had surrounding whitespace (e.g. a trailing newline); it was removed: "
+                "clients send the key without it"
+            )
         if not settings.api_key_configured:
             log.warning("no TACTILE_API_KEY set: uploads, alias moves and sensor registration are disabled")
-        registry.start(seed=lambda: seed_store_if_empty(store, settings.default_model_dir, settings.default_model_name,
-                                                       shipped=settings.shipped_models))
+        table.start(
+            seed=lambda: seed_store_if_empty(
+                store, settings.default_model_dir, settings.default_model_name, shipped=settings.shipped_models
+            )
+        )
         app.state.calibrations.start()
         try:
             yield
         finally:
             await app.state.calibrations.stop()
-            await registry.stop()
+            await table.stop()
             decoder.close()
 
     app = FastAPI(
@@ -95,8 +108,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _body_timeout(request, exc: BodyTimeout):
         return error_response(408, exc.detail, "body_timeout", headers=exc.headers)
 
-    for r in (health.router, oip.router, models.router, sensors.router, calibrations.router, predict.router, stream.router,
-              metrics.router):
+    for r in (
+        health.router,
+        oip.router,
+        models.router,
+        sensors.router,
+        calibrations.router,
+        predict.router,
+        stream.router,
+        metrics.router,
+    ):
         app.include_router(r)
     # Outermost last. From the outside in: metrics and the last-resort 500; the route match every inner layer goes
     # by; stream socket limits; the body size limit (a body that can never fit is 413, whatever the load); load

@@ -54,12 +54,11 @@ class Batcher:
         self.stream_budget_s = stream_budget_s
         self._seconds_per_frame: float | None = None  # running estimate from the model's last calls
         self._last_stream_frame = -1e9  # monotonic time a stream frame was last queued
-        self._urgent_turns = 0  # stream-only batches in a row
+        self._stream_turns = 0  # stream-only batches in a row
         self._metrics = metrics
         # Two lines, one capacity: stream frames (a control loop waits on each) go before HTTP batch frames (a lab
         # waits on the whole batch); see _collect for the turns.
-        self._urgent: deque = deque()
-        self._bulk: deque = deque()
+        self._lines: dict[Priority, deque] = {p: deque() for p in Priority}
         self._changed: asyncio.Condition | None = None  # frames queued, or room freed, or closing
         self._task: asyncio.Task | None = None
         self._closed = False
@@ -70,7 +69,7 @@ class Batcher:
     @property
     def depth(self) -> int:
         """Frames queued for the model."""
-        return len(self._urgent) + len(self._bulk)
+        return sum(len(line) for line in self._lines.values())
 
     @property
     def in_use(self) -> int:
@@ -89,7 +88,7 @@ class Batcher:
         async with self._changed:
             self._changed.notify_all()
 
-    def reserve(self, n: int, priority: Priority) -> "Reservation":
+    def reserve(self, n: int, priority: Priority) -> Reservation:
         """``async with batcher.reserve(n, priority) as slots: ... await slots.run(images)``.
 
         ``Priority.BATCH`` (HTTP): all or nothing, :class:`QueueFull` at once when the queue cannot take all N.
@@ -129,11 +128,9 @@ class Batcher:
             raise Reloaded(self.label)
         loop = asyncio.get_running_loop()
         futures = [loop.create_future() for _ in range(len(images))]
+        self._lines[priority].extend(zip(images, futures))
         if priority is Priority.STREAM:
-            self._urgent.extend(zip(images, futures))
             self._last_stream_frame = time.monotonic()
-        else:
-            self._bulk.extend(zip(images, futures))
         await self._notify()
         self._observe_depth()
         try:
@@ -148,15 +145,19 @@ class Batcher:
         if self._metrics:
             self._metrics.queue_depth.labels(self.label).set(self.depth)
 
-    def _take(self, batch: list, urgent_only: bool, limit: int) -> None:
+    def _take(self, batch: list, stream_only: bool, limit: int) -> None:
         """Stream frames only, or (an HTTP turn) HTTP frames first and stream frames in what room is left."""
-        first, then = (self._urgent, None) if urgent_only else (self._bulk, self._urgent)
+        first, then = (
+            (self._lines[Priority.STREAM], None)
+            if stream_only
+            else (self._lines[Priority.BATCH], self._lines[Priority.STREAM])
+        )
         while len(batch) < limit and (first or then):
             batch.append((first or then).popleft())
 
-    def _batch_limit(self, urgent_only: bool) -> int:
+    def _batch_limit(self, stream_only: bool) -> int:
         streaming = time.monotonic() - self._last_stream_frame < 1.0
-        if urgent_only or not streaming or not self.stream_budget_s or self._seconds_per_frame is None:
+        if stream_only or not streaming or not self.stream_budget_s or self._seconds_per_frame is None:
             return self.max_batch_size
         return max(1, min(self.max_batch_size, int(self.stream_budget_s / self._seconds_per_frame)))
 
@@ -175,11 +176,13 @@ class Batcher:
         # would delay the fingertips' answers). When both wait, HTTP gets every (STREAM_TURNS + 1)-th batch (cut to
         # the stream budget): streams that alone could keep the model busy cannot starve HTTP requests already
         # admitted to the queue, and a stream frame waits at most one such HTTP batch.
-        urgent_only = bool(self._urgent) and not (self._bulk and self._urgent_turns >= STREAM_TURNS)
-        self._urgent_turns = self._urgent_turns + 1 if urgent_only else 0
-        limit = self._batch_limit(urgent_only)
+        stream_only = bool(self._lines[Priority.STREAM]) and not (
+            self._lines[Priority.BATCH] and self._stream_turns >= STREAM_TURNS
+        )
+        self._stream_turns = self._stream_turns + 1 if stream_only else 0
+        limit = self._batch_limit(stream_only)
         batch: list = []
-        self._take(batch, urgent_only, limit)
+        self._take(batch, stream_only, limit)
         deadline = time.perf_counter() + self.max_wait_s
         while len(batch) < limit and not self._closed:
             remaining = deadline - time.perf_counter()
@@ -188,11 +191,17 @@ class Batcher:
             try:
                 async with self._changed:
                     async with asyncio.timeout(remaining):
-                        await self._changed.wait_for(lambda: self._urgent or (self._bulk and not urgent_only) or self._closed)
+                        await self._changed.wait_for(
+                            lambda: (
+                                self._lines[Priority.STREAM]
+                                or (self._lines[Priority.BATCH] and not stream_only)
+                                or self._closed
+                            )
+                        )
                         # (on an HTTP turn, stream frames arriving in the wait join the batch)
             except TimeoutError:
                 break
-            self._take(batch, urgent_only, limit)
+            self._take(batch, stream_only, limit)
         await self._notify()  # room freed for waiting streams
         return batch
 
@@ -252,7 +261,7 @@ class Reservation:
         self.priority = priority
         self._held = 0
 
-    async def __aenter__(self) -> "Reservation":
+    async def __aenter__(self) -> Reservation:
         await self.batcher._take_slots(self.n, self.priority)
         self._held = self.n
         return self

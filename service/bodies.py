@@ -25,7 +25,11 @@ def content_kind(request: Request) -> str:
         return "multipart"
     if ctype in ("application/json", "") or ctype.endswith("+json"):
         return "json"
-    raise ApiError(415, f"unsupported Content-Type {ctype!r}: send application/json or multipart/form-data", code="unsupported_media_type")
+    raise ApiError(
+        415,
+        f"unsupported Content-Type {ctype!r}: send application/json or multipart/form-data",
+        code="unsupported_media_type",
+    )
 
 
 def validation_error(e: ValidationError, where: str = "body") -> ApiError:
@@ -87,7 +91,9 @@ def form_text(form: FormData, field: str, *, required: bool = False, limit: int 
             raise ApiError(422, f"multipart field {field!r} is required ({_given(form)})", code="validation_error")
         return None
     if len(values) > 1:
-        raise ApiError(422, f"multipart field {field!r} was given {len(values)} times; give it once", code="validation_error")
+        raise ApiError(
+            422, f"multipart field {field!r} was given {len(values)} times; give it once", code="validation_error"
+        )
     value = values[0]
     if isinstance(value, UploadFile):
         raise ApiError(422, f"multipart field {field!r} must be a text field, not a file", code="validation_error")

@@ -26,6 +26,7 @@ from service.workers import cancel_and_wait
 
 log = get_logger("calibration")
 
+
 class JobConflict(Exception):
     """The sensor already has a queued or running calibration (its id is the argument)."""
 
@@ -37,8 +38,9 @@ class QueueFull(Exception):
 INTERRUPTED = "the service stopped while this calibration was running (restart or crash); upload it again"
 
 
-def _worker(store_root: str, job_id: str, budget: float, min_frames: int, max_frames: int, niceness: int,
-            threads: int) -> None:
+def _worker(
+    store_root: str, job_id: str, budget: float, min_frames: int, max_frames: int, niceness: int, threads: int
+) -> None:
     from tactile.calibration import run_job
 
     run_job(store_root, job_id, budget, min_frames, max_frames, niceness, threads)
@@ -49,7 +51,7 @@ class CalibrationManager:
         self.store = store
         self.settings = settings
         self.jobs = CalibrationJobs(store.root)
-        self.on_change = on_change  # called after a job ends (the registry reloads the sensor's new binding)
+        self.on_change = on_change  # called after a job ends (the serving table reloads the sensor's new binding)
         self._queue: deque[str] = deque()
         self._proc = None
         self._current: str | None = None
@@ -158,15 +160,25 @@ class CalibrationManager:
 
     def _finish(self) -> None:
         self._proc, self._current = None, None
-        if self.on_change is not None:  # runs in a worker thread; the registry's poke belongs to the event loop
+        if self.on_change is not None:  # runs in a worker thread; the serving table's poke belongs to the event loop
             self._event_loop.call_soon_threadsafe(self.on_change)
 
     def _launch(self, job_id: str) -> None:
         s = self.settings
         self._proc = self._ctx.Process(
-            target=_worker, name=f"calibration-{job_id}", daemon=True,
-            args=(str(self.store.root), job_id, s.calibration_time_budget_s, s.calibration_min_frames,
-                  s.calibration_max_frames, s.calibration_niceness, s.calibration_threads))
+            target=_worker,
+            name=f"calibration-{job_id}",
+            daemon=True,
+            args=(
+                str(self.store.root),
+                job_id,
+                s.calibration_time_budget_s,
+                s.calibration_min_frames,
+                s.calibration_max_frames,
+                s.calibration_niceness,
+                s.calibration_threads,
+            ),
+        )
         self._current = job_id
         self._started_at = time.monotonic()
         self._proc.start()
@@ -191,17 +203,25 @@ class CalibrationManager:
                 # The worker stops itself at its budget; this is the backstop for one that hangs.
                 if time.monotonic() - self._started_at > self.settings.calibration_time_budget_s + 60:
                     self._kill()
-                    self.jobs.update(job_id, status="failed", stage="failed",
-                                     error=f"the calibration ran past its time budget "
-                                           f"({self.settings.calibration_time_budget_s:.0f} s) and was stopped")
+                    self.jobs.update(
+                        job_id,
+                        status="failed",
+                        stage="failed",
+                        error=f"the calibration ran past its time budget "
+                        f"({self.settings.calibration_time_budget_s:.0f} s) and was stopped",
+                    )
                     self.jobs.drop_inputs(job_id)
                     self._finish()
                 return
             code = self._proc.exitcode
             rec = self.jobs.get(job_id)
             if rec["status"] not in FINAL:
-                self.jobs.update(job_id, status="failed", stage="failed",
-                                 error=f"the calibration worker exited with code {code} before finishing")
+                self.jobs.update(
+                    job_id,
+                    status="failed",
+                    stage="failed",
+                    error=f"the calibration worker exited with code {code} before finishing",
+                )
                 self.jobs.drop_inputs(job_id)
             log.info("calibration ended", extra={"job": job_id, "status": self.jobs.get(job_id)["status"]})
             self._finish()

@@ -23,7 +23,11 @@ def main(argv: list[str] | None = None) -> None:
 
     from service.settings import Settings
 
-    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "store": args.store, "log_level": args.log_level}.items() if v is not None}
+    overrides = {
+        k: v
+        for k, v in {"host": args.host, "port": args.port, "store": args.store, "log_level": args.log_level}.items()
+        if v is not None
+    }
     try:
         settings = Settings(**overrides)
     except ValidationError as e:
@@ -68,8 +72,14 @@ def uvicorn_config(app, settings):
 
 def _raw_json_response(status: int, reason: bytes, body: dict, headers: list[bytes] | None = None) -> bytes:
     payload = json.dumps(body).encode()
-    head = [b"HTTP/1.1 %d %s\r\n" % (status, reason), b"content-type: application/json\r\n",
-            b"content-length: %d\r\n" % len(payload), b"connection: close\r\n", *(headers or []), b"\r\n"]
+    head = [
+        b"HTTP/1.1 %d %s\r\n" % (status, reason),
+        b"content-type: application/json\r\n",
+        b"content-length: %d\r\n" % len(payload),
+        b"connection: close\r\n",
+        *(headers or []),
+        b"\r\n",
+    ]
     return b"".join(head) + payload
 
 
@@ -88,12 +98,25 @@ def guarded_protocol(settings):
     header_timeout = settings.header_timeout_s
     limit = settings.connection_limit()
     retry = str(settings.retry_after_s).encode()
-    timeout_response = _raw_json_response(408, b"Request Timeout", {
-        "error": f"the request head did not arrive within {header_timeout:g} s (TACTILE_HEADER_TIMEOUT_S)",
-        "status": 408, "code": "header_timeout"})
-    full_response = _raw_json_response(503, b"Service Unavailable", {
-        "error": f"the service has {limit} connections open, its limit (TACTILE_MAX_CONNECTIONS); retry later",
-        "status": 503, "code": "too_many_connections"}, [b"retry-after: " + retry + b"\r\n"])
+    timeout_response = _raw_json_response(
+        408,
+        b"Request Timeout",
+        {
+            "error": f"the request head did not arrive within {header_timeout:g} s (TACTILE_HEADER_TIMEOUT_S)",
+            "status": 408,
+            "code": "header_timeout",
+        },
+    )
+    full_response = _raw_json_response(
+        503,
+        b"Service Unavailable",
+        {
+            "error": f"the service has {limit} connections open, its limit (TACTILE_MAX_CONNECTIONS); retry later",
+            "status": 503,
+            "code": "too_many_connections",
+        },
+        [b"retry-after: " + retry + b"\r\n"],
+    )
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _head_timer = None

@@ -12,7 +12,9 @@ from tactile.frames import FrameError, frame_size
 
 def check_frame_count(n: int, settings: Settings, what: str = "frames") -> None:
     if n > settings.max_frames_per_request:
-        raise too_large(f"{n} {what} in one request; the limit is {settings.max_frames_per_request} (TACTILE_MAX_FRAMES_PER_REQUEST)")
+        raise too_large(
+            f"{n} {what} in one request; the limit is {settings.max_frames_per_request} (TACTILE_MAX_FRAMES_PER_REQUEST)"
+        )
     if n == 0:
         raise ApiError(422, f"no {what} given", code="no_frames")
 
@@ -67,12 +69,18 @@ class PixelBudget:
         pixels = width * height
         if pixels > s.max_frame_pixels:
             at = f"frame {i}: " if self.count > 1 else ""
-            raise ApiError(422, f"{at}frame is {width}x{height} = {pixels} pixels; the limit is {s.max_frame_pixels} "
-                                "a frame (TACTILE_MAX_FRAME_PIXELS)", code="bad_frame")
+            raise ApiError(
+                422,
+                f"{at}frame is {width}x{height} = {pixels} pixels; the limit is {s.max_frame_pixels} "
+                "a frame (TACTILE_MAX_FRAME_PIXELS)",
+                code="bad_frame",
+            )
         self.total += pixels
         if self.total > s.max_request_pixels:
-            raise too_large(f"the {self.count} {self.where} hold more than {s.max_request_pixels} pixels, the limit "
-                            "a request (TACTILE_MAX_REQUEST_PIXELS): send fewer or smaller frames per request")
+            raise too_large(
+                f"the {self.count} {self.where} hold more than {s.max_request_pixels} pixels, the limit "
+                "a request (TACTILE_MAX_REQUEST_PIXELS): send fewer or smaller frames per request"
+            )
 
 
 def check_frame_pixels(frames: list[bytes], settings: Settings, where: str = "frames") -> None:

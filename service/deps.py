@@ -10,8 +10,8 @@ from starlette.requests import HTTPConnection, Request
 from model_store import ModelStore
 from service.auth import check_api_key
 from service.metrics import Metrics
-from service.registry import Registry
 from service.served import FrameDecoder
+from service.serving_table import ServingTable
 from service.settings import Settings
 
 
@@ -23,8 +23,8 @@ def get_store(conn: HTTPConnection) -> ModelStore:
     return conn.app.state.store
 
 
-def get_registry(conn: HTTPConnection) -> Registry:
-    return conn.app.state.registry
+def get_table(conn: HTTPConnection) -> ServingTable:
+    return conn.app.state.table
 
 
 def get_decoder(conn: HTTPConnection) -> FrameDecoder:
@@ -37,7 +37,7 @@ def get_metrics(conn: HTTPConnection) -> Metrics:
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[ModelStore, Depends(get_store)]
-RegistryDep = Annotated[Registry, Depends(get_registry)]
+TableDep = Annotated[ServingTable, Depends(get_table)]
 DecoderDep = Annotated[FrameDecoder, Depends(get_decoder)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 

@@ -12,8 +12,15 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from model_store.errors import (
+    ConflictError,
+    IntegrityError,
+    InvalidReferenceError,
+    NotFoundError,
+    StoreError,
+    StoreFullError,
+)
 from service.domain import BadFrame, NotServed, QueueFull, Reloaded, ServingError
-from model_store.errors import ConflictError, IntegrityError, InvalidReferenceError, NotFoundError, StoreError, StoreFullError
 from tactile.frames import FrameError
 
 
@@ -112,16 +119,22 @@ def error_body(status: int, message: str, code: str, **extra) -> dict:
     return {"error": message, "status": status, "code": code, **extra}
 
 
-def error_response(status: int, message: str, code: str | None = None, headers: dict | None = None, **extra) -> JSONResponse:
+def error_response(
+    status: int, message: str, code: str | None = None, headers: dict | None = None, **extra
+) -> JSONResponse:
     return JSONResponse(
-        error_body(status, message, code or _DEFAULT_CODES.get(status, "error"), **extra), status_code=status, headers=headers
+        error_body(status, message, code or _DEFAULT_CODES.get(status, "error"), **extra),
+        status_code=status,
+        headers=headers,
     )
 
 
 def _clean_validation_errors(errors) -> list[dict]:
     out = []
     for err in errors:
-        out.append({"loc": [str(p) for p in err.get("loc", ())], "msg": err.get("msg", ""), "type": err.get("type", "")})
+        out.append(
+            {"loc": [str(p) for p in err.get("loc", ())], "msg": err.get("msg", ""), "type": err.get("type", "")}
+        )
     return out
 
 

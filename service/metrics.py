@@ -14,7 +14,10 @@ class Metrics:
         # endpoint: the matched route's template ("unmatched" for none); method: the HTTP method. Per-model counts are
         # tactile_frames'.
         self.requests = Counter(
-            "tactile_requests", "HTTP requests and WebSocket frames answered", ["endpoint", "method", "status"], registry=r
+            "tactile_requests",
+            "HTTP requests and WebSocket frames answered",
+            ["endpoint", "method", "status"],
+            registry=r,
         )
         self.latency = Histogram(
             "tactile_request_latency_seconds",
@@ -26,32 +29,52 @@ class Metrics:
         # priority: "stream" (WebSocket frames, served first) or "batch" (HTTP requests), the inference path's priority.
         self.frames = Counter("tactile_frames", "Frames run through a model", ["model", "priority"], registry=r)
         self.batch_size = Histogram(
-            "tactile_batch_size", "Frames per model call", ["model"], buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256), registry=r
+            "tactile_batch_size",
+            "Frames per model call",
+            ["model"],
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
+            registry=r,
         )
-        self.queue_depth = Gauge("tactile_queue_depth", "Frames waiting in a model's batch queue", ["model"], registry=r)
-        self.queue_full = Counter("tactile_queue_full", "Requests refused because a batch queue was full", ["model"], registry=r)
+        self.queue_depth = Gauge(
+            "tactile_queue_depth", "Frames waiting in a model's batch queue", ["model"], registry=r
+        )
+        self.queue_full = Counter(
+            "tactile_queue_full", "Requests refused because a batch queue was full", ["model"], registry=r
+        )
         self.shed = Counter(
-            "tactile_shed_requests", "Inference requests refused at the door (503) because too many were in flight",
-            ["endpoint"], registry=r,
+            "tactile_shed_requests",
+            "Inference requests refused at the door (503) because too many were in flight",
+            ["endpoint"],
+            registry=r,
         )
         self.dropped = Counter(
-            "tactile_dropped_frames", "Stream frames dropped because the client outpaced the model", ["sensor"], registry=r
+            "tactile_dropped_frames",
+            "Stream frames dropped because the client outpaced the model",
+            ["sensor"],
+            registry=r,
         )
         self.ws_paced = Counter(
-            "tactile_stream_paced", "Times a stream's reading was held because a sensor sent over its frame-rate limit",
-            ["sensor"], registry=r,
+            "tactile_stream_paced",
+            "Times a stream's reading was held because a sensor sent over its frame-rate limit",
+            ["sensor"],
+            registry=r,
         )
         self.loaded = Gauge(
             "tactile_model_loaded_info", "1 for each model version loaded and serving", ["model", "version"], registry=r
         )
         self.reload_failures = Counter(
-            "tactile_reload_failures", "Model loads that failed (the previous version, if any, kept serving)", ["model"], registry=r
+            "tactile_reload_failures",
+            "Model loads that failed (the previous version, if any, kept serving)",
+            ["model"],
+            registry=r,
         )
         self.reloads = Counter("tactile_reloads", "Registry reloads that swapped in a new set of models", registry=r)
         self.ws_connections = Gauge("tactile_ws_connections", "Open streaming sockets", registry=r)
         self.refused = Counter(
-            "tactile_refused_connections", "Stream sockets refused at a connection limit (ws_total, ws_per_client)",
-            ["limit"], registry=r,
+            "tactile_refused_connections",
+            "Stream sockets refused at a connection limit (ws_total, ws_per_client)",
+            ["limit"],
+            registry=r,
         )
 
     def answered(self, endpoint: str, method: str, status: int, seconds: float | None = None) -> None:

@@ -87,7 +87,9 @@ def leaf_routes(routes) -> list:
         if inner is not None:
             prefix = getattr(getattr(route, "include_context", None), "prefix", "")
             if prefix:
-                raise ValueError(f"router included with prefix {prefix!r}: RouteMatchMiddleware matches unprefixed paths")
+                raise ValueError(
+                    f"router included with prefix {prefix!r}: RouteMatchMiddleware matches unprefixed paths"
+                )
             out.extend(leaf_routes(inner.routes))
         else:
             out.append(route)
@@ -185,9 +187,16 @@ class HostOriginMiddleware:
             await receive()  # websocket.connect
             await send({"type": "websocket.close", "code": 1008, "reason": f"{what} is not allowed"})
             return
-        await _send_json(send, 421, error_body(
-            421, f"{what} is not served here (TACTILE_ALLOWED_HOSTS; a loopback connection must name localhost, "
-                 "127.0.0.1 or [::1])", "host_not_allowed"))
+        await _send_json(
+            send,
+            421,
+            error_body(
+                421,
+                f"{what} is not served here (TACTILE_ALLOWED_HOSTS; a loopback connection must name localhost, "
+                "127.0.0.1 or [::1])",
+                "host_not_allowed",
+            ),
+        )
 
 
 class WebSocketLimitMiddleware:
@@ -215,8 +224,10 @@ class WebSocketLimitMiddleware:
             reason = f"{self.total} stream sockets open, the limit (TACTILE_WS_MAX_CONNECTIONS)"
             kind = "ws_total"
         elif self.per_client.get(client, 0) >= s.ws_max_connections_per_client:
-            reason = (f"{self.per_client[client]} stream sockets open from {client}, the per-client limit "
-                      "(TACTILE_WS_MAX_CONNECTIONS_PER_CLIENT)")
+            reason = (
+                f"{self.per_client[client]} stream sockets open from {client}, the per-client limit "
+                "(TACTILE_WS_MAX_CONNECTIONS_PER_CLIENT)"
+            )
             kind = "ws_per_client"
         if reason is not None:
             self.metrics.refused.labels(kind).inc()
@@ -381,8 +392,12 @@ class AdmissionMiddleware:
     async def _shed(self, send: Send, endpoint: str, message: str) -> None:
         self.metrics.shed.labels(endpoint).inc()
         retry = self.settings.retry_after_s
-        await _send_json(send, 503, error_body(503, f"{message}; retry in {retry} s", "overloaded"),
-                         [(b"retry-after", str(retry).encode()), (b"connection", b"close")])
+        await _send_json(
+            send,
+            503,
+            error_body(503, f"{message}; retry in {retry} s", "overloaded"),
+            [(b"retry-after", str(retry).encode()), (b"connection", b"close")],
+        )
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         endpoint = self.endpoint(scope)
@@ -391,20 +406,29 @@ class AdmissionMiddleware:
             return
         limit = self.settings.max_inflight_requests
         if self.inflight >= limit:
-            await self._shed(send, endpoint, f"the service is overloaded: {self.inflight} inference requests in flight, the limit")
+            await self._shed(
+                send, endpoint, f"the service is overloaded: {self.inflight} inference requests in flight, the limit"
+            )
             return
         client = (scope.get("client") or ("?", 0))[0]
         mine = self.per_client.get(client, 0)
         if mine >= self.settings.max_inflight_requests_per_client:
-            await self._shed(send, endpoint, f"the service is overloaded: {mine} inference requests from {client} in "
-                             "flight, the per-client limit (TACTILE_MAX_INFLIGHT_REQUESTS_PER_CLIENT)")
+            await self._shed(
+                send,
+                endpoint,
+                f"the service is overloaded: {mine} inference requests from {client} in "
+                "flight, the per-client limit (TACTILE_MAX_INFLIGHT_REQUESTS_PER_CLIENT)",
+            )
             return
         length = _content_length(scope)
         held = max(length or 0, 0)
         if not self.budget.try_acquire(held):
             await self._shed(
-                send, endpoint, f"the service is overloaded: {self.budget.used} bytes of inference bodies in flight; "
-                f"this one's {held} would pass the limit of {self.budget.limit} (TACTILE_MAX_INFLIGHT_BODY_BYTES)")
+                send,
+                endpoint,
+                f"the service is overloaded: {self.budget.used} bytes of inference bodies in flight; "
+                f"this one's {held} would pass the limit of {self.budget.limit} (TACTILE_MAX_INFLIGHT_BODY_BYTES)",
+            )
             return
         budget = self.budget
         retry = self.settings.retry_after_s
@@ -417,7 +441,9 @@ class AdmissionMiddleware:
                 if not budget.try_acquire(n):
                     raise BodyBudgetExceeded(
                         f"the service is overloaded: {budget.used} bytes of inference bodies in flight, the limit "
-                        f"(TACTILE_MAX_INFLIGHT_BODY_BYTES); retry in {retry} s", retry)
+                        f"(TACTILE_MAX_INFLIGHT_BODY_BYTES); retry in {retry} s",
+                        retry,
+                    )
                 held += n
             return message
 
@@ -460,14 +486,17 @@ class MetricsMiddleware:
         except Exception:
             incident = uuid.uuid4().hex[:12]
             log.exception(
-                "unhandled error", extra={"incident": incident, "method": scope.get("method"), "path": scope.get("path")}
+                "unhandled error",
+                extra={"incident": incident, "method": scope.get("method"), "path": scope.get("path")},
             )
             status["code"] = 500
             if not status["started"]:
                 await _send_json(
                     send,
                     500,
-                    error_body(500, f"internal error (incident {incident}); the service keeps running", "internal_error"),
+                    error_body(
+                        500, f"internal error (incident {incident}); the service keeps running", "internal_error"
+                    ),
                 )
         finally:
             # Labelled by the matched route's template, the method and the status; a request no route matched is

@@ -72,7 +72,8 @@ def build_fingertips(sensors: list[str], frames_per_loop: int, sim_seed: int, n_
         images = render_frames(tip, poses, rng=sim_seed * 1000 + k)
         forces = contact_forces(tip, poses)
         truth = [
-            {"z": p[0], "Rx": p[1], "Ry": p[2], "Fx": f[0], "Fy": f[1], "Fz": f[2]} for p, f in zip(poses.tolist(), forces.tolist())
+            {"z": p[0], "Rx": p[1], "Ry": p[2], "Fx": f[0], "Fy": f[1], "Fz": f[2]}
+            for p, f in zip(poses.tolist(), forces.tolist())
         ]
         out.append(Fingertip(sensor, [encode_png(im) for im in images], truth))
     return out
@@ -122,8 +123,14 @@ def render_table(tips: list[Fingertip], elapsed: float):
     for name in SHOWN_TARGETS:
         table.add_column(f"{name} pred/true", justify="right")
     for t in tips:
-        cells = [t.sensor, str(t.sent), str(t.answered), str(t.dropped),
-                 f"{_percentile(t.latencies_ms[-500:], 50):.1f}", f"{_percentile(t.latencies_ms[-500:], 99):.1f}"]
+        cells = [
+            t.sensor,
+            str(t.sent),
+            str(t.answered),
+            str(t.dropped),
+            f"{_percentile(t.latencies_ms[-500:], 50):.1f}",
+            f"{_percentile(t.latencies_ms[-500:], 99):.1f}",
+        ]
         for name in SHOWN_TARGETS:
             if name in t.last.get("pred", {}):
                 cells.append(f"{t.last['pred'][name]:6.2f} / {t.last['true'][name]:6.2f}")
@@ -190,8 +197,9 @@ async def _receiver(ws, tips: dict[str, Fingertip], done: asyncio.Event) -> None
             return
 
 
-async def stream(url: str, tips: list[Fingertip], rate: float, seconds: float, mode: str, live: bool,
-                 drain_s: float = 5.0) -> dict:
+async def stream(
+    url: str, tips: list[Fingertip], rate: float, seconds: float, mode: str, live: bool, drain_s: float = 5.0
+) -> dict:
     import websockets
 
     base = url.rstrip("/").replace("http://", "ws://").replace("https://", "wss://")
@@ -199,10 +207,14 @@ async def stream(url: str, tips: list[Fingertip], rate: float, seconds: float, m
     if mode == "hand":
         sockets = [(await websockets.connect(f"{base}/v1/stream", max_size=max_size), tips)]
     else:
-        sockets = [(await websockets.connect(f"{base}/v1/stream?sensor={t.sensor}", max_size=max_size), [t]) for t in tips]
+        sockets = [
+            (await websockets.connect(f"{base}/v1/stream?sensor={t.sensor}", max_size=max_size), [t]) for t in tips
+        ]
     done = asyncio.Event()
     t0 = time.perf_counter() + 0.05
-    senders = [asyncio.create_task(_sender(ws, t, rate, t0, seconds, mode == "hand")) for ws, group in sockets for t in group]
+    senders = [
+        asyncio.create_task(_sender(ws, t, rate, t0, seconds, mode == "hand")) for ws, group in sockets for t in group
+    ]
     receivers = [asyncio.create_task(_receiver(ws, {t.sensor: t for t in group}, done)) for ws, group in sockets]
 
     async def show():
@@ -248,13 +260,21 @@ def _default_sensors(url: str) -> list[str]:
 @app.command()
 def main(
     url: Annotated[str, typer.Option(help="Base URL of a running tactile-serve.")] = "http://127.0.0.1:8000",
-    sensors: Annotated[str, typer.Option(help="Comma-separated fingertip ids (default: the server's sim_tip_* sensors).")] = "",
+    sensors: Annotated[
+        str, typer.Option(help="Comma-separated fingertip ids (default: the server's sim_tip_* sensors).")
+    ] = "",
     rate: Annotated[float, typer.Option(min=0.1, max=2000, help="Frames per second per fingertip.")] = 60.0,
     seconds: Annotated[float, typer.Option(min=0.1, max=24 * 3600, help="How long to stream.")] = 10.0,
-    mode: Annotated[str, typer.Option(help="'hand': one multiplexed socket; 'sockets': one socket per fingertip.")] = "hand",
-    sim_seed: Annotated[int, typer.Option(help="Seed of the simulated hand (the default model's training data used 0).")] = 0,
+    mode: Annotated[
+        str, typer.Option(help="'hand': one multiplexed socket; 'sockets': one socket per fingertip.")
+    ] = "hand",
+    sim_seed: Annotated[
+        int, typer.Option(help="Seed of the simulated hand (the default model's training data used 0).")
+    ] = 0,
     hand_size: Annotated[int, typer.Option(min=1, help="Fingertips in the simulated hand the ids are drawn from.")] = 5,
-    frames_per_loop: Annotated[int, typer.Option(min=4, max=10000, help="Distinct frames in each fingertip's contact loop.")] = 120,
+    frames_per_loop: Annotated[
+        int, typer.Option(min=4, max=10000, help="Distinct frames in each fingertip's contact loop.")
+    ] = 120,
     live: Annotated[bool, typer.Option("--live/--no-live", help="Show the live table.")] = True,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON to this file.")] = None,
 ) -> None:

@@ -38,8 +38,10 @@ TRAINING_PRIVATE = ("history",)
 def public_provenance(provenance: dict) -> dict:
     out = {k: v for k, v in provenance.items() if k not in PROVENANCE_PRIVATE}
     if isinstance(out.get("data"), list):
-        out["data"] = [{k: v for k, v in d.items() if k not in PROVENANCE_DATA_PRIVATE} if isinstance(d, dict) else d
-                       for d in out["data"]]
+        out["data"] = [
+            {k: v for k, v in d.items() if k not in PROVENANCE_DATA_PRIVATE} if isinstance(d, dict) else d
+            for d in out["data"]
+        ]
     return out
 
 
@@ -81,8 +83,10 @@ class ReadyResponse(BaseModel):
     ready: bool
     models: list[ReadyVersion]
     loading: list[str] = Field(description="name:version being loaded now")
-    failed: list[str] = Field(description="name:version that could not be loaded, and 'name (unresolvable: why)' for a "
-                              "model whose default reference points at nothing (see GET /v1/models/{name})")
+    failed: list[str] = Field(
+        description="name:version that could not be loaded, and 'name (unresolvable: why)' for a "
+        "model whose default reference points at nothing (see GET /v1/models/{name})"
+    )
     seconds_to_ready: float | None = None
     error: str | None = None
 
@@ -112,7 +116,9 @@ class InferRequestedOutput(BaseModel):
 
 class InferRequest(BaseModel):
     id: str | None = None
-    parameters: dict[str, Any] | None = Field(None, description='{"sensor": "<id>"} applies that sensor\'s preprocessing')
+    parameters: dict[str, Any] | None = Field(
+        None, description='{"sensor": "<id>"} applies that sensor\'s preprocessing'
+    )
     inputs: list[InferInputTensor]
     outputs: list[InferRequestedOutput] | None = None
 
@@ -160,8 +166,9 @@ class ServerMetadataResponse(BaseModel):
 
 
 class LoadError(BaseModel):
-    version: str | None = Field(None, description="The version that failed to load; null when the reference itself "
-                                "could not be resolved")
+    version: str | None = Field(
+        None, description="The version that failed to load; null when the reference itself could not be resolved"
+    )
     message: str
     at: float = Field(description="Unix time of the failed load")
 
@@ -243,7 +250,8 @@ class SensorCreate(BaseModel):
     notes: str = ""
     sample_frames: list[str] | None = Field(None, description="base64 PNG/JPEG frames for a distribution-shift score")
     reference_frame: str | None = Field(
-        None, description="base64 PNG/JPEG frame of the fingertip touching nothing: stored processed, the basis of the contact flag"
+        None,
+        description="base64 PNG/JPEG frame of the fingertip touching nothing: stored processed, the basis of the contact flag",
     )
     replace: bool = Field(
         False,
@@ -297,20 +305,23 @@ class FrameTrust(BaseModel):
     """Whether to believe one prediction (tactile.trust; docs/service.md, "Trust in every answer")."""
 
     ood_score: float | None = Field(
-        None, description="Embedding distance from the training data / the held-out frames' median (about 1 in distribution)"
+        None,
+        description="Embedding distance from the training data / the held-out frames' median (about 1 in distribution)",
     )
     ood_level: Literal["in-distribution", "shifted", "far"] | None = Field(
         None, description="shifted: above the 99th percentile of held-out frames; far: above every held-out frame"
     )
     ood_reason: str | None = Field(None, description="Why ood_score is null (e.g. a checkpoint without a reference)")
     white_fraction_z: float | None = Field(
-        None, description="The frame's white fraction in training standard deviations from the training mean; beyond 10 the level is at least shifted"
+        None,
+        description="The frame's white fraction in training standard deviations from the training mean; beyond 10 the level is at least shifted",
     )
     out_of_range: list[str] = Field(description="Targets predicted outside the model's declared ranges")
     contact: bool | None = Field(None, description="Is the fingertip touching anything")
     contact_basis: Literal["reference_frame", "predicted_depth"] | None = None
     contact_score: float | None = Field(
-        None, description="reference_frame: mean change from the no-contact frame (0..1); predicted_depth: z minus the low end of its range (mm)"
+        None,
+        description="reference_frame: mean change from the no-contact frame (0..1); predicted_depth: z minus the low end of its range (mm)",
     )
     contact_reason: str | None = Field(None, description="Why contact is null, or why the weaker basis was used")
 

@@ -22,8 +22,9 @@ from service.logs import get_logger
 log = get_logger("seed")
 
 
-def seed_store_if_empty(store: ModelStore, default_dir: Path, name: str = "default",
-                        shipped: dict[str, Path] | None = None) -> bool:
+def seed_store_if_empty(
+    store: ModelStore, default_dir: Path, name: str = "default", shipped: dict[str, Path] | None = None
+) -> bool:
     """Publish the default checkpoint, the other shipped ones and their sensors when the store has no models;
     True when it did."""
     if store.list_models():
@@ -47,7 +48,9 @@ def _seed_one(store: ModelStore, folder: Path, name: str, required: bool) -> boo
                 extra={"store": str(store.root), "default_model_dir": str(folder)},
             )
         else:
-            log.warning("shipped model folder has no checkpoint; not seeded", extra={"model": name, "path": str(folder)})
+            log.warning(
+                "shipped model folder has no checkpoint; not seeded", extra={"model": name, "path": str(folder)}
+            )
         return False
     from tactile.checkpoint import validate_checkpoint
 
@@ -77,5 +80,7 @@ def _seed_one(store: ModelStore, folder: Path, name: str, required: bool) -> boo
         if kept:
             log.info("kept the existing records of shipped sensors as they are", extra={"model": name, "sensors": kept})
     else:
-        log.warning("the shipped checkpoint has no sensors.json; no sensors registered", extra={"path": str(sensors_path)})
+        log.warning(
+            "the shipped checkpoint has no sensors.json; no sensors registered", extra={"path": str(sensors_path)}
+        )
     return True

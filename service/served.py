@@ -72,12 +72,15 @@ class FrameDecoder:
         image = decode_frame(data, max_side=self.max_side, max_bytes=self.max_bytes, max_pixels=self.max_pixels)
         return predictor.preprocess(image, overrides)
 
-    async def prepare(self, predictor, overrides: dict | None, frames: list[bytes],
-                      priority: Priority = Priority.BATCH) -> np.ndarray:
+    async def prepare(
+        self, predictor, overrides: dict | None, frames: list[bytes], priority: Priority = Priority.BATCH
+    ) -> np.ndarray:
         """``(N, S, S)`` uint8 processed frames; :class:`BadFrame` naming the first bad one."""
         if not frames:
             raise BadFrame("no frames given", code="no_frames")
-        jobs = [asyncio.wrap_future(self._pool.submit(priority, self._prepare, predictor, overrides, f)) for f in frames]
+        jobs = [
+            asyncio.wrap_future(self._pool.submit(priority, self._prepare, predictor, overrides, f)) for f in frames
+        ]
         results = await asyncio.gather(*jobs, return_exceptions=True)
         for i, r in enumerate(results):
             if isinstance(r, (FrameError, OverrideError)):
@@ -111,7 +114,9 @@ class ServedVersion:
     def label(self) -> str:
         return f"{self.name}:{self.version}"
 
-    async def infer(self, frames: list[bytes], priority: Priority, sensor: SensorBinding | None = None) -> InferenceResult:
+    async def infer(
+        self, frames: list[bytes], priority: Priority, sensor: SensorBinding | None = None
+    ) -> InferenceResult:
         """Frames (PNG/JPEG bytes) -> contact targets in units, in input order.
 
         Raises :class:`~service.domain.QueueFull`, :class:`~service.domain.Reloaded` or

@@ -132,7 +132,7 @@ class Settings(BaseSettings):
     # Threads for decoding and preprocessing frames (off the event loop).
     preprocess_threads: int = Field(default_factory=lambda: max(1, min(4, usable_cpus())), ge=1)
 
-    # How often the registry polls the store for changes (hot reload), in seconds.
+    # How often the serving table polls the store for changes (hot reload), in seconds.
     reload_poll_s: float = Field(1.0, gt=0)
     # A replaced model keeps its batcher this long so requests already routed to it finish.
     unload_grace_s: float = Field(5.0, ge=0)
@@ -228,4 +228,3 @@ class Settings(BaseSettings):
         except (ImportError, OSError, ValueError):
             soft = 1024
         return max(16, soft - self.fd_reserve)
-

@@ -16,7 +16,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -32,8 +32,10 @@ def _print_result(rec: dict) -> None:
         typer.echo("held-back MAE      " + "  ".join(f"{t:>8}" for t in before))
         typer.echo("  before           " + "  ".join(f"{before[t]:8.3f}" for t in before))
         typer.echo("  after            " + "  ".join(f"{after.get(t, float('nan')):8.3f}" for t in before))
-        typer.echo(f"  score (mean normalised MAE) {m.get('score_before'):.4f} -> {m.get('score_after'):.4f}; "
-                   f"method {m.get('method')}; {m.get('fit_frames')} fitting / {m.get('heldout_frames')} held-back frames")
+        typer.echo(
+            f"  score (mean normalised MAE) {m.get('score_before'):.4f} -> {m.get('score_after'):.4f}; "
+            f"method {m.get('method')}; {m.get('fit_frames')} fitting / {m.get('heldout_frames')} held-back frames"
+        )
     if rec.get("status") == "succeeded":
         typer.echo(f"succeeded: sensor {rec.get('sensor')} now uses {rec.get('model')}")
     else:
@@ -44,13 +46,17 @@ def _print_result(rec: dict) -> None:
 def main(
     sensor: Annotated[str, typer.Option(help="the registered sensor id")],
     data: Annotated[Path, typer.Option(help="Bristol-layout folder: targets_images.csv + processed_images/")],
-    frames: Annotated[Optional[int], typer.Option(help="use N rows (default: all)")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="pick the N rows at random with this seed (default: the first N)")] = None,
-    server: Annotated[Optional[str], typer.Option(help="the service's URL, e.g. http://localhost:8000")] = None,
-    api_key: Annotated[Optional[str], typer.Option(help="API key (default: $TACTILE_API_KEY)")] = None,
-    store: Annotated[Optional[Path], typer.Option(help="run locally against this store")] = None,
+    frames: Annotated[int | None, typer.Option(help="use N rows (default: all)")] = None,
+    seed: Annotated[
+        int | None, typer.Option(help="pick the N rows at random with this seed (default: the first N)")
+    ] = None,
+    server: Annotated[str | None, typer.Option(help="the service's URL, e.g. http://localhost:8000")] = None,
+    api_key: Annotated[str | None, typer.Option(help="API key (default: $TACTILE_API_KEY)")] = None,
+    store: Annotated[Path | None, typer.Option(help="run locally against this store")] = None,
     time_budget: Annotated[float, typer.Option(help="seconds the fitting may take (--store)")] = 300.0,
-    threads: Annotated[int, typer.Option(help="torch threads for the fitting (--store); 1 is fastest on a busy box")] = 1,
+    threads: Annotated[
+        int, typer.Option(help="torch threads for the fitting (--store); 1 is fastest on a busy box")
+    ] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="print the final job record as JSON")] = False,
 ) -> None:
     from tactile.calibration import CalibrationError, read_bristol_dir
@@ -65,7 +71,7 @@ def main(
         csv_bytes, files = read_bristol_dir(data, frames, seed)
     except (CalibrationError, OSError) as e:
         typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
     if store is not None:
         import torch
 
@@ -81,8 +87,13 @@ def main(
 def _bar():
     from tqdm import tqdm
 
-    return tqdm(total=100, desc="calibrating", unit="%", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{postfix}]",
-                file=sys.stderr)
+    return tqdm(
+        total=100,
+        desc="calibrating",
+        unit="%",
+        bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{postfix}]",
+        file=sys.stderr,
+    )
 
 
 def _local(sensor, csv_bytes, files, store_dir, api_key, seed, budget) -> dict:
@@ -97,12 +108,13 @@ def _local(sensor, csv_bytes, files, store_dir, api_key, seed, budget) -> dict:
             bar.n = round(100 * progress)
             bar.set_postfix_str(f"eta {eta:.0f} s, {stage}" if eta is not None else stage, refresh=True)
 
-        out = calibrate_sensor(store, sensor, csv_bytes, files, CalibrationOptions(seed=seed or 0, time_budget_s=budget),
-                               report=report)
+        out = calibrate_sensor(
+            store, sensor, csv_bytes, files, CalibrationOptions(seed=seed or 0, time_budget_s=budget), report=report
+        )
         bar.close()
     except (CalibrationError, StoreError) as e:
         typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
     except TimeoutError as e:
         out = {"status": "failed", "error": str(e), "metrics": None, "model": None}
     return {"sensor": sensor, **out}
@@ -117,8 +129,9 @@ def _remote(sensor, csv_bytes, files, server, api_key, seed, budget) -> dict:
     parts = [("targets", ("targets.csv", csv_bytes, "text/csv"))]
     parts += [("frames", (name, data, "image/png")) for name, data in files.items()]
     with httpx.Client(timeout=120) as client:
-        r = client.post(f"{base}/v1/sensors/{sensor}/calibrations", headers=headers, files=parts,
-                        data={"seed": str(seed or 0)})
+        r = client.post(
+            f"{base}/v1/sensors/{sensor}/calibrations", headers=headers, files=parts, data={"seed": str(seed or 0)}
+        )
         if r.status_code != 202:
             try:
                 msg = r.json().get("error", r.text)
@@ -136,11 +149,13 @@ def _remote(sensor, csv_bytes, files, server, api_key, seed, budget) -> dict:
                 job = client.get(url).json()
                 bar.n = round(100 * (job.get("progress") or 0))
                 eta = job.get("eta_s")
-                bar.set_postfix_str(f"{job['status']}, eta {eta:.0f} s" if eta is not None else job["status"], refresh=True)
+                bar.set_postfix_str(
+                    f"{job['status']}, eta {eta:.0f} s" if eta is not None else job["status"], refresh=True
+                )
         except KeyboardInterrupt:
             client.delete(url, headers=headers)
             typer.echo("\ncancelled", err=True)
-            raise typer.Exit(1)
+            raise typer.Exit(1) from None
         finally:
             bar.close()
     return job

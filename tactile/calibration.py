@@ -30,9 +30,10 @@ import csv
 import io
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +44,14 @@ from tactile.targets import TargetSpec, target
 
 ADAPTER_FORMAT = 1
 # CSV columns a calibration may label (the Bristol layout's names), and the targets they are.
-CALIBRATION_COLUMNS = {"pose_z": "z", "pose_Rx": "Rx", "pose_Ry": "Ry", "force_x": "Fx", "force_y": "Fy", "force_z": "Fz"}
+CALIBRATION_COLUMNS = {
+    "pose_z": "z",
+    "pose_Rx": "Rx",
+    "pose_Ry": "Ry",
+    "force_x": "Fx",
+    "force_y": "Fy",
+    "force_z": "Fz",
+}
 # Labels may lie this fraction of a target's declared range beyond either end: a linear output extrapolates a
 # little (the franka fingertip's z reaches 6 mm against a cr-trained model's 1-5 mm), while a label in the wrong
 # unit (m for mm, a force in grams) lands far outside and is refused.
@@ -132,9 +140,17 @@ def parse_targets_csv(text: str | bytes, spec: TargetSpec, margin: float = RANGE
     return CalibrationSet(names, np.asarray(rows, np.float32).reshape(len(rows), len(spec.names)), labelled)
 
 
-def prepare_set(csv_text: str | bytes, frames: dict[str, bytes], meta: CheckpointMeta, overrides: dict | None = None,
-                *, min_frames: int = 10, max_frames: int = 1000, max_side: int = 4096,
-                max_bytes: int = 8 * 1024 * 1024) -> CalibrationSet:
+def prepare_set(
+    csv_text: str | bytes,
+    frames: dict[str, bytes],
+    meta: CheckpointMeta,
+    overrides: dict | None = None,
+    *,
+    min_frames: int = 10,
+    max_frames: int = 1000,
+    max_side: int = 4096,
+    max_bytes: int = 8 * 1024 * 1024,
+) -> CalibrationSet:
     """Validate an upload (CSV + ``{file name: bytes}``) against the parent and preprocess every frame.
 
     Every row needs its frame and every frame its row; each frame must decode and fit the sensor's preprocessing.
@@ -227,7 +243,9 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None, merg
     torch = _torch()
     tensors = dict(tensors or {})
     if config.get("format") != ADAPTER_FORMAT:
-        raise CalibrationError(f"adapter format {config.get('format')!r} is not supported (this code reads {ADAPTER_FORMAT})")
+        raise CalibrationError(
+            f"adapter format {config.get('format')!r} is not supported (this code reads {ADAPTER_FORMAT})"
+        )
     sd = base.state_dict()
     if config.get("bn_stats"):
         for bn in _bn_names(base):
@@ -236,7 +254,9 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None, merg
                 if k not in tensors:
                     raise CalibrationError(f"adapter lacks tensor {k!r}")
                 if tuple(tensors[k].shape) != tuple(sd[k].shape):
-                    raise CalibrationError(f"adapter tensor {k!r} has shape {tuple(tensors[k].shape)}, expected {tuple(sd[k].shape)}")
+                    raise CalibrationError(
+                        f"adapter tensor {k!r} has shape {tuple(tensors[k].shape)}, expected {tuple(sd[k].shape)}"
+                    )
                 sd[k].copy_(tensors.pop(k))
     if config.get("bn_params"):
         for bn in _bn_names(base):
@@ -246,21 +266,29 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None, merg
         for k in [k for k in sd if k.startswith(conv + ".")]:
             _copy_tensor(sd, tensors, k)
     if config.get("lora") and merged:
-        _merge_lora_tensors(base, config["lora"], {k: tensors.pop(k) for k in [k for k in tensors if k.startswith("lora.")]})
+        _merge_lora_tensors(
+            base, config["lora"], {k: tensors.pop(k) for k in [k for k in tensors if k.startswith("lora.")]}
+        )
     elif config.get("lora"):
         _inject_lora(base, config["lora"])
-        lora_sd = {k[len("lora."):]: v for k, v in list(tensors.items()) if k.startswith("lora.")}
+        lora_sd = {k[len("lora.") :]: v for k, v in list(tensors.items()) if k.startswith("lora.")}
         for k in lora_sd:
             tensors.pop("lora." + k)
-        own = {n: p for n, p in getattr(base, config["lora"].get("module", "encoder")).named_parameters() if "lora_" in n}
+        own = {
+            n: p for n, p in getattr(base, config["lora"].get("module", "encoder")).named_parameters() if "lora_" in n
+        }
         if set(own) != set(lora_sd):
             missing = sorted(set(own) - set(lora_sd))[:1]
             unexpected = sorted(set(lora_sd) - set(own))[:1]
-            raise CalibrationError(f"adapter LoRA tensors do not fit the parent (missing {missing}, unexpected {unexpected})")
+            raise CalibrationError(
+                f"adapter LoRA tensors do not fit the parent (missing {missing}, unexpected {unexpected})"
+            )
         with torch.no_grad():
             for n, p in own.items():
                 if tuple(p.shape) != tuple(lora_sd[n].shape):
-                    raise CalibrationError(f"adapter tensor 'lora.{n}' has shape {tuple(lora_sd[n].shape)}, expected {tuple(p.shape)}")
+                    raise CalibrationError(
+                        f"adapter tensor 'lora.{n}' has shape {tuple(lora_sd[n].shape)}, expected {tuple(p.shape)}"
+                    )
                 p.copy_(lora_sd[n])
     last = _last_linear(base, arch)
     if config.get("head"):
@@ -294,11 +322,11 @@ def _merge_lora_tensors(model, lora: dict, tensors: dict) -> None:
     scale = float(lora["alpha"]) / float(lora["r"])
     pairs: dict[str, dict[str, Any]] = {}
     for k, v in tensors.items():
-        body = k[len("lora."):]
+        body = k[len("lora.") :]
         for part in ("lora_A", "lora_B"):
             marker = f".{part}.calibration.weight"
             if body.endswith(marker) and body.startswith("model."):
-                pairs.setdefault(body[len("model."):-len(marker)], {})[part] = v
+                pairs.setdefault(body[len("model.") : -len(marker)], {})[part] = v
                 break
         else:
             raise CalibrationError(f"adapter tensor {k!r} is not a LoRA A/B matrix of this adapter")
@@ -311,8 +339,13 @@ def _merge_lora_tensors(model, lora: dict, tensors: dict) -> None:
             except AttributeError:
                 raise CalibrationError(f"adapter LoRA tensors name {path!r}, which the parent does not have") from None
             a, b = ab.get("lora_A"), ab.get("lora_B")
-            if not isinstance(lin, torch.nn.Linear) or a is None or b is None or \
-                    tuple(a.shape) != (int(lora["r"]), lin.in_features) or tuple(b.shape) != (lin.out_features, int(lora["r"])):
+            if (
+                not isinstance(lin, torch.nn.Linear)
+                or a is None
+                or b is None
+                or tuple(a.shape) != (int(lora["r"]), lin.in_features)
+                or tuple(b.shape) != (lin.out_features, int(lora["r"]))
+            ):
                 raise CalibrationError(f"adapter LoRA tensors for {path!r} do not fit the parent's layer")
             lin.weight += scale * (b.to(lin.weight.dtype) @ a.to(lin.weight.dtype))
     if lora.get("module", "encoder") == "encoder" and "lora_merged" in model.config:
@@ -339,8 +372,12 @@ def _inject_lora(model, lora: dict) -> None:
 
     if getattr(model, "has_lora", False):
         model.merge_lora()  # the parent's own adapters first: the fresh one goes on the merged encoder
-    cfg = LoraConfig(r=int(lora["r"]), lora_alpha=int(lora["alpha"]), lora_dropout=0.0,
-                     target_modules=list(lora.get("targets", LORA_TARGETS)))
+    cfg = LoraConfig(
+        r=int(lora["r"]),
+        lora_alpha=int(lora["alpha"]),
+        lora_dropout=0.0,
+        target_modules=list(lora.get("targets", LORA_TARGETS)),
+    )
     module = lora.get("module", "encoder")
     setattr(model, module, LoraModel(getattr(model, module), cfg, "calibration"))
 
@@ -382,7 +419,9 @@ def load_version(store, name: str, version: str, merge: bool = True):
     pname, _, pversion = str(parent).partition(":")
     pmanifest = store.manifest(pname, pversion)
     if is_adapter(pmanifest):
-        raise IntegrityError(f"{name}:{version}: its parent {parent} is itself an adapter; adapters sit on full checkpoints")
+        raise IntegrityError(
+            f"{name}:{version}: its parent {parent} is itself an adapter; adapters sit on full checkpoints"
+        )
     psha = pmanifest.get("files", {}).get("model.safetensors")
     if psha != ad.get("parent_sha256"):
         raise IntegrityError(
@@ -407,10 +446,16 @@ def validate_adapter(store) -> Callable[[Path, dict], None]:
         pname, _, pversion = str(manifest.get("parent")).partition(":")
         pmanifest = store.manifest(pname, pversion)
         if pmanifest.get("files", {}).get("model.safetensors") != ad.get("parent_sha256"):
-            raise CalibrationError(f"parent {manifest.get('parent')} does not have the weights the adapter was fitted on")
+            raise CalibrationError(
+                f"parent {manifest.get('parent')} does not have the weights the adapter was fitted on"
+            )
         pmeta = read_manifest(pmanifest)
-        model = adapt_model(load_model(store.weights_path(pname, pversion), pmeta), pmeta.arch, ad.get("config") or {},
-                            read_weights(weights_path))
+        model = adapt_model(
+            load_model(store.weights_path(pname, pversion), pmeta),
+            pmeta.arch,
+            ad.get("config") or {},
+            read_weights(weights_path),
+        )
         merge_adapter(model)
         s = pmeta.preprocess.size
         with torch.inference_mode():
@@ -462,10 +507,16 @@ class CalibrationResult:
 
     def metrics(self) -> dict:
         return {
-            "before": self.before, "after": self.after, "score_before": self.score_before,
-            "score_after": self.score_after, "score": "mean over the labelled targets of MAE / half the target's range",
-            "fit_frames": self.fit_frames, "heldout_frames": self.heldout_frames, "method": self.method,
-            "candidates": self.candidates, "seconds": round(self.seconds, 1),
+            "before": self.before,
+            "after": self.after,
+            "score_before": self.score_before,
+            "score_after": self.score_after,
+            "score": "mean over the labelled targets of MAE / half the target's range",
+            "fit_frames": self.fit_frames,
+            "heldout_frames": self.heldout_frames,
+            "method": self.method,
+            "candidates": self.candidates,
+            "seconds": round(self.seconds, 1),
         }
 
 
@@ -501,7 +552,7 @@ def _batched(fn, images: np.ndarray, batch: int = 64) -> np.ndarray:
     outs = []
     with torch.inference_mode():
         for i in range(0, len(images), batch):
-            outs.append(fn(to_tensor(images[i:i + batch])).float().numpy())
+            outs.append(fn(to_tensor(images[i : i + batch])).float().numpy())
     return np.concatenate(outs).astype(np.float64)
 
 
@@ -513,7 +564,9 @@ def _features(model, images: np.ndarray) -> np.ndarray:
     return _batched(model.features, images)
 
 
-def norm_score(pred_units: np.ndarray, values: np.ndarray, spec: TargetSpec, labelled) -> tuple[float, dict[str, float]]:
+def norm_score(
+    pred_units: np.ndarray, values: np.ndarray, spec: TargetSpec, labelled
+) -> tuple[float, dict[str, float]]:
     """(mean normalised MAE over ``labelled``, per-target MAE in units)."""
     scale = spec.scale()
     per, norm = {}, []
@@ -579,7 +632,7 @@ def _adabn(model, images: np.ndarray, batch: int = 64) -> None:
         m.train()
     with torch.no_grad():
         for i in range(0, len(images), batch):
-            model(to_tensor(images[i:i + batch]))
+            model(to_tensor(images[i : i + batch]))
     for m, mom in zip(bns, saved):
         m.momentum = mom
     model.eval()
@@ -614,11 +667,16 @@ def _fit_cnn_closed(base_loader, meta: CheckpointMeta, images, Y, options: Calib
         prefix = "" if vname == "parent" else "bn+"
         if vname == "parent":
             errs = np.abs(P - Y)
-            cand["identity"] = (float(np.mean([np.nanmean(errs[:, t]) for t in range(T) if np.isfinite(Y[:, t]).any()])), None)
+            cand["identity"] = (
+                float(np.mean([np.nanmean(errs[:, t]) for t in range(T) if np.isfinite(Y[:, t]).any()])),
+                None,
+            )
         else:
             errs = np.abs(P - Y)
-            cand["bn"] = (float(np.mean([np.nanmean(errs[:, t]) for t in range(T) if np.isfinite(Y[:, t]).any()])),
-                          ("bn", None, None))
+            cand["bn"] = (
+                float(np.mean([np.nanmean(errs[:, t]) for t in range(T) if np.isfinite(Y[:, t]).any()])),
+                ("bn", None, None),
+            )
         for lam in LAMBDAS_AFFINE:
             s = _cv_mae(P, Y, eye, zero, lam * len(P), folds, 1.0)
             cand[f"{prefix}affine(l={lam:g})"] = (s, (vname, "affine", lam))
@@ -661,15 +719,24 @@ def _fit_cnn_closed(base_loader, meta: CheckpointMeta, images, Y, options: Calib
 def _masked_epoch(model, opt, x_all, y, mask, perm, batch_size: int) -> None:
     """One pass over ``perm`` in mini-batches: masked MSE (unlabelled targets add nothing), one step each."""
     for i in range(0, len(perm), batch_size):
-        b = perm[i:i + batch_size]
+        b = perm[i : i + batch_size]
         loss = (((model(x_all[b]) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
         opt.zero_grad()
         loss.backward()
         opt.step()
 
 
-def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress,
-                p0: float, p1: float, seconds: float):
+def _fit_cnn_gd(
+    base_loader,
+    meta: CheckpointMeta,
+    images,
+    Y,
+    options: CalibrationOptions,
+    progress: _Progress,
+    p0: float,
+    p1: float,
+    seconds: float,
+):
     """AdaBN, then AdamW on the batch-norm scales and shifts, the last convolution and the output layer (a few
     thousand parameters of the 1.5 M), then the affine map on top."""
     torch = _torch()
@@ -712,15 +779,26 @@ def _fit_cnn_gd(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     keys = [f"{b}.{s}" for b in bns for s in ("running_mean", "running_var", "weight", "bias")]
     keys += [k for k in sd if k.startswith(conv + ".")] + [f"{last}.weight", f"{last}.bias"]
     tensors = {k: sd[k].detach().clone().contiguous() for k in keys}
-    tensors.update({f"lora.{n}": p.detach().clone().contiguous() for n, p in model.fc.named_parameters() if "lora_" in n})
+    tensors.update(
+        {f"lora.{n}": p.detach().clone().contiguous() for n, p in model.fc.named_parameters() if "lora_" in n}
+    )
     merge_adapter(model)
     P = _predict_norm(model, images)
     T = Y.shape[1]
     W, b = _fit_linear(P, Y, np.eye(T), np.zeros(T), 1e-2 * len(P))
     tensors["affine.weight"] = torch.tensor(W, dtype=torch.float32)
     tensors["affine.bias"] = torch.tensor(b, dtype=torch.float32)
-    config = {"format": ADAPTER_FORMAT, "kind": "cnn", "bn_stats": True, "bn_params": True, "convs": [conv],
-              "head": True, "affine": True, "lora": lora, "epochs": ep + 1}
+    config = {
+        "format": ADAPTER_FORMAT,
+        "kind": "cnn",
+        "bn_stats": True,
+        "bn_params": True,
+        "convs": [conv],
+        "head": True,
+        "affine": True,
+        "lora": lora,
+        "epochs": ep + 1,
+    }
     return config, tensors
 
 
@@ -729,28 +807,51 @@ def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationO
     against gradient fine-tuning; the winner is fitted again on all the fitting frames."""
     n = len(images)
     inner_tr, inner_val = split_heldout(n, options.inner_val, options.seed + 1)
-    cfg_c, ten_c, method_c, cands = _fit_cnn_closed(base_loader, meta, images[inner_tr], Y[inner_tr], options,
-                                                    _scaled(progress, 0.0, 0.1))
+    cfg_c, ten_c, method_c, cands = _fit_cnn_closed(
+        base_loader, meta, images[inner_tr], Y[inner_tr], options, _scaled(progress, 0.0, 0.1)
+    )
     # The budget's share: the trial run a third of what is left, the final run (on more frames) most of the rest.
-    cfg_g, ten_g = _fit_cnn_gd(base_loader, meta, images[inner_tr], Y[inner_tr], options, progress, 0.1, 0.45,
-                               progress.left() / 3)
+    cfg_g, ten_g = _fit_cnn_gd(
+        base_loader, meta, images[inner_tr], Y[inner_tr], options, progress, 0.1, 0.45, progress.left() / 3
+    )
     scores = {}
     for label, cfg, ten in (("closed", cfg_c, ten_c), ("gd", cfg_g, ten_g)):
         m = merge_adapter(adapt_model(base_loader(), meta.arch, cfg, {k: v.clone() for k, v in ten.items()}))
         err = np.abs(_predict_norm(m, images[inner_val]) - Y[inner_val])
-        scores[label] = float(np.mean([np.nanmean(err[:, t]) for t in range(Y.shape[1]) if np.isfinite(Y[inner_val, t]).any()]))
-    cands = {**cands, f"inner-val {method_c}": round(scores["closed"], 5),
-             "inner-val fine-tuned bn-params+last-conv+lora(fc)+head+affine": round(scores["gd"], 5)}
+        scores[label] = float(
+            np.mean([np.nanmean(err[:, t]) for t in range(Y.shape[1]) if np.isfinite(Y[inner_val, t]).any()])
+        )
+    cands = {
+        **cands,
+        f"inner-val {method_c}": round(scores["closed"], 5),
+        "inner-val fine-tuned bn-params+last-conv+lora(fc)+head+affine": round(scores["gd"], 5),
+    }
     if scores["gd"] < scores["closed"]:
-        cfg, ten = _fit_cnn_gd(base_loader, meta, images, Y, options, progress, 0.45, 0.95,
-                               max(1.0, progress.left() - 30 - 0.1 * options.time_budget_s))
-        return cfg, ten, (f"fine-tuned bn-params+{cfg['convs'][0]}+lora(fc, r={cfg['lora']['r']})+head+affine "
-                          f"({cfg['epochs']} epochs)"), cands
+        cfg, ten = _fit_cnn_gd(
+            base_loader,
+            meta,
+            images,
+            Y,
+            options,
+            progress,
+            0.45,
+            0.95,
+            max(1.0, progress.left() - 30 - 0.1 * options.time_budget_s),
+        )
+        return (
+            cfg,
+            ten,
+            (
+                f"fine-tuned bn-params+{cfg['convs'][0]}+lora(fc, r={cfg['lora']['r']})+head+affine "
+                f"({cfg['epochs']} epochs)"
+            ),
+            cands,
+        )
     cfg, ten, method, more = _fit_cnn_closed(base_loader, meta, images, Y, options, _scaled(progress, 0.45, 0.95))
     return cfg, ten, method, {**cands, **more}
 
 
-def _scaled(progress, a: float, b: float) -> "_Sub":
+def _scaled(progress, a: float, b: float) -> _Sub:
     return _Sub(progress, a, b)
 
 
@@ -796,7 +897,9 @@ def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    lora_sd = {f"lora.{n}": p.detach().clone().contiguous() for n, p in model.encoder.named_parameters() if "lora_" in n}
+    lora_sd = {
+        f"lora.{n}": p.detach().clone().contiguous() for n, p in model.encoder.named_parameters() if "lora_" in n
+    }
     sd = model.state_dict()
     tensors = {**lora_sd, f"{last}.weight": sd[f"{last}.weight"].clone(), f"{last}.bias": sd[f"{last}.bias"].clone()}
     P = _predict_norm(model, images)
@@ -804,8 +907,15 @@ def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     W, b = _fit_linear(P, Y, np.eye(T), np.zeros(T), 1e-2 * len(P))
     tensors["affine.weight"] = torch.tensor(W, dtype=torch.float32)
     tensors["affine.bias"] = torch.tensor(b, dtype=torch.float32)
-    config = {"format": ADAPTER_FORMAT, "kind": "lora", "bn_stats": False, "head": True, "affine": True, "lora": lora,
-              "epochs": ep + 1}
+    config = {
+        "format": ADAPTER_FORMAT,
+        "kind": "lora",
+        "bn_stats": False,
+        "head": True,
+        "affine": True,
+        "lora": lora,
+        "epochs": ep + 1,
+    }
     return config, tensors, f"lora(r={options.lora_rank})+head+affine", {}
 
 
@@ -816,8 +926,15 @@ def split_heldout(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.nd
     return np.sort(perm[k:]), np.sort(perm[:k])
 
 
-def calibrate(base_loader: Callable[[], Any], meta: CheckpointMeta, current, cal: CalibrationSet,
-              options: CalibrationOptions | None = None, report=None, should_stop=None) -> CalibrationResult:
+def calibrate(
+    base_loader: Callable[[], Any],
+    meta: CheckpointMeta,
+    current,
+    cal: CalibrationSet,
+    options: CalibrationOptions | None = None,
+    report=None,
+    should_stop=None,
+) -> CalibrationResult:
     """Fit an adapter for ``cal`` on a parent (``base_loader()`` builds a fresh copy of it, with ``meta``).
 
     ``current`` is the model the sensor is served now (the "before"; the parent itself when the sensor is not
@@ -847,8 +964,7 @@ def calibrate(base_loader: Callable[[], Any], meta: CheckpointMeta, current, cal
     sb, pb = norm_score(before, vals, spec, cal.labelled)
     sa, pa = norm_score(after, vals, spec, cal.labelled)
     progress(1.0, "done")
-    return CalibrationResult(config, tensors, pb, pa, sb, sa, len(fit), len(held), method, cands,
-                             time.monotonic() - t0)
+    return CalibrationResult(config, tensors, pb, pa, sb, sa, len(fit), len(held), method, cands, time.monotonic() - t0)
 
 
 # ----------------------------------------------------------------------------------------------- against a store
@@ -872,9 +988,18 @@ def calibration_parent(store, ref: str) -> tuple[str, str]:
     return info.name, info.version
 
 
-def calibrate_sensor(store, sensor_id: str, csv_text: bytes | str, frames: dict[str, bytes],
-                     options: CalibrationOptions | None = None, report=None, should_stop=None,
-                     on_published=None, min_frames: int = 10, max_frames: int = 1000) -> dict:
+def calibrate_sensor(
+    store,
+    sensor_id: str,
+    csv_text: bytes | str,
+    frames: dict[str, bytes],
+    options: CalibrationOptions | None = None,
+    report=None,
+    should_stop=None,
+    on_published=None,
+    min_frames: int = 10,
+    max_frames: int = 1000,
+) -> dict:
     """Calibrate a registered sensor: validate, fit, and when it helps publish the adapter and bind the sensor.
 
     Returns ``{"status": "succeeded" | "failed", "metrics", "model", "error"}``. The sensor's record keeps its
@@ -887,36 +1012,59 @@ def calibrate_sensor(store, sensor_id: str, csv_text: bytes | str, frames: dict[
     pname, pversion = calibration_parent(store, record.model)
     pinfo = store.resolve(f"{pname}:{pversion}")
     pmeta = read_manifest(pinfo.manifest)
-    cal = prepare_set(csv_text, frames, pmeta, record.preprocess_overrides or None,
-                      min_frames=min_frames, max_frames=max_frames)
+    cal = prepare_set(
+        csv_text, frames, pmeta, record.preprocess_overrides or None, min_frames=min_frames, max_frames=max_frames
+    )
     parent_bytes = store.weights_bytes(pname, pversion)
     cur = store.resolve(record.model)
     current, _, _ = load_version(store, cur.name, cur.version)
     result = calibrate(lambda: load_model(parent_bytes, pmeta), pmeta, current, cal, options, report, should_stop)
     out = {"metrics": result.metrics(), "model": None, "error": None}
     if not result.improved:
-        out.update(status="failed", error=(
-            f"the calibration does not help: held-back score {result.score_after:.4f} after vs "
-            f"{result.score_before:.4f} before (mean normalised MAE); the sensor keeps {record.model}"))
+        out.update(
+            status="failed",
+            error=(
+                f"the calibration does not help: held-back score {result.score_after:.4f} after vs "
+                f"{result.score_before:.4f} before (mean normalised MAE); the sensor keeps {record.model}"
+            ),
+        )
         return out
     from safetensors.torch import save
 
     checkpoint = pmeta.model_dump(mode="json")
-    checkpoint["metrics"] = {"val_mae": result.after, "val_frames": result.heldout_frames, "calibration": result.metrics()}
-    checkpoint["provenance"] = {**checkpoint.get("provenance", {}), "parent": f"{pname}:{pversion}",
-                                "calibration": {"sensor": sensor_id, "frames": len(cal.names),
-                                                "seed": (options or CalibrationOptions()).seed}}
-    manifest = {"checkpoint": checkpoint, "adapter": {
-        "format": ADAPTER_FORMAT, "kind": result.config["kind"], "parent": f"{pname}:{pversion}",
-        "parent_sha256": pinfo.files["model.safetensors"], "sensor": sensor_id, "config": result.config}}
+    checkpoint["metrics"] = {
+        "val_mae": result.after,
+        "val_frames": result.heldout_frames,
+        "calibration": result.metrics(),
+    }
+    checkpoint["provenance"] = {
+        **checkpoint.get("provenance", {}),
+        "parent": f"{pname}:{pversion}",
+        "calibration": {"sensor": sensor_id, "frames": len(cal.names), "seed": (options or CalibrationOptions()).seed},
+    }
+    manifest = {
+        "checkpoint": checkpoint,
+        "adapter": {
+            "format": ADAPTER_FORMAT,
+            "kind": result.config["kind"],
+            "parent": f"{pname}:{pversion}",
+            "parent_sha256": pinfo.files["model.safetensors"],
+            "sensor": sensor_id,
+            "config": result.config,
+        },
+    }
     fresh = store.get_sensor(sensor_id)
     if not result.tensors:
         # The parent alone beats the sensor's current adapter: bind the parent itself, no new version needed.
-        store.put_sensor(SensorRecord(**{**fresh.model_dump(), "model": f"{pname}:{pversion}", "previous_model": fresh.model}))
+        store.put_sensor(
+            SensorRecord(**{**fresh.model_dump(), "model": f"{pname}:{pversion}", "previous_model": fresh.model})
+        )
         out.update(status="succeeded", model=f"{pname}:{pversion}")
         return out
-    blob = save({k: v.contiguous() for k, v in result.tensors.items()},
-                metadata={"format": "pt", "adapter": result.config["kind"]})
+    blob = save(
+        {k: v.contiguous() for k, v in result.tensors.items()},
+        metadata={"format": "pt", "adapter": result.config["kind"]},
+    )
 
     def rebind(ref: str) -> SensorRecord:
         fresh = store.get_sensor(sensor_id)
@@ -924,16 +1072,30 @@ def calibrate_sensor(store, sensor_id: str, csv_text: bytes | str, frames: dict[
 
     # The adapter version and the sensor's new binding are one store change: on a full disk (or any failure)
     # neither is made, never a served adapter the sensor does not use.
-    info = store.publish(adapter_name(sensor_id), blob, manifest, parent=f"{pname}:{pversion}",
-                         aliases=("latest",), validate=validate_adapter(store), bind=rebind)
+    info = store.publish(
+        adapter_name(sensor_id),
+        blob,
+        manifest,
+        parent=f"{pname}:{pversion}",
+        aliases=("latest",),
+        validate=validate_adapter(store),
+        bind=rebind,
+    )
     if on_published is not None:
         on_published(info.ref)
     out.update(status="succeeded", model=info.ref)
     return out
 
 
-def run_job(store_root: str, job_id: str, time_budget_s: float = 300.0, min_frames: int = 10,
-            max_frames: int = 1000, niceness: int = 10, threads: int = 1) -> None:
+def run_job(
+    store_root: str,
+    job_id: str,
+    time_budget_s: float = 300.0,
+    min_frames: int = 10,
+    max_frames: int = 1000,
+    niceness: int = 10,
+    threads: int = 1,
+) -> None:
     """Run one stored calibration job to its end (the body of the service's worker process).
 
     Lowers its own priority and uses ``threads`` torch threads, so a serving process on the same cores keeps its
@@ -974,13 +1136,27 @@ def run_job(store_root: str, job_id: str, time_budget_s: float = 300.0, min_fram
             time.sleep(0.05)
         csv_bytes, frames = jobs.inputs(job_id)
         out = calibrate_sensor(
-            store, rec["sensor"], csv_bytes, frames,
+            store,
+            rec["sensor"],
+            csv_bytes,
+            frames,
             CalibrationOptions(seed=int(rec.get("seed") or 0), time_budget_s=time_budget_s),
-            report=report, should_stop=lambda: cancelled[0],
+            report=report,
+            should_stop=lambda: cancelled[0],
             on_published=lambda ref: jobs.update(job_id, model=ref, stage="published"),
-            min_frames=min_frames, max_frames=max_frames)
-        jobs.update(job_id, status=out["status"], metrics=out["metrics"], model=out["model"], error=out["error"],
-                    progress=1.0, eta_s=0.0, stage="done")
+            min_frames=min_frames,
+            max_frames=max_frames,
+        )
+        jobs.update(
+            job_id,
+            status=out["status"],
+            metrics=out["metrics"],
+            model=out["model"],
+            error=out["error"],
+            progress=1.0,
+            eta_s=0.0,
+            stage="done",
+        )
     except CalibrationCancelled:
         jobs.update(job_id, status="cancelled", stage="cancelled")
     except Exception as e:  # the job's error, for its record; the process itself ends normally

@@ -152,7 +152,9 @@ def _check_safetensors_header(p: Path, data: bytes | None = None) -> None:
     if valid:
         return
     if head[:2] == b"PK" or head[:1] == b"\x80":
-        raise CheckpointError(f"{p}: is a pickle / torch.save file; only safetensors weights are loaded (pickles never are)")
+        raise CheckpointError(
+            f"{p}: is a pickle / torch.save file; only safetensors weights are loaded (pickles never are)"
+        )
     if len(head) < 9:
         raise CheckpointError(f"{p}: truncated ({size} bytes); not a safetensors file")
     raise CheckpointError(f"{p}: not a safetensors file (bad or truncated header)")
@@ -196,7 +198,9 @@ def load_model(weights_path: str | Path, meta: CheckpointMeta):
         with torch.device("meta"):
             probe = create_model(meta.arch, **config)
     except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{p}: cannot build architecture {meta.arch!r} from the manifest's config ({e})") from None
+        raise CheckpointError(
+            f"{p}: cannot build architecture {meta.arch!r} from the manifest's config ({e})"
+        ) from None
     except Exception:  # an architecture that cannot be built on the meta device: checked after the real build
         probe = None
     if probe is not None:
@@ -204,7 +208,9 @@ def load_model(weights_path: str | Path, meta: CheckpointMeta):
     try:
         model = create_model(meta.arch, **config)
     except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{p}: cannot build architecture {meta.arch!r} from the manifest's config ({e})") from None
+        raise CheckpointError(
+            f"{p}: cannot build architecture {meta.arch!r} from the manifest's config ({e})"
+        ) from None
     _check_model_against(p, meta, model, tensors, torch)
     model.load_state_dict(tensors, strict=True)
     model.pretrained_from = meta.pretrained  # provenance only; nothing is read from it
@@ -219,12 +225,16 @@ def _check_model_against(p: Path, meta: CheckpointMeta, model, tensors: dict, to
         )
     size = model.config.get("image_size")
     if size is not None and int(size) != meta.preprocess.size:
-        raise CheckpointError(f"{p}: the model takes {size} px input but the preprocessing makes {meta.preprocess.size} px")
+        raise CheckpointError(
+            f"{p}: the model takes {size} px input but the preprocessing makes {meta.preprocess.size} px"
+        )
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
     if missing:
-        raise CheckpointError(f"{p}: missing tensor {missing[0]!r}" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else ""))
+        raise CheckpointError(
+            f"{p}: missing tensor {missing[0]!r}" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else "")
+        )
     if unexpected:
         raise CheckpointError(
             f"{p}: unexpected tensor {unexpected[0]!r} for {meta.arch}"

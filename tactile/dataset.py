@@ -13,9 +13,9 @@ import csv
 import hashlib
 import json
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -38,9 +38,15 @@ PREPROCESS_SIDECARS = ("processed_image_params.json", "process_image_params.json
 
 # Where each target's declared range lives in collect_params.json: (key suffix, index).
 _RANGE_SOURCE = {
-    "z": ("pose", 2), "Rx": ("pose", 3), "Ry": ("pose", 4),
-    "shear_x": ("shear", 0), "shear_y": ("shear", 1), "shear_Rz": ("shear", 5),
-    "Fx": ("force", 0), "Fy": ("force", 1), "Fz": ("force", 2),
+    "z": ("pose", 2),
+    "Rx": ("pose", 3),
+    "Ry": ("pose", 4),
+    "shear_x": ("shear", 0),
+    "shear_y": ("shear", 1),
+    "shear_Rz": ("shear", 5),
+    "Fx": ("force", 0),
+    "Fy": ("force", 1),
+    "Fz": ("force", 2),
 }
 
 
@@ -118,7 +124,9 @@ def read_sensor_folder(
     frame_paths = [image_dir / r["sensor_image"] for r in rows]
     missing = [p.name for p in frame_paths if not p.is_file()]
     if missing:
-        raise DatasetError(f"{image_dir}: {len(missing)} frames named in {csv_path.name} are missing, e.g. {missing[:3]}")
+        raise DatasetError(
+            f"{image_dir}: {len(missing)} frames named in {csv_path.name} are missing, e.g. {missing[:3]}"
+        )
 
     values = np.full((len(rows), len(targets)), np.nan, np.float32)
     for j, t in enumerate(targets):
@@ -150,7 +158,8 @@ def read_sensor_folder(
         warnings.warn(
             f"{root}: no preprocessing sidecar ({' or '.join(PREPROCESS_SIDECARS)}); using the default "
             "preprocessing (no crop, no threshold, no mask), which is right only for already-processed frames",
-            DatasetWarning, stacklevel=2,
+            DatasetWarning,
+            stacklevel=2,
         )
         preprocess_params = PreprocessParams(size=size)
     info = _read_json(root / "sensor.json")
@@ -186,7 +195,9 @@ def folder_fingerprint(root: str | Path) -> str:
     """sha256 over the label CSVs, the sidecars and every frame's bytes: provenance for a checkpoint."""
     root = Path(root)
     h = hashlib.sha256()
-    files = sorted(p for p in root.rglob("*") if p.is_file() and (p.suffix in {".csv", ".json", ".png", ".jpg", ".jpeg"}))
+    files = sorted(
+        p for p in root.rglob("*") if p.is_file() and (p.suffix in {".csv", ".json", ".png", ".jpg", ".jpeg"})
+    )
     for p in files:
         h.update(str(p.relative_to(root)).encode())
         h.update(b"\0")
@@ -197,7 +208,10 @@ def folder_fingerprint(root: str | Path) -> str:
 
 
 def load_processed_frames(
-    folder: SensorFolder, params: PreprocessParams | None = None, indices: Sequence[int] | None = None, progress: bool = False
+    folder: SensorFolder,
+    params: PreprocessParams | None = None,
+    indices: Sequence[int] | None = None,
+    progress: bool = False,
 ) -> np.ndarray:
     """Decode and preprocess frames once into a uint8 ``(N, size, size)`` array (training caches this)."""
     params = params or folder.preprocess
@@ -242,14 +256,16 @@ class TactileDataset:
         self.params = params
         self.max_shift = max_shift
         self.sensor_ids = [f.sensor_id for f, _ in parts]
-        images, values, masks, sensors = [], [], [], []
+        images, values, sensors = [], [], []
         for s, (folder, idx) in enumerate(parts):
             idx = np.asarray(idx, dtype=np.int64)
             # Each folder's frames are already processed or are raw frames of that folder's own camera.
             folder_params = folder.preprocess.with_overrides(size=params.size)
             images.append(load_processed_frames(folder, folder_params, idx, progress=progress))
             cols = [folder.target_names.index(t) if t in folder.target_names else None for t in spec.names]
-            v = np.stack([folder.values[idx, c] if c is not None else np.full(len(idx), np.nan, np.float32) for c in cols], 1)
+            v = np.stack(
+                [folder.values[idx, c] if c is not None else np.full(len(idx), np.nan, np.float32) for c in cols], 1
+            )
             values.append(v)
             sensors.append(np.full(len(idx), s, np.int64))
         self.images = np.concatenate(images) if images else np.empty((0, params.size, params.size), np.uint8)
@@ -276,7 +292,9 @@ class TactileDataset:
             return img
         out = np.zeros_like(img)
         h, w = img.shape
-        out[max(dy, 0) : h + min(dy, 0), max(dx, 0) : w + min(dx, 0)] = img[max(-dy, 0) : h + min(-dy, 0), max(-dx, 0) : w + min(-dx, 0)]
+        out[max(dy, 0) : h + min(dy, 0), max(dx, 0) : w + min(dx, 0)] = img[
+            max(-dy, 0) : h + min(-dy, 0), max(-dx, 0) : w + min(-dx, 0)
+        ]
         return out
 
     def __getitem__(self, i: int):

@@ -75,8 +75,13 @@ def _joint_module(features, head):
         def __init__(self):
             super().__init__()
             # The bound methods' modules, registered so .eval()/.to() reach them (they are the same modules).
-            self.parts = nn.ModuleList([m for m in (getattr(features, "__self__", None), getattr(head, "__self__", head))
-                                        if isinstance(m, nn.Module)])
+            self.parts = nn.ModuleList(
+                [
+                    m
+                    for m in (getattr(features, "__self__", None), getattr(head, "__self__", head))
+                    if isinstance(m, nn.Module)
+                ]
+            )
 
         def forward(self, x):
             f = features(x)
@@ -90,7 +95,7 @@ def _split(model):
     """``(features, head)`` of a model whose forward is ``head(features(x))``, or None.
 
     A model may say so itself (``head_from_features``); the CNNs' head is their output layer behind dropout and
-    TacViT's is ``head``; tests/test_models.py checks ``head(features(x)) == forward(x)`` for every registered
+    TacViT's is ``head``; tests/unit/test_models.py checks ``head(features(x)) == forward(x)`` for every registered
     architecture."""
     features = getattr(model, "features", None)
     if features is None:
@@ -133,12 +138,21 @@ def white_fraction(images: np.ndarray) -> np.ndarray:
 
 
 class Predictor:
-    def __init__(self, model, meta: CheckpointMeta, precision: Precision = "fp32", max_batch: int = 256,
-                 channels_last: bool = False, compile: bool = False):
+    def __init__(
+        self,
+        model,
+        meta: CheckpointMeta,
+        precision: Precision = "fp32",
+        max_batch: int = 256,
+        channels_last: bool = False,
+        compile: bool = False,
+    ):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}; got {precision!r}")
         if getattr(model, "num_targets", len(meta.targets.names)) != len(meta.targets.names):
-            raise CheckpointError(f"the model has {model.num_targets} outputs but the meta names {len(meta.targets.names)} targets")
+            raise CheckpointError(
+                f"the model has {model.num_targets} outputs but the meta names {len(meta.targets.names)} targets"
+            )
         self.model = model.eval()
         self.meta = meta
         self.precision: Precision = precision
@@ -183,7 +197,7 @@ class Predictor:
         import torch
 
         # The reference was fitted on fp32 embeddings, and bf16 ones move a frame's distance by up to 25 % (a test
-        # model, tests/test_trust.py): under a bf16 precision the serving call runs the fp32 model instead, since
+        # model, tests/service/test_trust.py): under a bf16 precision the serving call runs the fp32 model instead, since
         # one fp32 call costs less than a bf16 call for the targets plus an fp32 one for the embedding.
         if self.precision == "fp32":
             parts = _split(self._serve_model if not self.compiled else self._uncompiled_serving())
@@ -201,7 +215,7 @@ class Predictor:
         return getattr(serve, "_orig_mod", serve)
 
     @classmethod
-    def from_files(cls, weights_path: str | Path | bytes, manifest: str | Path | dict, **kw) -> "Predictor":
+    def from_files(cls, weights_path: str | Path | bytes, manifest: str | Path | dict, **kw) -> Predictor:
         """``weights_path``: a model.safetensors path, its checkpoint folder, or the file's bytes."""
         meta = read_manifest(manifest)
         return cls(load_model(weights_path, meta), meta, **kw)
@@ -285,10 +299,12 @@ class Predictor:
         whose conversion cost more than the distance itself on every call)."""
         if self._ref_arrays is None:
             ref = self.reference
-            self._ref_arrays = {"mean": np.asarray(ref["mean"], np.float64),
-                                "components": np.asarray(ref["components"], np.float64).reshape(-1, int(ref["dim"])),
-                                "variances": np.asarray(ref["variances"], np.float64),
-                                "residual_variance": float(ref["residual_variance"])}
+            self._ref_arrays = {
+                "mean": np.asarray(ref["mean"], np.float64),
+                "components": np.asarray(ref["components"], np.float64).reshape(-1, int(ref["dim"])),
+                "variances": np.asarray(ref["variances"], np.float64),
+                "residual_variance": float(ref["residual_variance"]),
+            }
         return self._ref_arrays
 
     @property
@@ -340,8 +356,14 @@ class Predictor:
         return self._run(self.model.features, self._batch(images), "fp32")
 
     # -- distribution shift -------------------------------------------------------------------------
-    def build_reference(self, train_images: np.ndarray, heldout_images: np.ndarray | None = None, max_frames: int = 1000,
-                        seed: int = 0, components: int = _COMPONENTS) -> dict:
+    def build_reference(
+        self,
+        train_images: np.ndarray,
+        heldout_images: np.ndarray | None = None,
+        max_frames: int = 1000,
+        seed: int = 0,
+        components: int = _COMPONENTS,
+    ) -> dict:
         """Embedding statistics of training frames and distances of held-out frames (see module doc)."""
         rng = np.random.default_rng(seed)
         train = np.asarray(train_images)
@@ -369,8 +391,10 @@ class Predictor:
         floor = 1e-6 * total / dim + 1e-12
         resid = max(float(var[k:].sum()) / (dim - k), floor)
         ref = {
-            "kind": REFERENCE_KIND, "dim": int(dim),
-            "mean": _compact(mean), "std": _compact(std),
+            "kind": REFERENCE_KIND,
+            "dim": int(dim),
+            "mean": _compact(mean),
+            "std": _compact(std),
             "components": [_compact(row) for row in vt[:k]],
             "variances": [float(max(v, floor)) for v in var[:k]],
             "residual_variance": resid,
@@ -439,7 +463,13 @@ class Predictor:
             method = "mean-embedding"
             score = self._mean_statistic(emb, ref)
             shifted_at = _null_threshold(null, n)
-            level = "far" if mean_distance > far_at and score > shifted_at else "shifted" if score > shifted_at else "in-distribution"
+            level = (
+                "far"
+                if mean_distance > far_at and score > shifted_at
+                else "shifted"
+                if score > shifted_at
+                else "in-distribution"
+            )
             thresholds = {"shifted": shifted_at, "far_mean_distance": far_at}
         else:
             method = "mean-distance (this checkpoint's reference predates the mean-embedding calibration)"
@@ -458,8 +488,12 @@ class Predictor:
                 "method": method,
                 "thresholds": thresholds,
                 "mean_frame_distance": mean_distance,
-                "frame_distance": {"mean": float(d.mean()), "median": float(np.median(d)), "max": float(d.max()),
-                                   "heldout_median": med},
+                "frame_distance": {
+                    "mean": float(d.mean()),
+                    "median": float(np.median(d)),
+                    "max": float(d.max()),
+                    "heldout_median": med,
+                },
                 "mean_embedding_z": {"rms": float(np.sqrt((z_mean**2).mean())), "max_abs": float(np.abs(z_mean).max())},
                 "white_fraction": {"mean": float(wf.mean()), "train_mean": wf_ref["mean"], "z": float(wf_z)},
                 "heldout_source": ref.get("heldout_source"),

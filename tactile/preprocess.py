@@ -62,13 +62,13 @@ class PreprocessParams(BaseModel):
         return v
 
     @classmethod
-    def from_bristol_json(cls, path: str | Path, size: int = 128, **overrides) -> "PreprocessParams":
+    def from_bristol_json(cls, path: str | Path, size: int = 128, **overrides) -> PreprocessParams:
         """Read a dataset's ``processed_image_params.json`` (extra collection keys are ignored)."""
         raw = json.loads(Path(path).read_text())
         fields = {k: raw[k] for k in ("bbox", "thresh", "circle_mask_radius") if raw.get(k) is not None}
         return cls(size=size, **{**fields, **overrides})
 
-    def with_overrides(self, **overrides) -> "PreprocessParams":
+    def with_overrides(self, **overrides) -> PreprocessParams:
         return self.model_validate({**self.model_dump(), **overrides})
 
 
@@ -82,7 +82,7 @@ class OverrideError(ValueError):
     """A sensor's preprocess overrides that cannot apply; the message names the key and what is allowed."""
 
 
-def validate_overrides(overrides, base: "PreprocessParams | dict | None" = None) -> PreprocessParams:
+def validate_overrides(overrides, base: PreprocessParams | dict | None = None) -> PreprocessParams:
     """The one check of a sensor's ``preprocess_overrides``, used by the store, the service and the predictor.
 
     ``overrides`` must be a JSON object with keys from :data:`OVERRIDE_KEYS` whose values are valid on ``base``

@@ -71,7 +71,7 @@ class TargetSpec(BaseModel):
         return names
 
     @model_validator(mode="after")
-    def _ranges_cover_names(self) -> "TargetSpec":
+    def _ranges_cover_names(self) -> TargetSpec:
         for n in self.names:
             if n not in self.ranges:
                 raise ValueError(f"no normalisation range for target {n!r}")

@@ -71,8 +71,10 @@ def decode_reference_frame(text: str | None, size: int) -> tuple[np.ndarray | No
     except (FrameError, ValueError) as e:
         return None, f"the sensor's reference frame cannot be read ({e}); re-capture it"
     if image.ndim != 2 or image.shape != (size, size):
-        return None, (f"the sensor's reference frame is {'x'.join(map(str, image.shape))} but this model takes "
-                      f"{size}x{size} frames (captured for another model); re-capture it")
+        return None, (
+            f"the sensor's reference frame is {'x'.join(map(str, image.shape))} but this model takes "
+            f"{size}x{size} frames (captured for another model); re-capture it"
+        )
     return image, None
 
 
@@ -82,8 +84,14 @@ def reference_change(processed: np.ndarray, reference: np.ndarray) -> np.ndarray
     return diff.reshape(len(diff), -1).mean(1) / 255.0
 
 
-def assess(predictor, processed: np.ndarray, values: np.ndarray, distances: np.ndarray,
-           reference_frame: np.ndarray | None = None, reference_reason: str | None = None) -> list[FrameTrust]:
+def assess(
+    predictor,
+    processed: np.ndarray,
+    values: np.ndarray,
+    distances: np.ndarray,
+    reference_frame: np.ndarray | None = None,
+    reference_reason: str | None = None,
+) -> list[FrameTrust]:
     """One :class:`FrameTrust` per frame (see the module docstring)."""
     n = len(values)
     out = [FrameTrust() for _ in range(n)]
@@ -118,7 +126,11 @@ def assess(predictor, processed: np.ndarray, values: np.ndarray, distances: np.n
     if reference_frame is not None:
         change = reference_change(processed, reference_frame)
         for t, c in zip(out, change):
-            t.contact, t.contact_basis, t.contact_score = bool(c > CONTACT_CHANGE), "reference_frame", round(float(c), 4)
+            t.contact, t.contact_basis, t.contact_score = (
+                bool(c > CONTACT_CHANGE),
+                "reference_frame",
+                round(float(c), 4),
+            )
     elif "z" in names:
         z = values[:, names.index("z")]
         z_lo = float(predictor.spec.ranges["z"][0])

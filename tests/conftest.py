@@ -26,6 +26,6 @@ def no_tactile_env(monkeypatch):
 @pytest.fixture(scope="module")
 def default_dir(tmp_path_factory):
     """A folder shaped like service/default_model/ with a tiny real checkpoint and three sensors."""
-    from test_service_support import build_default_model
+    from support import build_default_model
 
     return build_default_model(tmp_path_factory.mktemp("default_model"))

@@ -46,26 +46,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", nargs="+", metavar="DIR", help="sensor folders (targets*.csv + processed_images/)")
     p.add_argument("--out", metavar="CKPT_DIR", help="checkpoint folder (default runs/<arch>-<time> when publishing)")
     p.add_argument("--publish", metavar="NAME", help="publish the checkpoint to the model store under NAME")
-    p.add_argument("--store", metavar="DIR", help="model store root (default $TACTILE_STORE, else ~/.local/share/tactile/store)")
-    p.add_argument("--alias", action="append", metavar="ALIAS", help="aliases to point at the published version (default: latest)")
+    p.add_argument(
+        "--store", metavar="DIR", help="model store root (default $TACTILE_STORE, else ~/.local/share/tactile/store)"
+    )
+    p.add_argument(
+        "--alias", action="append", metavar="ALIAS", help="aliases to point at the published version (default: latest)"
+    )
     p.add_argument("--parent", metavar="REF", help="the store version this model derives from (provenance)")
     p.add_argument("--epochs", type=int, help="maximum epochs (default 40)")
     p.add_argument("--batch-size", type=int, help="batch size (default 32)")
     p.add_argument("--lr", type=float, help="learning rate (default 1e-3; 3e-4 for a TacViT from scratch)")
     p.add_argument("--weight-decay", type=float, help="AdamW weight decay (default 0.01)")
-    p.add_argument("--val-fraction", type=float, default=0.2, help="held-back validation fraction per folder (default 0.2)")
+    p.add_argument(
+        "--val-fraction", type=float, default=0.2, help="held-back validation fraction per folder (default 0.2)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for the split, initialisation and shuffling (default 0)")
     p.add_argument("--size", type=int, help="model input size in px (default: the architecture's)")
-    p.add_argument("--targets", help="comma-separated targets, e.g. z,Rx,Ry (default: every contact target the data labels)")
+    p.add_argument(
+        "--targets", help="comma-separated targets, e.g. z,Rx,Ry (default: every contact target the data labels)"
+    )
     p.add_argument("--pretrained", metavar="PATH", help="local ViT snapshot folder to initialise the encoder from")
-    p.add_argument("--unfreeze", metavar="SCHEDULE", help="gradual unfreezing schedule, e.g. head:0,lora:2,blocks4:5,all:8")
+    p.add_argument(
+        "--unfreeze", metavar="SCHEDULE", help="gradual unfreezing schedule, e.g. head:0,lora:2,blocks4:5,all:8"
+    )
     p.add_argument("--precision", choices=["fp32", "bf16"], help="fp32, or bf16 autocast on CPU (default fp32)")
     p.add_argument("--patience", type=int, help="early-stopping patience in epochs (default 8)")
-    p.add_argument("--lr-schedule", choices=["plateau", "cosine"], help="plateau (default) or cosine annealing over --epochs")
+    p.add_argument(
+        "--lr-schedule", choices=["plateau", "cosine"], help="plateau (default) or cosine annealing over --epochs"
+    )
     p.add_argument("--warmup-epochs", type=float, help="linear LR warm-up before the cosine schedule (default 0)")
     p.add_argument("--grad-clip", type=float, help="clip the gradient norm to this (default off)")
-    p.add_argument("--lr-patience", type=int, help="halve the LR after this many epochs without improvement (default 3)")
-    p.add_argument("--time-limit", type=float, metavar="MINUTES", help="stop after the epoch that would overrun this budget")
+    p.add_argument(
+        "--lr-patience", type=int, help="halve the LR after this many epochs without improvement (default 3)"
+    )
+    p.add_argument(
+        "--time-limit", type=float, metavar="MINUTES", help="stop after the epoch that would overrun this budget"
+    )
     p.add_argument("--max-shift", type=int, help="random translation augmentation in px (default 0 = off)")
     p.add_argument("--dropout", type=float, help="dropout of the CNN's FC layers / the TacViT head")
     p.add_argument("--lora-r", type=int, help="LoRA rank (TacViT; 0 = no adapters)")
@@ -73,7 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, metavar="N", help="use only the first N frames of each folder")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0: frames are cached in memory)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: all cores)")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N] on a GPU machine; the checkpoint is CPU-side either way")
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="cpu (default) or cuda[:N] on a GPU machine; the checkpoint is CPU-side either way",
+    )
     p.add_argument("--no-merge", action="store_true", help="keep LoRA adapters unmerged in the checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -89,8 +109,12 @@ def _epoch_line(epochs: int, spec):
 
     def line(rec: dict) -> None:
         maes = " ".join(f"{n} {v:.4g} {spec.units[n]}" for n, v in rec["val_mae"].items())
-        print(f"epoch {rec['epoch']}/{epochs} loss {rec['train_loss']:.4f} val score {rec['val_score']:.4f} {maes} "
-              f"({rec['seconds']:.0f} s, {rec['img_per_s']:.0f} img/s)", file=sys.stderr, flush=True)
+        print(
+            f"epoch {rec['epoch']}/{epochs} loss {rec['train_loss']:.4f} val score {rec['val_score']:.4f} {maes} "
+            f"({rec['seconds']:.0f} s, {rec['img_per_s']:.0f} img/s)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     return line
 
@@ -117,7 +141,9 @@ def run(args) -> int:
     resume_info = None
     if args.resume:
         resume_info, _ = read_resume_state(args.resume)
-        cfg = TrainConfig(**{f.name: resume_info["cfg"][f.name] for f in fields(TrainConfig) if f.name in resume_info["cfg"]})
+        cfg = TrainConfig(
+            **{f.name: resume_info["cfg"][f.name] for f in fields(TrainConfig) if f.name in resume_info["cfg"]}
+        )
         cfg.time_limit_s = cfg.threads = None  # budgets of the earlier invocation, not of the run
         for flag, value in (("arch", args.arch), ("pretrained", args.pretrained), ("size", args.size)):
             stored = {"arch": cfg.arch, "pretrained": cfg.pretrained, "size": resume_info["params"]["size"]}[flag]
@@ -176,15 +202,27 @@ def run(args) -> int:
                 raise TrainError("--lora-r applies to TacViT architectures only")
             model_cfg["lora_r"] = args.lora_r
         cfg.model = model_cfg
-    for name, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
-                        ("weight_decay", args.weight_decay), ("unfreeze", args.unfreeze), ("precision", args.precision),
-                        ("patience", args.patience), ("max_shift", args.max_shift), ("threads", args.threads),
-                        ("lr_patience", args.lr_patience), ("lr_schedule", args.lr_schedule),
-                        ("warmup_epochs", args.warmup_epochs), ("grad_clip", args.grad_clip),
-                        ("time_limit_s", args.time_limit * 60 if args.time_limit is not None else None)):
+    for name, value in (
+        ("epochs", args.epochs),
+        ("batch_size", args.batch_size),
+        ("lr", args.lr),
+        ("weight_decay", args.weight_decay),
+        ("unfreeze", args.unfreeze),
+        ("precision", args.precision),
+        ("patience", args.patience),
+        ("max_shift", args.max_shift),
+        ("threads", args.threads),
+        ("lr_patience", args.lr_patience),
+        ("lr_schedule", args.lr_schedule),
+        ("warmup_epochs", args.warmup_epochs),
+        ("grad_clip", args.grad_clip),
+        ("time_limit_s", args.time_limit * 60 if args.time_limit is not None else None),
+    ):
         if value is not None:
             if resume_info is not None and name not in ("epochs", "patience", "threads", "time_limit_s"):
-                raise TrainError(f"--{name.replace('_', '-')} cannot change when resuming (only --epochs, --patience, --threads, --time-limit)")
+                raise TrainError(
+                    f"--{name.replace('_', '-')} cannot change when resuming (only --epochs, --patience, --threads, --time-limit)"
+                )
             setattr(cfg, name, value)
     cfg.workers = args.workers
     cfg.device = args.device  # may change on resume: the resume state is device-free
@@ -195,28 +233,43 @@ def run(args) -> int:
     if resume_info is None:
         spec = merged_target_spec(folders, spec_names)
         params = folders[0].preprocess  # the first folder's preprocessing at --size goes in the checkpoint
-    print(f"tactile-train: {cfg.arch} on {sum(len(i) for _, i in train_parts)} train / "
-          f"{sum(len(i) for _, i in val_parts)} val frames from {len(folders)} folder(s); targets {', '.join(spec.names)}; "
-          f"{params.size} px; out {out_dir}", file=sys.stderr)
+    print(
+        f"tactile-train: {cfg.arch} on {sum(len(i) for _, i in train_parts)} train / "
+        f"{sum(len(i) for _, i in val_parts)} val frames from {len(folders)} folder(s); targets {', '.join(spec.names)}; "
+        f"{params.size} px; out {out_dir}",
+        file=sys.stderr,
+    )
     parent = args.parent or (resume_info.get("parent") if resume_info else None)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise TrainError(f"--out {out_dir}: cannot create the checkpoint folder ({e.strerror or e})") from None
     try:
-        result = fit(cfg, train_parts, val_parts, spec, params, resume_from=args.resume, parent=parent,
-                     on_epoch=None if cfg.progress else _epoch_line(cfg.epochs, spec))
+        result = fit(
+            cfg,
+            train_parts,
+            val_parts,
+            spec,
+            params,
+            resume_from=args.resume,
+            parent=parent,
+            on_epoch=None if cfg.progress else _epoch_line(cfg.epochs, spec),
+        )
     except KeyboardInterrupt:
         print(f"tactile-train: interrupted; continue with: tactile-train --resume {out_dir}", file=sys.stderr)
         return 130
     meta = result.meta
     if resume_info is not None:
-        meta = meta.model_copy(update={"provenance": {**meta.provenance, "resumed_from": str(Path(args.resume).resolve())}})
+        meta = meta.model_copy(
+            update={"provenance": {**meta.provenance, "resumed_from": str(Path(args.resume).resolve())}}
+        )
     save_checkpoint(result.model, meta, out_dir)
     maes = meta.metrics.get("val_mae") or meta.metrics.get("train_mae") or {}
     kind = "val" if meta.metrics.get("val_mae") else "train (no validation frames)"
-    print(f"best epoch {result.best_epoch} of {meta.training['epochs_run']}; {kind} MAE: "
-          + ", ".join(f"{n} {v:.4g} {spec.units[n]}" for n, v in maes.items()))
+    print(
+        f"best epoch {result.best_epoch} of {meta.training['epochs_run']}; {kind} MAE: "
+        + ", ".join(f"{n} {v:.4g} {spec.units[n]}" for n, v in maes.items())
+    )
     print(f"checkpoint: {out_dir}")
     if store is not None:
         from model_store import StoreError
@@ -225,8 +278,12 @@ def run(args) -> int:
         manifest = {"checkpoint": read_manifest(out_dir).model_dump(mode="json")}
         try:
             info = store.publish(
-                args.publish, out_dir / "model.safetensors", manifest, parent=args.parent,
-                aliases=tuple(args.alias or ("latest",)), validate=validate_checkpoint,
+                args.publish,
+                out_dir / "model.safetensors",
+                manifest,
+                parent=args.parent,
+                aliases=tuple(args.alias or ("latest",)),
+                validate=validate_checkpoint,
             )
         except StoreError as e:
             raise TrainError(f"publishing failed ({e}); the checkpoint is kept in {out_dir}") from None

@@ -26,9 +26,9 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -47,8 +47,18 @@ DEFAULT_DECODER: dict = {
     "decoder_num_attention_heads": 4,
     "decoder_intermediate_size": 512,
 }
-ENCODER_KEYS = ("patch_size", "hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size",
-                "hidden_act", "layer_norm_eps", "qkv_bias", "hidden_dropout_prob", "attention_probs_dropout_prob")
+ENCODER_KEYS = (
+    "patch_size",
+    "hidden_size",
+    "num_hidden_layers",
+    "num_attention_heads",
+    "intermediate_size",
+    "hidden_act",
+    "layer_norm_eps",
+    "qkv_bias",
+    "hidden_dropout_prob",
+    "attention_probs_dropout_prob",
+)
 META_FILE = "tactile_pretrain.json"
 
 
@@ -64,7 +74,7 @@ class PretrainConfig:
     frames_per_fingertip: int = 30
     sim_spread: float = 1.5  # parameter spread of the random fingertips (1 = a hand's variation; wider = more variety)
     real: list[Path] = field(default_factory=list)
-    real_limit: Optional[int] = None  # first N frames of each real folder (before the split)
+    real_limit: int | None = None  # first N frames of each real folder (before the split)
     # The experiments' split of each real sensor; its test part is excluded (see module docstring).
     split_seed: int = 0
     test_fraction: float = 0.25
@@ -85,7 +95,7 @@ class PretrainConfig:
     holdout_fraction: float = 0.05  # frames kept out of pretraining to report an honest reconstruction loss
     seed: int = 0
     device: str = "cpu"
-    threads: Optional[int] = None
+    threads: int | None = None
     progress: bool = True
 
     def validate(self) -> None:
@@ -108,7 +118,9 @@ class PretrainConfig:
         if self.sim_fingertips < 0 or self.frames_per_fingertip < 0:
             raise PretrainError("--sim-fingertips and --frames-per-fingertip must be >= 0")
         if self.sim_fingertips * self.frames_per_fingertip == 0 and not self.real:
-            raise PretrainError("no frames to pretrain on: give --sim-fingertips/--frames-per-fingertip > 0 or --real DIR")
+            raise PretrainError(
+                "no frames to pretrain on: give --sim-fingertips/--frames-per-fingertip > 0 or --real DIR"
+            )
         for d in self.real:
             if not Path(d).is_dir():
                 raise PretrainError(f"--real {d}: not a directory (expected a sensor folder with processed_images/)")
@@ -145,7 +157,9 @@ def _same_fingertip(a: dict, b: dict) -> bool:
     keys = set(a) & set(b)
     if not keys:
         return False
-    return all(json.dumps(a[k], sort_keys=True, default=str) == json.dumps(b[k], sort_keys=True, default=str) for k in keys)
+    return all(
+        json.dumps(a[k], sort_keys=True, default=str) == json.dumps(b[k], sort_keys=True, default=str) for k in keys
+    )
 
 
 def sim_frames(cfg: PretrainConfig) -> tuple[np.ndarray, list[str]]:
@@ -189,8 +203,14 @@ def real_frames(cfg: PretrainConfig) -> tuple[np.ndarray, dict]:
         folder = read_sensor_folder(d, targets=("z",), size=cfg.size, limit=cfg.real_limit)
         split = sensor_split(len(folder), folder.sensor_id, cfg.split_seed, cfg.test_fraction, cfg.val_fraction)
         idx = split.trainval
-        chunks.append(load_processed_frames(folder, folder.preprocess.with_overrides(size=cfg.size), idx, progress=cfg.progress))
-        used[folder.sensor_id] = {"folder": str(d), "frames": int(len(idx)), "test_frames_excluded": int(len(split.test))}
+        chunks.append(
+            load_processed_frames(folder, folder.preprocess.with_overrides(size=cfg.size), idx, progress=cfg.progress)
+        )
+        used[folder.sensor_id] = {
+            "folder": str(d),
+            "frames": int(len(idx)),
+            "test_frames_excluded": int(len(split.test)),
+        }
     if not chunks:
         return np.empty((0, cfg.size, cfg.size), np.uint8), used
     return np.concatenate(chunks), used
@@ -200,8 +220,12 @@ def mae_config(cfg: PretrainConfig):
     from transformers import ViTMAEConfig
 
     return ViTMAEConfig(
-        image_size=cfg.size, num_channels=1, mask_ratio=cfg.mask_ratio, norm_pix_loss=cfg.norm_pix_loss,
-        **cfg.arch, **cfg.decoder,
+        image_size=cfg.size,
+        num_channels=1,
+        mask_ratio=cfg.mask_ratio,
+        norm_pix_loss=cfg.norm_pix_loss,
+        **cfg.arch,
+        **cfg.decoder,
     )
 
 
@@ -296,7 +320,9 @@ def pretrain(cfg: PretrainConfig) -> dict:
     steps_per_epoch = max(1, math.ceil(len(train) / cfg.batch_size))
     total = steps_per_epoch * cfg.epochs
     warmup = max(1, int(total * cfg.warmup_fraction))
-    history: list[dict] = [{"epoch": 0, "train_loss": None, "heldout_loss": _heldout_loss(model, held, 256, cfg.seed, device)}]
+    history: list[dict] = [
+        {"epoch": 0, "train_loss": None, "heldout_loss": _heldout_loss(model, held, 256, cfg.seed, device)}
+    ]
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -324,7 +350,13 @@ def pretrain(cfg: PretrainConfig) -> dict:
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{run_loss / seen:.4f}")
-        history.append({"epoch": epoch, "train_loss": run_loss / seen, "heldout_loss": _heldout_loss(model, held, 256, cfg.seed, device)})
+        history.append(
+            {
+                "epoch": epoch,
+                "train_loss": run_loss / seen,
+                "heldout_loss": _heldout_loss(model, held, 256, cfg.seed, device),
+            }
+        )
     if bar is not None:
         bar.close()
 
@@ -350,8 +382,12 @@ def pretrain(cfg: PretrainConfig) -> dict:
         "sim_fingertip_ids_sample": sim_ids[:5],
         "excluded_fingertip_folders": [str(p) for p in cfg.exclude],
         "real": real_used,
-        "real_split": {"seed": cfg.split_seed, "test_fraction": cfg.test_fraction, "val_fraction": cfg.val_fraction,
-                       "note": "each real sensor's test split is excluded; train+val frames used without labels"},
+        "real_split": {
+            "seed": cfg.split_seed,
+            "test_fraction": cfg.test_fraction,
+            "val_fraction": cfg.val_fraction,
+            "note": "each real sensor's test split is excluded; train+val frames used without labels",
+        },
         "history": history,
         "mean_frame_loss": mean_frame_loss,
         "norm_pix_loss": cfg.norm_pix_loss,
@@ -391,7 +427,7 @@ def _cli(
     frames_per_fingertip: int,
     spread: float,
     real: list[Path],
-    real_limit: Optional[int],
+    real_limit: int | None,
     exclude: list[Path],
     size: int,
     epochs: int,
@@ -399,7 +435,7 @@ def _cli(
     lr: float,
     mask_ratio: float,
     norm_pix_loss: bool,
-    arch_config: Optional[str],
+    arch_config: str | None,
     split_seed: int,
     test_fraction: float,
     seed: int,
@@ -410,23 +446,40 @@ def _cli(
     arch = dict(DEFAULT_ARCH)
     if arch_config:
         try:
-            extra = json.loads(Path(arch_config).read_text()) if Path(arch_config).is_file() else json.loads(arch_config)
+            extra = (
+                json.loads(Path(arch_config).read_text()) if Path(arch_config).is_file() else json.loads(arch_config)
+            )
         except json.JSONDecodeError as e:
             raise typer.BadParameter(f"not JSON and not a JSON file: {e}", param_hint="--arch-config") from None
         if not isinstance(extra, dict):
             raise typer.BadParameter("must be a JSON object of ViT config fields", param_hint="--arch-config")
         unknown = set(extra) - set(ENCODER_KEYS)
         if unknown:
-            raise typer.BadParameter(f"unknown ViT encoder fields {sorted(unknown)}; known: {', '.join(ENCODER_KEYS)}",
-                                     param_hint="--arch-config")
+            raise typer.BadParameter(
+                f"unknown ViT encoder fields {sorted(unknown)}; known: {', '.join(ENCODER_KEYS)}",
+                param_hint="--arch-config",
+            )
         arch.update(extra)
     if out.exists() and any(out.iterdir()) and not force:
         raise typer.BadParameter(f"{out} exists and is not empty; pass --force to replace it", param_hint="--out")
     cfg = PretrainConfig(
-        out=out, size=size, sim_fingertips=sim_fingertips, frames_per_fingertip=frames_per_fingertip, sim_spread=spread,
+        out=out,
+        size=size,
+        sim_fingertips=sim_fingertips,
+        frames_per_fingertip=frames_per_fingertip,
+        sim_spread=spread,
         real=list(real),
-        real_limit=real_limit, exclude=list(exclude), epochs=epochs, batch_size=batch_size, lr=lr, mask_ratio=mask_ratio,
-        norm_pix_loss=norm_pix_loss, arch=arch, split_seed=split_seed, test_fraction=test_fraction, seed=seed,
+        real_limit=real_limit,
+        exclude=list(exclude),
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        mask_ratio=mask_ratio,
+        norm_pix_loss=norm_pix_loss,
+        arch=arch,
+        split_seed=split_seed,
+        test_fraction=test_fraction,
+        seed=seed,
     )
     try:
         meta = pretrain(cfg)
@@ -448,29 +501,58 @@ def main() -> None:
 
     @app.command()
     def run(
-        out: Path = typer.Option(..., "--out", help="encoder folder to write (a ViTModel folder TacViT's pretrained= loads)"),
+        out: Path = typer.Option(
+            ..., "--out", help="encoder folder to write (a ViTModel folder TacViT's pretrained= loads)"
+        ),
         sim_fingertips: int = typer.Option(200, help="random simulated fingertips to render (none of them the hand's)"),
         frames_per_fingertip: int = typer.Option(30, help="unlabelled frames rendered per random fingertip"),
-        spread: float = typer.Option(1.5, help="parameter spread of the random fingertips (1 = a hand's variation, max 3)"),
-        real: list[Path] = typer.Option([], "--real", help="real sensor folder(s); labels ignored, test split excluded"),
-        real_limit: Optional[int] = typer.Option(None, help="first N frames of each --real folder (as the experiments)"),
-        exclude: list[Path] = typer.Option([], "--exclude", help="labelled fingertip folders the random ones must differ from"),
+        spread: float = typer.Option(
+            1.5, help="parameter spread of the random fingertips (1 = a hand's variation, max 3)"
+        ),
+        real: list[Path] = typer.Option(
+            [], "--real", help="real sensor folder(s); labels ignored, test split excluded"
+        ),
+        real_limit: int | None = typer.Option(None, help="first N frames of each --real folder (as the experiments)"),
+        exclude: list[Path] = typer.Option(
+            [], "--exclude", help="labelled fingertip folders the random ones must differ from"
+        ),
         size: int = typer.Option(64, help="image side in pixels; must match the TacViT preset"),
         epochs: int = typer.Option(10),
         batch_size: int = typer.Option(64),
         lr: float = typer.Option(1e-3),
         mask_ratio: float = typer.Option(0.75, help="fraction of patches hidden from the encoder"),
-        norm_pix_loss: bool = typer.Option(True, "--norm-pix-loss/--raw-pix-loss",
-                                           help="reconstruct per-patch normalised pixels (default) or raw ones"),
-        arch_config: Optional[str] = typer.Option(None, help="JSON object (or file) of ViT encoder fields, e.g. '{\"patch_size\": 8}'"),
+        norm_pix_loss: bool = typer.Option(
+            True, "--norm-pix-loss/--raw-pix-loss", help="reconstruct per-patch normalised pixels (default) or raw ones"
+        ),
+        arch_config: str | None = typer.Option(
+            None, help="JSON object (or file) of ViT encoder fields, e.g. '{\"patch_size\": 8}'"
+        ),
         split_seed: int = typer.Option(0, help="the experiments' seed, so the same real test split is excluded"),
         test_fraction: float = typer.Option(0.25, help="the experiments' test fraction per real sensor"),
         seed: int = typer.Option(0),
         force: bool = typer.Option(False, help="replace an existing --out folder"),
     ) -> None:
         """Masked-image-model pretraining of a TacViT encoder on unlabelled tactile frames."""
-        _cli(out, sim_fingertips, frames_per_fingertip, spread, real, real_limit, exclude, size, epochs, batch_size, lr,
-             mask_ratio, norm_pix_loss, arch_config, split_seed, test_fraction, seed, force)
+        _cli(
+            out,
+            sim_fingertips,
+            frames_per_fingertip,
+            spread,
+            real,
+            real_limit,
+            exclude,
+            size,
+            epochs,
+            batch_size,
+            lr,
+            mask_ratio,
+            norm_pix_loss,
+            arch_config,
+            split_seed,
+            test_fraction,
+            seed,
+            force,
+        )
 
     app()
 

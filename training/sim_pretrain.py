@@ -61,8 +61,16 @@ def sim_pretrain(out: Path, cfg: SimPretrainConfig, progress: bool = True) -> Pa
     work = out.with_name(out.name + ".partial")
     shutil.rmtree(work, ignore_errors=True)
     corpus = work / "corpus"
-    generate(corpus, n_sensors=cfg.fingertips, per_sensor=cfg.frames_per_fingertip, seed=cfg.seed, spread=cfg.spread,
-             prefix="rand_tip", overwrite=True, progress=progress)
+    generate(
+        corpus,
+        n_sensors=cfg.fingertips,
+        per_sensor=cfg.frames_per_fingertip,
+        seed=cfg.seed,
+        spread=cfg.spread,
+        prefix="rand_tip",
+        overwrite=True,
+        progress=progress,
+    )
     t_render = time.time() - t0
     folders = [read_sensor_folder(d, size=cfg.size) for d in sorted(corpus.iterdir()) if d.is_dir()]
     spec = merged_target_spec(folders)
@@ -73,10 +81,23 @@ def sim_pretrain(out: Path, cfg: SimPretrainConfig, progress: bool = True) -> Pa
         k = max(1, int(round(len(f) * cfg.val_fraction)))
         train.append((f, np.sort(idx[k:])))
         val.append((f, np.sort(idx[:k])))
-    tc = TrainConfig(arch=cfg.arch, model={k: v for k, v in cfg.model.items() if k not in ("image_size", "num_targets")},
-                     epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr, lr_schedule="cosine", warmup_epochs=1,
-                     grad_clip=1.0, weight_decay=0.05, patience=cfg.epochs, max_shift=0, seed=cfg.seed,
-                     threads=cfg.threads, progress=progress, reference_frames=200)
+    tc = TrainConfig(
+        arch=cfg.arch,
+        model={k: v for k, v in cfg.model.items() if k not in ("image_size", "num_targets")},
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        lr_schedule="cosine",
+        warmup_epochs=1,
+        grad_clip=1.0,
+        weight_decay=0.05,
+        patience=cfg.epochs,
+        max_shift=0,
+        seed=cfg.seed,
+        threads=cfg.threads,
+        progress=progress,
+        reference_frames=200,
+    )
     result = fit(tc, train, val, spec, folders[0].preprocess.with_overrides(size=cfg.size))
     save_checkpoint(result.model, result.meta, work)
     shutil.rmtree(corpus, ignore_errors=True)  # the checkpoint and the record are what is kept

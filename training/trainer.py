@@ -132,7 +132,9 @@ class TrainResult:
 # -- data -------------------------------------------------------------------------------------------
 
 
-def load_folders(dirs: Sequence[str | Path], targets: Sequence[str] | None = None, size: int = 128, limit: int | None = None) -> list[SensorFolder]:
+def load_folders(
+    dirs: Sequence[str | Path], targets: Sequence[str] | None = None, size: int = 128, limit: int | None = None
+) -> list[SensorFolder]:
     """Read each sensor folder (labels and frame list; frames are decoded later)."""
     if not dirs:
         raise DatasetError("no data folders given")
@@ -169,7 +171,9 @@ def _fingerprint(root: Path) -> str:
 def code_version() -> str:
     here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=False)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=False
+        )
         if out.returncode == 0 and re.fullmatch(r"[0-9a-f]{40}", out.stdout.strip()):
             return out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
@@ -237,7 +241,13 @@ def _param_groups(model, lr: float, encoder_lr_mult: float, weight_decay: float)
         buckets.setdefault((n in fast, _no_decay(n, p)), []).append(p)
     groups = []
     for (is_fast, no_decay), params in sorted(buckets.items()):
-        groups.append({"params": params, "lr": lr * (1.0 if is_fast else encoder_lr_mult), "weight_decay": 0.0 if no_decay else weight_decay})
+        groups.append(
+            {
+                "params": params,
+                "lr": lr * (1.0 if is_fast else encoder_lr_mult),
+                "weight_decay": 0.0 if no_decay else weight_decay,
+            }
+        )
     return groups
 
 
@@ -323,9 +333,15 @@ def restore_run_state(run: _Run, info: dict, tensors: dict) -> RunState:
     best_state = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")}
     if not best_state:
         raise TrainError("resume state has no best weights")
-    return RunState(epoch=info["epoch"], history=info["history"], best_score=info["best_score"],
-                    best_epoch=info["best_epoch"], bad_epochs=info["bad_epochs"], best_state=best_state,
-                    wall_before=info.get("wall_s", 0.0))
+    return RunState(
+        epoch=info["epoch"],
+        history=info["history"],
+        best_score=info["best_score"],
+        best_epoch=info["best_epoch"],
+        bad_epochs=info["bad_epochs"],
+        best_state=best_state,
+        wall_before=info.get("wall_s", 0.0),
+    )
 
 
 def save_resume_state(run: _Run, state: RunState) -> Path:
@@ -337,14 +353,29 @@ def save_resume_state(run: _Run, state: RunState) -> Path:
     opt_tensors, opt_info = _flatten_optimizer(run.opt)
     tensors.update(opt_tensors)
     tensors = {k: v.detach().cpu() for k, v in tensors.items()}
-    return write_resume_state(Path(cfg.out_dir), tensors, {
-        "format": RESUME_FORMAT, "epoch": state.epoch, "best_score": state.best_score, "best_epoch": state.best_epoch,
-        "bad_epochs": state.bad_epochs, "history": state.history, "arch": cfg.arch, "model_config": model.config,
-        "pretrained_from": run.pretrained, "cfg": asdict(cfg), "spec": run.spec.model_dump(mode="json"),
-        "params": run.params.model_dump(mode="json"), "optimizer": opt_info, "scheduler": run.sched.state_dict(),
-        "data": _parts_record(run.train_parts, run.val_parts), "parent": run.parent,
-        "wall_s": state.wall_before + time.monotonic() - run.t_start,
-    })
+    return write_resume_state(
+        Path(cfg.out_dir),
+        tensors,
+        {
+            "format": RESUME_FORMAT,
+            "epoch": state.epoch,
+            "best_score": state.best_score,
+            "best_epoch": state.best_epoch,
+            "bad_epochs": state.bad_epochs,
+            "history": state.history,
+            "arch": cfg.arch,
+            "model_config": model.config,
+            "pretrained_from": run.pretrained,
+            "cfg": asdict(cfg),
+            "spec": run.spec.model_dump(mode="json"),
+            "params": run.params.model_dump(mode="json"),
+            "optimizer": opt_info,
+            "scheduler": run.sched.state_dict(),
+            "data": _parts_record(run.train_parts, run.val_parts),
+            "parent": run.parent,
+            "wall_s": state.wall_before + time.monotonic() - run.t_start,
+        },
+    )
 
 
 # -- loss and validation metrics -------------------------------------------------------------------
@@ -359,7 +390,9 @@ def _masked_mse(pred, y, mask):
     return err.sum() / mask.sum().clamp_min(1.0)
 
 
-def _validate(model, dataset: TactileDataset, precision: str, batch: int = 256, device=None) -> tuple[np.ndarray, np.ndarray]:
+def _validate(
+    model, dataset: TactileDataset, precision: str, batch: int = 256, device=None
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-target normalised MAE over labelled val frames, and the number of labelled frames per target."""
     import torch
 
@@ -509,7 +542,9 @@ def _build_optimizer(cfg: TrainConfig, model, lr: float, enc_mult: float, steps_
     return opt, sched
 
 
-def _setup(cfg, train_parts, val_parts, spec, params, parent, device, resume, steps_per_epoch: int, t_start: float) -> _Run:
+def _setup(
+    cfg, train_parts, val_parts, spec, params, parent, device, resume, steps_per_epoch: int, t_start: float
+) -> _Run:
     model = _build_model(cfg, spec, params, resume)
     model.to(device)  # before the optimizer is built, so its state lives beside the weights
     schedule_text = cfg.unfreeze or default_unfreeze(model)
@@ -519,11 +554,32 @@ def _setup(cfg, train_parts, val_parts, spec, params, parent, device, resume, st
     except ValueError as e:
         raise TrainError(f"unfreeze schedule {schedule_text!r}: {e}") from None
     pretrained = model.pretrained_from
-    lr = cfg.lr if cfg.lr is not None else (1e-3 if (pretrained is not None or not cfg.arch.startswith("tacvit")) else 3e-4)
+    lr = (
+        cfg.lr
+        if cfg.lr is not None
+        else (1e-3 if (pretrained is not None or not cfg.arch.startswith("tacvit")) else 3e-4)
+    )
     enc_mult = cfg.encoder_lr_mult if cfg.encoder_lr_mult is not None else (0.1 if pretrained is not None else 1.0)
     opt, sched = _build_optimizer(cfg, model, lr, enc_mult, steps_per_epoch)
-    return _Run(cfg, spec, params, train_parts, val_parts, parent, device, model, opt, sched, schedule, schedule_text,
-                groups, lr, enc_mult, pretrained, t_start)
+    return _Run(
+        cfg,
+        spec,
+        params,
+        train_parts,
+        val_parts,
+        parent,
+        device,
+        model,
+        opt,
+        sched,
+        schedule,
+        schedule_text,
+        groups,
+        lr,
+        enc_mult,
+        pretrained,
+        t_start,
+    )
 
 
 # -- one epoch --------------------------------------------------------------------------------------
@@ -546,7 +602,9 @@ def train_one_epoch(model, loader, opt, sched, cfg: TrainConfig, device, epoch: 
 
     model.train()
     loss_sum, n_seen = 0.0, 0
-    batches = tqdm(loader, desc=f"epoch {epoch + 1}", unit="batch", leave=False, disable=not cfg.progress, dynamic_ncols=True)
+    batches = tqdm(
+        loader, desc=f"epoch {epoch + 1}", unit="batch", leave=False, disable=not cfg.progress, dynamic_ncols=True
+    )
     for x, y, mask, _ in batches:
         x, y, mask = x.to(device), y.to(device), mask.to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
@@ -584,8 +642,10 @@ def _report_epoch(bar, cfg: TrainConfig, spec: TargetSpec, rec: dict, improved: 
     maes = " ".join(f"{n} {v:.3g}{spec.units[n]}" for n, v in rec["val_mae"].items())
     bar.set_postfix_str(f"loss {rec['train_loss']:.4f} | val {maes}")
     if cfg.progress:
-        tqdm.write(f"epoch {rec['epoch']}/{cfg.epochs} loss {rec['train_loss']:.4f} val score {rec['val_score']:.4f} "
-                   f"{maes}{' *' if improved else ''}")
+        tqdm.write(
+            f"epoch {rec['epoch']}/{cfg.epochs} loss {rec['train_loss']:.4f} val score {rec['val_score']:.4f} "
+            f"{maes}{' *' if improved else ''}"
+        )
 
 
 def _stop_reason(cfg: TrainConfig, state: RunState, rec: dict, t_start: float) -> str | None:
@@ -595,11 +655,15 @@ def _stop_reason(cfg: TrainConfig, state: RunState, rec: dict, t_start: float) -
     elapsed = time.monotonic() - t_start
     if cfg.time_limit_s is not None and elapsed + rec["seconds"] > cfg.time_limit_s and state.epoch < cfg.epochs:
         if cfg.progress:
-            tqdm.write(f"time limit: another epoch would pass {cfg.time_limit_s:.0f} s; best epoch {state.best_epoch + 1}")
+            tqdm.write(
+                f"time limit: another epoch would pass {cfg.time_limit_s:.0f} s; best epoch {state.best_epoch + 1}"
+            )
         return "time_limit"
     if state.bad_epochs >= cfg.patience:
         if cfg.progress:
-            tqdm.write(f"early stop: no better validation score for {cfg.patience} epochs; best epoch {state.best_epoch + 1}")
+            tqdm.write(
+                f"early stop: no better validation score for {cfg.patience} epochs; best epoch {state.best_epoch + 1}"
+            )
         return "early_stop"
     return None
 
@@ -639,11 +703,24 @@ def fit(
         steps_per_epoch = -(-len(train_ds) // cfg.batch_size)
         run = _setup(cfg, train_parts, val_parts, spec, params, parent, device, resume, steps_per_epoch, t_start)
         state = restore_run_state(run, *resume) if resume is not None else RunState()
-        loader = torch.utils.data.DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True, generator=torch.Generator(),
-                                             num_workers=cfg.workers, drop_last=False)
+        loader = torch.utils.data.DataLoader(
+            train_ds,
+            batch_size=cfg.batch_size,
+            shuffle=True,
+            generator=torch.Generator(),
+            num_workers=cfg.workers,
+            drop_last=False,
+        )
         active_before = [g for g, e in run.schedule if e < state.epoch]
-        bar = tqdm(range(state.epoch, cfg.epochs), desc=f"train {cfg.arch}", unit="epoch", initial=state.epoch,
-                   total=cfg.epochs, disable=not cfg.progress, dynamic_ncols=True)
+        bar = tqdm(
+            range(state.epoch, cfg.epochs),
+            desc=f"train {cfg.arch}",
+            unit="epoch",
+            initial=state.epoch,
+            total=cfg.epochs,
+            disable=not cfg.progress,
+            dynamic_ncols=True,
+        )
         for epoch in bar:
             t0 = time.monotonic()
             active = _apply_unfreeze(run.model, run.schedule, epoch, run.groups)
@@ -659,8 +736,13 @@ def fit(
                 run.sched.step(score)
             state.epoch = epoch + 1
             rec = {
-                "epoch": epoch + 1, "train_loss": train_loss, "val_score": score, "val_mae": val_mae,
-                "lr": run.opt.param_groups[0]["lr"], "groups": active, "seconds": round(time.monotonic() - t0, 3),
+                "epoch": epoch + 1,
+                "train_loss": train_loss,
+                "val_score": score,
+                "val_mae": val_mae,
+                "lr": run.opt.param_groups[0]["lr"],
+                "groups": active,
+                "seconds": round(time.monotonic() - t0, 3),
                 "img_per_s": round(n_seen / max(time.monotonic() - t0, 1e-9), 1),
             }
             state.history.append(rec)
@@ -689,7 +771,9 @@ def finalise(run: _Run, state: RunState, train_ds: TactileDataset, val_ds: Tacti
 
     cfg, model, spec = run.cfg, run.model, run.spec
     if state.best_state is None:
-        raise TrainError(f"resume state already covers {state.epoch} epochs; ask for more than {state.epoch} with --epochs")
+        raise TrainError(
+            f"resume state already covers {state.epoch} epochs; ask for more than {state.epoch} with --epochs"
+        )
     model.load_state_dict(state.best_state)
     model.to("cpu")
     if cfg.merge_lora:
@@ -697,15 +781,32 @@ def finalise(run: _Run, state: RunState, train_ds: TactileDataset, val_ds: Tacti
     model.eval()
     wall = state.wall_before + time.monotonic() - run.t_start
     training = {
-        "epochs_max": cfg.epochs, "epochs_run": len(state.history), "best_epoch": state.best_epoch + 1,
-        "stopped_early": state.stop_reason == "early_stop", "stop_reason": state.stop_reason,
+        "epochs_max": cfg.epochs,
+        "epochs_run": len(state.history),
+        "best_epoch": state.best_epoch + 1,
+        "stopped_early": state.stop_reason == "early_stop",
+        "stop_reason": state.stop_reason,
         "time_limit_s": cfg.time_limit_s,
-        "batch_size": cfg.batch_size, "lr": run.lr, "weight_decay": cfg.weight_decay, "encoder_lr_mult": run.enc_mult,
-        "unfreeze": [[g, e] for g, e in run.schedule], "unfreeze_text": run.schedule_text, "precision": cfg.precision,
-        "patience": cfg.patience, "lr_schedule": cfg.lr_schedule, "lr_patience": cfg.lr_patience,
-        "warmup_epochs": cfg.warmup_epochs, "grad_clip": cfg.grad_clip, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
-        "max_shift": cfg.max_shift, "threads": torch.get_num_threads(), "wall_s": round(wall, 1),
-        "torch": torch.__version__, "history": state.history, "model_overrides": cfg.model,
+        "batch_size": cfg.batch_size,
+        "lr": run.lr,
+        "weight_decay": cfg.weight_decay,
+        "encoder_lr_mult": run.enc_mult,
+        "unfreeze": [[g, e] for g, e in run.schedule],
+        "unfreeze_text": run.schedule_text,
+        "precision": cfg.precision,
+        "patience": cfg.patience,
+        "lr_schedule": cfg.lr_schedule,
+        "lr_patience": cfg.lr_patience,
+        "warmup_epochs": cfg.warmup_epochs,
+        "grad_clip": cfg.grad_clip,
+        "seed": cfg.seed,
+        "val_fraction": cfg.val_fraction,
+        "max_shift": cfg.max_shift,
+        "threads": torch.get_num_threads(),
+        "wall_s": round(wall, 1),
+        "torch": torch.__version__,
+        "history": state.history,
+        "model_overrides": cfg.model,
         "init_checkpoint": getattr(model, "init_checkpoint", None),
     }
     provenance = {
@@ -715,9 +816,14 @@ def finalise(run: _Run, state: RunState, train_ds: TactileDataset, val_ds: Tacti
         "parent": run.parent,
     }
     meta = CheckpointMeta(
-        arch=cfg.arch, config=json.loads(json.dumps(model.config)), preprocess=run.params, targets=spec,
-        pretrained=run.pretrained, lora_merged=bool(model.config.get("lora_merged", False)),
-        training=training, provenance=provenance,
+        arch=cfg.arch,
+        config=json.loads(json.dumps(model.config)),
+        preprocess=run.params,
+        targets=spec,
+        pretrained=run.pretrained,
+        lora_merged=bool(model.config.get("lora_merged", False)),
+        training=training,
+        provenance=provenance,
     )
     predictor = Predictor(model, meta)
     ev = evaluate(predictor, val_ds if len(val_ds) else train_ds)
@@ -728,8 +834,9 @@ def finalise(run: _Run, state: RunState, train_ds: TactileDataset, val_ds: Tacti
         "val_score": float(state.best_score),
         "units": dict(spec.units),
     }
-    reference = predictor.build_reference(train_ds.images, val_ds.images if len(val_ds) else None,
-                                          max_frames=cfg.reference_frames, seed=cfg.seed)
+    reference = predictor.build_reference(
+        train_ds.images, val_ds.images if len(val_ds) else None, max_frames=cfg.reference_frames, seed=cfg.seed
+    )
     meta = meta.model_copy(update={"metrics": metrics, "reference": reference})
     return TrainResult(model, meta, state.history, state.best_epoch + 1)
 
@@ -748,8 +855,11 @@ def _load_init_checkpoint(model, arch: str, path: str) -> None:
         raise TrainError(f"init checkpoint {path}: {e}") from None
     if meta.arch != arch:
         raise TrainError(f"init checkpoint {path} is a {meta.arch}, not a {arch}")
-    differ = {k: (meta.config.get(k), v) for k, v in model.config.items()
-              if k not in ("num_targets", "lora_merged") and meta.config.get(k, v) != v}
+    differ = {
+        k: (meta.config.get(k), v)
+        for k, v in model.config.items()
+        if k not in ("num_targets", "lora_merged") and meta.config.get(k, v) != v
+    }
     if differ:
         detail = ", ".join(f"{k} {a!r} there vs {b!r} here" for k, (a, b) in differ.items())
         raise TrainError(f"init checkpoint {path} has another model config ({detail})")
@@ -776,10 +886,18 @@ def _data_provenance(train_parts, val_parts) -> list[dict]:
     for kind, parts in (("train_frames", train_parts), ("val_frames", val_parts)):
         for folder, idx in parts:
             root = Path(folder.root).resolve()
-            r = out.setdefault(str(root), {
-                "path": str(root), "sensor_id": folder.sensor_id, "sha256": _fingerprint(root),
-                "frames": 0, "train_frames": 0, "val_frames": 0, "targets": list(folder.present),
-            })
+            r = out.setdefault(
+                str(root),
+                {
+                    "path": str(root),
+                    "sensor_id": folder.sensor_id,
+                    "sha256": _fingerprint(root),
+                    "frames": 0,
+                    "train_frames": 0,
+                    "val_frames": 0,
+                    "targets": list(folder.present),
+                },
+            )
             r[kind] += len(idx)
             r["frames"] += len(idx)
     return list(out.values())

@@ -18,7 +18,7 @@ from starlette.datastructures import UploadFile
 from model_store import SensorRecord, StoreError
 from service.bodies import expect_fields, read_form
 from service.calibration import JobConflict, QueueFull
-from service.deps import ApiKeyDep, RegistryDep, SettingsDep, StoreDep
+from service.deps import ApiKeyDep, SettingsDep, StoreDep, TableDep
 from service.errors import ApiError, store_error, unavailable
 from service.routers.models import scrubbed
 from service.schemas import AUTH_ERRORS, ERRORS
@@ -60,18 +60,41 @@ async def _store_call(fn, *args):
         raise scrubbed(store_error(e), getattr(fn, "__self__", None) or (args[0] if args else None)) from None
 
 
-_MULTIPART = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-    "type": "object", "required": ["targets", "frames"],
-    "properties": {
-        "targets": {"type": "string", "format": "binary", "description": "CSV: sensor_image + pose_z/pose_Rx/..."},
-        "frames": {"type": "array", "items": {"type": "string", "format": "binary"},
-                   "description": "one file per CSV row, named as its sensor_image"},
-        "seed": {"type": "integer"},
-    }}}}}}
+_MULTIPART = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["targets", "frames"],
+                    "properties": {
+                        "targets": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "CSV: sensor_image + pose_z/pose_Rx/...",
+                        },
+                        "frames": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "one file per CSV row, named as its sensor_image",
+                        },
+                        "seed": {"type": "integer"},
+                    },
+                }
+            }
+        },
+    }
+}
 
 
-@router.post("/v1/sensors/{sensor_id}/calibrations", status_code=202, response_model=CalibrationJob,
-             responses={**ERRORS, **AUTH_ERRORS, 409: {"model": dict}}, openapi_extra=_MULTIPART)
+@router.post(
+    "/v1/sensors/{sensor_id}/calibrations",
+    status_code=202,
+    response_model=CalibrationJob,
+    responses={**ERRORS, **AUTH_ERRORS, 409: {"model": dict}},
+    openapi_extra=_MULTIPART,
+)
 async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, store: StoreDep, settings: SettingsDep):
     """Queue a calibration of a registered sensor from a CSV of labels and one frame per row."""
     from tactile.calibration import CalibrationError, calibration_parent, prepare_set
@@ -87,9 +110,14 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
         raise _queue_full(settings)
     form = await read_form(request, max_files=settings.calibration_max_frames + 1, max_fields=8)
     try:
-        expect_fields(form, {"targets": "the CSV of labels (a file)",
-                             "frames": "one PNG/JPEG file per CSV row, named as its sensor_image",
-                             "seed": "an integer (text)"})
+        expect_fields(
+            form,
+            {
+                "targets": "the CSV of labels (a file)",
+                "frames": "one PNG/JPEG file per CSV row, named as its sensor_image",
+                "seed": "an integer (text)",
+            },
+        )
         targets = form.getlist("targets")
         if len(targets) != 1:
             raise ApiError(422, "multipart field 'targets' (the CSV) is required once", code="validation_error")
@@ -102,18 +130,25 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
         frames: dict[str, bytes] = {}
         for i, part in enumerate(form.getlist("frames")):
             if not isinstance(part, UploadFile) or not part.filename:
-                raise ApiError(422, f"frames[{i}] must be a file whose name is its CSV sensor_image", code="validation_error")
+                raise ApiError(
+                    422, f"frames[{i}] must be a file whose name is its CSV sensor_image", code="validation_error"
+                )
             name = part.filename.replace("\\", "/").rsplit("/", 1)[-1]
             if name in frames:
                 raise ApiError(422, f"frame {name!r} was uploaded twice", code="validation_error")
             if part.size is not None and part.size > settings.max_frame_bytes:
-                raise ApiError(413, f"frame {name!r} is {part.size} bytes; the limit is {settings.max_frame_bytes}",
-                               code="too_large")
+                raise ApiError(
+                    413,
+                    f"frame {name!r} is {part.size} bytes; the limit is {settings.max_frame_bytes}",
+                    code="too_large",
+                )
             frames[name] = await part.read(settings.max_frame_bytes + 1)
     finally:
         await form.close()
     if not frames:
-        raise ApiError(422, "no frames uploaded (multipart field 'frames', one file per CSV row)", code="validation_error")
+        raise ApiError(
+            422, "no frames uploaded (multipart field 'frames', one file per CSV row)", code="validation_error"
+        )
     pname, pversion = await _store_call(calibration_parent, store, record.model)
     pinfo = await _store_call(store.resolve, f"{pname}:{pversion}")
     try:
@@ -122,9 +157,16 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
         raise ApiError(409, f"the sensor's model {pinfo.ref} cannot be calibrated: {e}", code="conflict") from None
 
     def validate():
-        prepare_set(csv_bytes, frames, meta, record.preprocess_overrides or None,
-                    min_frames=settings.calibration_min_frames, max_frames=settings.calibration_max_frames,
-                    max_side=settings.max_frame_side, max_bytes=settings.max_frame_bytes)
+        prepare_set(
+            csv_bytes,
+            frames,
+            meta,
+            record.preprocess_overrides or None,
+            min_frames=settings.calibration_min_frames,
+            max_frames=settings.calibration_max_frames,
+            max_side=settings.max_frame_side,
+            max_bytes=settings.max_frame_bytes,
+        )
 
     try:
         await asyncio.to_thread(validate)
@@ -138,8 +180,11 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
     except StoreError as e:
         raise ApiError(422, str(e), code="bad_calibration_data") from None
     try:
-        rec = await asyncio.to_thread(manager.submit, sensor_id,
-                                      lambda: manager.jobs.create(sensor_id, csv_bytes, frames, parent=pinfo.ref, seed=seed))
+        rec = await asyncio.to_thread(
+            manager.submit,
+            sensor_id,
+            lambda: manager.jobs.create(sensor_id, csv_bytes, frames, parent=pinfo.ref, seed=seed),
+        )
     except JobConflict as e:
         raise _conflict(sensor_id, str(e)) from None
     except QueueFull:
@@ -148,14 +193,21 @@ async def start_calibration(sensor_id: str, request: Request, _: ApiKeyDep, stor
 
 
 def _conflict(sensor_id: str, active: str) -> ApiError:
-    return ApiError(409, f"sensor {sensor_id!r} already has calibration {active} queued or running; wait for it or "
-                         f"DELETE /v1/calibrations/{active}", code="conflict")
+    return ApiError(
+        409,
+        f"sensor {sensor_id!r} already has calibration {active} queued or running; wait for it or "
+        f"DELETE /v1/calibrations/{active}",
+        code="conflict",
+    )
 
 
 def _queue_full(settings) -> ApiError:
     # A calibration takes minutes: asking again within a second would only be refused again.
-    return unavailable(f"{settings.calibration_queue_size} calibrations are already waiting; try again later",
-                       max(30, settings.retry_after_s), code="queue_full")
+    return unavailable(
+        f"{settings.calibration_queue_size} calibrations are already waiting; try again later",
+        max(30, settings.retry_after_s),
+        code="queue_full",
+    )
 
 
 async def _get(manager, job_id: str) -> dict:
@@ -188,7 +240,7 @@ async def cancel_calibration(job_id: str, request: Request, _: ApiKeyDep):
 
 
 @router.post("/v1/sensors/{sensor_id}/rollback", responses={**ERRORS, **AUTH_ERRORS})
-async def rollback_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, registry: RegistryDep):
+async def rollback_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, table: TableDep):
     """Bind the sensor back to the model it had before its last re-binding (the two swap, so a second rollback
     undoes the first)."""
     record = await _store_call(store.get_sensor, sensor_id)
@@ -196,5 +248,5 @@ async def rollback_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, registr
         raise ApiError(409, f"sensor {sensor_id!r} has no earlier binding to roll back to", code="conflict")
     new = SensorRecord(**{**record.model_dump(), "model": record.previous_model, "previous_model": record.model})
     await _store_call(store.put_sensor, new)
-    registry.poke()
+    table.poke()
     return {"id": sensor_id, "model": new.model, "previous_model": new.previous_model}

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 
 from service.bodies import content_kind, expect_fields, form_files, form_text, json_body_doc, read_form, read_json
 from service.codec import check_frame_count, check_frame_pixels, decode_base64_frames
-from service.deps import RegistryDep, SettingsDep
+from service.deps import SettingsDep, TableDep
 from service.domain import Priority
 from service.schemas import ERRORS, PredictRequest, PredictResponse
 
@@ -23,9 +23,12 @@ _MULTIPART = {
 
 
 @router.post(
-    "/v1/predict", response_model=PredictResponse, responses=ERRORS, openapi_extra=json_body_doc(PredictRequest, multipart=_MULTIPART)
+    "/v1/predict",
+    response_model=PredictResponse,
+    responses=ERRORS,
+    openapi_extra=json_body_doc(PredictRequest, multipart=_MULTIPART),
 )
-async def predict(request: Request, registry: RegistryDep, settings: SettingsDep) -> PredictResponse:
+async def predict(request: Request, table: TableDep, settings: SettingsDep) -> PredictResponse:
     """Contact targets (z mm, Rx/Ry deg, Fx/Fy/Fz N) for each frame, in input order, with the sensor's preprocessing."""
     if content_kind(request) == "json":
         body = await read_json(request, PredictRequest)
@@ -42,7 +45,7 @@ async def predict(request: Request, registry: RegistryDep, settings: SettingsDep
             check_frame_pixels(frames, settings)
         finally:
             await form.close()
-    route = await registry.route_for_sensor(sensor)
+    route = await table.route_for_sensor(sensor)
     result = await route.infer(frames, Priority.BATCH)
     return PredictResponse(
         sensor=sensor,

@@ -22,10 +22,9 @@ from service.bodies import (
     validation_error,
 )
 from service.codec import check_frame_pixels, decode_base64_frames
-from service.deps import ApiKeyDep, DecoderDep, RegistryDep, SettingsDep, StoreDep
+from service.deps import ApiKeyDep, DecoderDep, SettingsDep, StoreDep, TableDep
 from service.domain import BadFrame
 from service.errors import ApiError, store_error
-from service.registry import Registry, SensorState
 from service.routers.models import scrubbed
 from service.schemas import (
     AUTH_ERRORS,
@@ -36,6 +35,7 @@ from service.schemas import (
     ShiftScore,
     scrub_paths,
 )
+from service.serving_table import SensorState, ServingTable
 from tactile.checkpoint import CheckpointError
 from tactile.frames import encode_png
 from tactile.preprocess import OverrideError, validate_overrides
@@ -45,7 +45,7 @@ router = APIRouter(tags=["sensors"])
 
 def _info(record: SensorRecord, state: SensorState | None, store=None) -> SensorInfo:
     if state is None or state.ref != record.model:
-        # In the store but not yet seen by the registry (registered a moment ago): the next reload loads it.
+        # In the store but not yet seen by the serving table (registered a moment ago): the next reload loads it.
         status, version, wanted, error = "loading", None, None, None
     else:
         status = state.status
@@ -85,7 +85,7 @@ async def list_sensors(
     request: Request,
     response: Response,
     store: StoreDep,
-    registry: RegistryDep,
+    table: TableDep,
     limit: int = Query(LIST_DEFAULT_LIMIT, ge=1, le=LIST_MAX_LIMIT, description="sensors per page"),
     offset: int = Query(0, ge=0, description="sensors to skip (by id order)"),
 ):
@@ -93,7 +93,7 @@ async def list_sensors(
     body is the page, a list; ``X-Total-Count`` is the number of sensors, and while more follow ``Link`` names the
     next page (``rel="next"``) and ``X-Next-Offset`` its offset. A sensor registered a moment ago appears after the
     next reload (immediate after a registration through the API); ``GET /v1/sensors/{id}`` reads the store."""
-    states = registry.snapshot.sensors
+    states = table.snapshot.sensors
     ids = sorted(states)
     page = ids[offset : offset + limit]
     response.headers["X-Total-Count"] = str(len(ids))
@@ -105,9 +105,9 @@ async def list_sensors(
 
 
 @router.get("/v1/sensors/{sensor_id}", response_model=SensorInfo, responses=ERRORS)
-async def get_sensor(sensor_id: str, store: StoreDep, registry: RegistryDep):
+async def get_sensor(sensor_id: str, store: StoreDep, table: TableDep):
     record = await _store_call(store.get_sensor, sensor_id)
-    return _info(record, registry.snapshot.sensors.get(sensor_id), store)
+    return _info(record, table.snapshot.sensors.get(sensor_id), store)
 
 
 _SENSOR_MULTIPART = {
@@ -119,8 +119,11 @@ _SENSOR_MULTIPART = {
         "preprocess_overrides": {"type": "string", "description": "JSON object"},
         "notes": {"type": "string"},
         "replace": {"type": "boolean"},
-        "sample_frames": {"type": "array", "items": {"type": "string", "format": "binary"},
-                          "description": "PNG/JPEG frames for a distribution-shift score ('frames' is taken too)"},
+        "sample_frames": {
+            "type": "array",
+            "items": {"type": "string", "format": "binary"},
+            "description": "PNG/JPEG frames for a distribution-shift score ('frames' is taken too)",
+        },
         "reference_frame": {"type": "string", "format": "binary", "description": "the fingertip touching nothing"},
     },
 }
@@ -132,7 +135,9 @@ async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[
         body = await read_json(request, SensorCreate)
         samples = body.sample_frames or []
         if len(samples) > settings.max_sample_frames:
-            raise ApiError(413, f"{len(samples)} sample frames; the limit is {settings.max_sample_frames}", code="too_large")
+            raise ApiError(
+                413, f"{len(samples)} sample frames; the limit is {settings.max_sample_frames}", code="too_large"
+            )
         reference = None
         if body.reference_frame is not None:
             reference = decode_base64_frames([body.reference_frame], settings, where="reference_frame")[0]
@@ -166,7 +171,9 @@ async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[
         if len(references) > 1:
             raise ApiError(422, f"{len(references)} reference_frame parts; send one", code="validation_error")
         if len(frames) > settings.max_sample_frames:
-            raise ApiError(413, f"{len(frames)} sample frames; the limit is {settings.max_sample_frames}", code="too_large")
+            raise ApiError(
+                413, f"{len(frames)} sample frames; the limit is {settings.max_sample_frames}", code="too_large"
+            )
     finally:
         await form.close()
     return body, frames, (references[0] if references else None)
@@ -180,7 +187,7 @@ async def _parse_create(request: Request, settings) -> tuple[SensorCreate, list[
     openapi_extra=json_body_doc(SensorCreate, multipart=_SENSOR_MULTIPART),
 )
 async def register_sensor(
-    request: Request, _: ApiKeyDep, store: StoreDep, registry: RegistryDep, decoder: DecoderDep, settings: SettingsDep
+    request: Request, _: ApiKeyDep, store: StoreDep, table: TableDep, decoder: DecoderDep, settings: SettingsDep
 ):
     """Register a fingertip bound to a model reference. With sample frames, the answer carries a
     distribution-shift score of those frames against the model's training data."""
@@ -220,7 +227,7 @@ async def register_sensor(
     shift = None
     shift_error = None
     reference_text = None
-    predictor = await _predictor(registry, info.name, info.version) if (reference is not None or frames) else None
+    predictor = await _predictor(table, info.name, info.version) if (reference is not None or frames) else None
     if reference is not None:
         # Stored processed, exactly as the model's input is made for this sensor: the contact flag compares the two.
         try:
@@ -236,13 +243,22 @@ async def register_sensor(
             shift_error = f"no distribution-shift score: {e}"
         else:
             shift = ShiftScore(
-                score=float(result["score"]), level=str(result["level"]), details=result.get("details") or {}, frames=len(frames)
+                score=float(result["score"]),
+                level=str(result["level"]),
+                details=result.get("details") or {},
+                frames=len(frames),
             )
     if reference_text is None and existing is not None:
         reference_text = existing.reference_frame
-    record = SensorRecord(id=body.id, model=body.model, preprocess_overrides=overrides, notes=notes,
-                          reference_frame=reference_text, previous_model=previous_model,
-                          **({"created": existing.created} if existing is not None else {}))
+    record = SensorRecord(
+        id=body.id,
+        model=body.model,
+        preprocess_overrides=overrides,
+        notes=notes,
+        reference_frame=reference_text,
+        previous_model=previous_model,
+        **({"created": existing.created} if existing is not None else {}),
+    )
     try:
         # replace=False: created only if no sensor has this id, checked under the store's lock (two registrations
         # of one id cannot both succeed).
@@ -251,15 +267,20 @@ async def register_sensor(
         raise _exists(body.id) from None
     except StoreError as e:
         raise scrubbed(store_error(e), store) from None
-    registry.poke()
+    table.poke()
     out = _info(record, None).model_dump()
     out["wanted_version"] = info.version
-    return SensorCreated(**out, shift=shift, shift_error=shift_error, replaced=existing is not None,
-                         kept=kept if existing is not None else None)
+    return SensorCreated(
+        **out,
+        shift=shift,
+        shift_error=shift_error,
+        replaced=existing is not None,
+        kept=kept if existing is not None else None,
+    )
 
 
 def _exists(sensor_id: str) -> ApiError:
-    return ApiError(409, f"sensor {sensor_id!r} exists; DELETE it first or send \"replace\": true", code="conflict")
+    return ApiError(409, f'sensor {sensor_id!r} exists; DELETE it first or send "replace": true', code="conflict")
 
 
 _SENSOR_FIELDS = {
@@ -283,15 +304,15 @@ def _check_overrides(checkpoint_preprocess: dict, overrides: dict) -> None:
         raise ApiError(422, str(e), code="validation_error") from None
 
 
-async def _predictor(registry: Registry, name: str, version: str):
+async def _predictor(table: ServingTable, name: str, version: str):
     try:
-        return await registry.predictor_for(name, version)
+        return await table.predictor_for(name, version)
     except StoreError as e:
-        raise scrubbed(store_error(e), registry.store) from None
+        raise scrubbed(store_error(e), table.store) from None
 
 
 @router.delete("/v1/sensors/{sensor_id}", status_code=204, responses={**ERRORS, **AUTH_ERRORS})
-async def delete_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, registry: RegistryDep):
+async def delete_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, table: TableDep):
     await _store_call(store.delete_sensor, sensor_id)
-    registry.poke()
+    table.poke()
     return Response(status_code=204)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from service.deps import MetricsDep, RegistryDep, SettingsDep
+from service.deps import MetricsDep, SettingsDep, TableDep
 from service.domain import NotServed, Priority, Reloaded
 from service.errors import stream_answer
 from service.logs import get_logger
@@ -51,14 +51,14 @@ class Lane:
     dropped: int = 0
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task | None = None
-    tokens: float = 0.0  # the frame-rate budget (a token bucket, full when the lane opens), see StreamSession._pace
+    tokens: float = 0.0  # the frame-rate budget (a token bucket, full when the lane opens), see StreamSocket._pace
     refilled: float = 0.0  # monotonic time the bucket was last topped up
 
 
-class StreamSession:
-    def __init__(self, ws: WebSocket, registry, settings, metrics, sensor: str | None):
+class StreamSocket:
+    def __init__(self, ws: WebSocket, table, settings, metrics, sensor: str | None):
         self.ws = ws
-        self.registry = registry
+        self.table = table
         self.settings = settings
         self.metrics = metrics
         self.single = sensor
@@ -103,7 +103,12 @@ class StreamSession:
                     break
                 data = message.get("bytes")
                 if data is None:
-                    await self.emit({"error": "send frames as binary WebSocket messages (see docs/service.md)", "code": "text_message"})
+                    await self.emit(
+                        {
+                            "error": "send frames as binary WebSocket messages (see docs/service.md)",
+                            "code": "text_message",
+                        }
+                    )
                     continue
                 if len(data) > self.settings.ws_max_message_bytes:
                     await self.emit(
@@ -149,7 +154,9 @@ class StreamSession:
                 if lane.task is not None:
                     lane.task.cancel()
             sender.cancel()
-            await asyncio.gather(sender, *(lane.task for lane in self.lanes.values() if lane.task), return_exceptions=True)
+            await asyncio.gather(
+                sender, *(lane.task for lane in self.lanes.values() if lane.task), return_exceptions=True
+            )
             for lane in self.lanes.values():
                 for _, frame, _ in lane.pending:
                     self._release(frame)
@@ -187,13 +194,15 @@ class StreamSession:
         # A hand socket asks the loaded table only: an unknown id costs a dict lookup, never a store read (a sensor
         # registered outside the API is known after the next reload, within TACTILE_RELOAD_POLL_S).
         try:
-            await self.registry.route_for_sensor(sensor, ask_store=self.single is not None)
+            await self.table.route_for_sensor(sensor, ask_store=self.single is not None)
         except NotServed as e:
             if not e.retryable:
                 await self.emit({"sensor": sensor, "error": e.message, "code": e.code})
                 return False
             # Its model is loading: open the lane; its frames get an error answer until the model is ready.
-        lane = Lane(sensor=sensor, capacity=self.settings.ws_pending_frames, tokens=self._burst(), refilled=time.monotonic())
+        lane = Lane(
+            sensor=sensor, capacity=self.settings.ws_pending_frames, tokens=self._burst(), refilled=time.monotonic()
+        )
         lane.task = asyncio.get_running_loop().create_task(self._drain_lane(lane), name=f"lane-{sensor}")
         self.lanes[sensor] = lane
         return True
@@ -226,8 +235,14 @@ class StreamSession:
         if self.budget is not None and not self.budget.try_acquire(len(frame)):
             seq, lane.seq = lane.seq, lane.seq + 1
             self.metrics.answered(ENDPOINT, "WS", 503)
-            await self.emit({"seq": seq, "sensor": lane.sensor, "code": "overloaded",
-                             "error": "the service holds its limit of frame bytes in flight; this frame was not taken"})
+            await self.emit(
+                {
+                    "seq": seq,
+                    "sensor": lane.sensor,
+                    "code": "overloaded",
+                    "error": "the service holds its limit of frame bytes in flight; this frame was not taken",
+                }
+            )
             return
         if len(lane.pending) >= lane.capacity:
             _, old, _ = lane.pending.popleft()  # drop the oldest unprocessed frame, keep the newest
@@ -256,11 +271,11 @@ class StreamSession:
     async def _answer(self, lane: Lane, seq: int, frame: bytes, t0: float) -> dict:
         try:
             try:
-                route = await self.registry.route_for_sensor(lane.sensor, ask_store=self.single is not None)
+                route = await self.table.route_for_sensor(lane.sensor, ask_store=self.single is not None)
                 result = await route.infer([frame], Priority.STREAM)
             except Reloaded:
                 # The version was swapped out under this frame: route it again, to the new one (once).
-                route = await self.registry.route_for_sensor(lane.sensor, ask_store=self.single is not None)
+                route = await self.table.route_for_sensor(lane.sensor, ask_store=self.single is not None)
                 result = await route.infer([frame], Priority.STREAM)
         except asyncio.CancelledError:
             raise
@@ -269,7 +284,12 @@ class StreamSession:
             if answer is None:  # a bug, not the client's fault: report it on this frame and keep streaming
                 log.exception("stream frame failed", extra={"sensor": lane.sensor, "seq": seq})
                 self.metrics.answered(ENDPOINT, "WS", 500)
-                return {"seq": seq, "sensor": lane.sensor, "error": f"internal error: {type(e).__name__}", "code": "internal_error"}
+                return {
+                    "seq": seq,
+                    "sensor": lane.sensor,
+                    "error": f"internal error: {type(e).__name__}",
+                    "code": "internal_error",
+                }
             self.metrics.answered(ENDPOINT, "WS", answer.status)
             return {"seq": seq, "sensor": lane.sensor, "error": answer.message, "code": answer.code}
         latency = time.perf_counter() - t0
@@ -289,7 +309,7 @@ class StreamSession:
 @router.websocket("/v1/stream")
 async def stream(
     websocket: WebSocket,
-    registry: RegistryDep,
+    table: TableDep,
     settings: SettingsDep,
     metrics: MetricsDep,
     sensor: str | None = None,
@@ -297,6 +317,6 @@ async def stream(
     await websocket.accept()
     metrics.ws_connections.inc()
     try:
-        await StreamSession(websocket, registry, settings, metrics, sensor).run()
+        await StreamSocket(websocket, table, settings, metrics, sensor).run()
     finally:
         metrics.ws_connections.dec()

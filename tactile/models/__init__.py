@@ -17,8 +17,9 @@ Builders import heavy libraries (transformers, peft) lazily, so ``import tactile
 from __future__ import annotations
 
 import inspect
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 __all__ = ["register_model", "create_model", "list_models", "model_info", "merge_lora"]
 

@@ -86,7 +86,11 @@ def read_snapshot_config(path: str | Path) -> dict:
         raise PretrainedError(f"pretrained encoder {p}: no config.json; expected {expected}")
     if not ((p / "model.safetensors").is_file() or (p / "model.safetensors.index.json").is_file()):
         pickled = [f.name for f in p.iterdir() if f.suffix in {".bin", ".pt", ".pth", ".ckpt"}]
-        extra = f" (found {', '.join(pickled)}: pickle weights are never loaded; convert them to safetensors)" if pickled else ""
+        extra = (
+            f" (found {', '.join(pickled)}: pickle weights are never loaded; convert them to safetensors)"
+            if pickled
+            else ""
+        )
         raise PretrainedError(f"pretrained encoder {p}: no model.safetensors{extra}; expected {expected}")
     try:
         cfg = json.loads((p / "config.json").read_text())
@@ -170,7 +174,9 @@ def load_pretrained_encoder(path: str | Path, image_size: int) -> tuple[dict[str
     state = {k: v.detach().clone() for k, v in enc.state_dict().items()}
     key = "embeddings.position_embeddings"
     state[key] = resize_position_embeddings(state[key], image_size // patch)
-    settings = {ours: cfg.get(theirs, getattr(enc.config, theirs)) for theirs, ours in {**_SHAPE_KEYS, **_ADOPTED_KEYS}.items()}
+    settings = {
+        ours: cfg.get(theirs, getattr(enc.config, theirs)) for theirs, ours in {**_SHAPE_KEYS, **_ADOPTED_KEYS}.items()
+    }
     settings["snapshot_image_size"] = int(enc.config.image_size)
     settings["model_type"] = cfg.get("model_type")
     norm = _snapshot_norm(p, int(settings["num_channels"]))
@@ -250,8 +256,13 @@ class TacViT(nn.Module):
         self.pretrained_from: str | None = None
         if pretrained is not None:
             snap = snapshot_settings(pretrained)
-            ours = {"hidden_size": hidden_size, "num_layers": num_layers, "num_heads": num_heads,
-                    "intermediate_size": intermediate_size or 4 * hidden_size, "patch_size": patch_size}
+            ours = {
+                "hidden_size": hidden_size,
+                "num_layers": num_layers,
+                "num_heads": num_heads,
+                "intermediate_size": intermediate_size or 4 * hidden_size,
+                "patch_size": patch_size,
+            }
             wrong = {k: (ours[k], snap[k]) for k in _SHAPE_KEYS.values() if int(ours[k]) != int(snap[k])}
             if wrong:
                 detail = ", ".join(f"{k} {a} here vs {b} in the snapshot" for k, (a, b) in wrong.items())
@@ -261,7 +272,11 @@ class TacViT(nn.Module):
                 )
             state, snap = load_pretrained_encoder(pretrained, image_size)
             num_channels = int(snap["num_channels"])
-            qkv_bias, layer_norm_eps, hidden_act = bool(snap["qkv_bias"]), float(snap["layer_norm_eps"]), snap["hidden_act"]
+            qkv_bias, layer_norm_eps, hidden_act = (
+                bool(snap["qkv_bias"]),
+                float(snap["layer_norm_eps"]),
+                snap["hidden_act"],
+            )
             if "pixel_mean" in snap:
                 pixel_mean, pixel_std = snap["pixel_mean"], snap["pixel_std"]
             self.pretrained_from = str(Path(pretrained).resolve())
@@ -270,7 +285,9 @@ class TacViT(nn.Module):
         if stem == "conv" and (patch_size & (patch_size - 1) or patch_size < 2):
             raise ValueError(f"a convolutional stem needs a power-of-two patch size, got {patch_size}")
         if stem == "conv" and pretrained is not None:
-            raise PretrainedError("a convolutional stem cannot take a pretrained ViT's patch embedding; use stem 'patch'")
+            raise PretrainedError(
+                "a convolutional stem cannot take a pretrained ViT's patch embedding; use stem 'patch'"
+            )
         if pooling not in ("cls", "mean", "flatten"):
             raise ValueError(f"pooling must be 'cls', 'mean' or 'flatten', got {pooling!r}")
         if flatten_dim < 1:
@@ -289,21 +306,45 @@ class TacViT(nn.Module):
 
         self.num_targets = int(num_targets)
         self.config = {
-            "num_targets": int(num_targets), "image_size": int(image_size), "patch_size": int(patch_size),
-            "hidden_size": int(hidden_size), "num_layers": int(num_layers), "num_heads": int(num_heads),
-            "intermediate_size": intermediate_size, "num_channels": int(num_channels), "qkv_bias": bool(qkv_bias),
-            "layer_norm_eps": float(layer_norm_eps), "hidden_act": str(hidden_act), "dropout": float(dropout),
-            "attention_dropout": float(attention_dropout), "pixel_mean": mean, "pixel_std": std,
-            "lora_r": int(lora_r), "lora_alpha": int(lora_alpha), "lora_dropout": float(lora_dropout),
-            "lora_targets": list(lora_targets), "lora_merged": bool(lora_merged),
-            "head_hidden": [int(h) for h in head_hidden], "head_dropout": float(head_dropout),
-            "pooling": str(pooling), "flatten_dim": int(flatten_dim), "stem": str(stem),
+            "num_targets": int(num_targets),
+            "image_size": int(image_size),
+            "patch_size": int(patch_size),
+            "hidden_size": int(hidden_size),
+            "num_layers": int(num_layers),
+            "num_heads": int(num_heads),
+            "intermediate_size": intermediate_size,
+            "num_channels": int(num_channels),
+            "qkv_bias": bool(qkv_bias),
+            "layer_norm_eps": float(layer_norm_eps),
+            "hidden_act": str(hidden_act),
+            "dropout": float(dropout),
+            "attention_dropout": float(attention_dropout),
+            "pixel_mean": mean,
+            "pixel_std": std,
+            "lora_r": int(lora_r),
+            "lora_alpha": int(lora_alpha),
+            "lora_dropout": float(lora_dropout),
+            "lora_targets": list(lora_targets),
+            "lora_merged": bool(lora_merged),
+            "head_hidden": [int(h) for h in head_hidden],
+            "head_dropout": float(head_dropout),
+            "pooling": str(pooling),
+            "flatten_dim": int(flatten_dim),
+            "stem": str(stem),
         }
         vit_cfg = ViTConfig(
-            hidden_size=hidden_size, num_hidden_layers=num_layers, num_attention_heads=num_heads,
-            intermediate_size=intermediate_size, image_size=image_size, patch_size=patch_size,
-            num_channels=num_channels, qkv_bias=qkv_bias, layer_norm_eps=layer_norm_eps, hidden_act=hidden_act,
-            hidden_dropout_prob=dropout, attention_probs_dropout_prob=attention_dropout,
+            hidden_size=hidden_size,
+            num_hidden_layers=num_layers,
+            num_attention_heads=num_heads,
+            intermediate_size=intermediate_size,
+            image_size=image_size,
+            patch_size=patch_size,
+            num_channels=num_channels,
+            qkv_bias=qkv_bias,
+            layer_norm_eps=layer_norm_eps,
+            hidden_act=hidden_act,
+            hidden_dropout_prob=dropout,
+            attention_probs_dropout_prob=attention_dropout,
         )
         encoder = ViTModel(vit_cfg, add_pooling_layer=False)
         if stem == "conv":
@@ -314,7 +355,9 @@ class TacViT(nn.Module):
         if self.has_lora:
             from peft import LoraConfig, LoraModel
 
-            lora = LoraConfig(r=lora_r, lora_alpha=lora_alpha, lora_dropout=lora_dropout, target_modules=list(lora_targets))
+            lora = LoraConfig(
+                r=lora_r, lora_alpha=lora_alpha, lora_dropout=lora_dropout, target_modules=list(lora_targets)
+            )
             self.encoder = LoraModel(encoder, lora, "default")
         # peft freezes the base weights; which parameters train is the trainer's unfreezing schedule.
         for p in self.parameters():
@@ -397,8 +440,11 @@ class TacViT(nn.Module):
                 if "lora_" in n or n.startswith(("head.", "head_proj.")):
                     continue
                 lm = _LAYER_RE.search(n)
-                if (lm and int(lm.group(1)) >= first) or n.endswith(("encoder.layernorm.weight", "encoder.layernorm.bias")) \
-                        or ".model.layernorm." in n:
+                if (
+                    (lm and int(lm.group(1)) >= first)
+                    or n.endswith(("encoder.layernorm.weight", "encoder.layernorm.bias"))
+                    or ".model.layernorm." in n
+                ):
                     out.append(n)
             return out
         raise ValueError(f"unknown unfreezing group {group!r}; TacViT has head, lora, blocksK (e.g. blocks4), all")
@@ -422,8 +468,16 @@ _PRESETS = {
         128,
     ),
     "tacvit_test": (
-        dict(image_size=32, hidden_size=32, num_layers=2, num_heads=2, intermediate_size=64, lora_r=4, lora_alpha=8,
-             head_hidden=[32, 16, 16]),
+        dict(
+            image_size=32,
+            hidden_size=32,
+            num_layers=2,
+            num_heads=2,
+            intermediate_size=64,
+            lora_r=4,
+            lora_alpha=8,
+            head_hidden=[32, 16, 16],
+        ),
         "tiny TacViT for tests: hidden 32, 2 layers, 2 heads, 32 px",
         32,
     ),

@@ -5,6 +5,7 @@
 (what ``tactile-sim generate`` runs). The model and its constants are described in docs/sim.md.
 """
 
+from tactile.sim.hand import calibrate_pin_radius, hand_fingertips, random_fingertip
 from tactile.sim.model import (
     FORCE_COLUMNS,
     POSE_COLUMNS,
@@ -16,10 +17,21 @@ from tactile.sim.model import (
     force_bounds,
     sample_poses,
 )
-from tactile.sim.hand import calibrate_pin_radius, hand_fingertips, random_fingertip
 from tactile.sim.render import pin_ellipses, render_frames
 
 __all__ = [
-    "FORCE_COLUMNS", "POSE_COLUMNS", "Fingertip", "SimError", "contact_forces", "contact_mechanics", "deform_pins",
-    "calibrate_pin_radius", "force_bounds", "hand_fingertips", "random_fingertip", "sample_poses", "pin_ellipses", "render_frames",
+    "FORCE_COLUMNS",
+    "POSE_COLUMNS",
+    "Fingertip",
+    "SimError",
+    "contact_forces",
+    "contact_mechanics",
+    "deform_pins",
+    "calibrate_pin_radius",
+    "force_bounds",
+    "hand_fingertips",
+    "random_fingertip",
+    "sample_poses",
+    "pin_ellipses",
+    "render_frames",
 ]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 
-
 def _process_start() -> float:
     """perf_counter() value at which this process started (interpreter start-up included), on Linux."""
     try:
@@ -40,9 +39,16 @@ def generate(
     sensors: int = typer.Option(5, "--sensors", min=1, help="Number of fingertips (sim_tip_0 ...)."),
     per_sensor: int = typer.Option(400, "--per-sensor", min=1, help="Labelled frames per fingertip."),
     seed: int = typer.Option(0, "--seed", help="Same seed, same bytes."),
-    spread: float = typer.Option(1.0, "--spread", min=0.0, max=3.0,
-                                 help="Variation between fingertips: 1 = like real TacTips, more for pretraining."),
-    workers: int = typer.Option(0, "--workers", min=0, help="Worker processes (0 = one per CPU). Output does not depend on it."),
+    spread: float = typer.Option(
+        1.0,
+        "--spread",
+        min=0.0,
+        max=3.0,
+        help="Variation between fingertips: 1 = like real TacTips, more for pretraining.",
+    ),
+    workers: int = typer.Option(
+        0, "--workers", min=0, help="Worker processes (0 = one per CPU). Output does not depend on it."
+    ),
     prefix: str = typer.Option("sim_tip", "--prefix", help="Sensor id prefix."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace fingertip folders that already exist."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -52,8 +58,17 @@ def generate(
     from tactile.sim.model import SimError
 
     try:
-        result = run(out, sensors, per_sensor, seed, spread=spread, workers=workers or None,
-                     overwrite=overwrite, progress=progress, prefix=prefix)
+        result = run(
+            out,
+            sensors,
+            per_sensor,
+            seed,
+            spread=spread,
+            workers=workers or None,
+            overwrite=overwrite,
+            progress=progress,
+            prefix=prefix,
+        )
     except SimError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -44,8 +44,22 @@ from tactile.sim.model import (
 # Frames per render task; part of the seeding, so it is a constant, not a tuning knob.
 CHUNK = 50
 CSV_COLUMNS = (
-    "sensor_image", "pose_x", "pose_y", "pose_z", "pose_Rx", "pose_Ry", "pose_Rz",
-    "shear_x", "shear_y", "shear_z", "shear_Rx", "shear_Ry", "shear_Rz", "force_x", "force_y", "force_z",
+    "sensor_image",
+    "pose_x",
+    "pose_y",
+    "pose_z",
+    "pose_Rx",
+    "pose_Ry",
+    "pose_Rz",
+    "shear_x",
+    "shear_y",
+    "shear_z",
+    "shear_Rx",
+    "shear_Ry",
+    "shear_Rz",
+    "force_x",
+    "force_y",
+    "force_z",
 )
 # Virtual raw camera the processed crop is cut from (the real sets come from 640x480 webcams).
 RAW_CAMERA = (640, 480)
@@ -118,23 +132,46 @@ def _write_labels(path: Path, poses: np.ndarray, forces: np.ndarray) -> None:
     w.writerow(CSV_COLUMNS)
     for k, (p, f) in enumerate(zip(poses.tolist(), forces.tolist())):
         z, rx, ry, sx, sy, rz = p
-        w.writerow([f"image_{k + 1}.png", "0", "0", _fmt(z), _fmt(rx), _fmt(ry), "0",
-                    _fmt(sx), _fmt(sy), "0", "0", "0", _fmt(rz), _fmt(f[0]), _fmt(f[1]), _fmt(f[2])])
+        w.writerow(
+            [
+                f"image_{k + 1}.png",
+                "0",
+                "0",
+                _fmt(z),
+                _fmt(rx),
+                _fmt(ry),
+                "0",
+                _fmt(sx),
+                _fmt(sy),
+                "0",
+                "0",
+                "0",
+                _fmt(rz),
+                _fmt(f[0]),
+                _fmt(f[1]),
+                _fmt(f[2]),
+            ]
+        )
     path.write_text(buf.getvalue())
 
 
 def _write_sidecars(folder: Path, tip: Fingertip, generator: dict) -> None:
     f_lo, f_hi = force_bounds(tip)
     collect = {
-        "pose_llims": list(POSE_LLIMS), "pose_ulims": list(POSE_ULIMS),
-        "shear_llims": list(SHEAR_LLIMS), "shear_ulims": list(SHEAR_ULIMS),
-        "force_llims": f_lo, "force_ulims": f_hi,
-        "sample_disk": True, "sort": False,
+        "pose_llims": list(POSE_LLIMS),
+        "pose_ulims": list(POSE_ULIMS),
+        "shear_llims": list(SHEAR_LLIMS),
+        "shear_ulims": list(SHEAR_ULIMS),
+        "force_llims": f_lo,
+        "force_ulims": f_hi,
+        "sample_disk": True,
+        "sort": False,
     }
     x0 = (RAW_CAMERA[0] - tip.frame_width) // 2
     y0 = (RAW_CAMERA[1] - tip.frame_height) // 2
     processed = {
-        "type": "sim", "gray": True,
+        "type": "sim",
+        "gray": True,
         "bbox": [x0, y0, x0 + tip.frame_width, y0 + tip.frame_height],
         "thresh": list(tip.thresh),
         "circle_mask_radius": round(tip.circle_mask_radius, 3),
@@ -143,12 +180,17 @@ def _write_sidecars(folder: Path, tip: Fingertip, generator: dict) -> None:
     sensor["derived"] = {
         "n_pins_lattice": tip.n_pins,
         "n_pins_rendered": int(len(pin_lattice(tip)["u"])),
-        "force_llims": f_lo, "force_ulims": f_hi,
+        "force_llims": f_lo,
+        "force_ulims": f_hi,
         "force_label_noise_n": FORCE_NOISE_N,
         "frames_are": "processed: adaptive threshold + circle mask already applied (0/255 only)",
     }
     sensor["generator"] = generator
-    for name, obj in (("collect_params.json", collect), ("processed_image_params.json", processed), ("sensor.json", sensor)):
+    for name, obj in (
+        ("collect_params.json", collect),
+        ("processed_image_params.json", processed),
+        ("sensor.json", sensor),
+    ):
         (folder / name).write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
@@ -219,10 +261,18 @@ def generate(
     def finish(i: int) -> None:
         tip, part = tips[i], partials[i]
         _write_labels(part / "targets_images.csv", *labels[i])
-        _write_sidecars(part, tip, {
-            "tool": "tactile-sim", "model_version": SIM_MODEL_VERSION, "seed": seed, "index": i,
-            "per_sensor": per_sensor, "spread": spread,
-        })
+        _write_sidecars(
+            part,
+            tip,
+            {
+                "tool": "tactile-sim",
+                "model_version": SIM_MODEL_VERSION,
+                "seed": seed,
+                "index": i,
+                "per_sensor": per_sensor,
+                "spread": spread,
+            },
+        )
         if finals[i].exists():
             shutil.rmtree(finals[i])
         part.rename(finals[i])
@@ -238,7 +288,9 @@ def generate(
                     finish(i)
         else:
             with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(), initializer=_worker_init) as pool:
-                pending = {pool.submit(_render_chunk, tips[i], poses, s, d, first): i for i, poses, s, d, first in plans}
+                pending = {
+                    pool.submit(_render_chunk, tips[i], poses, s, d, first): i for i, poses, s, d, first in plans
+                }
                 while pending:
                     done, _ = wait(pending, return_when=FIRST_COMPLETED)
                     for fut in done:

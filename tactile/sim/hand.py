@@ -19,7 +19,9 @@ from tactile.sim.model import Fingertip, SimError
 # 42 (franka_tactip_1) and 46 (cr_tactip).
 PIN_AREA_RANGE = (41.0, 45.5)
 # Contact states the calibration renders (pose rows): light to deep, straight and tilted.
-_CALIBRATION_POSES = np.array([[0.8, 0, 0, 0, 0, 0], [2.2, 10, -8, 2, 0, 0], [3.6, -12, 12, 0, -2, 2], [5.0, 15, 5, 0, 3, -3]])
+_CALIBRATION_POSES = np.array(
+    [[0.8, 0, 0, 0, 0, 0], [2.2, 10, -8, 2, 0, 0], [3.6, -12, 12, 0, -2, 2], [5.0, 15, 5, 0, 3, -3]]
+)
 
 
 def _spread(rng: np.random.Generator, centre: float, half: float, spread: float) -> float:
@@ -146,5 +148,3 @@ def hand_fingertips(n_sensors: int, seed: int, spread: float = 1.0, prefix: str 
         random_fingertip(np.random.default_rng([seed, i, 0]), f"{prefix}_{i}", seed=seed, spread=spread)
         for i in range(n_sensors)
     ]
-
-

@@ -122,7 +122,7 @@ class Fingertip(BaseModel):
         return v
 
     @model_validator(mode="after")
-    def _consistent(self) -> "Fingertip":
+    def _consistent(self) -> Fingertip:
         if self.pin_depth_mm >= self.skin_radius_mm * 0.5:
             raise ValueError("pin_depth_mm must be well inside the skin radius")
         n = self.n_pins
@@ -139,7 +139,7 @@ class Fingertip(BaseModel):
         return json.dumps(self.model_dump(mode="json"), indent=2, sort_keys=True) + "\n"
 
     @classmethod
-    def from_json(cls, path: str | Path) -> "Fingertip":
+    def from_json(cls, path: str | Path) -> Fingertip:
         try:
             raw = json.loads(Path(path).read_text())
             if not isinstance(raw, dict):
@@ -266,8 +266,14 @@ def contact_mechanics(tip: Fingertip, poses: np.ndarray) -> dict[str, np.ndarray
     with np.errstate(divide="ignore", invalid="ignore"):
         twist_stick = np.where(k_r > 0, torque / k_r, 0.0)
     return {
-        "delta": delta, "a": a, "fz": fz, "q": q, "direction": direction, "stick": stick,
-        "torque": torque, "twist_stick": twist_stick,
+        "delta": delta,
+        "a": a,
+        "fz": fz,
+        "q": q,
+        "direction": direction,
+        "stick": stick,
+        "torque": torque,
+        "twist_stick": twist_stick,
     }
 
 

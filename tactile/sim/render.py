@@ -94,11 +94,15 @@ def _assets(tip: Fingertip) -> dict:
     half = mid - moat_in
     valley = np.where(r_px < mid, np.minimum(1.0, 0.3 + 0.7 * ((r_px - mid) / half) ** 2), 0.3)
     interior = tip.background_level * illum * valley
-    around = np.clip(0.8 + sum(rng.uniform(0.05, 0.2) * np.cos(k * ang + rng.uniform(0, 2 * np.pi)) for k in range(1, 4)), 0.3, None)
+    around = np.clip(
+        0.8 + sum(rng.uniform(0.05, 0.2) * np.cos(k * ang + rng.uniform(0, 2 * np.pi)) for k in range(1, 4)), 0.3, None
+    )
     ring = around / (1.0 + np.exp(np.clip(-(r_px - edge) / 1.5, -50, 50)))
     for g_ang, g_width, g_level in tip.rim_glints:
         d = np.degrees(np.angle(np.exp(1j * (ang - math.radians(g_ang)))))
-        ring = ring + (g_level / max(tip.rim_level, 1.0)) * np.exp(-((d / g_width) ** 2) - (((r_px - edge + 6.0) / 5.0) ** 2))
+        ring = ring + (g_level / max(tip.rim_level, 1.0)) * np.exp(
+            -((d / g_width) ** 2) - (((r_px - edge + 6.0) / 5.0) ** 2)
+        )
     blotch = cv2.resize(rng.uniform(0.2, 1.8, (h // 6 + 1, w // 6 + 1)).astype(np.float32), (w, h))
     rim = tip.rim_level * ring * blotch
     background = np.clip(interior + rim, 0, 255).astype(np.uint8)
@@ -108,10 +112,25 @@ def _assets(tip: Fingertip) -> dict:
     noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
     noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
     mask = np.zeros((h, w), np.uint8)
-    cv2.circle(mask, (int(round((w - 1) * 8)), int(round((h - 1) * 8))), int(round(tip.circle_mask_radius * 16)), 255, -1, cv2.LINE_8, 4)
+    cv2.circle(
+        mask,
+        (int(round((w - 1) * 8)), int(round((h - 1) * 8))),
+        int(round(tip.circle_mask_radius * 16)),
+        255,
+        -1,
+        cv2.LINE_8,
+        4,
+    )
     return {
-        "camera": cam, "background": background, "illum": illum.astype(np.float32), "noise_pos": noise_pos, "noise_neg": noise_neg, "mask": mask,
-        "lattice": lat, "r_outer": r_outer, "spacing_px": spacing_px,
+        "camera": cam,
+        "background": background,
+        "illum": illum.astype(np.float32),
+        "noise_pos": noise_pos,
+        "noise_neg": noise_neg,
+        "mask": mask,
+        "lattice": lat,
+        "r_outer": r_outer,
+        "spacing_px": spacing_px,
     }
 
 
@@ -207,8 +226,10 @@ def render_frames(
     # Only pins whose ellipse can touch the frame are drawn.
     reach = ell["axes"][..., 0] + 2
     visible = (
-        (ell["centre"][..., 0] > -reach) & (ell["centre"][..., 0] < w + reach)
-        & (ell["centre"][..., 1] > -reach) & (ell["centre"][..., 1] < h + reach)
+        (ell["centre"][..., 0] > -reach)
+        & (ell["centre"][..., 0] < w + reach)
+        & (ell["centre"][..., 1] > -reach)
+        & (ell["centre"][..., 1] < h + reach)
     )
 
     out = np.empty((b, h, w), np.uint8)
@@ -225,7 +246,9 @@ def render_frames(
         if tip.blur_px > 0:
             canvas = gaussian_blur(canvas, tip.blur_px)
         ox, oy = offsets[i]
-        grey = cv2.subtract(cv2.add(canvas, noise_pos[bank[i], oy : oy + h, ox : ox + w]), noise_neg[bank[i], oy : oy + h, ox : ox + w])
+        grey = cv2.subtract(
+            cv2.add(canvas, noise_pos[bank[i], oy : oy + h, ox : ox + w]), noise_neg[bank[i], oy : oy + h, ox : ox + w]
+        )
         if raw:
             out[i] = grey
             continue

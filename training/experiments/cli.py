@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
 from training.experiments.profiles import PROFILES, get_profile
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="The paper's protocols (Tr1-Te1, Tr5-Te1, Tr4-TeU, real cross-sensor) with tables, figures and a report.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="The paper's protocols (Tr1-Te1, Tr5-Te1, Tr4-TeU, real cross-sensor) with tables, figures and a report.",
+)
 
 _PROFILE_HELP = "; ".join(f"{p.name}: {p.description}" for p in PROFILES.values())
 
@@ -26,26 +28,53 @@ def _profile(name: str):
 def run(
     profile: str = typer.Option("smoke", "--profile", help=_PROFILE_HELP),
     out: Path = typer.Option(..., "--out", help="study folder (data, runs, tables, figures, report.md)"),
-    force: bool = typer.Option(False, "--force", help="re-run finished runs (and the pretraining) instead of skipping them"),
-    only: Optional[str] = typer.Option(None, "--only", help="run ids matching these comma-separated patterns, e.g. 'sim/Tr4-TeU/*'"),
-    real_data: Optional[Path] = typer.Option(None, "--real-data", help="folder with the real sensor folders "
-                                             "(default $TACTILE_REAL_DATA or ../shared/data/tactip_real)"),
-    pretrained: Optional[Path] = typer.Option(None, "--pretrained", help="local ImageNet ViT snapshot (paper profile)"),
-    publish_best: Optional[str] = typer.Option(None, "--publish-best", help="publish each family's best run as NAME-<family>"),
+    force: bool = typer.Option(
+        False, "--force", help="re-run finished runs (and the pretraining) instead of skipping them"
+    ),
+    only: str | None = typer.Option(
+        None, "--only", help="run ids matching these comma-separated patterns, e.g. 'sim/Tr4-TeU/*'"
+    ),
+    real_data: Path | None = typer.Option(
+        None,
+        "--real-data",
+        help="folder with the real sensor folders (default $TACTILE_REAL_DATA or ../shared/data/tactip_real)",
+    ),
+    pretrained: Path | None = typer.Option(None, "--pretrained", help="local ImageNet ViT snapshot (paper profile)"),
+    publish_best: str | None = typer.Option(
+        None, "--publish-best", help="publish each family's best run as NAME-<family>"
+    ),
     publish_from: str = typer.Option("sim/Tr5-Te1/*", "--publish-from", help="which runs --publish-best chooses among"),
-    store: Optional[Path] = typer.Option(None, "--store", help="model store folder for --publish-best", envvar="TACTILE_STORE"),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: all cores). On a "
-                                          "shared machine 1 is much faster: OpenMP threads spin-wait at barriers when "
-                                          "other jobs hold the cores"),
+    store: Path | None = typer.Option(
+        None, "--store", help="model store folder for --publish-best", envvar="TACTILE_STORE"
+    ),
+    threads: int | None = typer.Option(
+        None,
+        "--threads",
+        min=1,
+        help="torch CPU threads (default: all cores). On a "
+        "shared machine 1 is much faster: OpenMP threads spin-wait at barriers when "
+        "other jobs hold the cores",
+    ),
 ) -> None:
     """Run (or resume) a study and write its tables, figures and report."""
     from training.experiments.runner import StudyError, StudyOptions, default_real_root, run_study
 
     prof = _profile(profile)
     if pretrained is not None and not pretrained.is_dir():
-        raise typer.BadParameter(f"{pretrained}: not a folder (expected a local ViT snapshot)", param_hint="--pretrained")
-    opts = StudyOptions(out=out, force=force, only=only, real_root=real_data or default_real_root(), pretrained=pretrained,
-                        publish_best=publish_best, publish_from=publish_from, store=store, threads=threads)
+        raise typer.BadParameter(
+            f"{pretrained}: not a folder (expected a local ViT snapshot)", param_hint="--pretrained"
+        )
+    opts = StudyOptions(
+        out=out,
+        force=force,
+        only=only,
+        real_root=real_data or default_real_root(),
+        pretrained=pretrained,
+        publish_best=publish_best,
+        publish_from=publish_from,
+        store=store,
+        threads=threads,
+    )
     try:
         run_study(prof, opts)
     except StudyError as e:
@@ -57,7 +86,7 @@ def run(
 def report(
     profile: str = typer.Option("smoke", "--profile"),
     out: Path = typer.Option(..., "--out", help="an existing study folder"),
-    real_data: Optional[Path] = typer.Option(None, "--real-data"),
+    real_data: Path | None = typer.Option(None, "--real-data"),
 ) -> None:
     """Rebuild tables, figures and report.md from the finished runs, training nothing."""
     from training.experiments.protocols import plan_units, read_metrics
@@ -79,7 +108,7 @@ def report(
     _console().print(f"wrote {out / 'report.md'}")
 
 
-def _last_run_info(out: Path) -> Optional[dict]:
+def _last_run_info(out: Path) -> dict | None:
     import json
 
     try:
@@ -106,7 +135,7 @@ def newsensor(ctx: typer.Context) -> None:
 @app.command("list")
 def list_runs(
     profile: str = typer.Option("smoke", "--profile"),
-    out: Optional[Path] = typer.Option(None, "--out", help="a study folder, to mark finished runs"),
+    out: Path | None = typer.Option(None, "--out", help="a study folder, to mark finished runs"),
     sim_sensors: int = typer.Option(None, help="override the number of simulated fingertips"),
 ) -> None:
     """List a profile's planned runs (and which are finished in --out)."""
@@ -122,8 +151,12 @@ def list_runs(
     for c in ("run id", "trains on", "evaluations", "done"):
         t.add_column(c)
     for u in units:
-        t.add_row(u.id, ", ".join(u.train_sensors), ", ".join(f"{e.protocol}:{e.test_sensor}" for e in u.evaluations),
-                  "yes" if out and u.done(out) else "")
+        t.add_row(
+            u.id,
+            ", ".join(u.train_sensors),
+            ", ".join(f"{e.protocol}:{e.test_sensor}" for e in u.evaluations),
+            "yes" if out and u.done(out) else "",
+        )
     _console().print(t)
 
 

@@ -65,8 +65,10 @@ def main(argv=None) -> int:
         folder = read_sensor_folder(args.data, targets=spec.names, size=meta.preprocess.size)
         t0 = time.monotonic()
         images = load_processed_frames(folder, folder.preprocess.with_overrides(size=meta.preprocess.size))
-        print(f"{parent}: {meta.arch}, {len(images)} frames of {folder.sensor_id} read in {time.monotonic() - t0:.0f} s",
-              flush=True)
+        print(
+            f"{parent}: {meta.arch}, {len(images)} frames of {folder.sensor_id} read in {time.monotonic() - t0:.0f} s",
+            flush=True,
+        )
         values = folder.values
         labelled = tuple(t for t in spec.names if t in folder.present)
         lo, hi = spec.bounds()
@@ -79,7 +81,9 @@ def main(argv=None) -> int:
             pool = [i for i in perm[: n_max * 2] if in_range[i]][:n_max]
             test = np.setdiff1d(np.arange(len(images)), perm[: n_max * 2])
             if args.test:  # a random subset: the folder's row order is not random (it follows the collection)
-                test = np.sort(np.random.default_rng(2000 + seed).choice(test, min(args.test, len(test)), replace=False))
+                test = np.sort(
+                    np.random.default_rng(2000 + seed).choice(test, min(args.test, len(test)), replace=False)
+                )
             base_pred = Predictor(parent_model, meta).predict_processed(images[test])
             for n in args.frames:
                 t1 = time.monotonic()
@@ -89,11 +93,20 @@ def main(argv=None) -> int:
                     idx = np.array(pool[:n])
                     cal = CalibrationSet([str(i) for i in idx], values[idx], labelled, images[idx])
                     try:
-                        res = calibrate(lambda: load_model(weights, meta), meta, parent_model, cal,
-                                        CalibrationOptions(seed=seed))
+                        res = calibrate(
+                            lambda: load_model(weights, meta), meta, parent_model, cal, CalibrationOptions(seed=seed)
+                        )
                     except TimeoutError as e:
-                        rows.append({"parent": str(parent), "arch": meta.arch, "seed": seed, "frames": n,
-                                     "method": f"failed: {e}", "seconds": round(time.monotonic() - t1, 1)})
+                        rows.append(
+                            {
+                                "parent": str(parent),
+                                "arch": meta.arch,
+                                "seed": seed,
+                                "frames": n,
+                                "method": f"failed: {e}",
+                                "seconds": round(time.monotonic() - t1, 1),
+                            }
+                        )
                         print(json.dumps(rows[-1]), flush=True)
                         continue
                     from tactile.calibration import adapt_model, merge_adapter
@@ -102,9 +115,17 @@ def main(argv=None) -> int:
                     pred = Predictor(adapted, meta).predict_processed(images[test])
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
                 score, per = norm_score(pred, values[test], spec, labelled)
-                row = {"parent": str(parent), "arch": meta.arch, "seed": seed, "frames": n, "test_frames": len(test),
-                       "score": round(score, 5), **{t: round(v, 4) for t, v in per.items()},
-                       "method": method, "seconds": round(time.monotonic() - t1, 1)}
+                row = {
+                    "parent": str(parent),
+                    "arch": meta.arch,
+                    "seed": seed,
+                    "frames": n,
+                    "test_frames": len(test),
+                    "score": round(score, 5),
+                    **{t: round(v, 4) for t, v in per.items()},
+                    "method": method,
+                    "seconds": round(time.monotonic() - t1, 1),
+                }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     (out / "calibration_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
@@ -115,15 +136,23 @@ def main(argv=None) -> int:
 
 
 def _table(rows, path: Path, targets) -> None:
-    lines = ["| parent | frames | seeds | " + " | ".join(f"{t} MAE (mean ± sd over seeds)" for t in targets)
-             + " | s per calibration |", "|" + "---|" * (len(targets) + 4)]
+    lines = [
+        "| parent | frames | seeds | "
+        + " | ".join(f"{t} MAE (mean ± sd over seeds)" for t in targets)
+        + " | s per calibration |",
+        "|" + "---|" * (len(targets) + 4),
+    ]
     keys = sorted({(r["arch"], r["parent"], r["frames"]) for r in rows}, key=lambda k: (k[1], k[2]))
     for arch, parent, n in keys:
         rs = [r for r in rows if r["parent"] == parent and r["frames"] == n and "score" in r]
         if not rs:
             continue
         cells = [f"{np.mean([r[t] for r in rs]):.3f} ± {np.std([r[t] for r in rs]):.3f}" for t in targets]
-        lines.append(f"| {arch} ({Path(parent).name}) | {n} | {len(rs)} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in rs]):.0f} |")
+        lines.append(
+            f"| {arch} ({Path(parent).name}) | {n} | {len(rs)} | "
+            + " | ".join(cells)
+            + f" | {np.mean([r['seconds'] for r in rs]):.0f} |"
+        )
     path.write_text("\n".join(lines) + "\n")
 
 

@@ -9,8 +9,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -49,8 +49,10 @@ def collect_frames(out: Path, units: Sequence[RunUnit], protocol: str) -> dict:
             if key not in z:
                 continue
             data.setdefault(u.family, {})[e.test_sensor] = {
-                "pred": z[f"{e.test_sensor}__pred"], "true": z[f"{e.test_sensor}__true"],
-                "abs_error": z[f"{e.test_sensor}__abs_error"], "targets": meta["targets"],
+                "pred": z[f"{e.test_sensor}__pred"],
+                "true": z[f"{e.test_sensor}__true"],
+                "abs_error": z[f"{e.test_sensor}__abs_error"],
+                "targets": meta["targets"],
             }
     return {"frames": data, "targets": names}
 
@@ -82,8 +84,15 @@ def strip_plot(profile: Profile, frames: dict, protocol: str, path: Path, seed: 
                 if not len(e):
                     continue
                 x0 = i - 0.4 + width * (k + 0.5)
-                ax.scatter(x0 + rng.uniform(-width * 0.35, width * 0.35, len(e)), e, s=3, alpha=0.35,
-                           color=_COLOURS[k % len(_COLOURS)], label=labels[f] if i == 0 else None, linewidths=0)
+                ax.scatter(
+                    x0 + rng.uniform(-width * 0.35, width * 0.35, len(e)),
+                    e,
+                    s=3,
+                    alpha=0.35,
+                    color=_COLOURS[k % len(_COLOURS)],
+                    label=labels[f] if i == 0 else None,
+                    linewidths=0,
+                )
                 ax.hlines(np.median(e), x0 - width * 0.45, x0 + width * 0.45, color="k", lw=1.5)
         ax.set_xticks(range(len(sensors)))
         ax.set_xticklabels(sensors, rotation=30, ha="right", fontsize=7)
@@ -93,7 +102,9 @@ def strip_plot(profile: Profile, frames: dict, protocol: str, path: Path, seed: 
     for j in range(len(targets), nrow * ncol):
         axes[j // ncol][j % ncol].axis("off")
     handles, lbls = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, lbls, loc="upper center", bbox_to_anchor=(0.5, 0.965), ncol=len(fams), markerscale=4, frameon=False)
+    fig.legend(
+        handles, lbls, loc="upper center", bbox_to_anchor=(0.5, 0.965), ncol=len(fams), markerscale=4, frameon=False
+    )
     fig.suptitle(f"{protocol}: per-frame absolute error (bar: median)", y=0.995, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     fig.savefig(path, dpi=getattr(profile, "plot_dpi", 110))
@@ -112,7 +123,9 @@ def _robust_floor(data: dict, fams: list[str], tg: str) -> float:
     return float(np.percentile(v, 10)) if len(v) else 1.0
 
 
-def scatter_plot(profile: Profile, frames: dict, protocol: str, path: Path, max_points: int, seed: int = 0) -> Path | None:
+def scatter_plot(
+    profile: Profile, frames: dict, protocol: str, path: Path, max_points: int, seed: int = 0
+) -> Path | None:
     data, targets = frames["frames"], frames["targets"]
     if not data:
         return None
@@ -165,8 +178,14 @@ def write_plots(profile: Profile, units: Sequence[RunUnit], out: Path, protocols
         frames = collect_frames(out, units, proto)
         for p in (
             strip_plot(profile, frames, proto, fig_dir / f"strip_{slug(proto)}.png", seed=profile.seed),
-            scatter_plot(profile, frames, proto, fig_dir / f"scatter_{slug(proto)}.png", profile.plot_max_points,
-                         seed=profile.seed),
+            scatter_plot(
+                profile,
+                frames,
+                proto,
+                fig_dir / f"scatter_{slug(proto)}.png",
+                profile.plot_max_points,
+                seed=profile.seed,
+            ),
         ):
             if p is not None:
                 written.append(p)

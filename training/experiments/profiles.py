@@ -9,7 +9,6 @@ development machine, ``paper`` is the paper's setting for a GPU machine.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Optional
 
 # Protocol names, as the paper writes them.
 TR1_TE1 = "Tr1-Te1"  # train on one fingertip, test on its held-back frames
@@ -33,7 +32,7 @@ class SimData:
 @dataclass(frozen=True)
 class RealData:
     sensors: tuple[str, ...] = REAL_SENSORS
-    limit: Optional[int] = None  # first N frames of each sensor (the sets are in random pose order)
+    limit: int | None = None  # first N frames of each sensor (the sets are in random pose order)
 
 
 @dataclass(frozen=True)
@@ -54,10 +53,12 @@ class Family:
     # Encoder initialisation: None = from scratch, "tactile" = this profile's tactile (MAE) pretraining,
     # "simsup" = this profile's supervised pretraining on random simulated fingertips,
     # "imagenet" = the --pretrained snapshot given on the command line.
-    init: Optional[str] = None
+    init: str | None = None
     protocols: tuple[str, ...] = ALL_PROTOCOLS
     role: str = "vit"
-    size: Optional[int] = None  # model input side; None = the profile's  # "cnn" = the baseline the TacViT/CNN ratios divide by
+    size: int | None = (
+        None  # model input side; None = the profile's  # "cnn" = the baseline the TacViT/CNN ratios divide by
+    )
 
 
 @dataclass(frozen=True)
@@ -81,10 +82,10 @@ class Profile:
     real: RealData
     splits: Splits
     families: tuple[Family, ...]
-    pretrain: Optional[Pretrain] = None
+    pretrain: Pretrain | None = None
     # Supervised pretraining on many random simulated fingertips, for families with init="simsup"
     # (training/sim_pretrain.py); only sim_fingertips, frames_per_fingertip, epochs, batch_size and lr are read.
-    sim_pretrain: Optional[Pretrain] = None
+    sim_pretrain: Pretrain | None = None
     seed: int = 0
     device: str = "auto"  # "auto" = cuda when available
     plot_max_points: int = 3000  # scatter plots subsample beyond this many frames
@@ -128,8 +129,17 @@ CPU_VIT = {
 # 3e-4 (plateau schedule) ended at the constant predictor (val score 0.33, constant 0.36); 30 epochs at 1e-3 with
 # cosine annealing reached 0.306 at epoch 10 and then only fitted the training set; 20 epochs with a 2-epoch
 # warm-up, gradient clipping, weight decay 0.05 and mean pooling reached 0.301. The CNN reaches 0.12 in 5.
-CPU_VIT_TRAIN = {"epochs": 20, "batch_size": 32, "lr": 1e-3, "lr_schedule": "cosine", "warmup_epochs": 2,
-                 "grad_clip": 1.0, "weight_decay": 0.05, "patience": 20, "max_shift": 2}
+CPU_VIT_TRAIN = {
+    "epochs": 20,
+    "batch_size": 32,
+    "lr": 1e-3,
+    "lr_schedule": "cosine",
+    "warmup_epochs": 2,
+    "grad_clip": 1.0,
+    "weight_decay": 0.05,
+    "patience": 20,
+    "max_shift": 2,
+}
 # The CNN: 10 epochs, cosine (its validation score was still falling at epoch 5 in the first study), the same
 # shift augmentation (pins move across fingertips' slightly different optics).
 CPU_CNN_TRAIN = {"epochs": 10, "batch_size": 32, "lr_schedule": "cosine", "patience": 10, "max_shift": 2}
@@ -142,11 +152,24 @@ SMOKE = Profile(
     real=RealData(limit=24),
     splits=Splits(test_fraction=0.25, val_fraction=0.15),
     families=(
-        Family("cnn", "CNN", "simple_cnn", {"image_size": 32, "filters": 4, "fc_units": 16},
-               {"epochs": 1, "batch_size": 16}, role="cnn"),
+        Family(
+            "cnn",
+            "CNN",
+            "simple_cnn",
+            {"image_size": 32, "filters": 4, "fc_units": 16},
+            {"epochs": 1, "batch_size": 16},
+            role="cnn",
+        ),
         Family("tacvit", "TacViT", "tacvit_test", {"image_size": 32}, {"epochs": 1, "batch_size": 16}),
-        Family("tacvit_pt", "TacViT (tactile-pretrained)", "tacvit_test", {"image_size": 32},
-               {"epochs": 1, "batch_size": 16}, init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
+        Family(
+            "tacvit_pt",
+            "TacViT (tactile-pretrained)",
+            "tacvit_test",
+            {"image_size": 32},
+            {"epochs": 1, "batch_size": 16},
+            init="tactile",
+            protocols=(TR4_TEU, REAL_CROSS),
+        ),
     ),
     pretrain=Pretrain(sim_fingertips=4, frames_per_fingertip=6, epochs=1, batch_size=16),
     plot_dpi=40,  # the figures are only checked to exist; rendering them is most of a smoke run's time
@@ -170,8 +193,15 @@ CPU = Profile(
         Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, dict(CPU_CNN_TRAIN), role="cnn"),
         Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), dict(CPU_VIT_TRAIN)),
         # Pretrained TacViT only where the question is asked: the unseen sim fingertip and the unseen real sensor.
-        Family("tacvit_pt", "TacViT (tactile-pretrained)", "tacvit_ti16_128", dict(CPU_VIT),
-               dict(CPU_VIT_TRAIN), init="tactile", protocols=(TR4_TEU, REAL_CROSS)),
+        Family(
+            "tacvit_pt",
+            "TacViT (tactile-pretrained)",
+            "tacvit_ti16_128",
+            dict(CPU_VIT),
+            dict(CPU_VIT_TRAIN),
+            init="tactile",
+            protocols=(TR4_TEU, REAL_CROSS),
+        ),
     ),
     # 5000 frames of 200 random fingertips (+ ~750 real train/val frames), 8 epochs: ~4-5 min, since the MAE
     # encoder sees only a quarter of the 64 patches.
@@ -192,23 +222,63 @@ ABLATION = replace(
     name="ablation",
     description="TacViT read-out and stem on the cpu profile's data (Tr4-TeU, real cr_tactip -> franka_tactip_1)",
     families=(
-        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, dict(CPU_CNN_TRAIN), role="cnn",
-               protocols=_ABLATION_PROTOCOLS),
-        Family("tacvit", "TacViT (patch stem, mean)", "tacvit_ti16_128", dict(CPU_VIT), dict(CPU_VIT_TRAIN),
-               protocols=_ABLATION_PROTOCOLS),
-        Family("tacvit_conv", "TacViT (conv stem, mean)", "tacvit_ti16_128", dict(CPU_VIT_CONV), dict(CPU_VIT_TRAIN),
-               protocols=_ABLATION_PROTOCOLS),
-        Family("tacvit_flat", "TacViT (patch stem, flatten)", "tacvit_ti16_128", dict(CPU_VIT_FLAT), dict(CPU_VIT_TRAIN),
-               protocols=_ABLATION_PROTOCOLS),
-        Family("tacvit_convflat", "TacViT (conv stem, flatten)", "tacvit_ti16_128", dict(CPU_VIT_CONV_FLAT),
-               dict(CPU_VIT_TRAIN), protocols=_ABLATION_PROTOCOLS),
-        Family("tacvit_convflat_sim", "TacViT (conv stem, flatten, sim-pretrained)", "tacvit_ti16_128",
-               dict(CPU_VIT_CONV_FLAT), dict(CPU_VIT_TRAIN), init="simsup", protocols=_ABLATION_PROTOCOLS),
+        Family(
+            "cnn",
+            "CNN",
+            "simple_cnn",
+            {"image_size": 64},
+            dict(CPU_CNN_TRAIN),
+            role="cnn",
+            protocols=_ABLATION_PROTOCOLS,
+        ),
+        Family(
+            "tacvit",
+            "TacViT (patch stem, mean)",
+            "tacvit_ti16_128",
+            dict(CPU_VIT),
+            dict(CPU_VIT_TRAIN),
+            protocols=_ABLATION_PROTOCOLS,
+        ),
+        Family(
+            "tacvit_conv",
+            "TacViT (conv stem, mean)",
+            "tacvit_ti16_128",
+            dict(CPU_VIT_CONV),
+            dict(CPU_VIT_TRAIN),
+            protocols=_ABLATION_PROTOCOLS,
+        ),
+        Family(
+            "tacvit_flat",
+            "TacViT (patch stem, flatten)",
+            "tacvit_ti16_128",
+            dict(CPU_VIT_FLAT),
+            dict(CPU_VIT_TRAIN),
+            protocols=_ABLATION_PROTOCOLS,
+        ),
+        Family(
+            "tacvit_convflat",
+            "TacViT (conv stem, flatten)",
+            "tacvit_ti16_128",
+            dict(CPU_VIT_CONV_FLAT),
+            dict(CPU_VIT_TRAIN),
+            protocols=_ABLATION_PROTOCOLS,
+        ),
+        Family(
+            "tacvit_convflat_sim",
+            "TacViT (conv stem, flatten, sim-pretrained)",
+            "tacvit_ti16_128",
+            dict(CPU_VIT_CONV_FLAT),
+            dict(CPU_VIT_TRAIN),
+            init="simsup",
+            protocols=_ABLATION_PROTOCOLS,
+        ),
     ),
     pretrain=None,
     # 100 random fingertips (spread 1.5, their own seed) x 20 labelled frames, 5 epochs: ~5 min of training on an
     # idle 2-core box (17 min measured while two other trainings held the cores).
-    sim_pretrain=Pretrain(sim_fingertips=100, frames_per_fingertip=20, use_real=False, epochs=5, batch_size=64, lr=1e-3),
+    sim_pretrain=Pretrain(
+        sim_fingertips=100, frames_per_fingertip=20, use_real=False, epochs=5, batch_size=64, lr=1e-3
+    ),
 )
 
 # The paper: ViT-B/16 at 224 px from google/vit-base-patch16-224 (local snapshot via --pretrained), LoRA on the
@@ -221,7 +291,9 @@ PAPER = Profile(
     real=RealData(limit=None),
     splits=Splits(test_fraction=0.2, val_fraction=0.1),
     families=(
-        Family("cnn", "CNN", "simple_cnn", {"image_size": 128}, {"epochs": 100, "batch_size": 16}, role="cnn", size=128),
+        Family(
+            "cnn", "CNN", "simple_cnn", {"image_size": 128}, {"epochs": 100, "batch_size": 16}, role="cnn", size=128
+        ),
         Family("tacvit", "TacViT", "tacvit_b16_224", {}, {"epochs": 50, "batch_size": 16}, init="imagenet"),
     ),
     pretrain=None,

@@ -23,14 +23,20 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
 
 import numpy as np
 
 from training.experiments.profiles import (
-    REAL_CROSS, REAL_OWN, TR1_TE1, TR4_TEU, TR5_TE1, Family, Profile,
+    REAL_CROSS,
+    REAL_OWN,
+    TR1_TE1,
+    TR4_TEU,
+    TR5_TE1,
+    Family,
+    Profile,
 )
 from training.experiments.splits import SensorSplit, sensor_split
 
@@ -71,7 +77,9 @@ def plan_units(profile: Profile, sim_sensors: Sequence[str], real_sensors: Seque
         if len(sim_sensors) >= 2 and TR4_TEU in want:
             for s in sim_sensors:
                 rest = tuple(x for x in sim_sensors if x != s)
-                tr4.append(RunUnit(f"sim/{TR4_TEU}/{fam.key}/heldout={s}", "sim", fam.key, rest, (Evaluation(TR4_TEU, s),)))
+                tr4.append(
+                    RunUnit(f"sim/{TR4_TEU}/{fam.key}/heldout={s}", "sim", fam.key, rest, (Evaluation(TR4_TEU, s),))
+                )
         if real_sensors and want & {REAL_OWN, REAL_CROSS}:
             for s in real_sensors:
                 evals = []
@@ -82,15 +90,24 @@ def plan_units(profile: Profile, sim_sensors: Sequence[str], real_sensors: Seque
                 if evals:
                     real.append(RunUnit(f"real/Tr1/{fam.key}/train={s}", "real", fam.key, (s,), tuple(evals)))
         if sim_sensors and TR5_TE1 in want:
-            tr5.append(RunUnit(f"sim/{TR5_TE1}/{fam.key}/all", "sim", fam.key, tuple(sim_sensors),
-                               tuple(Evaluation(TR5_TE1, s) for s in sim_sensors)))
+            tr5.append(
+                RunUnit(
+                    f"sim/{TR5_TE1}/{fam.key}/all",
+                    "sim",
+                    fam.key,
+                    tuple(sim_sensors),
+                    tuple(Evaluation(TR5_TE1, s) for s in sim_sensors),
+                )
+            )
         if sim_sensors and TR1_TE1 in want:
             for s in sim_sensors:
-                tr1.append(RunUnit(f"sim/{TR1_TE1}/{fam.key}/sensor={s}", "sim", fam.key, (s,), (Evaluation(TR1_TE1, s),)))
+                tr1.append(
+                    RunUnit(f"sim/{TR1_TE1}/{fam.key}/sensor={s}", "sim", fam.key, (s,), (Evaluation(TR1_TE1, s),))
+                )
     return tr4 + real + tr5 + tr1
 
 
-def filter_units(units: Sequence[RunUnit], pattern: Optional[str]) -> list[RunUnit]:
+def filter_units(units: Sequence[RunUnit], pattern: str | None) -> list[RunUnit]:
     """``--only``: shell-style patterns (comma-separated) on the run id, or plain substrings."""
     if not pattern:
         return list(units)
@@ -117,10 +134,13 @@ def load_study_data(profile: Profile, sim_dirs: Sequence[Path], real_dirs: Seque
         for d in dirs:
             f = read_sensor_folder(d, size=profile.size, limit=limit)
             if f.sensor_id in folders:
-                raise ValueError(f"two sensor folders share the id {f.sensor_id!r}: {folders[f.sensor_id].root} and {d}")
+                raise ValueError(
+                    f"two sensor folders share the id {f.sensor_id!r}: {folders[f.sensor_id].root} and {d}"
+                )
             folders[f.sensor_id] = f
-            splits[f.sensor_id] = sensor_split(len(f), f.sensor_id, profile.seed, profile.splits.test_fraction,
-                                               profile.splits.val_fraction)
+            splits[f.sensor_id] = sensor_split(
+                len(f), f.sensor_id, profile.seed, profile.splits.test_fraction, profile.splits.val_fraction
+            )
             domain[f.sensor_id] = kind
     return StudyData(folders, splits, domain)
 
@@ -133,9 +153,12 @@ def resolve_device(name: str) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def predict_units(model, folder, indices, spec, size: int, device: str, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+def predict_units(
+    model, folder, indices, spec, size: int, device: str, batch_size: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
     """(predictions, truths) in physical units for a fingertip's frames; truths NaN where unlabelled."""
     import torch
+
     from tactile.dataset import TactileDataset
     from tactile.preprocess import PreprocessParams
 
@@ -152,9 +175,9 @@ def predict_units(model, folder, indices, spec, size: int, device: str, batch_si
     return pred.astype(np.float32), ds.values.astype(np.float32)
 
 
-def mae_per_target(pred: np.ndarray, true: np.ndarray, names: Sequence[str]) -> dict[str, Optional[float]]:
+def mae_per_target(pred: np.ndarray, true: np.ndarray, names: Sequence[str]) -> dict[str, float | None]:
     err = np.abs(pred - true)
-    out: dict[str, Optional[float]] = {}
+    out: dict[str, float | None] = {}
     for j, n in enumerate(names):
         col = err[:, j][np.isfinite(err[:, j])]
         out[n] = float(col.mean()) if len(col) else None
@@ -171,7 +194,9 @@ def _json_default(o):
     return str(o)
 
 
-def write_run_atomically(run_dir: Path, metrics: dict, arrays: dict[str, dict[str, np.ndarray]], names: Sequence[str]) -> None:
+def write_run_atomically(
+    run_dir: Path, metrics: dict, arrays: dict[str, dict[str, np.ndarray]], names: Sequence[str]
+) -> None:
     """Everything into a temp folder beside ``run_dir``, then one rename: a crash never leaves a half run."""
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{run_dir.name}.tmp-", dir=run_dir.parent))
@@ -186,7 +211,14 @@ def write_run_atomically(run_dir: Path, metrics: dict, arrays: dict[str, dict[st
             w.writerow(["test_sensor", "frame_index", *[f"true_{n}" for n in names], *[f"pred_{n}" for n in names]])
             for sensor, a in arrays.items():
                 for i in range(len(a["index"])):
-                    w.writerow([sensor, int(a["index"][i]), *[f"{v:.6g}" for v in a["true"][i]], *[f"{v:.6g}" for v in a["pred"][i]]])
+                    w.writerow(
+                        [
+                            sensor,
+                            int(a["index"][i]),
+                            *[f"{v:.6g}" for v in a["true"][i]],
+                            *[f"{v:.6g}" for v in a["pred"][i]],
+                        ]
+                    )
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
         if run_dir.exists():  # --force: replace the old run only once the new one is complete
             shutil.rmtree(run_dir)
@@ -206,7 +238,7 @@ def execute_unit(
     data: StudyData,
     out: Path,
     train_fn: TrainFn,
-    init_paths: dict[str, Optional[Path]],
+    init_paths: dict[str, Path | None],
     device: str,
 ) -> dict:
     """Train and evaluate one unit; writes its run folder and returns its metrics."""
@@ -219,9 +251,17 @@ def execute_unit(
     train_parts = [(data.folders[s], data.splits[s].train) for s in unit.train_sensors]
     val_parts = [(data.folders[s], data.splits[s].val) for s in unit.train_sensors]
     t0 = time.time()
-    model, info = train_fn(family=fam, train_parts=train_parts, val_parts=val_parts, spec=spec, size=size,
-                           init=init_paths.get(fam.init) if fam.init else None, device=device,
-                           seed=profile.seed, run_dir=unit.dir(out))
+    model, info = train_fn(
+        family=fam,
+        train_parts=train_parts,
+        val_parts=val_parts,
+        spec=spec,
+        size=size,
+        init=init_paths.get(fam.init) if fam.init else None,
+        device=device,
+        seed=profile.seed,
+        run_dir=unit.dir(out),
+    )
     train_s = time.time() - t0
 
     evaluations, arrays = [], {}
@@ -230,18 +270,41 @@ def execute_unit(
         idx = data.splits[ev.test_sensor].test
         pred, true = predict_units(model, folder, idx, spec, size, device)
         mae = mae_per_target(pred, true, spec.names)
-        evaluations.append({
-            "protocol": ev.protocol, "test_sensor": ev.test_sensor, "frames": int(len(idx)),
-            "mae": mae, "units": spec.units,
-        })
-        arrays[ev.test_sensor] = {"index": idx.astype(np.int64), "pred": pred, "true": true, "abs_error": np.abs(pred - true)}
+        evaluations.append(
+            {
+                "protocol": ev.protocol,
+                "test_sensor": ev.test_sensor,
+                "frames": int(len(idx)),
+                "mae": mae,
+                "units": spec.units,
+            }
+        )
+        arrays[ev.test_sensor] = {
+            "index": idx.astype(np.int64),
+            "pred": pred,
+            "true": true,
+            "abs_error": np.abs(pred - true),
+        }
     metrics = {
-        "id": unit.id, "domain": unit.domain, "family": fam.key, "family_label": fam.label, "arch": fam.arch,
-        "init": fam.init, "train_sensors": list(unit.train_sensors),
-        "train_frames": int(sum(len(i) for _, i in train_parts)), "val_frames": int(sum(len(i) for _, i in val_parts)),
-        "targets": list(spec.names), "units": spec.units, "ranges": {k: list(v) for k, v in spec.ranges.items()},
-        "image_size": size, "evaluations": evaluations, "train": info, "train_seconds": round(train_s, 1),
-        "profile": profile.name, "seed": profile.seed, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "id": unit.id,
+        "domain": unit.domain,
+        "family": fam.key,
+        "family_label": fam.label,
+        "arch": fam.arch,
+        "init": fam.init,
+        "train_sensors": list(unit.train_sensors),
+        "train_frames": int(sum(len(i) for _, i in train_parts)),
+        "val_frames": int(sum(len(i) for _, i in val_parts)),
+        "targets": list(spec.names),
+        "units": spec.units,
+        "ranges": {k: list(v) for k, v in spec.ranges.items()},
+        "image_size": size,
+        "evaluations": evaluations,
+        "train": info,
+        "train_seconds": round(train_s, 1),
+        "profile": profile.name,
+        "seed": profile.seed,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     for e in evaluations:
         bad = [k for k, v in e["mae"].items() if v is None or not math.isfinite(v)]
@@ -256,5 +319,8 @@ def read_metrics(out: Path) -> list[dict]:
     root = Path(out) / "runs"
     if not root.is_dir():
         return []
-    return [json.loads(p.read_text()) for p in sorted(root.rglob("metrics.json"))
-            if not any(part.startswith(".") for part in p.relative_to(root).parts)]
+    return [
+        json.loads(p.read_text())
+        for p in sorted(root.rglob("metrics.json"))
+        if not any(part.startswith(".") for part in p.relative_to(root).parts)
+    ]

@@ -10,7 +10,6 @@ import json
 import math
 import platform
 from pathlib import Path
-from typing import Optional
 
 from training.experiments.profiles import REAL_CROSS, REAL_OWN, TR1_TE1, TR4_TEU, TR5_TE1, Profile
 from training.experiments.tables import _fmt, table_markdown
@@ -22,7 +21,7 @@ PAPER_TR4_TEU = {
 }
 
 
-def _ratio(a: Optional[float], b: Optional[float]) -> Optional[float]:
+def _ratio(a: float | None, b: float | None) -> float | None:
     if a is None or b is None or b == 0 or not (math.isfinite(a) and math.isfinite(b)):
         return None
     return a / b
@@ -64,19 +63,24 @@ def _paper_section(t: dict) -> list[str]:
             if r is not None and r > 1:
                 worse.append(f"{tg} {r:.1f}×")
         if worse:
-            lines.append(f"- Our {labels[f]} is worse than the paper's {'CNN' if f == base else 'TacViT'} on "
-                         f"{len(worse)} of {len(targets)} targets (our MAE / paper MAE: {', '.join(worse)}).")
+            lines.append(
+                f"- Our {labels[f]} is worse than the paper's {'CNN' if f == base else 'TacViT'} on "
+                f"{len(worse)} of {len(targets)} targets (our MAE / paper MAE: {', '.join(worse)})."
+            )
         else:
-            lines.append(f"- Our {labels[f]} is at or below the paper's {'CNN' if f == base else 'TacViT'} "
-                         f"MAE on every target with a result.")
+            lines.append(
+                f"- Our {labels[f]} is at or below the paper's {'CNN' if f == base else 'TacViT'} "
+                f"MAE on every target with a result."
+            )
     if base:
         for f in vits:
             wins = [tg for tg in t["targets"] if (r := t["ratio_to_cnn"].get(f, {}).get(tg)) is not None and r < 1]
             losses = [tg for tg in t["targets"] if (r := t["ratio_to_cnn"].get(f, {}).get(tg)) is not None and r >= 1]
             lines.append(
                 f"- On the unseen fingertip our {labels[f]} beats our CNN on {len(wins)} of {len(wins) + len(losses)} "
-                f"targets" + (f" ({', '.join(wins)})" if wins else "") +
-                (f"; it is worse on {', '.join(losses)}." if losses else ".")
+                f"targets"
+                + (f" ({', '.join(wins)})" if wins else "")
+                + (f"; it is worse on {', '.join(losses)}." if losses else ".")
                 + " The paper's TacViT beat its CNN on all six."
             )
     return lines
@@ -91,17 +95,26 @@ def _gap_section(tables: dict) -> list[str]:
     targets = [tg for tg in a["targets"] if tg in b["targets"]]
     if not fams or not targets:
         return []
-    lines = ["## Generalisation gap: Tr4-TeU mean MAE / Tr5-Te1 mean MAE", "",
-             "The same test frames, with and without their fingertip in the training set (1 = no loss on the "
-             "unseen fingertip).", "", "| family | " + " | ".join(targets) + " |", "|---|" + "---|" * len(targets)]
+    lines = [
+        "## Generalisation gap: Tr4-TeU mean MAE / Tr5-Te1 mean MAE",
+        "",
+        "The same test frames, with and without their fingertip in the training set (1 = no loss on the "
+        "unseen fingertip).",
+        "",
+        "| family | " + " | ".join(targets) + " |",
+        "|---|" + "---|" * len(targets),
+    ]
     for f in fams:
-        lines.append(f"| {a['family_labels'][f]} | " +
-                     " | ".join(_fmt(_ratio(a["mean"][f][tg], b["mean"][f][tg])) for tg in targets) + " |")
+        lines.append(
+            f"| {a['family_labels'][f]} | "
+            + " | ".join(_fmt(_ratio(a["mean"][f][tg], b["mean"][f][tg])) for tg in targets)
+            + " |"
+        )
     lines.append("")
     return lines
 
 
-def _pretrain_section(tables: dict, pretrain_meta: Optional[dict]) -> list[str]:
+def _pretrain_section(tables: dict, pretrain_meta: dict | None) -> list[str]:
     if not pretrain_meta:
         return []
     h = pretrain_meta.get("history", [])
@@ -116,27 +129,38 @@ def _pretrain_section(tables: dict, pretrain_meta: Optional[dict]) -> list[str]:
     if len(h) >= 3 and all(e.get("heldout_loss") is not None for e in h):
         l0, l1, ln = h[0]["heldout_loss"], h[1]["heldout_loss"], h[-1]["heldout_loss"]
         if l0 > 0 and l1 > 0:
-            lines += ["", f"Held-out reconstruction loss: {l0:.4f} at initialisation, {l1:.4f} after epoch 1 "
-                      f"({(l0 - l1) / l0:.0%} lower), {ln:.4f} after epoch {h[-1]['epoch']} ({(l1 - ln) / l1:.1%} lower "
-                      f"than after epoch 1)."]
+            lines += [
+                "",
+                f"Held-out reconstruction loss: {l0:.4f} at initialisation, {l1:.4f} after epoch 1 "
+                f"({(l0 - l1) / l0:.0%} lower), {ln:.4f} after epoch {h[-1]['epoch']} ({(l1 - ln) / l1:.1%} lower "
+                f"than after epoch 1).",
+            ]
             base = pretrain_meta.get("mean_frame_loss")
             norm = bool(pretrain_meta.get("norm_pix_loss"))
             target = "per-patch normalised pixels" if norm else "raw pixels"
             if base is not None and math.isfinite(base) and base > 0:
-                lines.append(f"The targets are {target}. Reconstructing every masked patch as the training frames' "
-                             f"mean target there scores {base:.4f}; the final loss is {ln / base:.0%} of that"
-                             + (" — the encoder has learnt little beyond the frames' mean layout." if ln > 0.9 * base
-                                else "."))
+                lines.append(
+                    f"The targets are {target}. Reconstructing every masked patch as the training frames' "
+                    f"mean target there scores {base:.4f}; the final loss is {ln / base:.0%} of that"
+                    + (" — the encoder has learnt little beyond the frames' mean layout." if ln > 0.9 * base else ".")
+                )
             if (l1 - ln) / l1 < 0.02:
-                nxt = ("a lower mask ratio, larger frames (at 64 px a pin is 1–2 pixels) or a feature target"
-                       if norm else "per-patch-normalised targets, longer training or a lower mask ratio")
-                lines.append(f"After the first epoch the loss barely moved ({(l1 - ln) / l1:.1%} over "
-                             f"{h[-1]['epoch'] - 1} more epochs). Next things to try: {nxt}.")
+                nxt = (
+                    "a lower mask ratio, larger frames (at 64 px a pin is 1–2 pixels) or a feature target"
+                    if norm
+                    else "per-patch-normalised targets, longer training or a lower mask ratio"
+                )
+                lines.append(
+                    f"After the first epoch the loss barely moved ({(l1 - ln) / l1:.1%} over "
+                    f"{h[-1]['epoch'] - 1} more epochs). Next things to try: {nxt}."
+                )
     if h:
         lines += ["", "| epoch | train loss | held-out reconstruction loss |", "|---|---|---|"]
         for e in h:
-            lines.append(f"| {e['epoch']} | {_fmt(e['train_loss'], 4) if e['train_loss'] is not None else MISSING_} | "
-                         f"{_fmt(e['heldout_loss'], 4)} |")
+            lines.append(
+                f"| {e['epoch']} | {_fmt(e['train_loss'], 4) if e['train_loss'] is not None else MISSING_} | "
+                f"{_fmt(e['heldout_loss'], 4)} |"
+            )
     lines.append("")
     for proto in (TR4_TEU, REAL_CROSS):
         t = tables.get(proto)
@@ -148,8 +172,10 @@ def _pretrain_section(tables: dict, pretrain_meta: Optional[dict]) -> list[str]:
             if r is not None:
                 parts.append(f"{tg} {r:.2f}")
         better = sum(1 for p in parts if float(p.split()[1]) < 1)
-        lines.append(f"- {proto}: pretrained / from-scratch TacViT mean MAE: {', '.join(parts)} "
-                     f"(pretraining helps on {better} of {len(parts)} targets).")
+        lines.append(
+            f"- {proto}: pretrained / from-scratch TacViT mean MAE: {', '.join(parts)} "
+            f"(pretraining helps on {better} of {len(parts)} targets)."
+        )
     lines.append("")
     return lines
 
@@ -190,15 +216,27 @@ def _constant_section(tables: dict, out: Path) -> list[str]:
         if not any(v for v in base.values()):
             continue
         if not lines:
-            lines += ["## Against a constant prediction", "",
-                      "Mean MAE divided by the MAE of predicting, for every test frame, the mean of that fingertip's "
-                      "test labels (an oracle constant): near 1 = the model has learnt next to nothing about the "
-                      "target; the lower the better.", ""]
-        lines += [f"{proto}:", "", "| family | " + " | ".join(t["targets"]) + " |", "|---|" + "---|" * len(t["targets"])]
+            lines += [
+                "## Against a constant prediction",
+                "",
+                "Mean MAE divided by the MAE of predicting, for every test frame, the mean of that fingertip's "
+                "test labels (an oracle constant): near 1 = the model has learnt next to nothing about the "
+                "target; the lower the better.",
+                "",
+            ]
+        lines += [
+            f"{proto}:",
+            "",
+            "| family | " + " | ".join(t["targets"]) + " |",
+            "|---|" + "---|" * len(t["targets"]),
+        ]
         lines.append("| constant MAE | " + " | ".join(_fmt(base[tg]) for tg in t["targets"]) + " |")
         for f in t["families"]:
-            lines.append(f"| {t['family_labels'][f]} | " +
-                         " | ".join(_fmt(_ratio(t["mean"][f][tg], base[tg])) for tg in t["targets"]) + " |")
+            lines.append(
+                f"| {t['family_labels'][f]} | "
+                + " | ".join(_fmt(_ratio(t["mean"][f][tg], base[tg])) for tg in t["targets"])
+                + " |"
+            )
         lines.append("")
     return lines
 
@@ -206,50 +244,73 @@ def _constant_section(tables: dict, out: Path) -> list[str]:
 MISSING_ = "—"
 
 
-def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pretrain_meta: Optional[dict]) -> Path:
+def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pretrain_meta: dict | None) -> Path:
     out = Path(out)
-    lines = [f"# Experiment report — profile `{profile.name}`", "",
-             f"{profile.description}.", "",
-             "Generated by `tactile-experiments run` from the finished runs; every number and comparison below is "
-             "computed from `tables.json` (per-run metrics in `runs/<id>/metrics.json`).", ""]
+    lines = [
+        f"# Experiment report — profile `{profile.name}`",
+        "",
+        f"{profile.description}.",
+        "",
+        "Generated by `tactile-experiments run` from the finished runs; every number and comparison below is "
+        "computed from `tables.json` (per-run metrics in `runs/<id>/metrics.json`).",
+        "",
+    ]
     lines += ["## Setup", ""]
     if run_info.get("wall_s") is None:
-        lines.append(f"- Machine: {platform.machine()}; the `run` that trained these runs left no record of its "
-                     f"device or wall time in `study.json`.")
+        lines.append(
+            f"- Machine: {platform.machine()}; the `run` that trained these runs left no record of its "
+            f"device or wall time in `study.json`."
+        )
     else:
-        lines.append(f"- Machine: {platform.machine()}, {run_info.get('cpu_count')} CPU threads, device "
-                     f"`{run_info.get('device')}`; wall time of the last `tactile-experiments run` "
-                     f"{run_info['wall_s'] / 60:.1f} min ({run_info.get('runs_done_now', 0)} runs trained by it, "
-                     f"{run_info.get('runs_skipped', 0)} reused).")
+        lines.append(
+            f"- Machine: {platform.machine()}, {run_info.get('cpu_count')} CPU threads, device "
+            f"`{run_info.get('device')}`; wall time of the last `tactile-experiments run` "
+            f"{run_info['wall_s'] / 60:.1f} min ({run_info.get('runs_done_now', 0)} runs trained by it, "
+            f"{run_info.get('runs_skipped', 0)} reused)."
+        )
     if run_info.get("rerendered"):
-        lines.append("- This report was re-rendered by `tactile-experiments report` from the finished runs "
-                     "(nothing trained).")
+        lines.append(
+            "- This report was re-rendered by `tactile-experiments report` from the finished runs (nothing trained)."
+        )
     from training.experiments.protocols import read_metrics
 
     finished = read_metrics(out)
     if finished:
         train_s = sum(float(m.get("train_seconds") or 0) for m in finished)
-        lines.append(f"- {len(finished)} finished runs in `runs/`; their training took {train_s / 60:.1f} min in total "
-                     f"(sum of the runs' own `train_seconds`, whichever invocation ran them).")
+        lines.append(
+            f"- {len(finished)} finished runs in `runs/`; their training took {train_s / 60:.1f} min in total "
+            f"(sum of the runs' own `train_seconds`, whichever invocation ran them)."
+        )
     if pretrain_meta and pretrain_meta.get("seconds"):
-        lines.append(f"- Tactile pretraining took {pretrain_meta['seconds'].get('total', 0) / 60:.1f} min "
-                     f"(of which rendering and reading frames {pretrain_meta['seconds'].get('data', 0) / 60:.1f} min).")
-    lines.append(f"- Simulated hand: {profile.sim.sensors} fingertips × {profile.sim.per_sensor} frames (seed "
-                 f"{profile.sim.seed}); real sensors: {', '.join(run_info.get('real_sensors') or []) or 'absent (skipped)'}"
-                 + (f", first {profile.real.limit} frames each" if profile.real.limit else "") + ".")
-    lines.append(f"- Splits per sensor: {profile.splits.test_fraction:.0%} test (the same frames in every protocol), "
-                 f"{profile.splits.val_fraction:.0%} of the rest for early stopping.")
+        lines.append(
+            f"- Tactile pretraining took {pretrain_meta['seconds'].get('total', 0) / 60:.1f} min "
+            f"(of which rendering and reading frames {pretrain_meta['seconds'].get('data', 0) / 60:.1f} min)."
+        )
+    lines.append(
+        f"- Simulated hand: {profile.sim.sensors} fingertips × {profile.sim.per_sensor} frames (seed "
+        f"{profile.sim.seed}); real sensors: {', '.join(run_info.get('real_sensors') or []) or 'absent (skipped)'}"
+        + (f", first {profile.real.limit} frames each" if profile.real.limit else "")
+        + "."
+    )
+    lines.append(
+        f"- Splits per sensor: {profile.splits.test_fraction:.0%} test (the same frames in every protocol), "
+        f"{profile.splits.val_fraction:.0%} of the rest for early stopping."
+    )
     for f in profile.families:
-        lines.append(f"- {f.label}: `{f.arch}` at {profile.size_of(f)} px, config {json.dumps(f.config)}, training "
-                     f"{json.dumps(f.train)}, init {f.init or 'scratch'}; protocols {', '.join(f.protocols)}.")
+        lines.append(
+            f"- {f.label}: `{f.arch}` at {profile.size_of(f)} px, config {json.dumps(f.config)}, training "
+            f"{json.dumps(f.train)}, init {f.init or 'scratch'}; protocols {', '.join(f.protocols)}."
+        )
     lines.append("")
 
     if TR4_TEU in tables:
         lines += ["## Unseen fingertip (Tr4-TeU) against the paper", ""]
         lines += _paper_section(tables[TR4_TEU])
         lines.append("")
-        lines.append("Caveat: the paper's fingertips are physical TacTips; ours are simulated, so absolute numbers "
-                     "are not like for like — the ratios are the comparable part.")
+        lines.append(
+            "Caveat: the paper's fingertips are physical TacTips; ours are simulated, so absolute numbers "
+            "are not like for like — the ratios are the comparable part."
+        )
         lines.append("")
     lines += _constant_section(tables, out)
     lines += _gap_section(tables)

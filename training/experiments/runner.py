@@ -13,15 +13,22 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
 from training.experiments.profiles import REAL_PROTOCOLS, Family, Profile
 from training.experiments.protocols import (
-    RunUnit, StudyData, execute_unit, filter_units, load_study_data, plan_units, read_metrics, resolve_device,
+    RunUnit,
+    StudyData,
+    execute_unit,
+    filter_units,
+    load_study_data,
+    plan_units,
+    read_metrics,
+    resolve_device,
 )
 
 SIM_DIR = Path("data") / "sim"
@@ -64,14 +71,18 @@ def ensure_sim_hand(profile: Profile, out: Path, console) -> list[Path]:
     if marker.is_file():
         have = json.loads(marker.read_text())
         if have != want:
-            raise StudyError(f"{root} holds a hand generated with {have}, but profile {profile.name!r} wants {want}; "
-                             "use another --out or delete that folder")
+            raise StudyError(
+                f"{root} holds a hand generated with {have}, but profile {profile.name!r} wants {want}; "
+                "use another --out or delete that folder"
+            )
         dirs = sorted(p for p in root.iterdir() if p.is_dir() and (p / "targets_images.csv").is_file())
         if len(dirs) == profile.sim.sensors:
             console.print(f"simulated hand: reusing {len(dirs)} fingertips in {root}")
             return dirs
-    console.print(f"simulated hand: generating {profile.sim.sensors} fingertips × {profile.sim.per_sensor} frames "
-                  f"(seed {profile.sim.seed}) into {root}")
+    console.print(
+        f"simulated hand: generating {profile.sim.sensors} fingertips × {profile.sim.per_sensor} frames "
+        f"(seed {profile.sim.seed}) into {root}"
+    )
     t0 = time.time()
     root.mkdir(parents=True, exist_ok=True)
     dirs = simapi.generate_hand(root, profile.sim.sensors, profile.sim.per_sensor, profile.sim.seed)
@@ -82,20 +93,25 @@ def ensure_sim_hand(profile: Profile, out: Path, console) -> list[Path]:
     return dirs
 
 
-def find_real_sensors(profile: Profile, real_root: Optional[Path], console) -> list[Path]:
+def find_real_sensors(profile: Profile, real_root: Path | None, console) -> list[Path]:
     if real_root is None:
-        console.print(f"[yellow]real sensors: no real-data folder given — skipping the real-sensor protocols "
-                      f"({', '.join(REAL_PROTOCOLS)})[/yellow]")
+        console.print(
+            f"[yellow]real sensors: no real-data folder given — skipping the real-sensor protocols "
+            f"({', '.join(REAL_PROTOCOLS)})[/yellow]"
+        )
         return []
     if not Path(real_root).is_dir():
-        console.print(f"[yellow]real sensors: {real_root} is absent — skipping the real-sensor protocols "
-                      f"({', '.join(REAL_PROTOCOLS)})[/yellow]")
+        console.print(
+            f"[yellow]real sensors: {real_root} is absent — skipping the real-sensor protocols "
+            f"({', '.join(REAL_PROTOCOLS)})[/yellow]"
+        )
         return []
     dirs = [Path(real_root) / s for s in profile.real.sensors]
     missing = [d for d in dirs if not d.is_dir()]
     if missing:
-        console.print(f"[yellow]real sensors: {', '.join(map(str, missing))} absent — skipping the real-sensor "
-                      f"protocols[/yellow]")
+        console.print(
+            f"[yellow]real sensors: {', '.join(map(str, missing))} absent — skipping the real-sensor protocols[/yellow]"
+        )
         return []
     return dirs
 
@@ -103,8 +119,20 @@ def find_real_sensors(profile: Profile, real_root: Optional[Path], console) -> l
 # -- training adapter ---------------------------------------------------------------------------------
 
 
-def train_family(*, family: Family, train_parts, val_parts, spec, size: int, init: Optional[Path], device: str,
-                 seed: int, run_dir: Path, on_epoch=None, threads: Optional[int] = None):
+def train_family(
+    *,
+    family: Family,
+    train_parts,
+    val_parts,
+    spec,
+    size: int,
+    init: Path | None,
+    device: str,
+    seed: int,
+    run_dir: Path,
+    on_epoch=None,
+    threads: int | None = None,
+):
     """Train one model of ``family`` with the project's trainer; saves its checkpoint in ``run_dir``'s sibling
     staging folder and returns ``(model, info)``."""
     from training.trainer import TrainConfig, fit
@@ -116,15 +144,28 @@ def train_family(*, family: Family, train_parts, val_parts, spec, size: int, ini
         raise StudyError(f"family {family.key!r}: unknown training settings {sorted(unknown)}")
     # "simsup" starts from a tactile checkpoint of the same architecture; "tactile" / "imagenet" from a ViT snapshot.
     from_checkpoint = family.init == "simsup"
-    cfg = TrainConfig(arch=family.arch, model=model_cfg, pretrained=str(init) if init and not from_checkpoint else None,
-                      init_checkpoint=str(init) if init and from_checkpoint else None, seed=seed,
-                      progress=False, reference_frames=200, threads=threads, device=device, **family.train)
+    cfg = TrainConfig(
+        arch=family.arch,
+        model=model_cfg,
+        pretrained=str(init) if init and not from_checkpoint else None,
+        init_checkpoint=str(init) if init and from_checkpoint else None,
+        seed=seed,
+        progress=False,
+        reference_frames=200,
+        threads=threads,
+        device=device,
+        **family.train,
+    )
     params = train_parts[0][0].preprocess.with_overrides(size=size)
     result = fit(cfg, train_parts, val_parts, spec, params, on_epoch=on_epoch)
     h = result.history
     info = {
-        "best_epoch": result.best_epoch, "epochs_run": len(h), "val_mae": result.meta.metrics.get("val_mae"),
-        "history": [{k: r[k] for k in ("epoch", "train_loss", "val_score", "seconds", "img_per_s") if k in r} for r in h],
+        "best_epoch": result.best_epoch,
+        "epochs_run": len(h),
+        "val_mae": result.meta.metrics.get("val_mae"),
+        "history": [
+            {k: r[k] for k in ("epoch", "train_loss", "val_score", "seconds", "img_per_s") if k in r} for r in h
+        ],
         "config": {k: v for k, v in asdict(cfg).items() if k not in {"out_dir", "progress"}},
         "pretrained": result.meta.pretrained,
     }
@@ -138,20 +179,27 @@ def train_family(*, family: Family, train_parts, val_parts, spec, size: int, ini
 class StudyOptions:
     out: Path
     force: bool = False
-    only: Optional[str] = None
-    real_root: Optional[Path] = None
-    pretrained: Optional[Path] = None  # ImageNet snapshot for families with init="imagenet"
-    publish_best: Optional[str] = None
+    only: str | None = None
+    real_root: Path | None = None
+    pretrained: Path | None = None  # ImageNet snapshot for families with init="imagenet"
+    publish_best: str | None = None
     publish_from: str = "sim/Tr5-Te1/*"
-    store: Optional[Path] = None
+    store: Path | None = None
     save_checkpoints: bool = True
-    threads: Optional[int] = None
+    threads: int | None = None
 
 
-def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Path], real_dirs: Sequence[Path],
-                              force: bool, console, threads: Optional[int] = None) -> Path:
+def ensure_pretrained_encoder(
+    profile: Profile,
+    out: Path,
+    sim_dirs: Sequence[Path],
+    real_dirs: Sequence[Path],
+    force: bool,
+    console,
+    threads: int | None = None,
+) -> Path:
     from tactile.models import model_info
-    from training.pretrain import PretrainConfig, load_meta, pretrain
+    from training.pretrain import PretrainConfig, pretrain
 
     target = Path(out) / PRETRAIN_DIR
     if (target / "config.json").is_file() and not force:
@@ -161,38 +209,70 @@ def ensure_pretrained_encoder(profile: Profile, out: Path, sim_dirs: Sequence[Pa
     fam = next(f for f in profile.families if f.init == "tactile")
     # The encoder must have the exact shape of the family's TacViT (preset defaults + the family's overrides).
     cfg = {**model_info(fam.arch)["config"], **fam.config}
-    arch = {"patch_size": cfg["patch_size"], "hidden_size": cfg["hidden_size"], "num_hidden_layers": cfg["num_layers"],
-            "num_attention_heads": cfg["num_heads"],
-            "intermediate_size": cfg.get("intermediate_size") or 4 * cfg["hidden_size"]}
+    arch = {
+        "patch_size": cfg["patch_size"],
+        "hidden_size": cfg["hidden_size"],
+        "num_hidden_layers": cfg["num_layers"],
+        "num_attention_heads": cfg["num_heads"],
+        "intermediate_size": cfg.get("intermediate_size") or 4 * cfg["hidden_size"],
+    }
     p = profile.pretrain
     pc = PretrainConfig(
-        out=target, size=profile.size_of(fam), sim_fingertips=p.sim_fingertips, frames_per_fingertip=p.frames_per_fingertip,
-        real=list(real_dirs) if p.use_real else [], real_limit=profile.real.limit, split_seed=profile.seed,
-        test_fraction=profile.splits.test_fraction, val_fraction=profile.splits.val_fraction, exclude=list(sim_dirs),
-        epochs=p.epochs, batch_size=p.batch_size, lr=p.lr, mask_ratio=p.mask_ratio, norm_pix_loss=p.norm_pix_loss, arch=arch, seed=profile.seed,
-        progress=True, threads=threads,
+        out=target,
+        size=profile.size_of(fam),
+        sim_fingertips=p.sim_fingertips,
+        frames_per_fingertip=p.frames_per_fingertip,
+        real=list(real_dirs) if p.use_real else [],
+        real_limit=profile.real.limit,
+        split_seed=profile.seed,
+        test_fraction=profile.splits.test_fraction,
+        val_fraction=profile.splits.val_fraction,
+        exclude=list(sim_dirs),
+        epochs=p.epochs,
+        batch_size=p.batch_size,
+        lr=p.lr,
+        mask_ratio=p.mask_ratio,
+        norm_pix_loss=p.norm_pix_loss,
+        arch=arch,
+        seed=profile.seed,
+        progress=True,
+        threads=threads,
     )
-    console.print(f"tactile pretraining: MAE on {p.sim_fingertips} random fingertips × {p.frames_per_fingertip} frames"
-                  f"{' + real train/val frames' if pc.real else ''}, {p.epochs} epochs → {target}")
+    console.print(
+        f"tactile pretraining: MAE on {p.sim_fingertips} random fingertips × {p.frames_per_fingertip} frames"
+        f"{' + real train/val frames' if pc.real else ''}, {p.epochs} epochs → {target}"
+    )
     meta = pretrain(pc)
     h = meta["history"]
-    console.print(f"tactile pretraining: held-out reconstruction loss {h[0]['heldout_loss']:.4f} → "
-                  f"{h[-1]['heldout_loss']:.4f} in {meta['seconds']['total']:.0f} s")
+    console.print(
+        f"tactile pretraining: held-out reconstruction loss {h[0]['heldout_loss']:.4f} → "
+        f"{h[-1]['heldout_loss']:.4f} in {meta['seconds']['total']:.0f} s"
+    )
     return target
 
 
-def ensure_sim_pretrained(profile: Profile, out: Path, console, threads: Optional[int] = None) -> Path:
+def ensure_sim_pretrained(profile: Profile, out: Path, console, threads: int | None = None) -> Path:
     """Supervised pretraining on many random simulated fingertips for the family that starts from it."""
     from training.sim_pretrain import SimPretrainConfig, sim_pretrain
 
     fam = next(f for f in profile.families if f.init == "simsup")
     sp = profile.sim_pretrain
-    cfg = SimPretrainConfig(arch=fam.arch, model=dict(fam.config), size=profile.size_of(fam), fingertips=sp.sim_fingertips,
-                            frames_per_fingertip=sp.frames_per_fingertip, epochs=sp.epochs, batch_size=sp.batch_size,
-                            lr=sp.lr, threads=threads)
+    cfg = SimPretrainConfig(
+        arch=fam.arch,
+        model=dict(fam.config),
+        size=profile.size_of(fam),
+        fingertips=sp.sim_fingertips,
+        frames_per_fingertip=sp.frames_per_fingertip,
+        epochs=sp.epochs,
+        batch_size=sp.batch_size,
+        lr=sp.lr,
+        threads=threads,
+    )
     target = Path(out) / SIM_PRETRAIN_DIR
-    console.print(f"supervised sim pretraining: {sp.sim_fingertips} random fingertips x {sp.frames_per_fingertip} "
-                  f"labelled frames, {sp.epochs} epochs -> {target}")
+    console.print(
+        f"supervised sim pretraining: {sp.sim_fingertips} random fingertips x {sp.frames_per_fingertip} "
+        f"labelled frames, {sp.epochs} epochs -> {target}"
+    )
     t0 = time.time()
     sim_pretrain(target, cfg, progress=False)
     console.print(f"supervised sim pretraining: ready in {time.time() - t0:.0f} s")
@@ -203,12 +283,16 @@ def _check_encoder_matches(profile: Profile, target: Path, real_dirs: Sequence[P
     """A reused encoder must have been pretrained on exactly the real train+val frames this study's split leaves:
     with another frame limit or split its frames could include this study's test frames."""
     from tactile.dataset import read_sensor_folder
-    from training.pretrain import load_meta
     from training.experiments.splits import sensor_split
+    from training.pretrain import load_meta
 
     meta = load_meta(target)
     split = meta.get("real_split", {})
-    want = {"seed": profile.seed, "test_fraction": profile.splits.test_fraction, "val_fraction": profile.splits.val_fraction}
+    want = {
+        "seed": profile.seed,
+        "test_fraction": profile.splits.test_fraction,
+        "val_fraction": profile.splits.val_fraction,
+    }
     have = {k: split.get(k) for k in want}
     problems = []
     if meta.get("real") and have != want:
@@ -216,13 +300,17 @@ def _check_encoder_matches(profile: Profile, target: Path, real_dirs: Sequence[P
     for d in real_dirs if profile.pretrain and profile.pretrain.use_real else []:
         n = len(read_sensor_folder(d, targets=("z",), limit=profile.real.limit))
         sid = Path(d).name
-        expected = len(sensor_split(n, sid, profile.seed, profile.splits.test_fraction, profile.splits.val_fraction).trainval)
+        expected = len(
+            sensor_split(n, sid, profile.seed, profile.splits.test_fraction, profile.splits.val_fraction).trainval
+        )
         got = (meta.get("real") or {}).get(sid, {}).get("frames")
         if got != expected:
             problems.append(f"it used {got} frames of {sid}, this study's train+val split has {expected}")
     if problems:
-        raise StudyError(f"the pretrained encoder in {target} does not match this study ({'; '.join(problems)}): its "
-                         "frames could include test frames. Re-run with --force or delete that folder")
+        raise StudyError(
+            f"the pretrained encoder in {target} does not match this study ({'; '.join(problems)}): its "
+            "frames could include test frames. Re-run with --force or delete that folder"
+        )
 
 
 def _unit_cost(unit: RunUnit, profile: Profile, data: StudyData) -> float:
@@ -245,8 +333,10 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
     device = resolve_device(profile.device)
     if any(f.init == "imagenet" for f in profile.families):
         if opts.pretrained is None:
-            raise StudyError(f"profile {profile.name!r} initialises TacViT from an ImageNet ViT snapshot: pass "
-                             "--pretrained PATH (a local google/vit-base-patch16-224 folder); nothing is downloaded")
+            raise StudyError(
+                f"profile {profile.name!r} initialises TacViT from an ImageNet ViT snapshot: pass "
+                "--pretrained PATH (a local google/vit-base-patch16-224 folder); nothing is downloaded"
+            )
         from tactile.models.tacvit import read_snapshot_config
 
         read_snapshot_config(opts.pretrained)  # a clear error now, not after hours of other runs
@@ -265,12 +355,16 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
     todo = [u for u in selected if opts.force or not u.done(out)]
     skipped = len(selected) - len(todo)
 
-    init_paths: dict[str, Optional[Path]] = {"imagenet": opts.pretrained}
+    init_paths: dict[str, Path | None] = {"imagenet": opts.pretrained}
     pretrain_meta = None
     if profile.pretrain is not None and any(profile.family(u.family).init == "tactile" for u in selected):
-        if any(profile.family(u.family).init == "tactile" for u in todo) or (out / PRETRAIN_DIR / "config.json").is_file():
-            init_paths["tactile"] = ensure_pretrained_encoder(profile, out, sim_dirs, real_dirs,
-                                                              opts.force and bool(todo), console, opts.threads)
+        if (
+            any(profile.family(u.family).init == "tactile" for u in todo)
+            or (out / PRETRAIN_DIR / "config.json").is_file()
+        ):
+            init_paths["tactile"] = ensure_pretrained_encoder(
+                profile, out, sim_dirs, real_dirs, opts.force and bool(todo), console, opts.threads
+            )
     if profile.sim_pretrain is not None and any(profile.family(u.family).init == "simsup" for u in todo):
         init_paths["simsup"] = ensure_sim_pretrained(profile, out, console, opts.threads)
     elif (out / SIM_PRETRAIN_DIR / "model.safetensors").is_file():
@@ -280,16 +374,30 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
 
         pretrain_meta = load_meta(out / PRETRAIN_DIR) or None
 
-    console.print(f"[bold]{profile.name}[/bold]: {len(units)} runs planned, {len(selected)} selected, "
-                  f"{skipped} already finished, {len(todo)} to run (device {device})")
+    console.print(
+        f"[bold]{profile.name}[/bold]: {len(units)} runs planned, {len(selected)} selected, "
+        f"{skipped} already finished, {len(todo)} to run (device {device})"
+    )
     failed: list[dict] = []
     done_now = _run_units(todo, profile, data, out, init_paths, device, opts, console, failed)
 
     metrics = read_metrics(out)
-    outputs = finish_outputs(profile, units, out, metrics, pretrain_meta, {
-        "device": device, "cpu_count": os.cpu_count(), "wall_s": time.time() - t_start, "runs_done_now": done_now,
-        "runs_skipped": skipped, "real_sensors": real_ids, "failed": failed,
-    })
+    outputs = finish_outputs(
+        profile,
+        units,
+        out,
+        metrics,
+        pretrain_meta,
+        {
+            "device": device,
+            "cpu_count": os.cpu_count(),
+            "wall_s": time.time() - t_start,
+            "runs_done_now": done_now,
+            "runs_skipped": skipped,
+            "real_sensors": real_ids,
+            "failed": failed,
+        },
+    )
     if opts.publish_best:
         outputs["published"] = publish_best(profile, units, out, metrics, opts, console)
     console.print(f"wrote {out / 'report.md'} ({time.time() - t_start:.0f} s)")
@@ -307,8 +415,14 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console, fail
     costs = {u.id: _unit_cost(u, profile, data) for u in todo}
     total_cost = sum(costs.values())
     done_cost, t0 = 0.0, time.time()
-    columns = [TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[count]}"),
-               TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn()]
+    columns = [
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[count]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    ]
     with Progress(*columns, console=console, transient=False) as bar:
         # The bar counts cost units (frames × epochs) so its ETA weighs a Tr4 ViT run more than a Tr1 CNN one.
         task = bar.add_task("study", total=total_cost, count=f"0/{len(todo)} runs")
@@ -324,8 +438,11 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console, fail
             t_u = time.time()
 
             def on_epoch(rec, _u=u):
-                bar.update(runs_task, description=f"epoch {rec['epoch']} loss {rec['train_loss']:.4f} "
-                                                  f"val {rec.get('val_score', float('nan')):.4f}")
+                bar.update(
+                    runs_task,
+                    description=f"epoch {rec['epoch']} loss {rec['train_loss']:.4f} "
+                    f"val {rec.get('val_score', float('nan')):.4f}",
+                )
 
             def train_fn(**kw):
                 model, info, meta = train_family(**kw, on_epoch=on_epoch, threads=opts.threads)
@@ -355,9 +472,11 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console, fail
                 f"{e['test_sensor']}: " + " ".join(f"{k} {v:.3g}" for k, v in e["mae"].items() if v is not None)
                 for e in m["evaluations"][:2]
             )
-            console.print(f"[{i}/{len(todo)}] {u.id} done in {time.time() - t_u:.0f} s (best epoch "
-                          f"{m['train'].get('best_epoch')}/{m['train'].get('epochs_run')}) — {maes} — elapsed "
-                          f"{elapsed / 60:.1f} min, ETA {eta / 60:.1f} min")
+            console.print(
+                f"[{i}/{len(todo)}] {u.id} done in {time.time() - t_u:.0f} s (best epoch "
+                f"{m['train'].get('best_epoch')}/{m['train'].get('epochs_run')}) — {maes} — elapsed "
+                f"{elapsed / 60:.1f} min, ETA {eta / 60:.1f} min"
+            )
     return done
 
 
@@ -383,8 +502,9 @@ def _move_checkpoint(out: Path, u: RunUnit) -> None:
         os.replace(src, dst)
 
 
-def finish_outputs(profile: Profile, units: Sequence[RunUnit], out: Path, metrics: list[dict], pretrain_meta,
-                   run_info: dict) -> dict:
+def finish_outputs(
+    profile: Profile, units: Sequence[RunUnit], out: Path, metrics: list[dict], pretrain_meta, run_info: dict
+) -> dict:
     from training.experiments.plots import write_plots
     from training.experiments.report import write_report
     from training.experiments.tables import build_tables, write_tables
@@ -393,8 +513,12 @@ def finish_outputs(profile: Profile, units: Sequence[RunUnit], out: Path, metric
     written = write_tables(tables, out)
     figs = write_plots(profile, units, out, list(tables))
     report = write_report(profile, tables, out, run_info, pretrain_meta)
-    study = {"profile": _profile_dict(profile), "run_info": run_info, "runs_planned": [u.id for u in units],
-             "runs_finished": sorted(m["id"] for m in metrics if m["id"] in {u.id for u in units})}
+    study = {
+        "profile": _profile_dict(profile),
+        "run_info": run_info,
+        "runs_planned": [u.id for u in units],
+        "runs_finished": sorted(m["id"] for m in metrics if m["id"] in {u.id for u in units}),
+    }
     (Path(out) / "study.json").write_text(json.dumps(study, indent=2, default=str))
     return {"tables": tables, "files": [str(p) for p in written + figs + [report]]}
 
@@ -424,8 +548,9 @@ def _check_publish_target(profile: Profile, opts: StudyOptions) -> None:
         raise StudyError(f"--publish-best {opts.publish_best} --store {opts.store}: {e}") from None
 
 
-def publish_best(profile: Profile, units: Sequence[RunUnit], out: Path, metrics: list[dict], opts: StudyOptions,
-                 console) -> list[dict]:
+def publish_best(
+    profile: Profile, units: Sequence[RunUnit], out: Path, metrics: list[dict], opts: StudyOptions, console
+) -> list[dict]:
     """Per family, the finished run matching ``publish_from`` with the lowest mean normalised test MAE,
     published as ``<NAME>-<family>`` with its test metrics in the manifest."""
     from fnmatch import fnmatch
@@ -453,15 +578,21 @@ def publish_best(profile: Profile, units: Sequence[RunUnit], out: Path, metrics:
                         scores.append(v / ((hi - lo) / 2))
             cands.append((float(np.mean(scores)) if scores else float("inf"), u, m, ck))
         if not cands:
-            console.print(f"[yellow]publish: no finished run with a checkpoint matches {opts.publish_from!r} for "
-                          f"{fam.key}[/yellow]")
+            console.print(
+                f"[yellow]publish: no finished run with a checkpoint matches {opts.publish_from!r} for "
+                f"{fam.key}[/yellow]"
+            )
             continue
         score, u, m, ck = min(cands, key=lambda c: c[0])
         manifest = json.loads((ck / MANIFEST_FILE).read_text())
         manifest["checkpoint"]["metrics"] = {
             **manifest["checkpoint"].get("metrics", {}),
-            "experiment": {"run_id": u.id, "profile": profile.name, "test_score_normalised": score,
-                           "evaluations": m["evaluations"]},
+            "experiment": {
+                "run_id": u.id,
+                "profile": profile.name,
+                "test_score_normalised": score,
+                "evaluations": m["evaluations"],
+            },
         }
         name = _published_name(opts, fam.key)
         info = store.publish(name, ck / WEIGHTS_FILE, manifest)

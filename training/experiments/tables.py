@@ -12,19 +12,19 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
+from tactile.targets import target
 from training.experiments.profiles import ALL_PROTOCOLS, Profile
 from training.experiments.protocols import RunUnit
-from tactile.targets import target
 
 MISSING = "—"
 
 
-def _fmt(v: Optional[float], digits: int = 3) -> str:
+def _fmt(v: float | None, digits: int = 3) -> str:
     if v is None or not math.isfinite(v):
         return MISSING
     if v == 0:
@@ -47,7 +47,7 @@ def build_tables(profile: Profile, units: Sequence[RunUnit], metrics: Sequence[d
             continue
         sensors = list(dict.fromkeys(e.test_sensor for _, e in planned))
         families = [k for k in fam_order if any(u.family == k for u, _ in planned)]
-        cells: dict[str, dict[str, dict[str, Optional[float]]]] = {s: {f: {} for f in families} for s in sensors}
+        cells: dict[str, dict[str, dict[str, float | None]]] = {s: {f: {} for f in families} for s in sensors}
         targets: list[str] = []
         missing: list[str] = []
         for u, e in planned:
@@ -56,7 +56,9 @@ def build_tables(profile: Profile, units: Sequence[RunUnit], metrics: Sequence[d
                 if u.id not in missing:
                     missing.append(u.id)
                 continue
-            ev = next((x for x in m["evaluations"] if x["protocol"] == proto and x["test_sensor"] == e.test_sensor), None)
+            ev = next(
+                (x for x in m["evaluations"] if x["protocol"] == proto and x["test_sensor"] == e.test_sensor), None
+            )
             if ev is None:
                 missing.append(f"{u.id} ({e.test_sensor})")
                 continue
@@ -65,8 +67,8 @@ def build_tables(profile: Profile, units: Sequence[RunUnit], metrics: Sequence[d
                     targets.append(t)
                 cells[e.test_sensor][u.family][t] = v
         targets = [t for t in ("z", "Rx", "Ry", "Fx", "Fy", "Fz", "shear_x", "shear_y", "shear_Rz") if t in targets]
-        mean: dict[str, dict[str, Optional[float]]] = {f: {} for f in families}
-        std: dict[str, dict[str, Optional[float]]] = {f: {} for f in families}
+        mean: dict[str, dict[str, float | None]] = {f: {} for f in families}
+        std: dict[str, dict[str, float | None]] = {f: {} for f in families}
         count: dict[str, dict[str, int]] = {f: {} for f in families}
         for f in families:
             for t in targets:
@@ -75,7 +77,7 @@ def build_tables(profile: Profile, units: Sequence[RunUnit], metrics: Sequence[d
                 count[f][t] = len(vals)
                 mean[f][t] = float(np.mean(vals)) if vals else None
                 std[f][t] = float(np.std(vals)) if vals else None
-        ratio: dict[str, dict[str, Optional[float]]] = {}
+        ratio: dict[str, dict[str, float | None]] = {}
         if baseline in families:
             for f in families:
                 if f == baseline:
@@ -112,7 +114,8 @@ def table_markdown(t: dict) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     ms = ["**mean ± std**"] + [
         f"**{_fmt(t['mean'][f][tg])}** ± {_fmt(t['std'][f][tg])}" if t["mean"][f][tg] is not None else MISSING
-        for tg in targets for f in fams
+        for tg in targets
+        for f in fams
     ]
     lines.append("| " + " | ".join(ms) + " |")
     if t["ratio_to_cnn"]:
@@ -121,8 +124,11 @@ def table_markdown(t: dict) -> str:
         for f, r in t["ratio_to_cnn"].items():
             lines.append(f"| {labels[f]} | " + " | ".join(_fmt(r.get(tg)) for tg in targets) + " |")
     if t["missing_runs"]:
-        lines += ["", f"**Incomplete: {len(t['missing_runs'])} run(s) not finished** (cells {MISSING}; means over "
-                  "the finished fingertips only): " + ", ".join(f"`{m}`" for m in t["missing_runs"])]
+        lines += [
+            "",
+            f"**Incomplete: {len(t['missing_runs'])} run(s) not finished** (cells {MISSING}; means over "
+            "the finished fingertips only): " + ", ".join(f"`{m}`" for m in t["missing_runs"]),
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -148,7 +154,9 @@ def write_tables(tables: dict, out: Path) -> list[Path]:
                 for fam in t["families"]:
                     for tg in t["targets"]:
                         v = row["mae"][fam].get(tg)
-                        w.writerow([proto, row["test_sensor"], fam, tg, t["units"][tg], "" if v is None else f"{v:.6g}"])
+                        w.writerow(
+                            [proto, row["test_sensor"], fam, tg, t["units"][tg], "" if v is None else f"{v:.6g}"]
+                        )
             for stat in ("mean", "std"):
                 for fam in t["families"]:
                     for tg in t["targets"]:

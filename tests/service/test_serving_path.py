@@ -16,13 +16,12 @@ import json
 import numpy as np
 import pytest
 from safetensors.torch import load_file, save_file
-from test_service_support import AUTH, SENSORS, b64, make_settings, running, wait_for
 
 from model_store import ModelStore, SensorRecord
 from service.batcher import Batcher
 from service.domain import Priority, QueueFull
 from service.metrics import Metrics
-from service.testing import frames, make_checkpoint
+from support import AUTH, SENSORS, b64, frames, make_checkpoint, make_settings, running, wait_for
 from tactile.checkpoint import CheckpointError, validate_checkpoint
 
 pytestmark = pytest.mark.usefixtures("no_tactile_env")
@@ -67,8 +66,10 @@ def test_a_force_removed_version_stops_serving_everywhere(tmp_path, default_dir,
         _publish(writer, v2_dir)  # default:2, latest
         writer.put_sensor(SensorRecord(id="tip_on_2", model="default:2"))
         wait_for(lambda: ("default", "2") in _served(c), what="v2 served")
-        wait_for(lambda: c.post("/v1/predict", json={"sensor": "tip_on_2", "frames": b64(FR[:1])}).status_code == 200,
-                 what="tip_on_2 served")
+        wait_for(
+            lambda: c.post("/v1/predict", json={"sensor": "tip_on_2", "frames": b64(FR[:1])}).status_code == 200,
+            what="tip_on_2 served",
+        )
         with c.websocket_connect("/v1/stream?sensor=tip_on_2") as ws:
             ws.send_bytes(FR[0])
             assert ws.receive_json()["version"] == "2"
@@ -76,8 +77,10 @@ def test_a_force_removed_version_stops_serving_everywhere(tmp_path, default_dir,
             writer.remove("default", "2", force=True)  # tactile-store rm default 2 --force
 
             wait_for(lambda: ("default", "2") not in _served(c), what="v2 no longer in readiness")
-            r = c.post("/v2/models/default/versions/2/infer",
-                       json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]})
+            r = c.post(
+                "/v2/models/default/versions/2/infer",
+                json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]},
+            )
             assert r.status_code == 404 and "no version '2'" in r.json()["error"], r.json()
             r = c.post("/v1/predict", json={"sensor": "tip_on_2", "frames": b64(FR[:1])})
             assert r.status_code == 409 and r.json()["code"] == "unresolvable", r.json()
@@ -95,14 +98,18 @@ def test_removing_every_version_of_a_model_stops_its_sensors(tmp_path, default_d
         writer = ModelStore(settings.store)
         _publish(writer, v2_dir, name="extra", aliases=("latest", "production"))
         writer.put_sensor(SensorRecord(id="tip_extra", model="extra"))
-        wait_for(lambda: c.post("/v1/predict", json={"sensor": "tip_extra", "frames": b64(FR[:1])}).status_code == 200,
-                 what="tip_extra served")
+        wait_for(
+            lambda: c.post("/v1/predict", json={"sensor": "tip_extra", "frames": b64(FR[:1])}).status_code == 200,
+            what="tip_extra served",
+        )
         writer.remove("extra", "1", force=True)
         wait_for(lambda: ("extra", "1") not in _served(c), what="extra:1 no longer in readiness")
         r = c.post("/v1/predict", json={"sensor": "tip_extra", "frames": b64(FR[:1])})
         assert r.status_code == 409 and r.json()["code"] == "unresolvable", r.json()
-        r = c.post("/v2/models/extra/infer",
-                   json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]})
+        r = c.post(
+            "/v2/models/extra/infer",
+            json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]},
+        )
         assert r.status_code in (404, 409) and r.json()["code"] != "loading", r.json()
         assert "None" not in r.json()["error"]
 
@@ -118,8 +125,10 @@ def test_an_alias_at_a_missing_version_is_unresolvable_not_loading(tmp_path, def
     (settings.store / "models" / "default" / "aliases.json").write_text(json.dumps({"latest": "1", "production": "7"}))
     with running(settings, ready=False) as c:
         wait_for(lambda: c.get("/v2/health/ready").json()["seconds_to_ready"] is not None, what="initial load done")
-        r = c.post("/v2/models/default/infer",
-                   json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]})
+        r = c.post(
+            "/v2/models/default/infer",
+            json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]},
+        )
         assert r.status_code == 409 and r.json()["code"] == "unresolvable", r.json()
         assert "Retry-After" not in r.headers
         ready = c.get("/v2/models/default/ready")
@@ -156,8 +165,10 @@ def test_uploads_probe_lit_frames_not_only_a_blank_one(tmp_path, default_dir):
         validate_checkpoint(ckpt / "model.safetensors", manifest)
     settings = make_settings(tmp_path / "svc", default_dir)
     with running(settings) as c:
-        files = {"file": ("model.safetensors", (ckpt / "model.safetensors").read_bytes(), "application/octet-stream"),
-                 "manifest": ("manifest.json", (ckpt / "manifest.json").read_text(), "application/json")}
+        files = {
+            "file": ("model.safetensors", (ckpt / "model.safetensors").read_bytes(), "application/octet-stream"),
+            "manifest": ("manifest.json", (ckpt / "manifest.json").read_text(), "application/json"),
+        }
         r = c.post("/v1/models/default/versions", files=files, headers=AUTH)
         assert r.status_code == 422 and "non-finite" in r.json()["error"], r.json()
 
@@ -185,15 +196,21 @@ def test_a_non_finite_prediction_is_null_on_the_websocket_as_on_http(tmp_path, d
 
 def test_an_override_of_the_input_size_is_refused_at_registration(tmp_path, default_dir):
     with running(make_settings(tmp_path, default_dir)) as c:
-        r = c.post("/v1/sensors", headers=AUTH,
-                   json={"id": "tip_size", "model": "default", "preprocess_overrides": {"size": 128}})
+        r = c.post(
+            "/v1/sensors",
+            headers=AUTH,
+            json={"id": "tip_size", "model": "default", "preprocess_overrides": {"size": 128}},
+        )
         assert r.status_code == 422 and "size" in r.json()["error"], r.json()
         assert c.get("/v1/sensors/tip_size").status_code == 404
         # The same rule in the predictor: a record that got past an older store still gets a clear 422 per frame.
         store = c.app.state.store
-        (store.root / "sensors" / "tip_old.json").write_text(json.dumps(
-            {"id": "tip_old", "model": "default", "preprocess_overrides": {"size": 128}, "notes": "", "created": ""}))
-        c.app.state.registry.poke()
+        (store.root / "sensors" / "tip_old.json").write_text(
+            json.dumps(
+                {"id": "tip_old", "model": "default", "preprocess_overrides": {"size": 128}, "notes": "", "created": ""}
+            )
+        )
+        c.app.state.table.poke()
         wait_for(lambda: c.get("/v1/sensors/tip_old").status_code == 200, what="tip_old loaded")
         r = c.post("/v1/predict", json={"sensor": "tip_old", "frames": b64(FR[:1])})
         assert r.status_code == 422 and "size" in r.json()["error"], r.json()
@@ -223,8 +240,14 @@ def test_unknown_sensor_ids_on_a_hand_socket_cost_no_store_read(tmp_path, defaul
 def test_admission_is_one_reservation_counted_once():
     async def main():
         metrics = Metrics()
-        b = Batcher("m:1", lambda x: np.zeros((len(x), 2), np.float32), max_batch_size=4, max_wait_s=0.0,
-                    queue_size=4, metrics=metrics)
+        b = Batcher(
+            "m:1",
+            lambda x: np.zeros((len(x), 2), np.float32),
+            max_batch_size=4,
+            max_wait_s=0.0,
+            queue_size=4,
+            metrics=metrics,
+        )
         b.start()
         async with b.reserve(3, Priority.BATCH) as decoding:  # a request whose frames are being decoded
             assert b.in_use == 3 and b.depth == 0
@@ -238,8 +261,13 @@ def test_admission_is_one_reservation_counted_once():
             pass
         assert b.in_use == 0
         await b.close()
-        full = [s.value for m in metrics.registry.collect() if m.name == "tactile_queue_full" for s in m.samples
-                if s.name.endswith("_total")]
+        full = [
+            s.value
+            for m in metrics.registry.collect()
+            if m.name == "tactile_queue_full"
+            for s in m.samples
+            if s.name.endswith("_total")
+        ]
         assert full == [1.0]
 
     asyncio.run(asyncio.wait_for(main(), 10))

@@ -8,10 +8,9 @@ import os
 import stat
 
 import pytest
-from test_service_support import SENSORS, b64, make_settings, running, served_version, wait_for
 
 from model_store import ModelStore, SensorRecord
-from service.testing import frames, make_checkpoint
+from support import SENSORS, b64, frames, make_checkpoint, make_settings, running, served_version, wait_for
 from tactile.checkpoint import validate_checkpoint
 
 FR = frames(2, seed=4)
@@ -72,7 +71,9 @@ def test_publish_alias_and_sensor_changes_are_served_without_restart(tmp_path, d
         assert c.get("/v2/models/default/ready").json()["version"] == "2"
         # Version 1 is no longer referenced: unloaded after the grace period.
         wait_for(lambda: list(_loaded(c)) == ["2"], what="v1 unloaded")
-        wait_for(lambda: 'tactile_model_loaded_info{model="default",version="1"}' not in c.get("/metrics").text, what="gauge")
+        wait_for(
+            lambda: 'tactile_model_loaded_info{model="default",version="1"}' not in c.get("/metrics").text, what="gauge"
+        )
 
 
 def test_failed_reload_keeps_the_old_version_serving_and_reports_it(tmp_path, default_dir, v2_dir):
@@ -84,7 +85,7 @@ def test_failed_reload_keeps_the_old_version_serving_and_reports_it(tmp_path, de
 
         bad = _publish(writer, v2_dir, aliases=())  # not served yet
         _corrupt(bad.path / "model.safetensors")
-        writer.set_alias("default", "latest", bad.version)  # now the registry must try it, and fail
+        writer.set_alias("default", "latest", bad.version)  # now the serving table must try it, and fail
 
         wait_for(lambda: c.get("/v1/models/default").json()["last_error"], what="last_error reported")
         model = c.get("/v1/models/default").json()
@@ -97,7 +98,9 @@ def test_failed_reload_keeps_the_old_version_serving_and_reports_it(tmp_path, de
         r = c.post("/v1/predict", json={"sensor": "tip_on_latest", "frames": b64(FR[:1])})
         assert r.status_code == 200 and r.json()["version"] == "1"
         metrics = c.get("/metrics").text
-        failures = [line for line in metrics.splitlines() if line.startswith('tactile_reload_failures_total{model="default"}')]
+        failures = [
+            line for line in metrics.splitlines() if line.startswith('tactile_reload_failures_total{model="default"}')
+        ]
         assert failures and float(failures[0].split()[-1]) >= 1
         assert c.get("/v2/health/ready").json()["failed"] == ["default:2"]
 
@@ -128,8 +131,8 @@ def test_a_broken_model_at_start_does_not_hold_back_the_others(tmp_path, default
 
 
 class _AliasMovedMidRead:
-    """A store through which the registry reads while another writer moves ``default:latest`` once, between the
-    registry's read of the model aliases and its read of the sensors (the window of the CI race this guards)."""
+    """A store through which the serving table reads while another writer moves ``default:latest`` once, between the
+    serving table's read of the model aliases and its read of the sensors (the window of the CI race this guards)."""
 
     def __init__(self, store: ModelStore, writer: ModelStore, to: str):
         self._store, self._writer, self._to, self.moved = store, writer, to, False
@@ -146,7 +149,7 @@ class _AliasMovedMidRead:
 
 def test_references_are_read_from_one_state_of_the_store(tmp_path, default_dir, v2_dir):
     from service.metrics import Metrics
-    from service.registry import Registry
+    from service.serving_table import ServingTable
 
     settings = make_settings(tmp_path, default_dir)
     store = ModelStore(settings.store)
@@ -154,11 +157,11 @@ def test_references_are_read_from_one_state_of_the_store(tmp_path, default_dir, 
     _publish(store, v2_dir, aliases=())  # version 2, no alias yet
     store.put_sensor(SensorRecord(id="tip_on_latest", model="default:latest"))
     moving = _AliasMovedMidRead(store, ModelStore(settings.store), to="2")
-    registry = Registry(moving, settings, Metrics())
+    table = ServingTable(moving, settings, Metrics())
 
-    generation, refs, _unresolved, sensors = registry._desired()
+    generation, refs, _unresolved, sensors = table._desired()
     assert moving.moved
-    (rec, sensor_key, err), = sensors
+    ((rec, sensor_key, err),) = sensors
     # One state: the alias reference and the sensor following it agree (before the fix: latest -> 1, sensor -> 2).
     assert refs["default:latest"] == sensor_key == ("default", "2"), (refs, sensor_key)
     assert refs["default"] == ("default", str(v1.version))

@@ -157,7 +157,11 @@ def test_params_are_serialisable_and_validated(tmp_path):
     with pytest.raises(ValueError):
         PreprocessParams(bbox=(5, 5, 1, 1))
     sidecar = tmp_path / "processed_image_params.json"
-    sidecar.write_text(json.dumps({"type": "midi", "gray": True, "bbox": [1, 2, 30, 40], "thresh": [11, 3], "circle_mask_radius": 12.5}))
+    sidecar.write_text(
+        json.dumps(
+            {"type": "midi", "gray": True, "bbox": [1, 2, 30, 40], "thresh": [11, 3], "circle_mask_radius": 12.5}
+        )
+    )
     assert PreprocessParams.from_bristol_json(sidecar, size=96) == p
 
 
@@ -171,14 +175,18 @@ def _write_folder(root, n=12, forces=True, seed=0):
         img = np.zeros((60, 60), np.uint8)
         cv2.circle(img, (30, 30), 5 + i, 255, -1)
         cv2.imwrite(str(root / "processed_images" / f"image_{i + 1}.png"), img)
-        vals = [rng.uniform(0.5, 6), rng.uniform(-25, 25), rng.uniform(-25, 25)] + ([rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(0, 10)] if forces else [])
+        vals = [rng.uniform(0.5, 6), rng.uniform(-25, 25), rng.uniform(-25, 25)] + (
+            [rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(0, 10)] if forces else []
+        )
         lines.append(",".join([f"image_{i + 1}.png"] + [f"{v:.6f}" for v in vals]))
     (root / "targets_images.csv").write_text("\n".join(lines) + "\n")
     collect = {"pose_llims": [0, 0, 0.5, -25, -25, 0], "pose_ulims": [0, 0, 6, 25, 25, 0]}
     if forces:
         collect |= {"force_llims": [-3, -3, 0], "force_ulims": [3, 3, 10]}
     (root / "collect_params.json").write_text(json.dumps(collect))
-    (root / "processed_image_params.json").write_text(json.dumps({"bbox": [0, 0, 60, 60], "thresh": [11, 5], "circle_mask_radius": 30}))
+    (root / "processed_image_params.json").write_text(
+        json.dumps({"bbox": [0, 0, 60, 60], "thresh": [11, 5], "circle_mask_radius": 30})
+    )
     return root
 
 
@@ -290,8 +298,12 @@ def test_weights_load_from_the_verified_bytes_and_refuse_pickles_there_too(tmp_p
     model = create_model("simple_cnn", image_size=32, num_targets=3, filters=4, fc_units=8)
     from tactile.checkpoint import CheckpointMeta
 
-    meta = CheckpointMeta(arch="simple_cnn", config=model.config, preprocess=PreprocessParams(size=32),
-                          targets=TargetSpec(names=("z", "Rx", "Ry"), ranges={"z": (0, 6), "Rx": (-25, 25), "Ry": (-25, 25)}))
+    meta = CheckpointMeta(
+        arch="simple_cnn",
+        config=model.config,
+        preprocess=PreprocessParams(size=32),
+        targets=TargetSpec(names=("z", "Rx", "Ry"), ranges={"z": (0, 6), "Rx": (-25, 25), "Ry": (-25, 25)}),
+    )
     out = save_checkpoint(model, meta, tmp_path / "ckpt")
     data = (out / "model.safetensors").read_bytes()
     from_bytes = load_model(data, read_manifest(out))
@@ -309,7 +321,9 @@ def _pin_frame(h=445, w=440, seed=0):
     rng = np.random.default_rng(seed)
     img = np.zeros((h, w), np.uint8)
     for _ in range(300):
-        cv2.circle(img, (int(rng.integers(10, w - 10)), int(rng.integers(10, h - 10))), int(rng.integers(3, 7)), 255, -1)
+        cv2.circle(
+            img, (int(rng.integers(10, w - 10)), int(rng.integers(10, h - 10))), int(rng.integers(3, 7)), 255, -1
+        )
     return img
 
 

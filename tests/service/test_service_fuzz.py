@@ -11,17 +11,18 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_service_support import AUTH, LiveServer, build_default_model, make_settings
 from websockets.sync.client import connect
 
-from service.testing import frames
+from support import AUTH, LiveServer, build_default_model, frames, make_settings
 
 EXAMPLES = int(os.environ.get("TACTILE_FUZZ_EXAMPLES", "12"))
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    saved = {k: os.environ.pop(k) for k in list(os.environ) if k.startswith("TACTILE_") and k != "TACTILE_FUZZ_EXAMPLES"}
+    saved = {
+        k: os.environ.pop(k) for k in list(os.environ) if k.startswith("TACTILE_") and k != "TACTILE_FUZZ_EXAMPLES"
+    }
     tmp = tmp_path_factory.mktemp("fuzz")
     with LiveServer(make_settings(tmp, build_default_model(tmp / "default_model"))) as s:
         yield s
@@ -60,7 +61,11 @@ GOOD = frames(1, seed=2)[0]
         st.one_of(
             st.binary(max_size=300),
             st.text(max_size=50),
-            st.builds(lambda sid, tail: bytes([len(sid)]) + sid + tail, st.sampled_from([b"sim_tip_0", b"sim_tip_1", b"ghost"]), st.binary(max_size=80)),
+            st.builds(
+                lambda sid, tail: bytes([len(sid)]) + sid + tail,
+                st.sampled_from([b"sim_tip_0", b"sim_tip_1", b"ghost"]),
+                st.binary(max_size=80),
+            ),
             st.just(bytes([9]) + b"sim_tip_0" + GOOD),
         ),
         min_size=1,

@@ -11,13 +11,12 @@ import time
 import numpy as np
 import pytest
 import torch
-from test_service_support import AUTH, make_settings, running, wait_for
 
 from model_store import ModelStore, SensorRecord
 from model_store.calibrations import CalibrationJobs
 from model_store.errors import ConflictError
-from service.testing import frames as tip_frames
-from service.testing import make_checkpoint
+from support import AUTH, make_checkpoint, make_settings, running, wait_for
+from support import frames as tip_frames
 from tactile.calibration import (
     ENV_TEST_HOLD,
     CalibrationError,
@@ -42,6 +41,7 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
 
 COLUMNS = {"z": "pose_z", "Rx": "pose_Rx", "Ry": "pose_Ry", "Fx": "force_x", "Fy": "force_y", "Fz": "force_z"}
 
@@ -81,7 +81,8 @@ def _upload(n: int, store: ModelStore, ref: str = "default", seed: int = 3, kind
 
 def _files(csv_bytes: bytes, names, fr):
     return [("targets", ("targets.csv", csv_bytes, "text/csv"))] + [
-        ("frames", (n, f, "image/png")) for n, f in zip(names, fr)]
+        ("frames", (n, f, "image/png")) for n, f in zip(names, fr)
+    ]
 
 
 # ------------------------------------------------------------------------------------------------ core
@@ -114,8 +115,13 @@ def test_csv_and_frames_are_checked_row_by_row(tmp_path):
     assert prepare_set(_csv(names, good), fr, meta, min_frames=2).images.shape == (3, 32, 32)
 
 
-@pytest.mark.parametrize("arch, lora", [("tacvit_test", {"r": 4, "alpha": 8}),
-                                         ("simple_cnn", {"r": 4, "alpha": 8, "module": "fc", "targets": ["1", "4"]})])
+@pytest.mark.parametrize(
+    "arch, lora",
+    [
+        ("tacvit_test", {"r": 4, "alpha": 8}),
+        ("simple_cnn", {"r": 4, "alpha": 8, "module": "fc", "targets": ["1", "4"]}),
+    ],
+)
 def test_fresh_lora_adapter_is_a_noop_and_merged_matches_unmerged(tmp_path, arch, lora):
     ckpt = make_checkpoint(tmp_path / "m", arch=arch, size=32)
     meta = read_manifest(ckpt)
@@ -124,14 +130,20 @@ def test_fresh_lora_adapter_is_a_noop_and_merged_matches_unmerged(tmp_path, arch
     with torch.no_grad():
         ref = base(x)
     cfg = {"format": 1, "kind": "lora", "lora": lora, "head": False, "affine": False}
-    fresh = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg,
-                        _lora_tensors(meta, ckpt, cfg, zero_b=True), merged=False)
+    fresh = adapt_model(
+        load_model(ckpt / "model.safetensors", meta),
+        meta.arch,
+        cfg,
+        _lora_tensors(meta, ckpt, cfg, zero_b=True),
+        merged=False,
+    )
     with torch.no_grad():
         assert torch.equal(fresh(x), ref)  # lora_B = 0: the adapter adds exactly nothing
     tensors = _lora_tensors(meta, ckpt, cfg, zero_b=False)
     unmerged = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors, merged=False)
-    peft_merged = merge_adapter(adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors,
-                                            merged=False))
+    peft_merged = merge_adapter(
+        adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors, merged=False)
+    )
     merged = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, tensors)  # what serving loads
     with torch.no_grad():
         a, b, c = unmerged(x), peft_merged(x), merged(x)
@@ -152,7 +164,9 @@ def _lora_tensors(meta, ckpt, cfg, zero_b: bool) -> dict:
     out = {}
     for n, p in getattr(m, cfg["lora"].get("module", "encoder")).named_parameters():
         if "lora_" in n:
-            out[f"lora.{n}"] = torch.zeros_like(p) if (zero_b and "lora_B" in n) else torch.randn(p.shape, generator=g) * 0.3
+            out[f"lora.{n}"] = (
+                torch.zeros_like(p) if (zero_b and "lora_B" in n) else torch.randn(p.shape, generator=g) * 0.3
+            )
     return out
 
 
@@ -163,13 +177,18 @@ def test_cnn_affine_adapter_folds_into_the_output_layer(tmp_path):
     base = load_model(ckpt / "model.safetensors", meta)
     W, b = torch.randn(6, 6), torch.randn(6)
     cfg = {"format": 1, "kind": "cnn", "affine": True}
-    adapted = adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg,
-                          {"affine.weight": W, "affine.bias": b})
+    adapted = adapt_model(
+        load_model(ckpt / "model.safetensors", meta), meta.arch, cfg, {"affine.weight": W, "affine.bias": b}
+    )
     with torch.no_grad():
         torch.testing.assert_close(adapted(x), base(x) @ W.T + b, rtol=1e-5, atol=1e-5)
     with pytest.raises(CalibrationError, match="does not use"):
-        adapt_model(load_model(ckpt / "model.safetensors", meta), meta.arch, cfg,
-                    {"affine.weight": W, "affine.bias": b, "stray": b})
+        adapt_model(
+            load_model(ckpt / "model.safetensors", meta),
+            meta.arch,
+            cfg,
+            {"affine.weight": W, "affine.bias": b, "stray": b},
+        )
 
 
 # ------------------------------------------------------------------------------------------------ store chain
@@ -180,15 +199,20 @@ def _store_with_parent(tmp_path) -> ModelStore:
 
     store = ModelStore(tmp_path / "store")
     ckpt = make_checkpoint(tmp_path / "parent", size=32)
-    store.publish("base", ckpt / "model.safetensors", json.loads((ckpt / "manifest.json").read_text()),
-                  validate=validate_checkpoint)
+    store.publish(
+        "base",
+        ckpt / "model.safetensors",
+        json.loads((ckpt / "manifest.json").read_text()),
+        validate=validate_checkpoint,
+    )
     store.put_sensor(SensorRecord(id="tip", model="base"))
     return store
 
 
 def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):
-    from model_store.cli import app as store_cli
     from typer.testing import CliRunner
+
+    from model_store.cli import app as store_cli
 
     store = _store_with_parent(tmp_path)
     names, fr, labels = _upload(24, store, "base")
@@ -197,7 +221,10 @@ def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):
     ref = out["model"]
     name, _, version = ref.partition(":")
     info = store.resolve(ref)
-    assert info.parent == "base:1" and info.manifest["adapter"]["parent_sha256"] == store.resolve("base:1").files["model.safetensors"]
+    assert (
+        info.parent == "base:1"
+        and info.manifest["adapter"]["parent_sha256"] == store.resolve("base:1").files["model.safetensors"]
+    )
     # Adapter tensors only: far smaller than the parent's weights.
     assert info.weights.stat().st_size < store.resolve("base:1").weights.stat().st_size / 4
     assert store.get_sensor("tip").model == ref and store.get_sensor("tip").previous_model == "base"
@@ -249,7 +276,14 @@ def test_calibration_that_cannot_help_is_refused_and_keeps_the_binding(tmp_path)
     out = calibrate_sensor(store, "tip", _csv(names, labels), dict(zip(names, fr)))
     assert out["status"] == "failed" and "does not help" in out["error"]
     m = out["metrics"]
-    assert m["score_after"] >= m["score_before"] and set(m["before"]) == set(m["after"]) == {"z", "Rx", "Ry", "Fx", "Fy", "Fz"}
+    assert m["score_after"] >= m["score_before"] and set(m["before"]) == set(m["after"]) == {
+        "z",
+        "Rx",
+        "Ry",
+        "Fx",
+        "Fy",
+        "Fz",
+    }
     assert store.get_sensor("tip").model == "base" and store.list_models() == ["base"]
 
 
@@ -263,8 +297,12 @@ def client(tmp_path, default_dir):
 
 
 def _wait_job(c, job_id, states=("succeeded", "failed", "cancelled"), timeout=90.0):
-    return wait_for(lambda: (j := c.get(f"/v1/calibrations/{job_id}").json())["status"] in states and j,
-                    timeout=timeout, interval=0.2, what=f"calibration {job_id} in {states}")
+    return wait_for(
+        lambda: (j := c.get(f"/v1/calibrations/{job_id}").json())["status"] in states and j,
+        timeout=timeout,
+        interval=0.2,
+        what=f"calibration {job_id} in {states}",
+    )
 
 
 def test_calibration_job_lifecycle_rebinds_the_sensor_and_serves_the_adapter(client, tmp_path):
@@ -291,19 +329,32 @@ def test_calibration_job_lifecycle_rebinds_the_sensor_and_serves_the_adapter(cli
     assert set(j["metrics"]["before"]) == {"z", "Rx", "Ry", "Fx", "Fy", "Fz"}
     assert [x["id"] for x in client.get("/v1/sensors/sim_tip_0/calibrations").json()] == [job["id"]]
     # The sensor is re-bound and served from the adapter version; the others keep the parent.
-    wait_for(lambda: client.get("/v1/sensors/sim_tip_0").json().get("version") == "1"
-             and client.get("/v1/sensors/sim_tip_0").json()["model"] == "cal-sim_tip_0:1", what="re-bound")
-    body = client.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": [__import__("base64").b64encode(fr[0]).decode()]}).json()
+    wait_for(
+        lambda: (
+            client.get("/v1/sensors/sim_tip_0").json().get("version") == "1"
+            and client.get("/v1/sensors/sim_tip_0").json()["model"] == "cal-sim_tip_0:1"
+        ),
+        what="re-bound",
+    )
+    body = client.post(
+        "/v1/predict", json={"sensor": "sim_tip_0", "frames": [__import__("base64").b64encode(fr[0]).decode()]}
+    ).json()
     assert body["model"] == "cal-sim_tip_0" and body["version"] == "1"
     model, meta, _ = load_version(store, "cal-sim_tip_0", "1")
     expected = Predictor(model, meta).predict([decode_frame(fr[0])])[0]
     got = np.array([body["predictions"][0][t] for t in meta.targets.names])
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
-    other = client.post("/v1/predict", json={"sensor": "sim_tip_1", "frames": [__import__("base64").b64encode(fr[0]).decode()]}).json()
+    other = client.post(
+        "/v1/predict", json={"sensor": "sim_tip_1", "frames": [__import__("base64").b64encode(fr[0]).decode()]}
+    ).json()
     assert other["model"] == "default"
     # Rollback is one call, and a second one undoes it.
     r = client.post("/v1/sensors/sim_tip_0/rollback", headers=AUTH)
-    assert r.status_code == 200 and r.json() == {"id": "sim_tip_0", "model": "default", "previous_model": "cal-sim_tip_0:1"}
+    assert r.status_code == 200 and r.json() == {
+        "id": "sim_tip_0",
+        "model": "default",
+        "previous_model": "cal-sim_tip_0:1",
+    }
     wait_for(lambda: client.get("/v1/sensors/sim_tip_0").json()["model"] == "default", what="rolled back")
     assert client.post("/v1/sensors/sim_tip_2/rollback", headers=AUTH).status_code == 409
 
@@ -317,7 +368,9 @@ def test_a_calibration_that_does_not_help_ends_failed_through_the_app(client, tm
     assert r.status_code == 202, r.text
     j = _wait_job(client, r.json()["id"])
     assert j["status"] == "failed" and "does not help" in j["error"] and j["model"] is None
-    assert j["metrics"]["score_after"] >= j["metrics"]["score_before"] and j["metrics"]["before"] and j["metrics"]["after"]
+    assert (
+        j["metrics"]["score_after"] >= j["metrics"]["score_before"] and j["metrics"]["before"] and j["metrics"]["after"]
+    )
     assert client.get("/v1/sensors/sim_tip_1").json()["model"] == "default"
     assert store.get_sensor("sim_tip_1").previous_model is None and store.list_models() == ["default"]
 
@@ -343,7 +396,9 @@ def test_bad_uploads_get_4xx_naming_the_problem_and_write_nothing(client, tmp_pa
     r = post(_files(ok_csv, names, fr), sensor="no_such_tip")
     assert r.status_code == 404 and "no_such_tip" in r.json()["error"]
     assert post(_files(ok_csv, names, fr), headers={}).status_code == 401
-    r = client.post("/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=[("frames", ("a.png", fr[0], "image/png"))])
+    r = client.post(
+        "/v1/sensors/sim_tip_0/calibrations", headers=AUTH, files=[("frames", ("a.png", fr[0], "image/png"))]
+    )
     assert r.status_code == 422 and "targets" in r.json()["error"]
     assert client.get("/v1/calibrations/cal-20990101T000000-00000000").status_code == 404
     assert client.get("/v1/sensors/sim_tip_0/calibrations").json() == []
@@ -352,8 +407,9 @@ def test_bad_uploads_get_4xx_naming_the_problem_and_write_nothing(client, tmp_pa
 
 def test_cancel_queued_and_running_jobs_and_one_job_per_sensor(tmp_path, default_dir, monkeypatch):
     monkeypatch.setenv(ENV_TEST_HOLD, "60")  # the worker holds its job in "running" until cancelled
-    settings = make_settings(tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0,
-                             calibration_queue_size=1)
+    settings = make_settings(
+        tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0, calibration_queue_size=1
+    )
     with running(settings) as c:
         store = ModelStore(tmp_path / "store")
         names, fr, labels = _upload(12, store)
@@ -405,10 +461,12 @@ def test_tactile_calibrate_cli_against_a_store(tmp_path):
     (data / "targets_images.csv").write_bytes(_csv(names, labels))
     for n, f in zip(names, fr):
         (data / "processed_images" / n).write_bytes(f)
-    r = CliRunner().invoke(cli, ["--sensor", "tip", "--data", str(data), "--frames", "30", "--seed", "1",
-                                 "--store", str(store.root), "--json"])
+    r = CliRunner().invoke(
+        cli,
+        ["--sensor", "tip", "--data", str(data), "--frames", "30", "--seed", "1", "--store", str(store.root), "--json"],
+    )
     assert r.exit_code == 0, r.output
-    rec = json.loads(r.stdout[r.stdout.index("{"):])
+    rec = json.loads(r.stdout[r.stdout.index("{") :])
     assert rec["status"] == "succeeded" and rec["model"] == "cal-tip:1"
     assert rec["metrics"]["fit_frames"] + rec["metrics"]["heldout_frames"] == 30
     assert store.get_sensor("tip").model == "cal-tip:1"
@@ -422,12 +480,17 @@ def test_tacvit_parent_gets_a_lora_adapter_that_serves_merged(tmp_path):
 
     store = ModelStore(tmp_path / "store")
     ckpt = make_checkpoint(tmp_path / "vit", arch="tacvit_test", size=32)
-    store.publish("vit", ckpt / "model.safetensors", json.loads((ckpt / "manifest.json").read_text()),
-                  validate=validate_checkpoint)
+    store.publish(
+        "vit",
+        ckpt / "model.safetensors",
+        json.loads((ckpt / "manifest.json").read_text()),
+        validate=validate_checkpoint,
+    )
     store.put_sensor(SensorRecord(id="tip", model="vit"))
     names, fr, labels = _upload(24, store, "vit")
-    out = calibrate_sensor(store, "tip", _csv(names, labels), dict(zip(names, fr)),
-                           CalibrationOptions(lora_epochs=15, lr=3e-3))
+    out = calibrate_sensor(
+        store, "tip", _csv(names, labels), dict(zip(names, fr)), CalibrationOptions(lora_epochs=15, lr=3e-3)
+    )
     assert out["status"] == "succeeded", out
     info = store.resolve(out["model"])
     ad = info.manifest["adapter"]
@@ -438,9 +501,9 @@ def test_tacvit_parent_gets_a_lora_adapter_that_serves_merged(tmp_path):
 
 
 def test_tactile_calibrate_cli_against_a_server(tmp_path, default_dir):
-    from test_service_support import KEY, LiveServer
     from typer.testing import CliRunner
 
+    from support import KEY, LiveServer
     from tactile.calibrate_cli import app as cli
 
     with LiveServer(make_settings(tmp_path, default_dir, calibration_niceness=0)) as server:
@@ -451,10 +514,24 @@ def test_tactile_calibrate_cli_against_a_server(tmp_path, default_dir):
         (data / "targets_images.csv").write_bytes(_csv(names, labels))
         for n, f in zip(names, fr):
             (data / "processed_images" / n).write_bytes(f)
-        r = CliRunner().invoke(cli, ["--sensor", "sim_tip_2", "--data", str(data), "--frames", "25",
-                                     "--server", server.http, "--api-key", KEY, "--json"])
+        r = CliRunner().invoke(
+            cli,
+            [
+                "--sensor",
+                "sim_tip_2",
+                "--data",
+                str(data),
+                "--frames",
+                "25",
+                "--server",
+                server.http,
+                "--api-key",
+                KEY,
+                "--json",
+            ],
+        )
         assert r.exit_code == 0, r.output
-        rec = json.loads(r.stdout[r.stdout.index("{"):])
+        rec = json.loads(r.stdout[r.stdout.index("{") :])
         assert rec["status"] == "succeeded" and rec["frames"] == 25 and rec["model"] == "cal-sim_tip_2:1"
         assert store.get_sensor("sim_tip_2").model == "cal-sim_tip_2:1"
         r = CliRunner().invoke(cli, ["--sensor", "sim_tip_2", "--data", str(data), "--server", server.http])

@@ -40,7 +40,13 @@ def draw_tactip(z, rx, ry, size=64, shift=(0.0, 0.0)):
             dx, dy = gx - cx, gy - cy
             r = np.hypot(dx, dy) + 1e-6
             push = z * 0.9 * np.exp(-((r / (size * 0.3)) ** 2))
-            cv2.circle(img, (int(round(gx + dx / r * push)), int(round(gy + dy / r * push))), max(1, int(size / 40 + z * 0.3)), 255, -1)
+            cv2.circle(
+                img,
+                (int(round(gx + dx / r * push)), int(round(gy + dy / r * push))),
+                max(1, int(size / 40 + z * 0.3)),
+                255,
+                -1,
+            )
     return img
 
 
@@ -72,7 +78,9 @@ def make_sensor_folder(root, n=24, seed=0, forces=False, size=64, sensor_id=None
 @pytest.fixture(scope="module")
 def sensors(tmp_path_factory):
     base = tmp_path_factory.mktemp("sensors")
-    return make_sensor_folder(base / "tip_a", n=24, seed=0), make_sensor_folder(base / "tip_f", n=24, seed=1, forces=True)
+    return make_sensor_folder(base / "tip_a", n=24, seed=0), make_sensor_folder(
+        base / "tip_f", n=24, seed=1, forces=True
+    )
 
 
 def _state_equal(a, b):
@@ -92,8 +100,24 @@ def _fit(folders, epochs=2, **kw):
 def test_cli_trains_a_checkpoint_the_predictor_serves(sensors, tmp_path, capsys):
     tip_a, tip_f = sensors
     out = tmp_path / "ck"
-    rc = train_main(["--arch", "tacvit_test", "--data", str(tip_a), str(tip_f), "--out", str(out), "--epochs", "2",
-                     "--batch-size", "8", "--val-fraction", "0.25", "--no-progress"])
+    rc = train_main(
+        [
+            "--arch",
+            "tacvit_test",
+            "--data",
+            str(tip_a),
+            str(tip_f),
+            "--out",
+            str(out),
+            "--epochs",
+            "2",
+            "--batch-size",
+            "8",
+            "--val-fraction",
+            "0.25",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "val MAE" in printed and "mm" in printed
@@ -123,16 +147,53 @@ def test_cli_trains_a_checkpoint_the_predictor_serves(sensors, tmp_path, capsys)
 def test_cli_publishes_to_the_store(sensors, tmp_path):
     store_mod = pytest.importorskip("model_store")
     tip_a, _ = sensors
-    rc = train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--publish", "cnn-tiny",
-                     "--store", str(tmp_path / "store"), "--out", str(tmp_path / "ck"), "--epochs", "1", "--no-progress"])
+    rc = train_main(
+        [
+            "--arch",
+            "simple_cnn",
+            "--size",
+            "32",
+            "--data",
+            str(tip_a),
+            "--publish",
+            "cnn-tiny",
+            "--store",
+            str(tmp_path / "store"),
+            "--out",
+            str(tmp_path / "ck"),
+            "--epochs",
+            "1",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     info = store_mod.ModelStore(tmp_path / "store").resolve("cnn-tiny:latest")
     p = Predictor.from_files(info.weights, info.manifest)
     assert p.meta.arch == "simple_cnn" and p.predict([np.zeros((64, 64), np.uint8)]).shape == (1, 3)
     # a parent the store holds (a version of the same name) passes the check made before training
-    rc = train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--publish", "cnn-tiny", "--parent", "1",
-                     "--alias", "candidate", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "ck2"),
-                     "--epochs", "1", "--no-progress"])
+    rc = train_main(
+        [
+            "--arch",
+            "simple_cnn",
+            "--size",
+            "32",
+            "--data",
+            str(tip_a),
+            "--publish",
+            "cnn-tiny",
+            "--parent",
+            "1",
+            "--alias",
+            "candidate",
+            "--store",
+            str(tmp_path / "store"),
+            "--out",
+            str(tmp_path / "ck2"),
+            "--epochs",
+            "1",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     info = store_mod.ModelStore(tmp_path / "store").resolve("cnn-tiny:candidate")
     assert info.version == "2" and info.manifest["parent"] == "cnn-tiny:1"
@@ -151,7 +212,17 @@ def test_cli_refuses_a_run_it_could_not_publish_before_training(sensors, tmp_pat
     monkeypatch.setattr(training.trainer, "load_folders", no_training)
     tip_a, _ = sensors
     store = tmp_path / "store"
-    base = ["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(tmp_path / "ck"), "--no-progress"]
+    base = [
+        "--arch",
+        "simple_cnn",
+        "--size",
+        "32",
+        "--data",
+        str(tip_a),
+        "--out",
+        str(tmp_path / "ck"),
+        "--no-progress",
+    ]
     for extra, says in (
         (["--publish", "bad/name", "--store", str(store)], "invalid model name 'bad/name'"),
         (["--publish", "../up", "--store", str(store)], "invalid model name"),
@@ -177,9 +248,31 @@ def test_cli_with_an_invalid_publish_name_exits_at_once_in_a_real_process(sensor
 
     tip_a, _ = sensors
     out = tmp_path / "ck"
-    proc = subprocess.run([sys.executable, "-m", "training.cli", "--arch", "simple_cnn", "--size", "32", "--data", str(tip_a),
-                           "--publish", "no/slashes", "--store", str(tmp_path / "store"), "--out", str(out), "--no-progress"],
-                          capture_output=True, text=True, timeout=120, check=False, cwd=Path(__file__).resolve().parents[1])
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "training.cli",
+            "--arch",
+            "simple_cnn",
+            "--size",
+            "32",
+            "--data",
+            str(tip_a),
+            "--publish",
+            "no/slashes",
+            "--store",
+            str(tmp_path / "store"),
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        cwd=Path(__file__).resolve().parents[2],
+    )
     assert proc.returncode == 2, proc.stderr
     assert "tactile-train: error: --publish: invalid model name 'no/slashes'" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr and "epoch" not in proc.stderr and proc.stdout == ""
@@ -227,8 +320,16 @@ def test_resume_continues_exactly(sensors, tmp_path):
     spec = merged_target_spec(fs)
 
     def cfg(epochs, out=None):
-        return TrainConfig(arch="tacvit_test", epochs=epochs, batch_size=8, progress=False, out_dir=out,
-                           model={"dropout": 0.1}, max_shift=2, merge_lora=False)
+        return TrainConfig(
+            arch="tacvit_test",
+            epochs=epochs,
+            batch_size=8,
+            progress=False,
+            out_dir=out,
+            model={"dropout": 0.1},
+            max_shift=2,
+            merge_lora=False,
+        )
 
     straight = fit(cfg(3), tr, va, spec, fs[0].preprocess)
     fit(cfg(2, str(tmp_path)), tr, va, spec, fs[0].preprocess)
@@ -248,8 +349,19 @@ def test_warmup_then_cosine_schedule_and_its_exact_resume(sensors, tmp_path):
     spec = merged_target_spec(fs)
 
     def cfg(epochs, out=None):
-        return TrainConfig(arch="tacvit_test", epochs=epochs, batch_size=8, progress=False, out_dir=out, lr=1e-3,
-                           lr_schedule="cosine", warmup_epochs=1, grad_clip=0.5, patience=10, merge_lora=False)
+        return TrainConfig(
+            arch="tacvit_test",
+            epochs=epochs,
+            batch_size=8,
+            progress=False,
+            out_dir=out,
+            lr=1e-3,
+            lr_schedule="cosine",
+            warmup_epochs=1,
+            grad_clip=0.5,
+            patience=10,
+            merge_lora=False,
+        )
 
     straight = fit(cfg(4), tr, va, spec, fs[0].preprocess)
     lrs = [h["lr"] for h in straight.history]
@@ -275,8 +387,28 @@ def test_warmup_then_cosine_schedule_and_its_exact_resume(sensors, tmp_path):
 def test_cli_resume(sensors, tmp_path):
     tip_a, _ = sensors
     out = tmp_path / "run"
-    assert train_main(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(out), "--epochs", "3",
-                       "--lr-schedule", "cosine", "--time-limit", "0", "--no-progress"]) == 0
+    assert (
+        train_main(
+            [
+                "--arch",
+                "simple_cnn",
+                "--size",
+                "32",
+                "--data",
+                str(tip_a),
+                "--out",
+                str(out),
+                "--epochs",
+                "3",
+                "--lr-schedule",
+                "cosine",
+                "--time-limit",
+                "0",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert read_manifest(out).training["stop_reason"] == "time_limit" and read_manifest(out).training["epochs_run"] == 1
     assert train_main(["--resume", str(out), "--epochs", "3", "--no-progress"]) == 0
     meta = read_manifest(out)
@@ -305,23 +437,40 @@ def test_masked_targets_get_no_gradient(sensors):
 def test_unfreeze_schedule_for_a_pretrained_tacvit(sensors, tmp_path):
     from transformers import ViTConfig, ViTModel
 
-    cfg = ViTConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=32,
-                    patch_size=16, num_channels=1)
+    cfg = ViTConfig(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=32,
+        patch_size=16,
+        num_channels=1,
+    )
     torch.manual_seed(0)
     vit = ViTModel(cfg, add_pooling_layer=False)
     vit.save_pretrained(tmp_path / "snap")
-    res, *_ = _fit(list(sensors), epochs=3, arch="tacvit_test", pretrained=str(tmp_path / "snap"),
-                   unfreeze="head:0,lora:1,blocks1:2", merge_lora=False, patience=5, out_dir=str(tmp_path / "run"))
+    res, *_ = _fit(
+        list(sensors),
+        epochs=3,
+        arch="tacvit_test",
+        pretrained=str(tmp_path / "snap"),
+        unfreeze="head:0,lora:1,blocks1:2",
+        merge_lora=False,
+        patience=5,
+        out_dir=str(tmp_path / "run"),
+    )
     assert res.meta.pretrained == str((tmp_path / "snap").resolve())
     assert [h["groups"] for h in res.history] == [["head"], ["head", "lora"], ["head", "lora", "blocks1"]]
     # the last epoch's weights (the resume state; the returned model is the best epoch's)
     from training.trainer import read_resume_state
 
     _, tensors = read_resume_state(tmp_path / "run")
-    last = {k[len("model.encoder.model."):]: v for k, v in tensors.items() if k.startswith("model.encoder.model.")}
+    last = {k[len("model.encoder.model.") :]: v for k, v in tensors.items() if k.startswith("model.encoder.model.")}
     # block 0 and the embeddings were never unfrozen: still the snapshot's weights; block 1 and LoRA trained
     assert torch.equal(last["layers.0.attention.q_proj.base_layer.weight"], vit.layers[0].attention.q_proj.weight)
-    assert torch.equal(last["embeddings.patch_embeddings.projection.weight"], vit.embeddings.patch_embeddings.projection.weight)
+    assert torch.equal(
+        last["embeddings.patch_embeddings.projection.weight"], vit.embeddings.patch_embeddings.projection.weight
+    )
     assert not torch.equal(last["layers.1.mlp.fc1.weight"], vit.layers[1].mlp.fc1.weight)
     assert last["layers.0.attention.q_proj.lora_B.default.weight"].abs().sum() > 0
     assert res.meta.training["unfreeze"] == [["head", 0], ["lora", 1], ["blocks1", 2]]
@@ -344,29 +493,66 @@ def test_cli_errors_are_one_line_and_exit_2(sensors, tmp_path, capsys):
     tip_a, _ = sensors
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert "no targets" in _cli_error(["--arch", "simple_cnn", "--data", str(empty), "--out", str(tmp_path / "o")], capsys)
+    assert "no targets" in _cli_error(
+        ["--arch", "simple_cnn", "--data", str(empty), "--out", str(tmp_path / "o")], capsys
+    )
 
     nolabels = tmp_path / "nolabels"
     (nolabels / "processed_images").mkdir(parents=True)
     (nolabels / "targets_images.csv").write_text("sensor_image,object_label\nimage_1.png,surface\n")
-    assert "none of the target columns" in _cli_error(["--arch", "simple_cnn", "--data", str(nolabels), "--out", str(tmp_path / "o")], capsys)
+    assert "none of the target columns" in _cli_error(
+        ["--arch", "simple_cnn", "--data", str(nolabels), "--out", str(tmp_path / "o")], capsys
+    )
 
     broken = make_sensor_folder(tmp_path / "broken", n=4)
     (broken / "processed_images" / "image_3.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
-    assert "image_3.png" in _cli_error(["--arch", "simple_cnn", "--data", str(broken), "--out", str(tmp_path / "o"), "--no-progress"], capsys)
+    assert "image_3.png" in _cli_error(
+        ["--arch", "simple_cnn", "--data", str(broken), "--out", str(tmp_path / "o"), "--no-progress"], capsys
+    )
 
-    assert "Q" in _cli_error(["--arch", "simple_cnn", "--data", str(tip_a), "--out", str(tmp_path / "o"), "--targets", "z,Q"], capsys)
-    assert "config.json" in _cli_error(["--arch", "tacvit_test", "--data", str(tip_a), "--out", str(tmp_path / "o"),
-                                        "--pretrained", str(tmp_path / "missing")], capsys)
-    assert "unfreeze" in _cli_error(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(tmp_path / "o"),
-                                     "--unfreeze", "lora:0", "--no-progress"], capsys)
+    assert "Q" in _cli_error(
+        ["--arch", "simple_cnn", "--data", str(tip_a), "--out", str(tmp_path / "o"), "--targets", "z,Q"], capsys
+    )
+    assert "config.json" in _cli_error(
+        [
+            "--arch",
+            "tacvit_test",
+            "--data",
+            str(tip_a),
+            "--out",
+            str(tmp_path / "o"),
+            "--pretrained",
+            str(tmp_path / "missing"),
+        ],
+        capsys,
+    )
+    assert "unfreeze" in _cli_error(
+        [
+            "--arch",
+            "simple_cnn",
+            "--size",
+            "32",
+            "--data",
+            str(tip_a),
+            "--out",
+            str(tmp_path / "o"),
+            "--unfreeze",
+            "lora:0",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert "resume" in _cli_error(["--resume", str(tmp_path / "never")], capsys)
     a_file = tmp_path / "a_file"
     a_file.write_text("")
-    assert "--out" in _cli_error(["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(a_file / "ck"),
-                                  "--no-progress"], capsys)
-    assert "patch size" in _cli_error(["--arch", "tacvit_test", "--size", "40", "--data", str(tip_a), "--out", str(tmp_path / "o"),
-                                       "--no-progress"], capsys)
+    assert "--out" in _cli_error(
+        ["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(a_file / "ck"), "--no-progress"],
+        capsys,
+    )
+    assert "patch size" in _cli_error(
+        ["--arch", "tacvit_test", "--size", "40", "--data", str(tip_a), "--out", str(tmp_path / "o"), "--no-progress"],
+        capsys,
+    )
 
 
 def test_help_lists_the_architectures(capsys):
@@ -384,12 +570,22 @@ def test_shift_score_flags_frames_unlike_the_training_sensor(tmp_path):
     tip = make_sensor_folder(tmp_path / "tip", n=120, seed=3, size=32)
     fs = load_folders([tip], size=32)
     tr, va = make_parts(fs, 0.5, 0)
-    res = fit(TrainConfig(arch="tacvit_test", epochs=2, batch_size=16, progress=False), tr, va, merged_target_spec(fs), fs[0].preprocess)
+    res = fit(
+        TrainConfig(arch="tacvit_test", epochs=2, batch_size=16, progress=False),
+        tr,
+        va,
+        merged_target_spec(fs),
+        fs[0].preprocess,
+    )
     assert res.meta.reference["heldout_source"] == "val" and len(res.meta.reference["heldout_distances"]) == 60
     p = Predictor(res.model, res.meta)
     rng = np.random.default_rng(7)
-    fresh = np.stack([p.preprocess(draw_tactip(rng.uniform(1, 5), rng.uniform(-25, 25), rng.uniform(-25, 25), size=32))
-                      for _ in range(12)])
+    fresh = np.stack(
+        [
+            p.preprocess(draw_tactip(rng.uniform(1, 5), rng.uniform(-25, 25), rng.uniform(-25, 25), size=32))
+            for _ in range(12)
+        ]
+    )
     same = p.shift_score(fresh)
     inv = p.shift_score(255 - fresh)
     rnd = p.shift_score((rng.random(fresh.shape) > 0.5).astype(np.uint8) * 255)
@@ -404,10 +600,17 @@ def test_shift_score_flags_frames_unlike_the_training_sensor(tmp_path):
     assert same["details"]["thresholds"]["shifted"] == res.meta.reference["mean_embedding_null"]["16"]
     # A reference written before that table scores the old way: mean frame distance, bootstrap thresholds of the
     # same size, which tighten with more frames.
-    old = Predictor(res.model, res.meta.model_copy(update={"reference": {
-        k: v for k, v in res.meta.reference.items() if k != "mean_embedding_null"}}))
+    old = Predictor(
+        res.model,
+        res.meta.model_copy(
+            update={"reference": {k: v for k, v in res.meta.reference.items() if k != "mean_embedding_null"}}
+        ),
+    )
     assert old.shift_score(fresh)["details"]["method"].startswith("mean-distance")
-    assert old.shift_score(fresh[:1])["details"]["thresholds"]["shifted"] > old.shift_score(fresh)["details"]["thresholds"]["shifted"]
+    assert (
+        old.shift_score(fresh[:1])["details"]["thresholds"]["shifted"]
+        > old.shift_score(fresh)["details"]["thresholds"]["shifted"]
+    )
 
 
 def test_device_option_refuses_what_this_machine_lacks_and_cpu_is_the_default(tmp_path):
@@ -433,9 +636,22 @@ def _fit_tilt(tmp_path, **model):
     fs = load_folders([folder], targets=("z", "Rx", "Ry"), size=32)
     parts = [(fs[0], np.arange(64))]
     spec = merged_target_spec(fs)
-    cfg = TrainConfig(arch="tacvit_test", model={"patch_size": 8, "lora_r": 0, **model}, epochs=40, batch_size=16,
-                      lr=1e-3, lr_schedule="cosine", warmup_epochs=2, grad_clip=1.0, weight_decay=0.05, max_shift=0,
-                      patience=40, progress=False, threads=1, reference_frames=16)
+    cfg = TrainConfig(
+        arch="tacvit_test",
+        model={"patch_size": 8, "lora_r": 0, **model},
+        epochs=40,
+        batch_size=16,
+        lr=1e-3,
+        lr_schedule="cosine",
+        warmup_epochs=2,
+        grad_clip=1.0,
+        weight_decay=0.05,
+        max_shift=0,
+        patience=40,
+        progress=False,
+        threads=1,
+        reference_frames=16,
+    )
     r = fit(cfg, parts, parts, spec, fs[0].preprocess)
     ds = TactileDataset(parts, spec, r.meta.preprocess)
     mae = evaluate(Predictor(r.model, r.meta), ds).mae
@@ -458,8 +674,14 @@ def test_training_can_start_from_a_tactile_checkpoint_and_refuses_another_config
     first, *_ = _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 4, "fc_units": 16})
     ckpt = save_checkpoint(first.model, first.meta, tmp_path / "init")
     # lr ~ 0: the second run's learnt weights are the first run's (batch-norm running statistics still move).
-    again, *_ = _fit([sensors[1]], epochs=1, arch="simple_cnn", model={"filters": 4, "fc_units": 16}, lr=1e-12,
-                     init_checkpoint=str(ckpt))
+    again, *_ = _fit(
+        [sensors[1]],
+        epochs=1,
+        arch="simple_cnn",
+        model={"filters": 4, "fc_units": 16},
+        lr=1e-12,
+        init_checkpoint=str(ckpt),
+    )
     theirs = dict(first.model.named_parameters())
     for name, p in again.model.named_parameters():
         assert torch.allclose(p, theirs[name], atol=1e-6), name

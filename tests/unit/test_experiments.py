@@ -15,7 +15,14 @@ from typer.testing import CliRunner
 
 from training.experiments.cli import app
 from training.experiments.profiles import (
-    CPU, PAPER, REAL_CROSS, REAL_OWN, SMOKE, TR1_TE1, TR4_TEU, TR5_TE1,
+    CPU,
+    PAPER,
+    REAL_CROSS,
+    REAL_OWN,
+    SMOKE,
+    TR1_TE1,
+    TR4_TEU,
+    TR5_TE1,
 )
 from training.experiments.protocols import filter_units, plan_units
 from training.experiments.report import write_report
@@ -23,7 +30,7 @@ from training.experiments.runner import StudyError, StudyOptions, run_study
 from training.experiments.splits import sensor_split
 from training.experiments.tables import build_tables, table_markdown
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 REAL = Path(os.environ.get("TACTILE_REAL_DATA", REPO.parent / "shared" / "data" / "tactip_real"))
 HAS_REAL = all((REAL / s / "targets_images.csv").is_file() for s in SMOKE.real.sensors)
 SIM = [f"sim_tip_{i}" for i in range(5)]
@@ -139,8 +146,18 @@ def test_report_rerenders_from_the_runs_and_keeps_the_last_runs_setup_facts(smok
     shutil.copytree(out, copy)
     run_info = json.loads((copy / "study.json").read_text())["run_info"]
     (copy / "report.md").unlink()
-    r = CliRunner().invoke(app, ["report", "--profile", "smoke", "--out", str(copy),
-                                 "--real-data", str(REAL if HAS_REAL else copy / "no-real")])
+    r = CliRunner().invoke(
+        app,
+        [
+            "report",
+            "--profile",
+            "smoke",
+            "--out",
+            str(copy),
+            "--real-data",
+            str(REAL if HAS_REAL else copy / "no-real"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     report = (copy / "report.md").read_text()
     # The wall time and device of the run that trained, not the zeros of the invocation that only re-rendered.
@@ -149,8 +166,18 @@ def test_report_rerenders_from_the_runs_and_keeps_the_last_runs_setup_facts(smok
     assert "paper TacViT" in report and "strip_Tr4-TeU.png" in report
     # Without a study.json the report says it does not know, rather than writing 0.0 min.
     (copy / "study.json").unlink()
-    r = CliRunner().invoke(app, ["report", "--profile", "smoke", "--out", str(copy),
-                                 "--real-data", str(REAL if HAS_REAL else copy / "no-real")])
+    r = CliRunner().invoke(
+        app,
+        [
+            "report",
+            "--profile",
+            "smoke",
+            "--out",
+            str(copy),
+            "--real-data",
+            str(REAL if HAS_REAL else copy / "no-real"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     report = (copy / "report.md").read_text()
     assert "left no record of its device or wall time" in report and "wall time of" not in report
@@ -168,8 +195,13 @@ def test_a_failing_run_is_reported_and_keeps_the_previous_result(smoke, monkeypa
         raise RuntimeError("simulated training failure")
 
     monkeypatch.setattr(runner, "train_family", broken)
-    opts = StudyOptions(out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1, force=True,
-                        only=f"{run_id},sim/{TR4_TEU}/cnn/heldout=sim_tip_2")
+    opts = StudyOptions(
+        out=out,
+        real_root=REAL if HAS_REAL else out / "no-real",
+        threads=1,
+        force=True,
+        only=f"{run_id},sim/{TR4_TEU}/cnn/heldout=sim_tip_2",
+    )
     run_study(SMOKE, opts)  # does not raise: the other selected run is still attempted
     info = json.loads((out / "study.json").read_text())["run_info"]
     assert [f["id"] for f in info["failed"]] == [run_id, f"sim/{TR4_TEU}/cnn/heldout=sim_tip_2"]
@@ -189,8 +221,12 @@ def test_publish_best_puts_each_family_in_the_store(smoke, tmp_path):
 
     out, _ = smoke
     store = tmp_path / "store"
-    run_study(SMOKE, StudyOptions(out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1,
-                                  publish_best="smoke", store=store))
+    run_study(
+        SMOKE,
+        StudyOptions(
+            out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1, publish_best="smoke", store=store
+        ),
+    )
     s = ModelStore(store)
     names = s.list_models()
     assert "smoke-cnn" in names and "smoke-tacvit" in names
@@ -215,9 +251,14 @@ def test_plan_counts_and_order():
         held = u.evaluations[0].test_sensor
         assert held not in u.train_sensors and len(u.train_sensors) == 4
     real = [u for u in units if u.id == "real/Tr1/cnn/train=cr_tactip"][0]
-    assert [(e.protocol, e.test_sensor) for e in real.evaluations] == [(REAL_OWN, "cr_tactip"), (REAL_CROSS, "franka_tactip_1")]
+    assert [(e.protocol, e.test_sensor) for e in real.evaluations] == [
+        (REAL_OWN, "cr_tactip"),
+        (REAL_CROSS, "franka_tactip_1"),
+    ]
     assert plan_units(SMOKE, SIM, []) and all(u.domain == "sim" for u in plan_units(SMOKE, SIM, []))
-    assert [u.id for u in filter_units(units, "sim/Tr4-TeU/tacvit_pt/*")] == [f"sim/Tr4-TeU/tacvit_pt/heldout={s}" for s in SIM]
+    assert [u.id for u in filter_units(units, "sim/Tr4-TeU/tacvit_pt/*")] == [
+        f"sim/Tr4-TeU/tacvit_pt/heldout={s}" for s in SIM
+    ]
 
 
 def test_splits_are_disjoint_deterministic_and_per_sensor():
@@ -235,8 +276,15 @@ def test_splits_are_disjoint_deterministic_and_per_sensor():
 def _fake_metrics(units, mae_of):
     out = []
     for u in units:
-        evs = [{"protocol": e.protocol, "test_sensor": e.test_sensor, "frames": 10,
-                "mae": {t: mae_of(u.family, t) for t in (SIX if u.domain == "sim" else SIX[:3])}} for e in u.evaluations]
+        evs = [
+            {
+                "protocol": e.protocol,
+                "test_sensor": e.test_sensor,
+                "frames": 10,
+                "mae": {t: mae_of(u.family, t) for t in (SIX if u.domain == "sim" else SIX[:3])},
+            }
+            for e in u.evaluations
+        ]
         out.append({"id": u.id, "evaluations": evs})
     return out
 
@@ -262,7 +310,9 @@ def test_report_states_where_we_are_worse_from_the_numbers(tmp_path):
     assert "our TacViT beats our CNN on 0 of 6 targets; it is worse on z, Rx, Ry, Fx, Fy, Fz." in text
     assert "our TacViT (tactile-pretrained) beats our CNN on 6 of 6 targets" in text
     # 1.0 mm against the paper's 0.080 mm is 12.5x worse; 1.0 deg is better than its 2.71 and 1.83 deg.
-    assert "Our TacViT is worse than the paper's TacViT on 4 of 6 targets (our MAE / paper MAE: z 12.5×, Fx 5.6×" in text
+    assert (
+        "Our TacViT is worse than the paper's TacViT on 4 of 6 targets (our MAE / paper MAE: z 12.5×, Fx 5.6×" in text
+    )
 
 
 def test_profiles_are_consistent():
@@ -285,7 +335,9 @@ def test_paper_profile_needs_a_local_snapshot(tmp_path):
 def test_cli_errors_are_clear(tmp_path):
     r = CliRunner().invoke(app, ["run", "--profile", "nope", "--out", str(tmp_path)])
     assert r.exit_code != 0 and "unknown profile" in r.output
-    r = CliRunner().invoke(app, ["run", "--profile", "paper", "--out", str(tmp_path), "--pretrained", str(tmp_path / "x")])
+    r = CliRunner().invoke(
+        app, ["run", "--profile", "paper", "--out", str(tmp_path), "--pretrained", str(tmp_path / "x")]
+    )
     assert r.exit_code != 0 and "not a folder" in r.output
     r = CliRunner().invoke(app, ["list", "--profile", "cpu"])
     assert r.exit_code == 0 and "Tr4-TeU" in r.output
@@ -295,10 +347,12 @@ def test_publish_best_with_a_bad_name_or_store_fails_before_any_run(tmp_path):
     pytest.importorskip("model_store")
     not_a_dir = tmp_path / "file"
     not_a_dir.write_text("")
-    for extra, says in ((["--publish-best", "bad/name", "--store", str(tmp_path / "store")], "invalid model name"),
-                        (["--publish-best", "x" * 70, "--store", str(tmp_path / "store")], "invalid model name"),
-                        (["--publish-best", "smoke", "--store", str(not_a_dir / "store")], "cannot create model store"),
-                        (["--publish-best", "smoke"], "needs --store")):
+    for extra, says in (
+        (["--publish-best", "bad/name", "--store", str(tmp_path / "store")], "invalid model name"),
+        (["--publish-best", "x" * 70, "--store", str(tmp_path / "store")], "invalid model name"),
+        (["--publish-best", "smoke", "--store", str(not_a_dir / "store")], "cannot create model store"),
+        (["--publish-best", "smoke"], "needs --store"),
+    ):
         out = tmp_path / "study"
         r = CliRunner().invoke(app, ["run", "--profile", "smoke", "--out", str(out), *extra], env={"TACTILE_STORE": ""})
         assert r.exit_code == 2 and says in r.output, r.output
@@ -310,8 +364,8 @@ def test_a_reused_encoder_must_match_the_real_split(tmp_path):
 
     import cv2
 
-    from training.experiments.runner import _check_encoder_matches
     from training.experiments.profiles import RealData
+    from training.experiments.runner import _check_encoder_matches
 
     real = tmp_path / "real_a"
     (real / "processed_images").mkdir(parents=True)
@@ -324,8 +378,14 @@ def test_a_reused_encoder_must_match_the_real_split(tmp_path):
     enc = tmp_path / "enc"
     enc.mkdir()
     split = sensor_split(40, "real_a", prof.seed, prof.splits.test_fraction, prof.splits.val_fraction)
-    meta = {"real": {"real_a": {"frames": len(split.trainval)}},
-            "real_split": {"seed": prof.seed, "test_fraction": prof.splits.test_fraction, "val_fraction": prof.splits.val_fraction}}
+    meta = {
+        "real": {"real_a": {"frames": len(split.trainval)}},
+        "real_split": {
+            "seed": prof.seed,
+            "test_fraction": prof.splits.test_fraction,
+            "val_fraction": prof.splits.val_fraction,
+        },
+    }
     (enc / "tactile_pretrain.json").write_text(json.dumps(meta))
     _check_encoder_matches(prof, enc, [real])  # consistent: accepted
     # The same encoder for a study that keeps only 30 frames: another split, whose test frames it may have seen.
@@ -351,14 +411,45 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     generate(tmp_path / "hand", n_sensors=2, per_sensor=40, seed=0, overwrite=True, progress=False)
     fs = load_folders([tmp_path / "hand" / "sim_tip_0"], size=32)
     tr, va = make_parts(fs, 0.2, 0)
-    r = fit(TrainConfig(arch="simple_cnn_lite", model={"image_size": 32}, epochs=2, batch_size=16, progress=False,
-                        reference_frames=16), tr, va, merged_target_spec(fs), fs[0].preprocess.with_overrides(size=32))
+    r = fit(
+        TrainConfig(
+            arch="simple_cnn_lite",
+            model={"image_size": 32},
+            epochs=2,
+            batch_size=16,
+            progress=False,
+            reference_frames=16,
+        ),
+        tr,
+        va,
+        merged_target_spec(fs),
+        fs[0].preprocess.with_overrides(size=32),
+    )
     parent = save_checkpoint(r.model, r.meta, tmp_path / "parent")
     out = tmp_path / "curve"
-    res = CliRunner().invoke(app, ["newsensor", "--parent", str(parent), "--data", str(tmp_path / "hand" / "sim_tip_1"),
-                                   "--frames", "0", "12", "--seeds", "0", "--test", "10", "--out", str(out)])
+    res = CliRunner().invoke(
+        app,
+        [
+            "newsensor",
+            "--parent",
+            str(parent),
+            "--data",
+            str(tmp_path / "hand" / "sim_tip_1"),
+            "--frames",
+            "0",
+            "12",
+            "--seeds",
+            "0",
+            "--test",
+            "10",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     rows = json.loads((out / "calibration_curve.json").read_text())
     assert [r["frames"] for r in rows] == [0, 12] and rows[0]["method"] == "parent"
     assert all(r["test_frames"] == 10 and r["z"] >= 0 for r in rows)
-    assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in (out / "calibration_curve.md").read_text()
+    assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in (
+        out / "calibration_curve.md"
+    ).read_text()

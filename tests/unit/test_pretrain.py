@@ -11,12 +11,22 @@ import numpy as np
 import pytest
 import torch
 
-from training.pretrain import PretrainConfig, PretrainError, main, pretrain, real_frames
 from training.experiments.splits import sensor_split
+from training.pretrain import PretrainConfig, PretrainError, main, pretrain, real_frames
 
-TINY_ARCH = {"patch_size": 8, "hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64}
-TINY_DECODER = {"decoder_hidden_size": 32, "decoder_num_hidden_layers": 1, "decoder_num_attention_heads": 2,
-                "decoder_intermediate_size": 64}
+TINY_ARCH = {
+    "patch_size": 8,
+    "hidden_size": 32,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 2,
+    "intermediate_size": 64,
+}
+TINY_DECODER = {
+    "decoder_hidden_size": 32,
+    "decoder_num_hidden_layers": 1,
+    "decoder_num_attention_heads": 2,
+    "decoder_intermediate_size": 64,
+}
 
 
 def make_real_like_folder(root: Path, n: int, side: int = 32) -> Path:
@@ -34,8 +44,18 @@ def make_real_like_folder(root: Path, n: int, side: int = 32) -> Path:
 
 
 def tiny_cfg(out: Path, **kw) -> PretrainConfig:
-    base = dict(out=out, size=32, sim_fingertips=3, frames_per_fingertip=4, epochs=2, batch_size=4, arch=dict(TINY_ARCH),
-                decoder=dict(TINY_DECODER), progress=False, seed=0)
+    base = dict(
+        out=out,
+        size=32,
+        sim_fingertips=3,
+        frames_per_fingertip=4,
+        epochs=2,
+        batch_size=4,
+        arch=dict(TINY_ARCH),
+        decoder=dict(TINY_DECODER),
+        progress=False,
+        seed=0,
+    )
     base.update(kw)
     return PretrainConfig(**base)
 
@@ -70,10 +90,16 @@ def test_pretrained_encoder_loads_into_tacvit(tmp_path):
 
 def test_real_test_split_is_excluded(tmp_path):
     folder = make_real_like_folder(tmp_path / "real_a", 24)
-    cfg = tiny_cfg(tmp_path / "enc", sim_fingertips=0, real=[folder], split_seed=7, test_fraction=0.25, val_fraction=0.1)
+    cfg = tiny_cfg(
+        tmp_path / "enc", sim_fingertips=0, real=[folder], split_seed=7, test_fraction=0.25, val_fraction=0.1
+    )
     frames, used = real_frames(cfg)
     split = sensor_split(24, "real_a", 7, 0.25, 0.1)
-    assert used["real_a"] == {"folder": str(folder), "frames": len(split.trainval), "test_frames_excluded": len(split.test)}
+    assert used["real_a"] == {
+        "folder": str(folder),
+        "frames": len(split.trainval),
+        "test_frames_excluded": len(split.test),
+    }
     # Frame i has a distinct white-pixel count: recover which frames came in, and check none is a test frame.
     counts = sorted(int((f > 127).sum()) for f in frames)
     from tactile.dataset import load_processed_frames, read_sensor_folder
@@ -94,19 +120,24 @@ def test_random_fingertips_never_the_excluded_hand(tmp_path, monkeypatch):
     hand.mkdir(parents=True)
     (hand / "sensor.json").write_text(tip.to_json())
     # Force the random stream to produce the hand's own fingertip: the check must refuse it.
-    monkeypatch.setattr(simapi, "random_fingertip", lambda rng, spread=1.5, sensor_id="x": tip.model_copy(update={"id": sensor_id}))
+    monkeypatch.setattr(
+        simapi, "random_fingertip", lambda rng, spread=1.5, sensor_id="x": tip.model_copy(update={"id": sensor_id})
+    )
     with pytest.raises(PretrainError, match="coincides"):
         pretrain(tiny_cfg(tmp_path / "enc", exclude=[hand]))
     assert not (tmp_path / "enc").exists()
 
 
-@pytest.mark.parametrize("kw, msg", [
-    ({"mask_ratio": 1.0}, "mask-ratio"),
-    ({"size": 36}, "multiple of the patch"),
-    ({"epochs": 0}, "epochs"),
-    ({"sim_fingertips": 0}, "no frames"),
-    ({"real": [Path("/nonexistent/sensor")]}, "not a directory"),
-])
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        ({"mask_ratio": 1.0}, "mask-ratio"),
+        ({"size": 36}, "multiple of the patch"),
+        ({"epochs": 0}, "epochs"),
+        ({"sim_fingertips": 0}, "no frames"),
+        ({"real": [Path("/nonexistent/sensor")]}, "not a directory"),
+    ],
+)
 def test_bad_arguments_are_clear_errors(tmp_path, kw, msg):
     with pytest.raises(PretrainError, match=msg):
         pretrain(tiny_cfg(tmp_path / "enc", **kw))
@@ -139,9 +170,21 @@ def test_baseline_targets_match_vitmae_loss(norm_pix):
     rng = np.random.default_rng(0)
     frames = ((rng.random((3, 32, 32)) > 0.8) * 255).astype(np.uint8)
     frames[0, :16, :16] = 0  # all-black patches must stay finite when normalised
-    cfg = ViTMAEConfig(image_size=32, patch_size=8, num_channels=1, hidden_size=32, num_hidden_layers=1,
-                       num_attention_heads=2, intermediate_size=64, decoder_hidden_size=32, decoder_num_hidden_layers=1,
-                       decoder_num_attention_heads=2, decoder_intermediate_size=64, norm_pix_loss=norm_pix, mask_ratio=0.5)
+    cfg = ViTMAEConfig(
+        image_size=32,
+        patch_size=8,
+        num_channels=1,
+        hidden_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        intermediate_size=64,
+        decoder_hidden_size=32,
+        decoder_num_hidden_layers=1,
+        decoder_num_attention_heads=2,
+        decoder_intermediate_size=64,
+        norm_pix_loss=norm_pix,
+        mask_ratio=0.5,
+    )
     model = ViTMAEForPreTraining(cfg).eval()
     ours = torch.from_numpy(_patch_targets(frames, 8, norm_pix)).float()
     assert np.isfinite(ours.numpy()).all()
@@ -162,7 +205,7 @@ def test_baseline_targets_match_vitmae_loss(norm_pix):
     model.decoder = Oracle(torch.zeros_like(ours))
     zero = model(pixel_values=x, noise=noise)
     m = zero.mask.bool()
-    assert float(zero.loss) == pytest.approx(float((ours ** 2).mean(-1)[m].mean()), rel=1e-5)
+    assert float(zero.loss) == pytest.approx(float((ours**2).mean(-1)[m].mean()), rel=1e-5)
     assert float(zero.loss) > 0.1
 
 
@@ -170,12 +213,20 @@ def test_supervised_sim_pretraining_gives_a_checkpoint_training_starts_from(tmp_
     import numpy as np
 
     from tactile.dataset import merged_target_spec
+    from tactile.sim.generate import generate
     from training.sim_pretrain import META_FILE, SimPretrainConfig, sim_pretrain
     from training.trainer import TrainConfig, fit, load_folders, make_parts
-    from tactile.sim.generate import generate
 
-    cfg = SimPretrainConfig(arch="tacvit_test", model={"image_size": 32, "patch_size": 8, "lora_r": 0, "pooling": "flatten"},
-                            size=32, fingertips=3, frames_per_fingertip=6, epochs=1, batch_size=8, threads=1)
+    cfg = SimPretrainConfig(
+        arch="tacvit_test",
+        model={"image_size": 32, "patch_size": 8, "lora_r": 0, "pooling": "flatten"},
+        size=32,
+        fingertips=3,
+        frames_per_fingertip=6,
+        epochs=1,
+        batch_size=8,
+        threads=1,
+    )
     out = sim_pretrain(tmp_path / "simsup", cfg, progress=False)
     record = json.loads((out / META_FILE).read_text())
     assert record["frames"] == 18 and len(record["history"]) == 1 and (out / "model.safetensors").is_file()
@@ -187,7 +238,20 @@ def test_supervised_sim_pretraining_gives_a_checkpoint_training_starts_from(tmp_
     generate(tmp_path / "hand", n_sensors=1, per_sensor=8, seed=0, overwrite=True, progress=False)
     fs = load_folders([tmp_path / "hand" / "sim_tip_0"], size=32)
     tr, va = make_parts(fs, 0.25, 0)
-    r = fit(TrainConfig(arch="tacvit_test", model=dict(cfg.model), epochs=1, batch_size=8, progress=False,
-                        init_checkpoint=str(out), reference_frames=4), tr, va, merged_target_spec(fs), fs[0].preprocess)
+    r = fit(
+        TrainConfig(
+            arch="tacvit_test",
+            model=dict(cfg.model),
+            epochs=1,
+            batch_size=8,
+            progress=False,
+            init_checkpoint=str(out),
+            reference_frames=4,
+        ),
+        tr,
+        va,
+        merged_target_spec(fs),
+        fs[0].preprocess,
+    )
     assert r.meta.training["init_checkpoint"] == str(out.resolve())
     assert np.isfinite(r.history[0]["train_loss"])

@@ -23,18 +23,18 @@ import httpx
 import numpy as np
 import pytest
 from starlette.websockets import WebSocketDisconnect
-from test_service_support import (
+
+from support import (
     AUTH,
     KEY,
     LiveServer,
     b64,
     build_default_model,
+    frames,
     make_settings,
     running,
     wait_for,
 )
-
-from service.testing import frames
 
 pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
@@ -63,8 +63,13 @@ class Serve:
         self.port = _free_port()
         self.log = tmp / "serve.log"
         e = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
-        e.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_SHIPPED_MODELS="{}", TACTILE_API_KEY=KEY,
-                 TACTILE_LOG_LEVEL="WARNING", TACTILE_RELOAD_POLL_S="0.2")
+        e.update(
+            TACTILE_DEFAULT_MODEL_DIR=str(default_dir),
+            TACTILE_SHIPPED_MODELS="{}",
+            TACTILE_API_KEY=KEY,
+            TACTILE_LOG_LEVEL="WARNING",
+            TACTILE_RELOAD_POLL_S="0.2",
+        )
         e.update({f"TACTILE_{k.upper()}": str(v) for k, v in env.items()})
         exe = Path(sys.executable).with_name("tactile-serve")
         cmd = [str(exe), "--host", "127.0.0.1", "--port", str(self.port), "--store", str(tmp / "store")]
@@ -73,7 +78,9 @@ class Serve:
             if nofile is not None:
                 resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
 
-        self.proc = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=self.log.open("ab"), preexec_fn=limit)
+        self.proc = subprocess.Popen(
+            cmd, env=e, stdout=subprocess.DEVNULL, stderr=self.log.open("ab"), preexec_fn=limit
+        )
         self.http = f"http://127.0.0.1:{self.port}"
 
     def __enter__(self) -> Serve:
@@ -101,8 +108,10 @@ def _predict(base: str, timeout: float = 5.0) -> httpx.Response:
     return httpx.post(base + "/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR[:1])}, timeout=timeout)
 
 
-SLOW_HEAD = (b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
-             b"Content-Length: 1000000\r\n\r\n{")
+SLOW_HEAD = (
+    b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+    b"Content-Length: 1000000\r\n\r\n{"
+)
 
 
 def _slow_body_sockets(port: int, n: int) -> list[socket.socket]:
@@ -174,8 +183,10 @@ def test_a_trickled_body_below_the_minimum_rate_is_cut_off(tmp_path, default_dir
     settings = make_settings(tmp_path, default_dir, body_timeout_s=1.0, body_min_rate_bytes_s=1000.0)
     with LiveServer(settings) as srv:
         with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as s:
-            s.sendall(b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
-                      b"Content-Length: 100000\r\n\r\n")
+            s.sendall(
+                b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+                b"Content-Length: 100000\r\n\r\n"
+            )
             t0 = time.monotonic()
             s.settimeout(0.3)
             got = b""
@@ -240,15 +251,21 @@ def test_inference_bodies_beyond_the_in_flight_budget_get_503_before_their_body_
     with LiveServer(settings) as srv:
         # One request holds 800 kB of the 1 MiB budget while its body arrives.
         with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as s:
-            s.sendall(b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
-                      b"Content-Length: 800000\r\n\r\n{")
+            s.sendall(
+                b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+                b"Content-Length: 800000\r\n\r\n{"
+            )
             time.sleep(0.3)
             big = json.dumps({"sensor": "sim_tip_0", "frames": b64(FR[:1]), "pad": "x" * 400_000})
             t0 = time.perf_counter()
-            r = httpx.post(srv.http + "/v1/predict", content=big, headers={"content-type": "application/json"}, timeout=10)
+            r = httpx.post(
+                srv.http + "/v1/predict", content=big, headers={"content-type": "application/json"}, timeout=10
+            )
             refused_s = time.perf_counter() - t0
             small = _predict(srv.http)
-        after = httpx.post(srv.http + "/v1/predict", content=big, headers={"content-type": "application/json"}, timeout=10)
+        after = httpx.post(
+            srv.http + "/v1/predict", content=big, headers={"content-type": "application/json"}, timeout=10
+        )
     assert r.status_code == 503 and r.json()["code"] == "overloaded" and r.headers["retry-after"] == "1", r.text
     assert "TACTILE_MAX_INFLIGHT_BODY_BYTES" in r.json()["error"] and refused_s < 2
     assert small.status_code == 200  # a small request still fits beside the held one
@@ -263,8 +280,10 @@ def test_frame_and_request_pixel_budgets_are_checked_from_the_header_before_deco
         r = c.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64([FR[0], big])})
         assert r.status_code == 422 and r.json()["code"] == "bad_frame", r.text
         assert r.json()["error"].startswith("frame 1:") and "TACTILE_MAX_FRAME_PIXELS" in r.json()["error"]
-        r = c.post("/v2/models/default/infer", json={"inputs": [{"name": "frames", "shape": [2], "datatype": "BYTES",
-                                                                  "data": b64([mid, mid])}]})
+        r = c.post(
+            "/v2/models/default/infer",
+            json={"inputs": [{"name": "frames", "shape": [2], "datatype": "BYTES", "data": b64([mid, mid])}]},
+        )
         assert r.status_code == 413 and "TACTILE_MAX_REQUEST_PIXELS" in r.json()["error"], r.text
         assert time.perf_counter() - t0 < 2
         assert c.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64([mid])}).status_code == 200
@@ -275,7 +294,10 @@ def test_frame_and_request_pixel_budgets_are_checked_from_the_header_before_deco
 
 def test_stream_sockets_beyond_the_per_client_and_total_limits_are_closed_with_1013(tmp_path, default_dir):
     with running(make_settings(tmp_path, default_dir, ws_max_connections_per_client=2, ws_max_connections=3)) as c:
-        with c.websocket_connect("/v1/stream?sensor=sim_tip_0") as a, c.websocket_connect("/v1/stream?sensor=sim_tip_1") as b:
+        with (
+            c.websocket_connect("/v1/stream?sensor=sim_tip_0") as a,
+            c.websocket_connect("/v1/stream?sensor=sim_tip_1") as b,
+        ):
             with c.websocket_connect("/v1/stream?sensor=sim_tip_2") as extra:
                 with pytest.raises(WebSocketDisconnect) as e:
                     extra.receive_text()
@@ -288,7 +310,9 @@ def test_stream_sockets_beyond_the_per_client_and_total_limits_are_closed_with_1
         with c.websocket_connect("/v1/stream?sensor=sim_tip_0") as again:  # released when they closed
             again.send_bytes(FR[0])
             assert "Fz" in json.loads(again.receive_text())
-    with running(make_settings(tmp_path / "total", default_dir, ws_max_connections_per_client=8, ws_max_connections=2)) as c:
+    with running(
+        make_settings(tmp_path / "total", default_dir, ws_max_connections_per_client=8, ws_max_connections=2)
+    ) as c:
         with c.websocket_connect("/v1/stream?sensor=sim_tip_0"), c.websocket_connect("/v1/stream?sensor=sim_tip_1"):
             with c.websocket_connect("/v1/stream?sensor=sim_tip_2") as extra:
                 with pytest.raises(WebSocketDisconnect) as e:
@@ -347,7 +371,8 @@ def trained_dir(tmp_path_factory):
     manifest = json.loads(path.read_text())
     manifest["checkpoint"]["provenance"].update(
         data=[{"path": "/home/lab/data/sim_tip_0", "sensor_id": "sim_tip_0", "sha256": "ab" * 32, "frames": 10}],
-        code_version="32ae73c035ecfed9914637b9e8643fe9067da55a")
+        code_version="32ae73c035ecfed9914637b9e8643fe9067da55a",
+    )
     manifest["checkpoint"]["training"] = {"epochs_run": 2, "history": [{"epoch": 1}, {"epoch": 2}]}
     path.write_text(json.dumps(manifest))
     return folder
@@ -359,7 +384,9 @@ def test_public_model_reads_leave_out_data_paths_commit_and_history(tmp_path, tr
         private = client.get("/v1/models/default", headers=AUTH).json()
         wrong = client.get("/v1/models/default", headers={"Authorization": "Bearer nope"}).json()
     assert private["redacted"] is False and public["redacted"] is True and wrong["redacted"] is True
-    assert private["provenance"]["code_version"] and private["provenance"]["data"][0]["path"] == "/home/lab/data/sim_tip_0"
+    assert (
+        private["provenance"]["code_version"] and private["provenance"]["data"][0]["path"] == "/home/lab/data/sim_tip_0"
+    )
     assert len(private["training"]["history"]) == 2
     assert "code_version" not in public["provenance"] and "history" not in public["training"]
     assert public["provenance"]["data"] == [{"sensor_id": "sim_tip_0", "frames": 10}]
@@ -428,26 +455,46 @@ def test_multipart_sensor_registration_names_the_expected_fields_and_takes_sampl
 
 
 def test_a_misnamed_upload_or_calibration_field_lists_the_fields(client):
-    r = client.post("/v1/models/default/versions", files={"weights": ("m.safetensors", b"x"), "manifest": ("m.json", b"{}")},
-                    headers=AUTH)
+    r = client.post(
+        "/v1/models/default/versions",
+        files={"weights": ("m.safetensors", b"x"), "manifest": ("m.json", b"{}")},
+        headers=AUTH,
+    )
     assert r.status_code == 422 and "'weights'" in r.json()["error"] and "'file'" in r.json()["error"], r.text
-    r = client.post("/v1/sensors/sim_tip_0/calibrations", files={"labels": ("t.csv", b"sensor_image,pose_z\n")},
-                    headers=AUTH)
+    r = client.post(
+        "/v1/sensors/sim_tip_0/calibrations", files={"labels": ("t.csv", b"sensor_image,pose_z\n")}, headers=AUTH
+    )
     assert r.status_code == 422 and "'labels'" in r.json()["error"] and "'targets'" in r.json()["error"], r.text
 
 
 def test_replace_keeps_notes_overrides_and_reference_and_says_so(client):
     ref = base64.b64encode(FR[0]).decode()
-    body = {"id": "rp_tip", "model": "default", "notes": "left index", "preprocess_overrides": {"input_mode": "raw"},
-            "reference_frame": ref}
+    body = {
+        "id": "rp_tip",
+        "model": "default",
+        "notes": "left index",
+        "preprocess_overrides": {"input_mode": "raw"},
+        "reference_frame": ref,
+    }
     assert client.post("/v1/sensors", json=body, headers=AUTH).status_code == 201
     r = client.post("/v1/sensors", json={"id": "rp_tip", "model": "default:1", "replace": True}, headers=AUTH)
     assert r.status_code == 201, r.text
     out = r.json()
-    assert out["replaced"] is True and set(out["kept"]) == {"notes", "preprocess_overrides", "reference_frame", "previous_model"}
-    assert out["notes"] == "left index" and out["preprocess_overrides"] == {"input_mode": "raw"} and out["has_reference_frame"]
+    assert out["replaced"] is True and set(out["kept"]) == {
+        "notes",
+        "preprocess_overrides",
+        "reference_frame",
+        "previous_model",
+    }
+    assert (
+        out["notes"] == "left index"
+        and out["preprocess_overrides"] == {"input_mode": "raw"}
+        and out["has_reference_frame"]
+    )
     # Given fields replace; the old binding can be rolled back to.
-    r = client.post("/v1/sensors", json={"id": "rp_tip", "model": "default", "notes": "", "replace": True}, headers=AUTH)
+    r = client.post(
+        "/v1/sensors", json={"id": "rp_tip", "model": "default", "notes": "", "replace": True}, headers=AUTH
+    )
     assert r.json()["notes"] == "" and "notes" not in r.json()["kept"]
     assert client.post("/v1/sensors/rp_tip/rollback", headers=AUTH).json()["model"] == "default:1"
     from service.schemas import SensorCreate

@@ -6,6 +6,7 @@ says what is wrong, and every documented status and response body matches the sc
 from __future__ import annotations
 
 import os
+import sys
 from collections import Counter
 
 import pytest
@@ -14,9 +15,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis.python import asgi as st_asgi
 from schemathesis.specs.openapi import checks as oa_checks
-from test_service_support import AUTH, KEY, build_default_model, make_settings, wait_for
 
 from service.app import create_app
+from support import AUTH, KEY, build_default_model, make_settings, wait_for
+
+if sys.version_info < (3, 11):  # a builtin from 3.11; hypothesis brings the backport before it
+    from exceptiongroup import BaseExceptionGroup
 
 EXAMPLES = int(os.environ.get("TACTILE_RELIABILITY_FUZZ_EXAMPLES", "40"))
 SEEN: Counter = Counter()  # status code -> requests fuzzed
@@ -24,7 +28,9 @@ SEEN: Counter = Counter()  # status code -> requests fuzzed
 
 @pytest.fixture(scope="module")
 def asgi_schema(tmp_path_factory):
-    saved = {k: os.environ.pop(k) for k in list(os.environ) if k.startswith("TACTILE_") and not k.endswith("FUZZ_EXAMPLES")}
+    saved = {
+        k: os.environ.pop(k) for k in list(os.environ) if k.startswith("TACTILE_") and not k.endswith("FUZZ_EXAMPLES")
+    }
     tmp = tmp_path_factory.mktemp("rfuzz")
     app = create_app(make_settings(tmp, build_default_model(tmp / "default_model"), unload_grace_s=0.05))
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)  # starts the app's lifespan (seeding, loading)
@@ -38,7 +44,9 @@ def asgi_schema(tmp_path_factory):
 def check_error_body(response, case) -> None:
     """Every 4xx is JSON with a non-empty ``error`` message and a machine ``code``; the key is never echoed."""
     SEEN[response.status_code] += 1
-    assert response.status_code < 500, f"{case.method} {case.formatted_path} -> {response.status_code}: {response.text[:300]}"
+    assert response.status_code < 500, (
+        f"{case.method} {case.formatted_path} -> {response.status_code}: {response.text[:300]}"
+    )
     assert KEY not in response.text
     if response.status_code >= 400:
         assert "json" in response.headers.get("content-type", [""])[0], response.headers
@@ -47,7 +55,11 @@ def check_error_body(response, case) -> None:
         assert body.get("status") == response.status_code and isinstance(body.get("code"), str), body
 
 
-SCHEMA_CHECKS = [oa_checks.response_schema_conformance, oa_checks.content_type_conformance, oa_checks.status_code_conformance]
+SCHEMA_CHECKS = [
+    oa_checks.response_schema_conformance,
+    oa_checks.content_type_conformance,
+    oa_checks.status_code_conformance,
+]
 
 
 def test_every_operation_never_5xx_and_errors_say_what_is_wrong(asgi_schema):

@@ -13,7 +13,6 @@ import stat
 import struct
 import subprocess
 import sys
-import threading
 import time
 import tracemalloc
 import zipfile
@@ -39,14 +38,15 @@ from model_store import (
 from model_store.cli import app
 from model_store.store import CRASH_STEPS, ENV_CRASH_AT
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MANIFEST = {"checkpoint": {"arch": "x", "config": {}, "metrics": {"val_mae": {"z": 0.2, "Rx": 1.5}}}}
 
 
 def weights(seed: int = 0, n: int = 12) -> bytes:
     rng = np.random.default_rng(seed)
-    return st_save({"head.weight": rng.standard_normal((n, 3)).astype(np.float32),
-                    "head.bias": np.zeros(3, np.float32)})
+    return st_save(
+        {"head.weight": rng.standard_normal((n, 3)).astype(np.float32), "head.bias": np.zeros(3, np.float32)}
+    )
 
 
 @pytest.fixture()
@@ -87,9 +87,9 @@ def test_publish_resolve_versions_and_aliases(store):
     assert v2.version == "2" and v2.parent == "cnn:1"
     assert [v.version for v in store.versions("cnn")] == ["1", "2"]
     assert store.list_models() == ["cnn"]
-    assert store.resolve("cnn").version == "2"                 # no production: latest
+    assert store.resolve("cnn").version == "2"  # no production: latest
     store.set_alias("cnn", "production", 1)
-    assert store.resolve("cnn").version == "1"                 # production wins
+    assert store.resolve("cnn").version == "1"  # production wins
     assert store.resolve("cnn:latest").version == "2"
     assert store.resolve("cnn:staging").version == "2"
     assert store.resolve("cnn:1").aliases == ["production"]
@@ -101,8 +101,13 @@ def test_publish_resolve_versions_and_aliases(store):
     path = store.weights_path("cnn", "2")
     assert path.read_bytes() == w2 and not path.stat().st_mode & 0o222
     assert store.weights_bytes("cnn", 1) == w1
-    for ref, exc in [("cnn:nope", NotFoundError), ("cnn:7", NotFoundError), ("other", NotFoundError),
-                     ("cnn:", InvalidReferenceError), ("cnn:0", InvalidReferenceError)]:
+    for ref, exc in [
+        ("cnn:nope", NotFoundError),
+        ("cnn:7", NotFoundError),
+        ("other", NotFoundError),
+        ("cnn:", InvalidReferenceError),
+        ("cnn:0", InvalidReferenceError),
+    ]:
         with pytest.raises(exc):
             store.resolve(ref)
     with pytest.raises(NotFoundError):
@@ -132,8 +137,9 @@ def test_alias_file_is_replaced_atomically(store):
     store.publish("m", weights(1), MANIFEST)
     store.publish("m", weights(2), MANIFEST, aliases=("latest", "production"))
     path = store.root / "models" / "m" / "aliases.json"
-    original = open(path, "rb")   # kept open: an in-place rewrite would change what it reads
+    original = open(path, "rb")  # kept open: an in-place rewrite would change what it reads
     old = original.read()
+
     def flip():  # a writer moving an alias back and forth as fast as it can
         s = ModelStore(store.root)
         for i in range(150):
@@ -142,7 +148,7 @@ def test_alias_file_is_replaced_atomically(store):
     pid = fork(flip)
     reads = 0
     while (done := os.waitpid(pid, os.WNOHANG)) == (0, 0):
-        data = json.loads(path.read_bytes())   # never empty, never half-written
+        data = json.loads(path.read_bytes())  # never empty, never half-written
         assert data["latest"] == "2" and data["production"] in ("1", "2")
         reads += 1
     assert reads > 0 and os.waitstatus_to_exitcode(done[1]) == 0
@@ -163,16 +169,25 @@ def test_generation_changes_on_every_kind_of_change(store):
         assert g not in seen
         seen.append(g)
 
-    assert store.generation() == seen[0]           # stable while nothing changes
-    store.publish("m", weights(1), MANIFEST); changed()
-    store.publish("m", weights(2), MANIFEST, aliases=()); changed()
-    store.set_alias("m", "production", "1"); changed()
-    store.set_alias("m", "production", "2"); changed()
-    store.remove_alias("m", "production"); changed()
-    store.put_sensor(SensorRecord(id="tip1", model="m:latest")); changed()
-    store.put_sensor(SensorRecord(id="tip1", model="m:1", notes="moved")); changed()
-    store.delete_sensor("tip1"); changed()
-    store.remove("m", "2"); changed()
+    assert store.generation() == seen[0]  # stable while nothing changes
+    store.publish("m", weights(1), MANIFEST)
+    changed()
+    store.publish("m", weights(2), MANIFEST, aliases=())
+    changed()
+    store.set_alias("m", "production", "1")
+    changed()
+    store.set_alias("m", "production", "2")
+    changed()
+    store.remove_alias("m", "production")
+    changed()
+    store.put_sensor(SensorRecord(id="tip1", model="m:latest"))
+    changed()
+    store.put_sensor(SensorRecord(id="tip1", model="m:1", notes="moved"))
+    changed()
+    store.delete_sensor("tip1")
+    changed()
+    store.remove("m", "2")
+    changed()
     assert store.generation() == seen[-1]
 
 
@@ -185,11 +200,11 @@ def test_remove_refuses_versions_in_use_and_never_reuses_numbers(store):
         store.remove("m", "1")
     with pytest.raises(ConflictError, match="sensor tip1"):
         store.remove("m", "2")
-    store.remove("m", "3")                           # nothing points at it
-    store.remove("m", "1", force=True)               # drops the production alias with it
+    store.remove("m", "3")  # nothing points at it
+    store.remove("m", "1", force=True)  # drops the production alias with it
     assert [v.version for v in store.versions("m")] == ["2"]
     assert store.aliases("m") == {"latest": "2"}
-    assert store.publish("m", weights(4), MANIFEST).version == "4"   # 3 is gone but never reused
+    assert store.publish("m", weights(4), MANIFEST).version == "4"  # 3 is gone but never reused
     with pytest.raises(NotFoundError):
         store.remove("m", "3")
     assert_consistent(store)
@@ -197,8 +212,11 @@ def test_remove_refuses_versions_in_use_and_never_reuses_numbers(store):
 
 def test_sensor_records(store):
     store.publish("m", weights(1), MANIFEST)
-    rec = store.put_sensor(SensorRecord(id="franka_tactip_1", model="m", notes="left finger",
-                                        preprocess_overrides={"bbox": [10, 10, 200, 200]}))
+    rec = store.put_sensor(
+        SensorRecord(
+            id="franka_tactip_1", model="m", notes="left finger", preprocess_overrides={"bbox": [10, 10, 200, 200]}
+        )
+    )
     assert store.get_sensor("franka_tactip_1") == rec
     assert [r.id for r in store.list_sensors()] == ["franka_tactip_1"]
     with pytest.raises(NotFoundError):
@@ -245,13 +263,16 @@ def test_tampered_weights_are_refused_naming_the_version_and_file(store):
     info = store.publish("m", weights(1), MANIFEST)
     path = writable(info.weights)
     data = bytearray(path.read_bytes())
-    data[-3] ^= 0x01                                   # one bit in the tensor data: the header stays valid
+    data[-3] ^= 0x01  # one bit in the tensor data: the header stays valid
     path.write_bytes(bytes(data))
-    for call in (lambda: store.verify("m", "1"), lambda: store.weights_path("m", "1"),
-                 lambda: store.weights_bytes("m", "1")):
+    for call in (
+        lambda: store.verify("m", "1"),
+        lambda: store.weights_path("m", "1"),
+        lambda: store.weights_bytes("m", "1"),
+    ):
         with pytest.raises(IntegrityError, match=r"m:1: model\.safetensors fails its sha256 check"):
             call()
-    assert store.weights_path("m", "1", verify=False) == path   # opting out is explicit
+    assert store.weights_path("m", "1", verify=False) == path  # opting out is explicit
     assert [r.subject for r in store.verify_all() if not r.ok] == ["m:1"]
 
 
@@ -296,7 +317,7 @@ def hostile_payloads(marker: Path) -> dict[str, bytes]:
     buf = io.BytesIO()
     torch.save({"w": torch.zeros(2), "evil": Evil(marker)}, buf)
     zbuf = io.BytesIO()
-    with zipfile.ZipFile(zbuf, "w") as z:       # the torch zip layout, built by hand as well
+    with zipfile.ZipFile(zbuf, "w") as z:  # the torch zip layout, built by hand as well
         z.writestr("archive/data.pkl", pickle.dumps(Evil(marker), protocol=2))
     return {
         "pickle-p2": pickle.dumps(Evil(marker), protocol=2),
@@ -351,13 +372,24 @@ HOSTILE_HEADERS = {
     "negative shape": st_file({"w": {"dtype": "F32", "shape": [-1], "data_offsets": [0, 4]}}, b"\0" * 4),
     "size disagrees with shape": st_file({"w": {"dtype": "F32", "shape": [4], "data_offsets": [0, 8]}}, b"\0" * 8),
     "offsets past the end": st_file({"w": {"dtype": "F32", "shape": [1024], "data_offsets": [0, 4096]}}, b"\0" * 8),
-    "overlapping tensors": st_file({"a": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
-                                    "b": {"dtype": "F32", "shape": [2], "data_offsets": [4, 12]}}, b"\0" * 12),
-    "gap between tensors": st_file({"a": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]},
-                                    "b": {"dtype": "F32", "shape": [1], "data_offsets": [8, 12]}}, b"\0" * 12),
+    "overlapping tensors": st_file(
+        {
+            "a": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
+            "b": {"dtype": "F32", "shape": [2], "data_offsets": [4, 12]},
+        },
+        b"\0" * 12,
+    ),
+    "gap between tensors": st_file(
+        {
+            "a": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]},
+            "b": {"dtype": "F32", "shape": [1], "data_offsets": [8, 12]},
+        },
+        b"\0" * 12,
+    ),
     "trailing bytes": st_file({"w": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}, b"\0" * 9),
-    "metadata not strings": st_file({"__metadata__": {"k": 1},
-                                     "w": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}, b"\0" * 4),
+    "metadata not strings": st_file(
+        {"__metadata__": {"k": 1}, "w": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}, b"\0" * 4
+    ),
 }
 
 
@@ -382,7 +414,7 @@ def test_valid_files_that_look_like_pickles_are_accepted(store, tmp_path):
     raw = raw.ljust(0x280, b" ")
     blob = st_file(raw, tensor.tobytes())
     assert blob[:2] == b"\x80\x02"
-    np.testing.assert_array_equal(st_load(blob)["w"], tensor)   # the safetensors library agrees it is valid
+    np.testing.assert_array_equal(st_load(blob)["w"], tensor)  # the safetensors library agrees it is valid
     assert store.publish("m", blob, MANIFEST).version == "1"
     assert read_safetensors_header(store.weights_path("m", 1))["tensors"]["w"]["shape"] == [6]
 
@@ -464,7 +496,7 @@ def classify_leftovers(s: ModelStore) -> list[str]:
         elif p.is_dir():
             kinds.append("publish:manifest-written" if (p / "manifest.json").exists() else "publish:copying-weights")
         else:
-            kinds.append("atomic-write:" + name.rsplit("--", 1)[-1].split(".", 1)[-1])   # <tag>.<target name>
+            kinds.append("atomic-write:" + name.rsplit("--", 1)[-1].split(".", 1)[-1])  # <tag>.<target name>
     return kinds
 
 
@@ -490,11 +522,11 @@ def test_publish_crashing_at_each_step_leaves_the_store_consistent(store):
         after = [v.version for v in store.versions("m")]
         aliases = store.aliases("m")
         if CRASH_STEPS.index(step) < CRASH_STEPS.index("renamed"):
-            assert after == before and store.resolve("m").version == before[-1], step   # old version serves
+            assert after == before and store.resolve("m").version == before[-1], step  # old version serves
         else:
-            assert len(after) == len(before) + 1, step     # the version is whole; only aliases may lag
+            assert len(after) == len(before) + 1, step  # the version is whole; only aliases may lag
             assert aliases["production"] == (after[-1] if step == "aliased" else before[-1]), step
-            assert store.generation() != gen, step         # visible to pollers even though the bump never ran
+            assert store.generation() != gen, step  # visible to pollers even though the bump never ran
         # The crashed publish's leftovers (owner dead) are swept by `verify --fix`, and by the next publish.
         leftovers = store.pending_tmp()
         assert bool(leftovers) == (step in ("copied", "validated", "locked", "manifest")), (step, leftovers)
@@ -522,32 +554,34 @@ def test_kill_9_during_publish_at_random_moments(store, capsys):
     moments; after each kill the store verifies and a reader running concurrently never saw half a version."""
     rng = random.Random(1234)
     tensor = np.random.default_rng(0).standard_normal(1_000_000).astype(np.float32)
-    blob = st_save({"w": tensor})   # 4 MB: copying, hashing and fsyncing take long enough to be hit
+    blob = st_save({"w": tensor})  # 4 MB: copying, hashing and fsyncing take long enough to be hit
     store.publish("m", blob, MANIFEST, aliases=("latest", "production"))
     trials, reader_checks, reader_gone = 30, 0, 0
     landed: Counter[str] = Counter()
     for trial in range(trials):
         pid = fork(lambda: _publish_loop(store.root, blob, trial))
         deadline = time.monotonic() + rng.uniform(0.02, 0.6)
-        while time.monotonic() < deadline:        # a reader in the parent, racing the writer
+        while time.monotonic() < deadline:  # a reader in the parent, racing the writer
             try:
                 info = store.resolve("m")
                 store.verify(info.name, info.version)
                 reader_checks += 1
             except NotFoundError:
-                reader_gone += 1                  # removed between resolve and verify: allowed, not half-seen
+                reader_gone += 1  # removed between resolve and verify: allowed, not half-seen
         os.kill(pid, signal.SIGKILL)
         assert exit_code(pid) == -signal.SIGKILL, "the writer stopped by itself: it failed before the kill"
         landed.update(classify_leftovers(store) or ["between writes"])
         assert_consistent(store)
         store.clean_tmp()
         assert store.pending_tmp() == []
-    assert store.publish("m", blob, MANIFEST).version   # the store still takes writes
+    assert store.publish("m", blob, MANIFEST).version  # the store still takes writes
     assert_consistent(store)
     with capsys.disabled():
-        print(f"\n[kill -9] trials={trials} inconsistencies=0 landed={dict(sorted(landed.items()))} "
-              f"reader verifies={reader_checks} reader saw-removed={reader_gone} "
-              f"versions published={store.versions('m')[-1].version}")
+        print(
+            f"\n[kill -9] trials={trials} inconsistencies=0 landed={dict(sorted(landed.items()))} "
+            f"reader verifies={reader_checks} reader saw-removed={reader_gone} "
+            f"versions published={store.versions('m')[-1].version}"
+        )
 
 
 def test_concurrent_publishes_get_distinct_versions(store, tmp_path):
@@ -628,8 +662,12 @@ def test_cli_publish_validates_a_real_checkpoint(tmp_path):
 
     torch.manual_seed(0)
     model = create_model("simple_cnn", num_targets=2, image_size=32, filters=4, fc_units=8)
-    meta = CheckpointMeta(arch="simple_cnn", config=model.config, preprocess=PreprocessParams(size=32),
-                          targets=TargetSpec(names=("z", "Rx"), ranges={"z": (0.0, 4.0), "Rx": (-10.0, 10.0)}))
+    meta = CheckpointMeta(
+        arch="simple_cnn",
+        config=model.config,
+        preprocess=PreprocessParams(size=32),
+        targets=TargetSpec(names=("z", "Rx"), ranges={"z": (0.0, 4.0), "Rx": (-10.0, 10.0)}),
+    )
     good = save_checkpoint(model, meta, tmp_path / "good")
     root = str(tmp_path / "store")
     info = cli("publish", "cnn", str(good), "--store", root)

@@ -16,10 +16,9 @@ import time
 from pathlib import Path
 
 import pytest
-from test_service_support import AUTH, b64, make_settings, running, wait_for
 
 from model_store import ModelStore, SensorRecord
-from service.testing import frames, make_checkpoint
+from support import AUTH, b64, frames, make_checkpoint, make_settings, running, wait_for
 
 FR = frames(2, seed=4)
 
@@ -69,7 +68,10 @@ def _giant_config(manifest: dict) -> dict:
 
 def _upload(client, weights: bytes, manifest: dict | str, name: str = "default"):
     text = manifest if isinstance(manifest, str) else json.dumps(manifest)
-    files = {"file": ("model.safetensors", weights, "application/octet-stream"), "manifest": ("manifest.json", text, "application/json")}
+    files = {
+        "file": ("model.safetensors", weights, "application/octet-stream"),
+        "manifest": ("manifest.json", text, "application/json"),
+    }
     return client.post(f"/v1/models/{name}/versions", files=files, headers=AUTH)
 
 
@@ -79,12 +81,18 @@ def test_hostile_uploads_are_refused_publish_nothing_and_never_execute(tmp_path,
     manifest = json.loads((default_dir / "manifest.json").read_text())
     other = make_checkpoint(tmp_path / "other", fc_units=32)  # a real checkpoint of another shape
     cases: dict[str, tuple[bytes, dict | str, str]] = {
-        **{why: (payload, manifest, "pickle" if "pickle" in why else "zip") for why, payload in pickles(marker).items()},
+        **{
+            why: (payload, manifest, "pickle" if "pickle" in why else "zip") for why, payload in pickles(marker).items()
+        },
         "weights of another config": ((other / "model.safetensors").read_bytes(), manifest, "shape"),
         "truncated in the header": (good_weights[:40], manifest, "safetensors"),
         "truncated in the data": (good_weights[: len(good_weights) - 100], manifest, "safetensors"),
         "one byte": (b"{", manifest, "safetensors"),
-        "unknown architecture": (good_weights, {**manifest, "checkpoint": {**manifest["checkpoint"], "arch": "os.system"}}, "os.system"),
+        "unknown architecture": (
+            good_weights,
+            {**manifest, "checkpoint": {**manifest["checkpoint"], "arch": "os.system"}},
+            "os.system",
+        ),
         "manifest without checkpoint": (good_weights, {"files": {}}, "checkpoint"),
         "manifest that is a list": (good_weights, "[1, 2]", "JSON object"),
     }
@@ -104,7 +112,16 @@ def test_hostile_uploads_are_refused_publish_nothing_and_never_execute(tmp_path,
         assert r.status_code == 422 and "shape" in r.json()["error"], r.text
         assert grown < 150, f"the service allocated {grown:.0f} MiB for a checkpoint it then refused"
         # A manifest claiming another name/version (outside this model's folder) is published where the store says.
-        r = _upload(c, good_weights, {**manifest, "name": "../../escaped", "version": "../../1", "files": {"model.safetensors": hashlib.sha256(good_weights).hexdigest()}})
+        r = _upload(
+            c,
+            good_weights,
+            {
+                **manifest,
+                "name": "../../escaped",
+                "version": "../../1",
+                "files": {"model.safetensors": hashlib.sha256(good_weights).hexdigest()},
+            },
+        )
         assert r.status_code == 201 and r.json()["name"] == "default" and r.json()["version"] == "2", r.text
         assert not (Path(store.root).parent / "escaped").exists() and not (tmp_path / "escaped").exists()
         assert [v.version for v in store.versions("default")] == ["1", "2"]  # the refused ones published nothing
@@ -114,7 +131,9 @@ def test_hostile_uploads_are_refused_publish_nothing_and_never_execute(tmp_path,
     assert not marker.exists(), "a pickle in an upload was executed"
 
 
-def _hand_written_version(store: ModelStore, name: str, version: str, weights: bytes, manifest: dict, *, files=None) -> Path:
+def _hand_written_version(
+    store: ModelStore, name: str, version: str, weights: bytes, manifest: dict, *, files=None
+) -> Path:
     """A version folder put into the store without going through publish (with hashes that match, unless given)."""
     vdir = Path(store.root) / "models" / name / version
     vdir.mkdir()
@@ -138,7 +157,10 @@ def test_hostile_versions_in_the_store_are_refused_at_load_and_the_old_version_k
         wait_for(lambda: c.get("/v1/sensors/tip_on_latest").json()["status"] == "ready", what="sensor on latest")
         v1 = store.resolve("default:1")
         cases = {
-            **{why: (payload, manifest, None, "pickle" if "pickle" in why else "zip") for why, payload in pickles(marker).items()},
+            **{
+                why: (payload, manifest, None, "pickle" if "pickle" in why else "zip")
+                for why, payload in pickles(marker).items()
+            },
             "weights of another config": (other, manifest, None, "shape"),
             "giant config": (good_weights, _giant_config(manifest), None, "shape"),
             "truncated weights": (good_weights[: len(good_weights) // 2], manifest, None, "safetensors"),
@@ -151,7 +173,7 @@ def test_hostile_versions_in_the_store_are_refused_at_load_and_the_old_version_k
             vdir = _hand_written_version(store, "default", str(version), weights, m, files=files)
             _reset_peak_rss()
             before = _peak_rss_mib()
-            store.set_alias("default", "latest", str(version))  # now the registry must try it
+            store.set_alias("default", "latest", str(version))  # now the serving table must try it
             wait_for(
                 lambda: (c.get("/v1/models/default").json()["last_error"] or {}).get("version") == str(version),
                 what=f"{why}: refusal reported",
@@ -159,7 +181,10 @@ def test_hostile_versions_in_the_store_are_refused_at_load_and_the_old_version_k
             grown = _peak_rss_mib() - before
             model = c.get("/v1/models/default").json()
             assert needle in model["last_error"]["message"], (why, model["last_error"])
-            assert model["status"] == "ready" and [v["version"] for v in model["loaded"]] == ["1"], (why, model["loaded"])
+            assert model["status"] == "ready" and [v["version"] for v in model["loaded"]] == ["1"], (
+                why,
+                model["loaded"],
+            )
             assert grown < 150, f"{why}: the service allocated {grown:.0f} MiB for a version it then refused"
             # Both the bare name (production) and the sensor that follows latest keep getting version 1.
             for sensor in ("sim_tip_0", "tip_on_latest"):
@@ -169,11 +194,16 @@ def test_hostile_versions_in_the_store_are_refused_at_load_and_the_old_version_k
             assert str(version) in json.dumps(c.get("/v1/sensors/tip_on_latest").json()["error"])
         # A symbolic link in place of the weights (even to the good file) is refused as well.
         version += 1
-        vdir = _hand_written_version(store, "default", str(version), b"", manifest, files={"model.safetensors": v1.files["model.safetensors"]})
+        vdir = _hand_written_version(
+            store, "default", str(version), b"", manifest, files={"model.safetensors": v1.files["model.safetensors"]}
+        )
         (vdir / "model.safetensors").unlink()
         (vdir / "model.safetensors").symlink_to(v1.weights)
         store.set_alias("default", "latest", str(version))
-        wait_for(lambda: (c.get("/v1/models/default").json()["last_error"] or {}).get("version") == str(version), what="symlink refused")
+        wait_for(
+            lambda: (c.get("/v1/models/default").json()["last_error"] or {}).get("version") == str(version),
+            what="symlink refused",
+        )
         assert "symbolic link" in c.get("/v1/models/default").json()["last_error"]["message"]
         # Back to a good version: the error clears and the service was never unready.
         store.set_alias("default", "latest", "1")

@@ -9,9 +9,8 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_service_support import AUTH, b64, make_settings, running, wait_for
 
-from service.testing import bad_frames, make_checkpoint
+from support import AUTH, b64, bad_frames, make_checkpoint, make_settings, running, wait_for
 from tactile.checkpoint import read_manifest, save_checkpoint
 from tactile.frames import decode_frame, encode_png
 from tactile.models import create_model, list_models
@@ -50,8 +49,10 @@ def sim_client(sim_model, tmp_path_factory):
 
 
 def _oip(client, frames, sensor="sim_tip_0", outputs=None):
-    body = {"inputs": [{"name": "frames", "shape": [len(frames)], "datatype": "BYTES", "data": b64(frames)}],
-            "parameters": {"sensor": sensor}}
+    body = {
+        "inputs": [{"name": "frames", "shape": [len(frames)], "datatype": "BYTES", "data": b64(frames)}],
+        "parameters": {"sensor": sensor},
+    }
     if outputs:
         body["outputs"] = [{"name": o} for o in outputs]
     r = client.post("/v2/models/default/infer", json=body)
@@ -92,7 +93,7 @@ def test_bad_frames_are_flagged_on_every_transport(sim_client, sim_model):
         # Fresh frames of the training fingertip: 'shifted' is above the 99th percentile of held-out frames, so
         # nearly all of them are in distribution (one of ten allowed for that 1 %, and the 90-frame calibration).
         assert sum(lv == "in-distribution" for lv in levels[: len(good)]) >= 9, (name, levels, scores)
-        for kind, level, score in zip(bad, levels[len(good):], scores[len(good):]):
+        for kind, level, score in zip(bad, levels[len(good) :], scores[len(good) :]):
             assert level in ("shifted", "far"), (name, kind, level, score)
             assert score > max(scores[: len(good)]), (name, kind, score)
     # The three transports agree frame by frame (batch composition may move a score in the 4th decimal).
@@ -128,20 +129,43 @@ def test_reference_frame_at_registration_decides_contact(sim_client, sim_model, 
         assert [t["contact"] for t in trust] == [False, False, True, True, True]
         assert all(t["contact_basis"] == "reference_frame" and t["contact_reason"] is None for t in trust)
         assert all(t["contact_score"] <= CONTACT_CHANGE for t in trust[:2])
-    assert oip["outputs"] == [{"name": "contact", "shape": [5], "datatype": "BOOL", "parameters": {"basis": "reference_frame"},
-                               "data": [False, False, True, True, True]}]
+    assert oip["outputs"] == [
+        {
+            "name": "contact",
+            "shape": [5],
+            "datatype": "BOOL",
+            "parameters": {"basis": "reference_frame"},
+            "data": [False, False, True, True, True],
+        }
+    ]
 
     # Multipart: the reference frame as a file part; a bad one is a 422 naming it.
-    r = sim_client.post("/v1/sensors", data={"id": "tip_ref2", "model": "default"},
-                        files=[("reference_frame", ("ref.png", no_contact, "image/png"))], headers=AUTH)
+    r = sim_client.post(
+        "/v1/sensors",
+        data={"id": "tip_ref2", "model": "default"},
+        files=[("reference_frame", ("ref.png", no_contact, "image/png"))],
+        headers=AUTH,
+    )
     assert r.status_code == 201 and r.json()["has_reference_frame"] is True, r.text
-    r = sim_client.post("/v1/sensors", json={"id": "tip_bad", "model": "default", "reference_frame": base64.b64encode(b"nope").decode()},
-                        headers=AUTH)
+    r = sim_client.post(
+        "/v1/sensors",
+        json={"id": "tip_bad", "model": "default", "reference_frame": base64.b64encode(b"nope").decode()},
+        headers=AUTH,
+    )
     assert r.status_code == 422 and "reference_frame" in r.json()["error"], r.text
-    r = sim_client.post("/v1/sensors", data={"id": "tip_bad", "model": "default"}, headers=AUTH,
-                        files=[("reference_frame", ("a.png", no_contact, "image/png")), ("reference_frame", ("b.png", no_contact, "image/png"))])
+    r = sim_client.post(
+        "/v1/sensors",
+        data={"id": "tip_bad", "model": "default"},
+        headers=AUTH,
+        files=[
+            ("reference_frame", ("a.png", no_contact, "image/png")),
+            ("reference_frame", ("b.png", no_contact, "image/png")),
+        ],
+    )
     assert r.status_code == 422 and "reference_frame" in r.json()["error"], r.text
-    r = sim_client.post("/v1/sensors", json={"id": "tip_bad", "model": "default", "reference_frame": "@@"}, headers=AUTH)
+    r = sim_client.post(
+        "/v1/sensors", json={"id": "tip_bad", "model": "default", "reference_frame": "@@"}, headers=AUTH
+    )
     assert r.status_code == 400 and "reference_frame" in r.json()["error"], r.text
     assert sim_client.get("/v1/sensors/tip_bad").status_code == 404
 
@@ -161,7 +185,11 @@ def test_checkpoint_without_reference_still_answers_with_reasons(tmp_path):
         r = c.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(list(frames.values()))})
         assert r.status_code == 200, r.text
         for t in r.json()["trust"]:
-            assert t["ood_score"] is None and t["ood_level"] is None and "no distribution-shift reference" in t["ood_reason"]
+            assert (
+                t["ood_score"] is None
+                and t["ood_level"] is None
+                and "no distribution-shift reference" in t["ood_reason"]
+            )
             assert t["contact_basis"] == "predicted_depth" and isinstance(t["contact"], bool)
         out = _oip(c, list(frames.values()))
         names = [o["name"] for o in out["outputs"]]
@@ -175,8 +203,8 @@ def test_default_model_flags_bad_frames_and_passes_its_own_fingertips(tmp_path):
     """Per-frame trust and the registration score on the shipped model: frames of its own simulated fingertips are
     in distribution, black / white / noise / phone-like frames are not (bench/trust_check.py measures the scores)."""
     from service.settings import Settings
+    from support import KEY
     from tactile.sim import hand_fingertips
-    from test_service_support import KEY
 
     settings = Settings(store=tmp_path / "store", reload_poll_s=0.2, log_json=True, api_key=KEY)
     tip = {t.id: t for t in hand_fingertips(5, 0)}["sim_tip_1"]
@@ -242,7 +270,7 @@ def test_serve_processed_is_one_model_call_with_the_embedding_distance(tmp_path)
 def test_assess_flags_targets_outside_the_declared_ranges(tmp_path):
     ckpt = make_checkpoint(tmp_path / "c", size=SIZE)
     p = Predictor.from_files(ckpt, ckpt / "manifest.json")
-    # ranges: z 0..5, Rx/Ry -15..15, Fx/Fy -2..2, Fz 0..10 (service.testing.RANGES)
+    # ranges: z 0..5, Rx/Ry -15..15, Fx/Fy -2..2, Fz 0..10 (support.RANGES)
     values = np.array([[1.0, 0, 0, 0, 0, 1], [5.5, -20, 0, 0, 2.5, 1], [-0.1, 0, 0, 0, 0, 10.0]])
     processed = np.zeros((3, SIZE, SIZE), np.uint8)
     trust = assess(p, processed, values, np.ones(3))

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from service.rig import app, build_fingertips, contact_loop, stream
-from test_service_support import SENSORS, LiveServer, build_default_model, make_settings
+from support import SENSORS, LiveServer, build_default_model, make_settings
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +40,22 @@ def test_rig_accounts_for_every_frame(live, mode):
 
 def test_rig_cli_summary_and_errors(live, tmp_path):
     out = tmp_path / "rig.json"
-    r = CliRunner().invoke(app, ["--url", live.http, "--rate", "10", "--seconds", "0.5", "--no-live",
-                                 "--frames-per-loop", "4", "--json", str(out)])
+    r = CliRunner().invoke(
+        app,
+        [
+            "--url",
+            live.http,
+            "--rate",
+            "10",
+            "--seconds",
+            "0.5",
+            "--no-live",
+            "--frames-per-loop",
+            "4",
+            "--json",
+            str(out),
+        ],
+    )
     assert r.exit_code == 0, r.output
     summary = json.loads(out.read_text())
     assert {f["sensor"] for f in summary["fingertips"]} == set(SENSORS)  # the server's sim_tip_* sensors

@@ -10,10 +10,9 @@ import threading
 import numpy as np
 import pytest
 import torch
-from test_service_support import SENSORS, b64, build_default_model, make_settings, running
 
 from service.settings import Settings
-from service.testing import frames, make_checkpoint
+from support import SENSORS, b64, build_default_model, frames, make_checkpoint, make_settings, running
 from tactile.checkpoint import read_manifest
 from tactile.frames import decode_frame
 from tactile.predictor import PRECISIONS, Predictor
@@ -28,8 +27,11 @@ FP32_TOL = 1e-5  # a layout change only reorders float32 sums
 pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
 
-@pytest.fixture(scope="module", params=[("simple_cnn", 32, {"filters": 8, "fc_units": 32}), ("tacvit_test", 32, {})],
-                ids=["simple_cnn", "tacvit_test"])
+@pytest.fixture(
+    scope="module",
+    params=[("simple_cnn", 32, {"filters": 8, "fc_units": 32}), ("tacvit_test", 32, {})],
+    ids=["simple_cnn", "tacvit_test"],
+)
 def checkpoint(request, tmp_path_factory):
     arch, size, cfg = request.param
     return make_checkpoint(tmp_path_factory.mktemp(arch), arch=arch, size=size, **cfg)
@@ -47,12 +49,16 @@ def _load(ckpt, **kw) -> Predictor:
     return Predictor.from_files(ckpt / "model.safetensors", ckpt / "manifest.json", **kw)
 
 
-@pytest.mark.parametrize("kw,tol", [
-    ({"precision": "bf16"}, BF16_TOL),
-    ({"precision": "bf16-weights"}, BF16_TOL),
-    ({"precision": "fp32", "channels_last": True}, FP32_TOL),
-    ({"precision": "bf16-weights", "channels_last": True}, BF16_TOL),
-], ids=["bf16-autocast", "bf16-weights", "fp32-channels-last", "bf16-weights-channels-last"])
+@pytest.mark.parametrize(
+    "kw,tol",
+    [
+        ({"precision": "bf16"}, BF16_TOL),
+        ({"precision": "bf16-weights"}, BF16_TOL),
+        ({"precision": "fp32", "channels_last": True}, FP32_TOL),
+        ({"precision": "bf16-weights", "channels_last": True}, BF16_TOL),
+    ],
+    ids=["bf16-autocast", "bf16-weights", "fp32-channels-last", "bf16-weights-channels-last"],
+)
 def test_fast_variants_match_fp32_within_precision(checkpoint, kw, tol):
     ref = _load(checkpoint)
     fast = _load(checkpoint, **kw)
@@ -121,7 +127,10 @@ def test_service_with_fast_settings_answers_like_fp32(tmp_path):
     answers = {}
     threads = torch.get_num_threads()
     try:
-        for name, kw in {"fp32": {}, "fast": {"precision": "bf16-weights", "channels_last": True, "torch_threads": 1}}.items():
+        for name, kw in {
+            "fp32": {},
+            "fast": {"precision": "bf16-weights", "channels_last": True, "torch_threads": 1},
+        }.items():
             with running(make_settings(tmp_path / name, default_dir, **kw)) as c:
                 r = c.post("/v1/predict", json=body)
                 assert r.status_code == 200, r.text

@@ -42,7 +42,21 @@ def hand() -> list[Fingertip]:
 def generated(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "hand"
     result = CliRunner().invoke(
-        app, ["generate", "--sensors", "2", "--per-sensor", "7", "--seed", "3", "--out", str(out), "--workers", "1", "--no-progress"]
+        app,
+        [
+            "generate",
+            "--sensors",
+            "2",
+            "--per-sensor",
+            "7",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--no-progress",
+        ],
     )
     assert result.exit_code == 0, result.output
     assert "frames/s" in result.output
@@ -61,11 +75,28 @@ def test_cli_writes_bristol_layout(generated: Path):
     assert sorted(p.name for p in generated.iterdir()) == ["sim_tip_0", "sim_tip_1"]
     for folder in generated.iterdir():
         names = {p.name for p in folder.iterdir()}
-        assert {"targets_images.csv", "processed_images", "processed_image_params.json", "collect_params.json", "sensor.json"} <= names
+        assert {
+            "targets_images.csv",
+            "processed_images",
+            "processed_image_params.json",
+            "collect_params.json",
+            "sensor.json",
+        } <= names
         with (folder / "targets_images.csv").open() as f:
             rows = list(csv.DictReader(f))
         assert tuple(rows[0].keys()) == CSV_COLUMNS
-        for col in ("sensor_image", "pose_z", "pose_Rx", "pose_Ry", "force_x", "force_y", "force_z", "shear_x", "shear_y", "shear_Rz"):
+        for col in (
+            "sensor_image",
+            "pose_z",
+            "pose_Rx",
+            "pose_Ry",
+            "force_x",
+            "force_y",
+            "force_z",
+            "shear_x",
+            "shear_y",
+            "shear_Rz",
+        ):
             assert col in rows[0]
         assert [r["sensor_image"] for r in rows] == [f"image_{k}.png" for k in range(1, 8)]
         assert all(r["pose_x"] == r["pose_y"] == r["pose_Rz"] == "0" for r in rows)
@@ -83,7 +114,9 @@ def test_cli_writes_bristol_layout(generated: Path):
             assert frame.dtype == np.uint8 and set(np.unique(frame)) <= {0, 255}
             assert is_processed(frame)
             # The shared pipeline recognises the frame as processed and only resizes it.
-            assert preprocess(frame, PreprocessParams.from_bristol_json(folder / "processed_image_params.json", size=128)).shape == (128, 128)
+            assert preprocess(
+                frame, PreprocessParams.from_bristol_json(folder / "processed_image_params.json", size=128)
+            ).shape == (128, 128)
 
 
 def test_reader_reads_all_targets_with_declared_ranges(generated: Path):
@@ -103,8 +136,8 @@ def test_reader_reads_all_targets_with_declared_ranges(generated: Path):
 def test_same_seed_same_bytes_whatever_the_workers(tmp_path: Path):
     # Two fingertips are two render chunks: with two workers each chunk runs in another process.
     a = generate(tmp_path / "a", 2, 8, seed=11, workers=1, progress=False)
-    b = generate(tmp_path / "b", 2, 8, seed=11, workers=2, progress=False)
-    c = generate(tmp_path / "c", 2, 8, seed=12, workers=1, progress=False)
+    generate(tmp_path / "b", 2, 8, seed=11, workers=2, progress=False)
+    generate(tmp_path / "c", 2, 8, seed=12, workers=1, progress=False)
     assert a.frames == 16 and a.cpu_seconds > 0 and CHUNK >= 8
     assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
     assert _tree_hash(tmp_path / "a") != _tree_hash(tmp_path / "c")
@@ -112,7 +145,9 @@ def test_same_seed_same_bytes_whatever_the_workers(tmp_path: Path):
 
 
 def test_existing_output_is_refused_without_overwrite(generated: Path):
-    result = CliRunner().invoke(app, ["generate", "--sensors", "1", "--per-sensor", "2", "--out", str(generated), "--no-progress"])
+    result = CliRunner().invoke(
+        app, ["generate", "--sensors", "1", "--per-sensor", "2", "--out", str(generated), "--no-progress"]
+    )
     assert result.exit_code == 2
     assert "already exist" in result.output and "--overwrite" in result.output
     bad = CliRunner().invoke(app, ["generate", "--sensors", "0", "--per-sensor", "2", "--out", str(generated / "x")])
@@ -127,7 +162,9 @@ def test_sensor_json_reproduces_the_fingertip(generated: Path):
         row = next(csv.DictReader(f))
     pose = np.array([[float(row[c]) for c in ("pose_z", "pose_Rx", "pose_Ry", "shear_x", "shear_y", "shear_Rz")]])
     forces = contact_forces(tip, pose)[0]
-    assert np.allclose(forces, [float(row[c]) for c in ("force_x", "force_y", "force_z")], atol=0.12)  # label noise 0.02 N
+    assert np.allclose(
+        forces, [float(row[c]) for c in ("force_x", "force_y", "force_z")], atol=0.12
+    )  # label noise 0.02 N
     with pytest.raises(SimError):
         Fingertip.from_json(folder / "targets_images.csv")
 
@@ -180,7 +217,10 @@ def test_contact_moves_pins_and_tilt_moves_the_contact(hand):
         offset = hot[:, axis].mean() - (cx, cy)[axis]
         assert sign * offset > 10, (pose, offset)  # half a pin spacing, the right way
     # A slide moves the pattern along the slide; in frames the pins shift more for deeper presses.
-    d = pin_ellipses(tip, np.array([[3.0, 0, 0, 4, 0, 0]]))["centre"][0] - pin_ellipses(tip, np.array([[3.0, 0, 0, 0, 0, 0]]))["centre"][0]
+    d = (
+        pin_ellipses(tip, np.array([[3.0, 0, 0, 4, 0, 0]]))["centre"][0]
+        - pin_ellipses(tip, np.array([[3.0, 0, 0, 0, 0, 0]]))["centre"][0]
+    )
     assert d[:, 0].mean() > 0.5 and abs(d[:, 1].mean()) < 0.3 * d[:, 0].mean()
     frames = render_frames(tip, np.array([[1.0, 0, 0, 0, 0, 0], [1.5, 0, 0, 0, 0, 0], [2.5, 0, 0, 0, 0, 0]]), 0)
     assert pin_shift(frames[0], frames[1]) < pin_shift(frames[0], frames[2])
@@ -208,7 +248,14 @@ def test_frames_are_binary_realistic_and_deterministic(hand):
 def test_fingertips_of_a_hand_differ(hand):
     ids = [t.id for t in hand]
     assert ids == [f"sim_tip_{i}" for i in range(5)]
-    for key in ("lattice_rotation_deg", "contact_modulus_mpa", "focal_px", "distortion", "principal_offset_px", "pin_radius_mm"):
+    for key in (
+        "lattice_rotation_deg",
+        "contact_modulus_mpa",
+        "focal_px",
+        "distortion",
+        "principal_offset_px",
+        "pin_radius_mm",
+    ):
         values = [json.dumps(getattr(t, key)) for t in hand]
         assert len(set(values)) == 5, key
     pose = np.array([[2.0, 5, -5, 1, 0, 0]])

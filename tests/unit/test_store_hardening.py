@@ -48,12 +48,15 @@ def store(tmp_path) -> ModelStore:
     s.publish("m", weights(0), MANIFEST, aliases=("latest", "production"))
     s.publish("m", weights(1), MANIFEST, aliases=("latest",))
     s.set_alias("m", "staging", "1")
-    s.put_sensor(SensorRecord(id="tip_a", model="m:production", notes="left", preprocess_overrides={"thresh": [11, -5]}))
+    s.put_sensor(
+        SensorRecord(id="tip_a", model="m:production", notes="left", preprocess_overrides={"thresh": [11, -5]})
+    )
     s.put_sensor(SensorRecord(id="tip_b", model="m:latest"))
     return s
 
 
 # ------------------------------------------------------------------------------------------------ fault injection
+
 
 class FullDisk:
     """Stands in for the ``os`` module of the store: the k-th call that may allocate space raises ENOSPC (k=0:
@@ -67,9 +70,11 @@ class FullDisk:
     def __getattr__(self, name):
         attr = getattr(self._real, name)
         if name in self.COUNTED:
+
             def faulty(*args, **kwargs):
                 self._count()
                 return attr(*args, **kwargs)
+
             return faulty
         return attr
 
@@ -114,8 +119,15 @@ OPS = {
     "remove --force": lambda s: s.remove("m", "1", force=True),
     # A calibration's adapter and its sensor's new binding, in one change.
     "publish + bind sensor": lambda s: s.publish(
-        "cal-tip_a", weights(9), MANIFEST, parent="m:1", aliases=("latest",),
-        bind=lambda ref: SensorRecord(**{**s.get_sensor("tip_a").model_dump(), "model": ref, "previous_model": "m:production"})),
+        "cal-tip_a",
+        weights(9),
+        MANIFEST,
+        parent="m:1",
+        aliases=("latest",),
+        bind=lambda ref: SensorRecord(
+            **{**s.get_sensor("tip_a").model_dump(), "model": ref, "previous_model": "m:production"}
+        ),
+    ),
 }
 
 
@@ -155,14 +167,23 @@ def test_every_mutation_is_all_or_nothing_when_the_disk_fills_at_any_write(store
 
 
 def test_publish_with_bind_makes_the_version_and_the_binding_together(store):
-    info = store.publish("cal-tip_a", weights(9), MANIFEST, parent="m:1",
-                         bind=lambda ref: SensorRecord(id="tip_a", model=ref, notes="left", previous_model="m:production"))
+    info = store.publish(
+        "cal-tip_a",
+        weights(9),
+        MANIFEST,
+        parent="m:1",
+        bind=lambda ref: SensorRecord(id="tip_a", model=ref, notes="left", previous_model="m:production"),
+    )
     rec = store.get_sensor("tip_a")
     assert info.ref == "cal-tip_a:1" and rec.model == "cal-tip_a:1" and rec.previous_model == "m:production"
     before = state(store)
     with pytest.raises(InvalidReferenceError):  # a binding the store refuses: no version either
-        store.publish("cal-tip_a", weights(10), MANIFEST,
-                      bind=lambda ref: SensorRecord(id="tip_a", model=ref, preprocess_overrides={"size": 128}))
+        store.publish(
+            "cal-tip_a",
+            weights(10),
+            MANIFEST,
+            bind=lambda ref: SensorRecord(id="tip_a", model=ref, preprocess_overrides={"size": 128}),
+        )
     assert state(store)["files"] == before["files"] and store.versions("cal-tip_a")[-1].version == "1"
 
 
@@ -199,7 +220,9 @@ def test_calibration_job_files_are_all_or_nothing_on_a_full_disk(tmp_path, monke
             assert "nothing was changed" in str(exc)
             monkeypatch.undo()
             assert jobs.get(job["id"]) == before_job
-            assert sorted(str(p) for p in (tmp_path / "store" / "calibrations").rglob("*") if p.name != ".lock") == listing
+            assert (
+                sorted(str(p) for p in (tmp_path / "store" / "calibrations").rglob("*") if p.name != ".lock") == listing
+            )
         else:
             monkeypatch.undo()
             assert jobs.get(job["id"])["progress"] == 0.5
@@ -269,13 +292,18 @@ def test_a_really_full_tmpfs_store_changes_nothing_and_retries_succeed(tmp_path)
 
 # ------------------------------------------------------------------------------------------------ messages
 
+
 def test_a_model_with_every_version_removed_says_it_has_no_versions_left(store):
     for rec in store.list_sensors():
         store.delete_sensor(rec.id)
     store.remove("m", "1", force=True)
     store.remove("m", "2", force=True)
-    for call in (lambda: store.resolve("m"), lambda: store.resolve("m:latest"), lambda: store.versions("m"),
-                 lambda: store.resolve_key("m")):
+    for call in (
+        lambda: store.resolve("m"),
+        lambda: store.resolve("m:latest"),
+        lambda: store.versions("m"),
+        lambda: store.resolve_key("m"),
+    ):
         with pytest.raises(NotFoundError) as info:
             call()
         assert "has no versions left" in str(info.value) and "None" not in str(info.value)
@@ -330,6 +358,7 @@ def test_store_error_messages_never_carry_the_absolute_store_path(store, tmp_pat
 
 # ------------------------------------------------------------------------------------------------ reading at scale
 
+
 def test_list_sensors_parses_only_records_that_changed(store, monkeypatch):
     for i in range(50):
         store.put_sensor(SensorRecord(id=f"s{i:03d}", model="m"))
@@ -344,9 +373,9 @@ def test_list_sensors_parses_only_records_that_changed(store, monkeypatch):
     reader = ModelStore(store.root)  # another process's view: its own caches
     assert len(reader.list_sensors()) == 52 and len(parsed) == 52
     parsed.clear()
-    assert len(reader.list_sensors()) == 52 and parsed == []          # nothing changed: nothing parsed
+    assert len(reader.list_sensors()) == 52 and parsed == []  # nothing changed: nothing parsed
     store.put_sensor(SensorRecord(id="s007", model="m", notes="a"))
-    store.put_sensor(SensorRecord(id="s007", model="m", notes="b"))    # same size, right after
+    store.put_sensor(SensorRecord(id="s007", model="m", notes="b"))  # same size, right after
     store.delete_sensor("s010")
     recs = {r.id: r for r in reader.list_sensors()}
     assert parsed == ["s007"] and "s010" not in recs and recs["s007"].notes == "b"
@@ -371,12 +400,12 @@ def test_resolve_reads_a_manifest_once_until_it_or_the_aliases_change(store, mon
         assert reader.resolve("m").version == "1"
         assert reader.resolve("m:latest").version == "2"
     assert reads.count("manifest.json") == 2 and reads.count("aliases.json") == 1
-    store.set_alias("m", "production", "2")                       # another writer moves the alias
+    store.set_alias("m", "production", "2")  # another writer moves the alias
     assert reader.resolve("m").version == "2" and reader.resolve("m").aliases == ["latest", "production"]
     store.remove("m", "1", force=True)
     with pytest.raises(NotFoundError):
         reader.resolve("m:1")
-    assert reader.verify("m", 2).version == "2"                   # verification reads the files themselves
+    assert reader.verify("m", 2).version == "2"  # verification reads the files themselves
 
 
 def test_shared_manifests_refuse_changes_and_copies_are_plain(store):
@@ -411,35 +440,46 @@ def test_sensor_pages_and_count(store):
 
 # ------------------------------------------------------------------------------------------------ seeding
 
+
 def test_seeding_creates_only_missing_sensors(tmp_path, default_dir):
     from service.seed import seed_store_if_empty
 
     s = ModelStore(tmp_path / "store")
     assert seed_store_if_empty(s, default_dir)
-    s.put_sensor(SensorRecord(id="sim_tip_0", model="default", notes="operator: left finger",
-                              preprocess_overrides={"thresh": [13, -4]}))
+    s.put_sensor(
+        SensorRecord(
+            id="sim_tip_0", model="default", notes="operator: left finger", preprocess_overrides={"thresh": [13, -4]}
+        )
+    )
     s.delete_sensor("sim_tip_2")
     s.remove("default", "1", force=True)
     assert s.list_models() == []
     assert seed_store_if_empty(s, default_dir)
     kept = s.get_sensor("sim_tip_0")
     assert kept.notes == "operator: left finger" and kept.preprocess_overrides == {"thresh": [13, -4]}
-    assert s.get_sensor("sim_tip_2").notes == "test"   # missing: created again
+    assert s.get_sensor("sim_tip_2").notes == "test"  # missing: created again
     assert s.resolve("default").version == "2"
 
 
 # ------------------------------------------------------------------------------------------------ through the app
 
+
 @pytest.mark.usefixtures("no_tactile_env")
 def test_restart_after_every_model_was_removed_keeps_the_operators_sensor_records(tmp_path, default_dir):
-    from test_service_support import make_settings, running
+    from support import make_settings, running
 
     settings = make_settings(tmp_path, default_dir)
     with running(settings) as c:
         assert c.get("/v1/sensors/sim_tip_0").json()["status"] == "ready"
     s = ModelStore(settings.store)
-    s.put_sensor(SensorRecord(id="sim_tip_0", model="default:production", notes="operator: left finger, re-glued",
-                              preprocess_overrides={"thresh": [13, -4]}))
+    s.put_sensor(
+        SensorRecord(
+            id="sim_tip_0",
+            model="default:production",
+            notes="operator: left finger, re-glued",
+            preprocess_overrides={"thresh": [13, -4]},
+        )
+    )
     s.remove("default", "1", force=True)  # every model gone: the next start seeds the store again
     assert s.list_models() == []
     with running(settings) as c:
@@ -453,7 +493,7 @@ def test_restart_after_every_model_was_removed_keeps_the_operators_sensor_record
 
 @pytest.mark.usefixtures("no_tactile_env")
 def test_register_on_a_full_disk_is_507_store_full_and_the_retry_is_201(tmp_path, default_dir, monkeypatch):
-    from test_service_support import AUTH, make_settings, running
+    from support import AUTH, make_settings, running
 
     settings = make_settings(tmp_path, default_dir)
     with running(settings) as c:
@@ -475,7 +515,7 @@ def test_register_on_a_full_disk_is_507_store_full_and_the_retry_is_201(tmp_path
 
 @pytest.mark.usefixtures("no_tactile_env")
 def test_a_model_with_no_versions_left_is_a_404_saying_so(tmp_path, default_dir):
-    from test_service_support import make_settings, running
+    from support import make_settings, running
 
     settings = make_settings(tmp_path, default_dir)
     with running(settings) as c:

@@ -172,7 +172,7 @@ def test_while_streams_are_active_http_batches_are_cut_to_the_stream_budget():
         b._last_stream_frame = time.monotonic() - 5  # no stream frame for a while: whole batches again
         await b.submit(_images(list(range(20, 28))))
         await b.close()
-        return cut, model.batches[len(cut):]
+        return cut, model.batches[len(cut) :]
 
     cut, whole = run(main())
     # A frame takes at least 4 ms, so no cut call holds more than 2 (a stall on a busy machine only lowers it).

@@ -42,8 +42,15 @@ def _randomise_lora(model, seed=0):
 def _vit_config(**kw):
     from transformers import ViTConfig
 
-    base = dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=32,
-                patch_size=16, num_channels=1)
+    base = dict(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=32,
+        patch_size=16,
+        num_channels=1,
+    )
     return ViTConfig(**{**base, **kw})
 
 
@@ -291,8 +298,16 @@ def test_imagenet_style_classifier_snapshot_in_the_old_key_layout(tmp_path):
 
     def old(k):
         k = k.replace("vit.layers.", "vit.encoder.layer.")
-        k = re.sub(r"attention\.([qkv])_proj", lambda m: "attention.attention." + {"q": "query", "k": "key", "v": "value"}[m.group(1)], k)
-        return k.replace("attention.o_proj", "attention.output.dense").replace("mlp.fc1", "intermediate.dense").replace("mlp.fc2", "output.dense")
+        k = re.sub(
+            r"attention\.([qkv])_proj",
+            lambda m: "attention.attention." + {"q": "query", "k": "key", "v": "value"}[m.group(1)],
+            k,
+        )
+        return (
+            k.replace("attention.o_proj", "attention.output.dense")
+            .replace("mlp.fc1", "intermediate.dense")
+            .replace("mlp.fc2", "output.dense")
+        )
 
     save_file({old(k): v for k, v in sd.items()}, tmp_path / "snap" / "model.safetensors", metadata={"format": "pt"})
     m = create_model("tacvit_test", num_targets=3, image_size=32, pretrained=str(tmp_path / "snap"))
@@ -309,13 +324,25 @@ def test_mae_pretraining_folder_loads_the_encoder(tmp_path):
     from transformers import ViTMAEConfig, ViTMAEForPreTraining
 
     torch.manual_seed(5)
-    cfg = ViTMAEConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=32,
-                       patch_size=16, num_channels=1, decoder_hidden_size=16, decoder_num_hidden_layers=1,
-                       decoder_num_attention_heads=2, decoder_intermediate_size=32)
+    cfg = ViTMAEConfig(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=32,
+        patch_size=16,
+        num_channels=1,
+        decoder_hidden_size=16,
+        decoder_num_hidden_layers=1,
+        decoder_num_attention_heads=2,
+        decoder_intermediate_size=32,
+    )
     mae = ViTMAEForPreTraining(cfg)
     mae.save_pretrained(tmp_path / "mae")
     m = create_model("tacvit_test", num_targets=3, pretrained=str(tmp_path / "mae"))
-    assert torch.equal(m.encoder.model.layers[0].attention.q_proj.base_layer.weight, mae.vit.layers[0].attention.q_proj.weight)
+    assert torch.equal(
+        m.encoder.model.layers[0].attention.q_proj.base_layer.weight, mae.vit.layers[0].attention.q_proj.weight
+    )
     assert torch.equal(m.encoder.model.layernorm.weight, mae.vit.layernorm.weight)
 
 
@@ -368,7 +395,9 @@ def test_predictor_maps_frames_to_named_targets_in_units(tmp_path):
     assert pred.shape == (2, 3) and pred.dtype == np.float32
     # units: the normalised output passed through the target ranges
     with torch.inference_mode():
-        norm = m.eval()(torch.from_numpy(np.stack([p.preprocess(f) for f in frames])).float().div(255).unsqueeze(1)).numpy()
+        norm = m.eval()(
+            torch.from_numpy(np.stack([p.preprocess(f) for f in frames])).float().div(255).unsqueeze(1)
+        ).numpy()
     np.testing.assert_allclose(pred, SPEC3.denormalise(norm), rtol=1e-6, atol=1e-5)
     dicts = p.to_dicts(pred)
     assert [set(d) for d in dicts] == [{"z", "Rx", "Ry"}] * 2
@@ -414,7 +443,9 @@ def test_a_checkpoint_written_before_stems_existed_still_loads_as_a_patch_stem(t
 
 def test_flattened_token_head_reads_the_grid_in_order_and_survives_a_checkpoint(tmp_path):
     torch.manual_seed(4)
-    m = create_model("tacvit_test", num_targets=3, image_size=32, patch_size=8, lora_r=0, pooling="flatten", flatten_dim=4).eval()
+    m = create_model(
+        "tacvit_test", num_targets=3, image_size=32, patch_size=8, lora_r=0, pooling="flatten", flatten_dim=4
+    ).eval()
     x = torch.rand(2, 1, 32, 32)
     with torch.inference_mode():
         tokens = m.encoder(pixel_values=(x - 0.5) / 0.5).last_hidden_state[:, 1:]

@@ -25,11 +25,10 @@ import httpx
 import numpy as np
 import pytest
 from fastapi.routing import APIRoute
-from test_service_support import AUTH, KEY, LiveServer, b64, build_default_model, make_settings, wait_for
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from service.testing import tip_image
+from support import AUTH, KEY, LiveServer, b64, build_default_model, make_settings, tip_image, wait_for
 from tactile.frames import encode_png
 
 MiB = 1024 * 1024
@@ -40,7 +39,9 @@ WS_LIMIT = 64 * 1024
 def server(tmp_path_factory):
     saved = {k: os.environ.pop(k) for k in list(os.environ) if k.startswith("TACTILE_")}
     tmp = tmp_path_factory.mktemp("abuse")
-    settings = make_settings(tmp, build_default_model(tmp / "default_model"), ws_max_message_bytes=WS_LIMIT, ws_max_sensors_per_socket=3)
+    settings = make_settings(
+        tmp, build_default_model(tmp / "default_model"), ws_max_message_bytes=WS_LIMIT, ws_max_sensors_per_socket=3
+    )
     with LiveServer(settings) as s:
         yield s
     os.environ.update(saved)
@@ -141,13 +142,21 @@ def test_hostile_frames_through_every_transport_are_refused_quickly_with_bounded
     slowest = 0.0
     with PeakRss() as mem, connect(server.ws + "/v1/stream?sensor=sim_tip_0", open_timeout=10) as ws:
         for kind, frame in VALID.items():  # colour and JPEG are raw camera frames: accepted, converted to grey
-            r = http.post("/v1/predict", files=[("frames", ("f", frame, "application/octet-stream"))], data={"sensor": "sim_tip_0"})
+            r = http.post(
+                "/v1/predict",
+                files=[("frames", ("f", frame, "application/octet-stream"))],
+                data={"sensor": "sim_tip_0"},
+            )
             assert r.status_code == 200, (kind, r.text)
             assert http.post("/v2/models/default/infer", json=_oip(frame)).status_code == 200, kind
         seq = 0
         for kind, (frame, needle) in HOSTILE.items():
             t0 = time.perf_counter()
-            r1 = http.post("/v1/predict", files=[("frames", ("f", frame, "application/octet-stream"))], data={"sensor": "sim_tip_0"})
+            r1 = http.post(
+                "/v1/predict",
+                files=[("frames", ("f", frame, "application/octet-stream"))],
+                data={"sensor": "sim_tip_0"},
+            )
             r2 = http.post("/v2/models/default/infer", json=_oip(frame))
             ws.send(frame)
             answer = json.loads(ws.recv(timeout=10))
@@ -164,7 +173,9 @@ def test_hostile_frames_through_every_transport_are_refused_quickly_with_bounded
     # and nothing the size of a claimed image was ever allocated (60000x60000 would be 3.4 GiB).
     assert slowest < 3.0, slowest
     assert mem.growth_mib < 64, f"peak RSS grew {mem.growth_mib:.0f} MiB"
-    print(f"\n{len(HOSTILE)} hostile frames x 3 transports: slowest {slowest * 1000:.0f} ms, peak RSS +{mem.growth_mib:.1f} MiB")
+    print(
+        f"\n{len(HOSTILE)} hostile frames x 3 transports: slowest {slowest * 1000:.0f} ms, peak RSS +{mem.growth_mib:.1f} MiB"
+    )
 
 
 def _raw_http(port: int, head: bytes, body_chunks=(), read_timeout: float = 10) -> tuple[int, bytes, float]:
@@ -228,7 +239,7 @@ def test_huge_and_malformed_bodies_are_refused_without_reading_them(server):
         status, body, secs = _raw_http(port, head, [b"--XyZ\r\n"])
         assert status == 413 and b"limit" in body and secs < 2, (status, body, secs)
         # The same without a Content-Length (chunked): counted as it streams and cut off at the limit.
-        part = b"--XyZ\r\nContent-Disposition: form-data; name=\"frames\"; filename=\"f.png\"\r\n\r\n"
+        part = b'--XyZ\r\nContent-Disposition: form-data; name="frames"; filename="f.png"\r\n\r\n'
         head = b"POST /v1/predict HTTP/1.1\r\nHost: localhost\r\nContent-Type: multipart/form-data; boundary=XyZ\r\nTransfer-Encoding: chunked\r\n\r\n"
         block = b"\x00" * MiB
         chunks = [b"%x\r\n%s\r\n" % (len(part), part)] + [b"%x\r\n%s\r\n" % (len(block), block)] * (limit // MiB + 16)
@@ -242,28 +253,47 @@ def test_huge_and_malformed_bodies_are_refused_without_reading_them(server):
         cases = {
             # thousands of tiny parts: refused by count, not parsed one by one into memory
             "10000 frames parts": (
-                b"".join(b"--XyZ\r\nContent-Disposition: form-data; name=\"frames\"; filename=\"%d\"\r\n\r\nx\r\n" % i for i in range(10000))
+                b"".join(
+                    b'--XyZ\r\nContent-Disposition: form-data; name="frames"; filename="%d"\r\n\r\nx\r\n' % i
+                    for i in range(10000)
+                )
                 + b"--XyZ--\r\n",
                 413,
             ),
             "10000 text fields": (
-                b"".join(b"--XyZ\r\nContent-Disposition: form-data; name=\"f%d\"\r\n\r\nx\r\n" % i for i in range(10000)) + b"--XyZ--\r\n",
+                b"".join(b'--XyZ\r\nContent-Disposition: form-data; name="f%d"\r\n\r\nx\r\n' % i for i in range(10000))
+                + b"--XyZ--\r\n",
                 413,
             ),
-            "a 3 MiB text field": (b"--XyZ\r\nContent-Disposition: form-data; name=\"sensor\"\r\n\r\n" + b"a" * (3 * MiB) + b"\r\n--XyZ--\r\n", 400),
+            "a 3 MiB text field": (
+                b'--XyZ\r\nContent-Disposition: form-data; name="sensor"\r\n\r\n'
+                + b"a" * (3 * MiB)
+                + b"\r\n--XyZ--\r\n",
+                400,
+            ),
             # (the multipart parser drops an unterminated part, so the field is then missing)
-            "no closing boundary": (b"--XyZ\r\nContent-Disposition: form-data; name=\"sensor\"\r\n\r\nsim_tip_0", 422),
+            "no closing boundary": (b'--XyZ\r\nContent-Disposition: form-data; name="sensor"\r\n\r\nsim_tip_0', 422),
             "garbage": (os.urandom(5000), 400),
         }
         for why, (payload, status) in cases.items():
             t0 = time.perf_counter()
-            r = http.post("/v1/predict", content=payload, headers={"content-type": "multipart/form-data; boundary=" + boundary.decode()})
+            r = http.post(
+                "/v1/predict",
+                content=payload,
+                headers={"content-type": "multipart/form-data; boundary=" + boundary.decode()},
+            )
             assert r.status_code == status, (why, r.status_code, r.text[:300])
             assert r.json()["error"] and time.perf_counter() - t0 < 5, why
         # JSON nested 100000 deep, and a frames list of a million entries.
-        r = http.post("/v1/predict", content=b"[" * 100000 + b"]" * 100000, headers={"content-type": "application/json"})
+        r = http.post(
+            "/v1/predict", content=b"[" * 100000 + b"]" * 100000, headers={"content-type": "application/json"}
+        )
         assert r.status_code == 400 and r.json()["error"], r.text[:300]
-        r = http.post("/v1/predict", content=b'{"sensor": "sim_tip_0", "frames": [' + b'"", ' * 1_000_000 + b'""]}', headers={"content-type": "application/json"})
+        r = http.post(
+            "/v1/predict",
+            content=b'{"sensor": "sim_tip_0", "frames": [' + b'"", ' * 1_000_000 + b'""]}',
+            headers={"content-type": "application/json"},
+        )
         assert r.status_code == 413 and "limit" in r.json()["error"], r.text[:300]
         assert http.get("/v2/health/ready").status_code == 200
     print(f"\n{limit // MiB} MiB streamed body refused after {sent_s:.1f} s, peak RSS +{mem.growth_mib:.1f} MiB")
@@ -314,7 +344,10 @@ def test_websocket_malformed_messages_never_kill_a_socket_or_the_worker(server):
         store = ModelStore(server.settings.store)
         for extra in ("abuse_tip_a", "abuse_tip_b"):
             store.put_sensor(SensorRecord(id=extra, model="default"))
-        wait_for(lambda: httpx.get(server.http + "/v1/sensors/abuse_tip_b").json()["status"] == "ready", what="sensors served")
+        wait_for(
+            lambda: httpx.get(server.http + "/v1/sensors/abuse_tip_b").json()["status"] == "ready",
+            what="sensors served",
+        )
         ws.send(bytes([11]) + b"abuse_tip_a" + GOOD)  # lanes: sim_tip_0, sim_tip_1, abuse_tip_a
         assert "Fz" in json.loads(ws.recv(timeout=15))
         ws.send(bytes([11]) + b"abuse_tip_b" + GOOD)
@@ -367,8 +400,13 @@ def test_websocket_malformed_messages_never_kill_a_socket_or_the_worker(server):
 
 # POSTs that only compute (inference): everything else that is not GET/HEAD changes the store and needs the key.
 READ_ONLY_POSTS = {"/v1/predict", "/v2/models/{name}/infer", "/v2/models/{name}/versions/{version}/infer"}
-PATH_VALUES = {"name": "default", "alias": "production", "version": "1", "sensor_id": "sim_tip_2",
-               "job_id": "cal-20261215T000000-00000000"}
+PATH_VALUES = {
+    "name": "default",
+    "alias": "production",
+    "version": "1",
+    "sensor_id": "sim_tip_2",
+    "job_id": "cal-20261215T000000-00000000",
+}
 
 
 def _walk_routes(routes, prefix: str = ""):
@@ -398,7 +436,12 @@ def test_every_mutating_endpoint_needs_the_key_and_the_key_never_leaks(server, c
     caplog.set_level(logging.DEBUG)
     endpoints = mutating_endpoints(server.app)
     # The four known ones are found, and every one of them documents its 401/403.
-    assert {p for _, p in endpoints} >= {"/v1/models/{name}/versions", "/v1/models/{name}/aliases/{alias}", "/v1/sensors", "/v1/sensors/{sensor_id}"}
+    assert {p for _, p in endpoints} >= {
+        "/v1/models/{name}/versions",
+        "/v1/models/{name}/aliases/{alias}",
+        "/v1/sensors",
+        "/v1/sensors/{sensor_id}",
+    }
     doc = httpx.get(server.http + "/openapi.json").json()["paths"]
     wrong_keys = [
         {"Authorization": "Bearer wrong-key-0000"},
@@ -408,7 +451,13 @@ def test_every_mutating_endpoint_needs_the_key_and_the_key_never_leaks(server, c
         {"Authorization": "Bearer " + KEY.upper()},
         {"X-API-Key": "wr\u00f8ng-k\u00e9y".encode("latin-1")},  # not ASCII
     ]
-    missing_keys = [{}, {"Authorization": "Bearer"}, {"Authorization": "Basic " + KEY}, {"Authorization": KEY}, {"X-API-Key": ""}]
+    missing_keys = [
+        {},
+        {"Authorization": "Bearer"},
+        {"Authorization": "Basic " + KEY},
+        {"Authorization": KEY},
+        {"X-API-Key": ""},
+    ]
     body = {"version": "1", "id": "auth_tip", "model": "default"}
     with httpx.Client(base_url=server.http, timeout=30) as http:
         before = http.get("/v1/models/default").json()
@@ -431,7 +480,9 @@ def test_every_mutating_endpoint_needs_the_key_and_the_key_never_leaks(server, c
         assert http.get("/v1/models/default").json()["versions"] == before["versions"]
         assert http.get("/v1/sensors/sim_tip_2").status_code == 200
         # A refused upload *with* the key: its error body names the problem, not the key.
-        r = http.post("/v1/models/default/versions", headers=AUTH, files={"file": ("m", b"x"), "manifest": ("m.json", b"{}")})
+        r = http.post(
+            "/v1/models/default/versions", headers=AUTH, files={"file": ("m", b"x"), "manifest": ("m.json", b"{}")}
+        )
         assert r.status_code == 422 and KEY not in r.text
         metrics = http.get("/metrics").text
     logged = caplog.text + "".join(str(getattr(rec, "__dict__", "")) for rec in caplog.records)

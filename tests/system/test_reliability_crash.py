@@ -21,11 +21,10 @@ import time
 from pathlib import Path
 
 import httpx
-from test_service_support import KEY, build_default_model, wait_for
 from websockets.sync.client import connect
 
 from model_store import ModelStore
-from service.testing import frames
+from support import KEY, build_default_model, frames, wait_for
 
 TRIALS = int(os.environ.get("TACTILE_KILL_TRIALS", "2"))
 FR = frames(4, seed=9)
@@ -41,7 +40,13 @@ def _free_port() -> int:
 def _serve(port: int, store: Path, default_dir: Path, log: Path) -> subprocess.Popen:
     exe = Path(sys.executable).with_name("tactile-serve")
     env = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
-    env.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_SHIPPED_MODELS="{}", TACTILE_API_KEY=KEY, TACTILE_RELOAD_POLL_S="0.1", TACTILE_UNLOAD_GRACE_S="0.2")
+    env.update(
+        TACTILE_DEFAULT_MODEL_DIR=str(default_dir),
+        TACTILE_SHIPPED_MODELS="{}",
+        TACTILE_API_KEY=KEY,
+        TACTILE_RELOAD_POLL_S="0.1",
+        TACTILE_UNLOAD_GRACE_S="0.2",
+    )
     cmd = [str(exe), "--host", "127.0.0.1", "--port", str(port), "--store", str(store)]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=log.open("ab"))
 
@@ -58,11 +63,17 @@ def _wait_ready(base: str, proc: subprocess.Popen, log: Path) -> None:
 
 
 def _models_view(base: str) -> dict:
-    return {m["name"]: {"versions": m["versions"], "aliases": m["aliases"]} for m in httpx.get(base + "/v1/models", timeout=10).json()}
+    return {
+        m["name"]: {"versions": m["versions"], "aliases": m["aliases"]}
+        for m in httpx.get(base + "/v1/models", timeout=10).json()
+    }
 
 
 def _store_view(store: ModelStore) -> dict:
-    return {n: {"versions": [v.version for v in store.versions(n)], "aliases": store.aliases(n)} for n in store.list_models()}
+    return {
+        n: {"versions": [v.version for v in store.versions(n)], "aliases": store.aliases(n)}
+        for n in store.list_models()
+    }
 
 
 def _stream(port: int, stop: threading.Event, seen: list) -> None:
@@ -151,7 +162,9 @@ def test_kill_9_mid_stream_and_mid_upload_then_restart_serves_the_same_versions(
             assert _models_view(base) == on_disk, (trial, on_disk)
             # The restarted service serves production's version to the fingertips and answers at once.
             prod = on_disk["default"]["aliases"]["production"]
-            wait_for(lambda: all(s["version"] == prod for s in httpx.get(base + "/v1/sensors").json()), what="sensors served")
+            wait_for(
+                lambda: all(s["version"] == prod for s in httpx.get(base + "/v1/sensors").json()), what="sensors served"
+            )
             with connect(f"ws://127.0.0.1:{port}/v1/stream?sensor=sim_tip_0", open_timeout=10) as ws:
                 ws.send(FR[0])
                 assert json.loads(ws.recv(timeout=10))["version"] == prod

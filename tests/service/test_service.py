@@ -14,13 +14,11 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from test_service_support import AUTH, KEY, SENSORS, b64, make_settings, running, wait_for
 
-from service.registry import Registry
-from service.testing import frames, make_checkpoint
+from service.serving_table import ServingTable
+from support import AUTH, KEY, SENSORS, b64, frames, make_checkpoint, make_settings, running, wait_for
 from tactile.frames import encode_png
 from tactile.predictor import Predictor
-
 
 # The settings must come from the test, not from the shell that runs it.
 pytestmark = pytest.mark.usefixtures("no_tactile_env")
@@ -68,13 +66,13 @@ def test_missing_default_model_is_logged_and_service_still_answers(tmp_path, cap
 
 def test_ready_is_503_until_models_are_loaded_and_warmed(tmp_path, default_dir, monkeypatch):
     gate = threading.Event()
-    original = Registry._load_blocking
+    original = ServingTable._load_blocking
 
     def gated(self, key):
         gate.wait(20)
         return original(self, key)
 
-    monkeypatch.setattr(Registry, "_load_blocking", gated)
+    monkeypatch.setattr(ServingTable, "_load_blocking", gated)
     with running(make_settings(tmp_path, default_dir), ready=False) as c:
         assert c.get("/v2/health/live").status_code == 200
         wait_for(lambda: c.get("/v2/health/ready").json()["loading"] == ["default:1"], what="loading default:1")
@@ -85,7 +83,12 @@ def test_ready_is_503_until_models_are_loaded_and_warmed(tmp_path, default_dir, 
         assert r.status_code == 503 and r.headers["Retry-After"] == "1" and "loading" in r.json()["error"]
         gate.set()
         wait_for(lambda: c.get("/v2/health/ready").status_code == 200, what="ready")
-        assert c.get("/v2/models/default/ready").json() == {"name": "default", "ready": True, "version": "1", "status": "ready"}
+        assert c.get("/v2/models/default/ready").json() == {
+            "name": "default",
+            "ready": True,
+            "version": "1",
+            "status": "ready",
+        }
 
 
 # ------------------------------------------------------------------------------------------------ predict
@@ -128,7 +131,10 @@ def test_http_predict_oip_infer_and_websocket_give_identical_numbers(client):
         http = client.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64([frame])}).json()["predictions"][0]
         oip = client.post(
             "/v2/models/default/infer",
-            json={"inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64([frame])}], "parameters": {"sensor": "sim_tip_0"}},
+            json={
+                "inputs": [{"name": "frames", "shape": [1], "datatype": "BYTES", "data": b64([frame])}],
+                "parameters": {"sensor": "sim_tip_0"},
+            },
         ).json()
         oip_values = {o["name"]: o["data"][0] for o in oip["outputs"] if o["name"] in http}
         with client.websocket_connect("/v1/stream?sensor=sim_tip_0") as ws:
@@ -141,20 +147,38 @@ def test_http_predict_oip_infer_and_websocket_give_identical_numbers(client):
         trust = client.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64([frame])}).json()["trust"][0]
         oip_trust = {o["name"]: o["data"][0] for o in oip["outputs"] if o["name"] not in http}
         assert answer["trust"] == trust
-        assert oip_trust == {"ood_score": trust["ood_score"], "ood_level": trust["ood_level"],
-                             "out_of_range": ",".join(trust["out_of_range"]), "contact": trust["contact"]}
+        assert oip_trust == {
+            "ood_score": trust["ood_score"],
+            "ood_level": trust["ood_level"],
+            "out_of_range": ",".join(trust["out_of_range"]),
+            "contact": trust["contact"],
+        }
 
 
 # ------------------------------------------------------------------------------------------------ OIP
 
 
 def test_oip_infer_metadata_and_model_ready(client):
-    body = {"id": "req-7", "inputs": [{"name": "frames", "shape": [2, 1], "datatype": "BYTES", "data": [[x] for x in b64(FR[:2])]}]}
+    body = {
+        "id": "req-7",
+        "inputs": [{"name": "frames", "shape": [2, 1], "datatype": "BYTES", "data": [[x] for x in b64(FR[:2])]}],
+    }
     r = client.post("/v2/models/default/infer", json=body)
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["model_name"] == "default" and out["model_version"] == "1" and out["id"] == "req-7"
-    assert [o["name"] for o in out["outputs"]] == ["z", "Rx", "Ry", "Fx", "Fy", "Fz", "ood_score", "ood_level", "out_of_range", "contact"]
+    assert [o["name"] for o in out["outputs"]] == [
+        "z",
+        "Rx",
+        "Ry",
+        "Fx",
+        "Fy",
+        "Fz",
+        "ood_score",
+        "ood_level",
+        "out_of_range",
+        "contact",
+    ]
     assert all(o["shape"] == [2] and len(o["data"]) == 2 for o in out["outputs"])
     assert [o["datatype"] for o in out["outputs"]] == ["FP32"] * 7 + ["BYTES", "BYTES", "BOOL"]
     assert out["outputs"][5]["parameters"] == {"unit": "N"}
@@ -165,7 +189,18 @@ def test_oip_infer_metadata_and_model_ready(client):
     assert [o["name"] for o in r.json()["outputs"]] == ["Fz"]
     meta = client.get("/v2/models/default").json()
     assert meta["versions"] == ["1"] and meta["inputs"][0]["datatype"] == "BYTES"
-    assert [o["name"] for o in meta["outputs"]] == ["z", "Rx", "Ry", "Fx", "Fy", "Fz", "ood_score", "ood_level", "out_of_range", "contact"]
+    assert [o["name"] for o in meta["outputs"]] == [
+        "z",
+        "Rx",
+        "Ry",
+        "Fx",
+        "Fy",
+        "Fz",
+        "ood_score",
+        "ood_level",
+        "out_of_range",
+        "contact",
+    ]
     assert client.get("/v2/models/default/ready").status_code == 200
     assert client.get("/v2").json()["name"] == "tactile-serve"
 
@@ -206,7 +241,14 @@ def test_models_detail(client):
     d = client.get("/v1/models/default").json()
     assert d["versions"] == ["1"] and d["default_version"] == "1" and d["status"] == "ready" and d["last_error"] is None
     assert d["architecture"]["arch"] == "simple_cnn" and d["architecture"]["config"]["image_size"] == 32
-    assert {t["name"]: t["unit"] for t in d["targets"]} == {"z": "mm", "Rx": "deg", "Ry": "deg", "Fx": "N", "Fy": "N", "Fz": "N"}
+    assert {t["name"]: t["unit"] for t in d["targets"]} == {
+        "z": "mm",
+        "Rx": "deg",
+        "Ry": "deg",
+        "Fx": "N",
+        "Fy": "N",
+        "Fz": "N",
+    }
     assert d["targets"][0]["range"] == [0.0, 5.0]
     assert "val_mae" in d["metrics"] and d["provenance"]["note"] == "untrained test checkpoint"
     assert d["loaded"][0]["version"] == "1" and set(d["loaded"][0]["sensors"]) == set(SENSORS)
@@ -215,7 +257,9 @@ def test_models_detail(client):
     assert client.get("/v1/models/nope").status_code == 404
 
 
-@pytest.mark.parametrize("path", ["/v1/models/a..b", "/v1/models/..%2F..%2Fetc", "/v1/models/%2E%2E", "/v1/sensors/a..b"])
+@pytest.mark.parametrize(
+    "path", ["/v1/models/a..b", "/v1/models/..%2F..%2Fetc", "/v1/models/%2E%2E", "/v1/sensors/a..b"]
+)
 def test_path_traversal_names_are_refused(client, path):
     r = client.get(path)
     assert r.status_code in (400, 404), r.text
@@ -240,8 +284,14 @@ def test_upload_publishes_and_serves_new_version(client, tmp_path):
     assert r.status_code == 201, r.text
     assert r.json()["version"] == "2" and r.json()["aliases"] == ["latest"]
     # latest -> 2 is served beside production -> 1, without a restart.
-    wait_for(lambda: {v["version"] for v in client.get("/v1/models/default").json()["loaded"]} == {"1", "2"}, what="v2 loaded")
-    r = client.post("/v2/models/default/versions/2/infer", json={"inputs": [{"name": "f", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]})
+    wait_for(
+        lambda: {v["version"] for v in client.get("/v1/models/default").json()["loaded"]} == {"1", "2"},
+        what="v2 loaded",
+    )
+    r = client.post(
+        "/v2/models/default/versions/2/infer",
+        json={"inputs": [{"name": "f", "shape": [1], "datatype": "BYTES", "data": b64(FR[:1])}]},
+    )
     assert r.status_code == 200 and r.json()["model_version"] == "2"
     # Manifest as a text field, a new model name, explicit aliases.
     r = _upload(client, ckpt, name="fingertip-b", manifest_as_text=True, aliases="latest,production")
@@ -303,7 +353,12 @@ def test_alias_move(client, tmp_path):
     wait_for(lambda: client.get("/v1/sensors/sim_tip_0").json()["version"] == "2", what="sensor on v2")
     assert client.put("/v1/models/default/aliases/production", json={"version": "9"}, headers=AUTH).status_code == 404
     assert client.put("/v1/models/default/aliases/7", json={"version": "1"}, headers=AUTH).status_code == 400
-    assert client.put("/v1/models/default/aliases/canary", content=b"{oops", headers={**AUTH, "content-type": "application/json"}).status_code == 400
+    assert (
+        client.put(
+            "/v1/models/default/aliases/canary", content=b"{oops", headers={**AUTH, "content-type": "application/json"}
+        ).status_code
+        == 400
+    )
     assert client.put("/v1/models/default/aliases/canary", json={"ver": "1"}, headers=AUTH).status_code == 422
     assert client.put("/v1/models/ghost/aliases/canary", json={"version": "1"}, headers=AUTH).status_code == 404
 
@@ -326,7 +381,12 @@ def test_sensor_register_with_shift_score_then_served_then_deleted(client):
     # Replace with overrides (multipart, frames as files).
     r = client.post(
         "/v1/sensors",
-        data={"id": "lab_tip_9", "model": "default:1", "replace": "true", "preprocess_overrides": json.dumps({"input_mode": "raw"})},
+        data={
+            "id": "lab_tip_9",
+            "model": "default:1",
+            "replace": "true",
+            "preprocess_overrides": json.dumps({"input_mode": "raw"}),
+        },
         files=[("frames", ("a.png", FR[0], "image/png"))],
         headers=AUTH,
     )
@@ -335,7 +395,10 @@ def test_sensor_register_with_shift_score_then_served_then_deleted(client):
     assert client.delete("/v1/sensors/lab_tip_9", headers=AUTH).status_code == 204
     assert client.delete("/v1/sensors/lab_tip_9", headers=AUTH).status_code == 404
     assert client.get("/v1/sensors/lab_tip_9").status_code == 404
-    wait_for(lambda: client.post("/v1/predict", json={"sensor": "lab_tip_9", "frames": b64(FR[:1])}).status_code == 404, what="gone")
+    wait_for(
+        lambda: client.post("/v1/predict", json={"sensor": "lab_tip_9", "frames": b64(FR[:1])}).status_code == 404,
+        what="gone",
+    )
 
 
 @pytest.mark.parametrize(
@@ -461,7 +524,11 @@ def test_oversized_bodies_refused_before_reading(tmp_path, default_dir):
 
         r = c.post("/v1/predict", content=chunks(), headers={"content-type": "application/json"})
         assert r.status_code == 413
-        r = c.post("/v1/predict", data={"sensor": "sim_tip_0"}, files=[("frames", ("big.png", b"\x89PNG" + b"0" * 9000, "image/png"))])
+        r = c.post(
+            "/v1/predict",
+            data={"sensor": "sim_tip_0"},
+            files=[("frames", ("big.png", b"\x89PNG" + b"0" * 9000, "image/png"))],
+        )
         assert r.status_code == 413
         assert c.get("/v2/health/live").status_code == 200
 
@@ -486,7 +553,7 @@ def test_queue_full_gets_503_with_retry_after(tmp_path, default_dir, monkeypatch
 
         a = threading.Thread(target=post, args=("a", 1))
         a.start()
-        batcher = c.app.state.registry.snapshot.models[("default", "1")].batcher
+        batcher = c.app.state.table.snapshot.models[("default", "1")].batcher
         time.sleep(0.2)  # "a" is now inside the (blocked) model call
         b = threading.Thread(target=post, args=("b", 4))
         b.start()
@@ -535,9 +602,19 @@ def test_metrics_exposes_requests_batches_versions(client):
 def test_openapi_documents_every_endpoint(client):
     paths = client.get("/openapi.json").json()["paths"]
     for p in [
-        "/v2/health/live", "/v2/health/ready", "/v2/models/{name}/ready", "/v2/models/{name}/infer", "/v2/models/{name}",
-        "/v1/models", "/v1/models/{name}", "/v1/models/{name}/versions", "/v1/models/{name}/aliases/{alias}",
-        "/v1/sensors", "/v1/sensors/{sensor_id}", "/v1/predict", "/metrics",
+        "/v2/health/live",
+        "/v2/health/ready",
+        "/v2/models/{name}/ready",
+        "/v2/models/{name}/infer",
+        "/v2/models/{name}",
+        "/v1/models",
+        "/v1/models/{name}",
+        "/v1/models/{name}/versions",
+        "/v1/models/{name}/aliases/{alias}",
+        "/v1/sensors",
+        "/v1/sensors/{sensor_id}",
+        "/v1/predict",
+        "/metrics",
     ]:
         assert p in paths, p
     assert "multipart/form-data" in paths["/v1/predict"]["post"]["requestBody"]["content"]

@@ -7,16 +7,18 @@ import numpy as np
 
 from service.rig import contact_loop
 from service.settings import Settings
+from support import b64, running
 from tactile.frames import encode_png
 from tactile.sim import contact_forces, hand_fingertips, render_frames
-from test_service_support import b64, running
 
 
 def test_empty_store_serves_the_default_model_and_its_sensors(tmp_path):
     settings = Settings(store=tmp_path / "store", reload_poll_s=0.2, log_json=True)
     assert (settings.default_model_dir / "model.safetensors").is_file()
     manifest = json.loads((settings.default_model_dir / "manifest.json").read_text())["checkpoint"]
-    assert manifest["arch"].startswith("simple_cnn") and manifest["provenance"]["data"], "provenance of the default model"
+    assert manifest["arch"].startswith("simple_cnn") and manifest["provenance"]["data"], (
+        "provenance of the default model"
+    )
     with running(settings) as client:
         sensors = {s["id"]: s for s in client.get("/v1/sensors").json() if s["model"].startswith("default")}
         assert sorted(sensors) == [f"sim_tip_{k}" for k in range(5)]
@@ -42,7 +44,7 @@ def test_empty_store_serves_the_default_model_and_its_sensors(tmp_path):
             assert mae[j] < 2.5 * val[name], (name, mae[j], val[name])
 
 
-TACTIP_DIR = Path(__file__).resolve().parents[1] / "service" / "tactip_model"
+TACTIP_DIR = Path(__file__).resolve().parents[2] / "service" / "tactip_model"
 
 
 def _tactip_manifest() -> dict:
@@ -70,8 +72,12 @@ def test_empty_store_serves_tactip_with_cr_tactip_on_real_frames_png_and_jpeg(tm
     folder = read_sensor_folder(real_data / "cr_tactip", targets=("z", "Rx", "Ry"))
     test = sensor_split(len(folder), "cr_tactip", t["split_seed"], t["test_fraction"], t["val_fraction"]).test[:48]
     png = [folder.frame_paths[i].read_bytes() for i in test]
-    jpeg = [cv2.imencode(".jpg", cv2.imread(str(folder.frame_paths[i]), cv2.IMREAD_UNCHANGED),
-                         [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for i in test]
+    jpeg = [
+        cv2.imencode(
+            ".jpg", cv2.imread(str(folder.frame_paths[i]), cv2.IMREAD_UNCHANGED), [cv2.IMWRITE_JPEG_QUALITY, 90]
+        )[1].tobytes()
+        for i in test
+    ]
     truth = folder.values[test]
     settings = Settings(store=tmp_path / "store", reload_poll_s=0.2, log_json=True)
     with running(settings) as client:
@@ -89,7 +95,9 @@ def test_empty_store_serves_tactip_with_cr_tactip_on_real_frames_png_and_jpeg(tm
             # 48 of the held-back frames: within 2x the checkpoint's own held-back MAE (a broken pipeline is far off).
             assert mae[j] < 2.0 * ck["metrics"]["test_mae"][name], (name, mae[j], ck["metrics"]["test_mae"][name])
             # A JPEG copy is snapped back to the binary frame it came from: nearly the same answer.
-            assert np.abs(preds["jpeg"][:, j] - preds["png"][:, j]).mean() < 0.25 * ck["metrics"]["test_mae"][name] + 1e-3
+            assert (
+                np.abs(preds["jpeg"][:, j] - preds["png"][:, j]).mean() < 0.25 * ck["metrics"]["test_mae"][name] + 1e-3
+            )
         # Another sensor's frame size (franka is 445 x 440) goes through the same path.
         franka = sorted((real_data / "franka_tactip_1" / "processed_images").glob("*.png"))[:2]
         r = client.post("/v1/predict", json={"sensor": "cr_tactip", "frames": b64([f.read_bytes() for f in franka])})

@@ -13,11 +13,10 @@ import time
 
 import httpx
 import pytest
-from test_service_support import KEY, LiveServer, b64, make_settings, wait_for
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from service.testing import frames
+from support import KEY, LiveServer, b64, frames, make_settings, wait_for
 from tactile.predictor import Predictor
 
 FR = frames(6, seed=9)
@@ -134,8 +133,24 @@ def test_stream_and_http_agree_over_the_network(tmp_path, default_dir):
 
 
 def _spawn_cli(port: int, store, default_dir):
-    env = {**os.environ, "TACTILE_DEFAULT_MODEL_DIR": str(default_dir), "TACTILE_SHIPPED_MODELS": "{}", "TACTILE_API_KEY": KEY, "TACTILE_RELOAD_POLL_S": "0.1"}
-    cmd = [sys.executable, "-c", "from service.cli import main; main()", "--host", "127.0.0.1", "--port", str(port), "--store", str(store)]
+    env = {
+        **os.environ,
+        "TACTILE_DEFAULT_MODEL_DIR": str(default_dir),
+        "TACTILE_SHIPPED_MODELS": "{}",
+        "TACTILE_API_KEY": KEY,
+        "TACTILE_RELOAD_POLL_S": "0.1",
+    }
+    cmd = [
+        sys.executable,
+        "-c",
+        "from service.cli import main; main()",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--store",
+        str(store),
+    ]
     return subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
 
 
@@ -170,7 +185,9 @@ def test_tactile_serve_cli_on_an_empty_store_and_restart_after_kill9(tmp_path, d
             "file": ("model.safetensors", (default_dir / "model.safetensors").read_bytes()),
             "manifest": ("manifest.json", (default_dir / "manifest.json").read_bytes()),
         }
-        assert httpx.post(base + "/v1/models/default/versions", files=files, headers={"X-API-Key": KEY}).status_code == 201
+        assert (
+            httpx.post(base + "/v1/models/default/versions", files=files, headers={"X-API-Key": KEY}).status_code == 201
+        )
         r = httpx.put(base + "/v1/models/default/aliases/production", json={"version": "2"}, headers={"X-API-Key": KEY})
         assert r.status_code == 200
         wait_for(lambda: httpx.get(base + "/v1/sensors/sim_tip_0").json()["version"] == "2", what="sensor on v2")
@@ -187,7 +204,7 @@ def test_tactile_serve_cli_on_an_empty_store_and_restart_after_kill9(tmp_path, d
             proc.terminate()
         _, err = proc.communicate(timeout=20)
     lines = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
-    assert any(line["msg"] == "registry ready" for line in lines), err[-2000:]
+    assert any(line["msg"] == "serving table ready" for line in lines), err[-2000:]
     assert all({"ts", "level", "logger", "msg"} <= set(line) for line in lines)
     assert KEY not in err
 
@@ -197,7 +214,10 @@ def test_tactile_serve_cli_on_an_empty_store_and_restart_after_kill9(tmp_path, d
         assert {s["id"]: s["version"] for s in httpx.get(base + "/v1/sensors").json()} == before
         model = httpx.get(base + "/v1/models/default").json()
         assert model["versions"] == ["1", "2"] and model["aliases"] == {"latest": "2", "production": "2"}
-        assert httpx.post(base + "/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR[:1])}).json()["version"] == "2"
+        assert (
+            httpx.post(base + "/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR[:1])}).json()["version"]
+            == "2"
+        )
     finally:
         proc.terminate()
         proc.communicate(timeout=20)

@@ -1,8 +1,8 @@
-"""The registry: which model versions are loaded, which sensor uses which, and hot reload from the store.
+"""The serving table: which model versions are loaded, which sensor uses which, and hot reload from the store.
 
 What is served is decided by the store alone: every model's ``serve_aliases`` (production and latest by default, and
 the model's default reference: production if set, else latest) plus whatever each registered sensor's reference
-points at. The registry polls ``store.generation()``; when it changes it resolves everything again, loads and warms
+points at. The serving table polls ``store.generation()``; when it changes it resolves everything again, loads and warms
 the versions it does not have yet *beside* the ones serving, and swaps in a new immutable :class:`Snapshot` in one
 assignment. A version that fails to load (hash mismatch, bad tensors, anything) is reported — structured log, the
 ``tactile_reload_failures`` counter and ``last_error`` in the models API — and whatever served before keeps serving.
@@ -24,7 +24,7 @@ from service.served import FrameDecoder, InferenceResult, SensorBinding, ServedV
 from service.settings import Settings
 from service.workers import background_executor, cancel_and_wait
 
-log = get_logger("registry")
+log = get_logger("serving")
 
 Key = tuple[str, str]  # (model name, version)
 # A read of every reference is a few dozen small files; a writer would have to change the store this many times
@@ -82,14 +82,16 @@ class Snapshot:
     unresolved: dict[str, str] = field(default_factory=dict)
 
 
-class Registry:
+class ServingTable:
     def __init__(self, store, settings: Settings, metrics: Metrics, decoder: FrameDecoder | None = None):
         self.store = store
         self.settings = settings
         self.metrics = metrics
         self._own_decoder = decoder is None
         self.decoder = decoder or FrameDecoder(
-            settings.preprocess_threads, max_side=settings.max_frame_side, max_bytes=settings.max_frame_bytes,
+            settings.preprocess_threads,
+            max_side=settings.max_frame_side,
+            max_bytes=settings.max_frame_bytes,
             max_pixels=settings.max_frame_pixels,
         )
         self._snapshot = Snapshot()
@@ -112,7 +114,7 @@ class Registry:
     def start(self, seed=None) -> None:
         """Begin loading in the background (``seed``: a blocking callable run first, e.g. seeding an empty store)."""
         self.started_at = time.perf_counter()
-        self._task = asyncio.get_running_loop().create_task(self._main(seed), name="registry")
+        self._task = asyncio.get_running_loop().create_task(self._main(seed), name="serving-table")
 
     async def _main(self, seed) -> None:
         if seed is not None:
@@ -129,7 +131,7 @@ class Registry:
         self._initial_done = True
         self.ready_after_s = time.perf_counter() - self.started_at
         log.info(
-            "registry ready",
+            "serving table ready",
             extra={"models": sorted(label(k) for k in self._snapshot.models), "seconds": round(self.ready_after_s, 3)},
         )
         while True:
@@ -221,7 +223,8 @@ class Registry:
             raise NotServed("loading", f"sensor {sensor_id!r} was just registered; its model is loading")
         if state.wanted is None:
             raise NotServed(
-                "unresolvable", f"sensor {sensor_id!r} uses model {state.ref!r}, which is not in the store: {state.error}"
+                "unresolvable",
+                f"sensor {sensor_id!r} uses model {state.ref!r}, which is not in the store: {state.error}",
             )
         if state.error:
             raise NotServed("failed", f"sensor {sensor_id!r}: its model failed to load: {state.error}")
@@ -268,7 +271,8 @@ class Registry:
             raise NotServed("loading", f"model {name} is loading")
         if version is not None:
             raise NotServed(
-                "not_served", f"model {name} version {version} is in the store but not served; point an alias or a sensor at it"
+                "not_served",
+                f"model {name} version {version} is in the store but not served; point an alias or a sensor at it",
             )
         raise NotServed("loading", f"model {name} is loading")
 
@@ -374,11 +378,15 @@ class Registry:
                     kept[key] = key in old.models and self._still_in_store(key)
                 return kept[key]
 
-            fallbacks = {old.refs[ref] for ref, key in wanted_refs.items()
-                         if key in failures and ref in old.refs}
-            fallbacks |= {old.sensors[rec.id].serving for rec, key, _ in sensor_rows
-                          if key in failures and rec.id in old.sensors and old.sensors[rec.id].serving is not None
-                          and old.sensors[rec.id].ref == rec.model}
+            fallbacks = {old.refs[ref] for ref, key in wanted_refs.items() if key in failures and ref in old.refs}
+            fallbacks |= {
+                old.sensors[rec.id].serving
+                for rec, key, _ in sensor_rows
+                if key in failures
+                and rec.id in old.sensors
+                and old.sensors[rec.id].serving is not None
+                and old.sensors[rec.id].ref == rec.model
+            }
             fallbacks -= models.keys()
             if fallbacks:
                 alive = await asyncio.to_thread(lambda: {k for k in fallbacks if keep(k)})
@@ -421,7 +429,7 @@ class Registry:
             changed = old.models.keys() != models.keys() or old.refs != refs or old.unresolved != unresolved
             if changed or failures:
                 log.info(
-                    "registry reloaded",
+                    "serving table reloaded",
                     extra={
                         "generation": str(generation),
                         "models": sorted(label(k) for k in models),
@@ -455,15 +463,22 @@ class Registry:
         from tactile.calibration import load_version
 
         model, meta, manifest = load_version(self.store, name, version)
-        predictor = Predictor(model, meta, precision=self.settings.precision,
-                              channels_last=self.settings.channels_last, compile=self.settings.compile)
+        predictor = Predictor(
+            model,
+            meta,
+            precision=self.settings.precision,
+            channels_last=self.settings.channels_last,
+            compile=self.settings.compile,
+        )
         predictor.warmup()
         return predictor, manifest, time.perf_counter() - t0
 
     async def _load(self, key: Key) -> ServedVersion:
         self._loading.add(key)
         try:
-            predictor, manifest, seconds = await asyncio.get_running_loop().run_in_executor(self._loader, self._load_blocking, key)
+            predictor, manifest, seconds = await asyncio.get_running_loop().run_in_executor(
+                self._loader, self._load_blocking, key
+            )
         finally:
             self._loading.discard(key)
         batcher = Batcher(
@@ -477,7 +492,9 @@ class Registry:
         )
         batcher.start()
         log.info("model loaded and warmed", extra={"model": key[0], "version": key[1], "seconds": round(seconds, 3)})
-        return ServedVersion(key[0], key[1], predictor, batcher, self.decoder, manifest, time.time(), seconds, self.metrics)
+        return ServedVersion(
+            key[0], key[1], predictor, batcher, self.decoder, manifest, time.time(), seconds, self.metrics
+        )
 
     def _retire(self, model: ServedVersion) -> None:
         """Unload a replaced version after a grace period, so requests already routed to it finish."""
@@ -498,7 +515,9 @@ class Registry:
         m = self._snapshot.models.get((name, version))
         if m is not None:
             return m.predictor
-        predictor, _, _ = await asyncio.get_running_loop().run_in_executor(self._loader, self._load_blocking, (name, version))
+        predictor, _, _ = await asyncio.get_running_loop().run_in_executor(
+            self._loader, self._load_blocking, (name, version)
+        )
         return predictor
 
     def model_state(self, name: str) -> dict:
@@ -510,14 +529,23 @@ class Registry:
             refs = sorted(r for r, k in snap.refs.items() if k == key)
             users = sorted(s.id for s in snap.sensors.values() if s.serving == key)
             loaded.append(
-                {"version": key[1], "refs": refs, "sensors": users, "loaded_at": m.loaded_at, "load_seconds": round(m.load_seconds, 3)}
+                {
+                    "version": key[1],
+                    "refs": refs,
+                    "sensors": users,
+                    "loaded_at": m.loaded_at,
+                    "load_seconds": round(m.load_seconds, 3),
+                }
             )
         failures = [f for k, f in snap.failures.items() if k[0] == name]
         last_error = max(failures, key=lambda f: f["at"]) if failures else None
         if name in snap.unresolved:
             # Its default reference points at nothing: that is the state to report, whatever else is loaded.
-            return {"loaded": loaded, "status": "unresolvable",
-                    "last_error": {"version": None, "message": snap.unresolved[name], "at": time.time()}}
+            return {
+                "loaded": loaded,
+                "status": "unresolvable",
+                "last_error": {"version": None, "message": snap.unresolved[name], "at": time.time()},
+            }
         if loaded:
             status = "ready"
         elif any(k[0] == name for k in self._loading) or not self._initial_done:
@@ -535,4 +563,3 @@ def _model_names(listing: Iterable) -> list[str]:
 
 def _version_sort(v: str):
     return (0, int(v)) if str(v).isdigit() else (1, str(v))
-

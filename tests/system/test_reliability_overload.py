@@ -11,10 +11,9 @@ import threading
 import time
 
 import pytest
-from test_service_support import b64, build_default_model, make_settings, running
 
 from service.served import FrameDecoder
-from service.testing import frames
+from support import b64, build_default_model, frames, make_settings, running
 
 FR = frames(1, seed=3)
 
@@ -41,7 +40,11 @@ def test_requests_beyond_the_queue_are_refused_before_decoding(tmp_path, monkeyp
 
     monkeypatch.setattr(FrameDecoder, "_prepare", slow_prepare)
     settings = make_settings(
-        tmp_path, build_default_model(tmp_path / "default_model"), queue_size=8, max_frames_per_request=4, preprocess_threads=1
+        tmp_path,
+        build_default_model(tmp_path / "default_model"),
+        queue_size=8,
+        max_frames_per_request=4,
+        preprocess_threads=1,
     )
     with running(settings) as c:
         results: list = []
@@ -61,7 +64,7 @@ def test_requests_beyond_the_queue_are_refused_before_decoding(tmp_path, monkeyp
     refused = [r for r in results if r[0] == 503]
     assert len(ok) + len(refused) == 8, [r[:2] for r in results]
     assert 1 <= len(ok) <= 2 and len(refused) >= 6, [r[:2] for r in results]
-    for status, seconds, retry_after, body in refused:
+    for _status, seconds, retry_after, body in refused:
         assert retry_after == "1" and body["code"] == "queue_full" and "overloaded" in body["error"]
         assert seconds < 1.0, f"a refusal took {seconds:.2f} s: the request waited in front of the queue"
     assert all(len(r[3]["predictions"]) == 4 for r in ok)
@@ -71,7 +74,8 @@ def test_requests_beyond_the_in_flight_limit_are_shed_at_the_door_without_readin
     import socket
 
     import httpx
-    from test_service_support import LiveServer, wait_for
+
+    from support import LiveServer, wait_for
 
     settings = make_settings(tmp_path, build_default_model(tmp_path / "default_model"), max_inflight_requests=2)
     body = b'{"sensor": "sim_tip_0", "frames": ["' + b"A" * 4000
