@@ -23,6 +23,7 @@ from service.domain import Priority, QueueFull
 from service.metrics import Metrics
 from support import AUTH, SENSORS, b64, frames, make_checkpoint, make_settings, running, wait_for
 from tactile.checkpoint import CheckpointError, validate_checkpoint
+from tactile.frames import encode_png
 
 pytestmark = pytest.mark.usefixtures("no_tactile_env")
 
@@ -278,3 +279,24 @@ def test_finite_json_helper_keeps_numbers_and_nulls_the_rest():
 
     out = json_safe({"a": 1.5, "b": float("nan"), "c": [float("inf"), 2], "d": np.float32(3.0), "e": "x"})
     assert out == {"a": 1.5, "b": None, "c": [None, 2], "d": 3.0, "e": "x"}
+
+
+# ------------------------------------------------------------------------------------------ stream frame bounds
+
+
+def test_stream_frames_hold_their_bytes_against_the_in_flight_budget_and_meet_the_pixel_cap(tmp_path, default_dir):
+    big = encode_png(np.random.default_rng(0).integers(0, 256, (1100, 1100), dtype=np.uint8))  # ~1.2 MB, noise
+    assert len(big) > 1024 * 1024
+    settings = make_settings(tmp_path, default_dir, max_inflight_body_bytes=1024 * 1024, max_frame_pixels=512 * 512)
+    with running(settings) as c, c.websocket_connect("/v1/stream?sensor=sim_tip_0") as ws:
+        ws.send_bytes(big)  # more bytes than the whole process may hold in flight: refused, not taken
+        refused = ws.receive_json()
+        assert refused["code"] == "overloaded" and refused["seq"] == 0, refused
+        ws.send_bytes(FR[0])  # the budget was not held by the refused frame
+        answer = ws.receive_json()
+        assert answer["seq"] == 1 and "z" in answer, answer
+        wide = encode_png(np.zeros((600, 600), np.uint8))  # 360,000 pixels > 262,144: refused from its header
+        ws.send_bytes(wide)
+        capped = ws.receive_json()
+        assert capped["code"] == "bad_frame" and "pixels" in capped["error"], capped
+        assert c.app.state.body_budget.used == 0
