@@ -68,6 +68,12 @@ class Metrics:
             ["model"],
             registry=r,
         )
+        self.promotions_refused = Counter(
+            "tactile_promotions_refused",
+            "Moves of a served reference to a newer version refused: worse on the same held-back frames",
+            ["model"],
+            registry=r,
+        )
         self.reloads = Counter("tactile_reloads", "Registry reloads that swapped in a new set of models", registry=r)
         self.ws_connections = Gauge("tactile_ws_connections", "Open streaming sockets", registry=r)
         self.refused = Counter(

@@ -16,6 +16,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from service import promotion
 from service.batcher import Batcher
 from service.domain import NotServed, Priority
 from service.logs import get_logger
@@ -108,6 +109,7 @@ class ServingTable:
         self.started_at = time.perf_counter()
         self.ready_after_s: float | None = None
         self._store_models: set[str] = set()
+        self._refusals_reported: set[tuple[Key, Key]] = set()  # counted and logged once each
 
     # ---- life cycle -------------------------------------------------------------------------------------------
 
@@ -355,6 +357,24 @@ class ServingTable:
             if not force and generation == old.generation:
                 return False
             generation, wanted_refs, unresolved, sensor_rows = await asyncio.to_thread(self._desired)
+            # A newer version worse on the same held-back frames does not take a served reference's traffic
+            # (service/promotion.py): those references keep their version, and the refusal is reported below.
+            refused = await self._promotion_refusals(old, wanted_refs, sensor_rows)
+            held: dict[str, tuple[Key, str]] = {}  # sensor id -> (what the store wants, why it was refused)
+            if refused:
+                wanted_refs = {
+                    ref: old.refs[ref] if (old.refs.get(ref), key) in refused else key
+                    for ref, key in wanted_refs.items()
+                }
+                rows = []
+                for rec, key, err in sensor_rows:
+                    prev = old.sensors.get(rec.id)
+                    why = refused.get((prev.serving, key)) if prev is not None and prev.ref == rec.model else None
+                    if why is not None:
+                        held[rec.id] = (key, f"version {key[1]} of {key[0]} was refused for promotion: {why}")
+                        key, err = prev.serving, None
+                    rows.append((rec, key, err))
+                sensor_rows = rows
             needed: list[Key] = list(dict.fromkeys([*wanted_refs.values(), *(k for _, k, _ in sensor_rows if k)]))
 
             models: dict[Key, ServedVersion] = {}
@@ -415,6 +435,12 @@ class ServingTable:
                         serving = prev.serving
                 sensors[rec.id] = SensorState(rec.id, rec.model, rec, key, serving, error)
 
+            for sid, (store_key, why) in held.items():
+                st = sensors[sid]
+                sensors[sid] = SensorState(st.id, st.ref, st.record, store_key, st.serving, why)
+            for (_, cand), why in refused.items():
+                if cand not in models:  # reported like a failed load: last_error, readiness, the sensors' error
+                    failures[cand] = {"version": cand[1], "message": f"refused for promotion: {why}", "at": time.time()}
             new = Snapshot(generation, models, refs, wanted_refs, sensors, failures, unresolved)
             self._snapshot = new  # the atomic swap: readers see the old or the new snapshot, never a mix
             self.metrics.reloads.inc()
@@ -439,6 +465,52 @@ class ServingTable:
                     },
                 )
             return True
+
+    async def _promotion_refusals(self, old: Snapshot, wanted_refs, sensor_rows) -> dict[tuple[Key, Key], str]:
+        """``{(serving version, newer candidate): why}`` for the moves to a newer version the guard refuses."""
+        tolerance = self.settings.promotion_tolerance
+        if tolerance is None:
+            return {}
+        moves: set[tuple[Key, Key]] = set()
+        for ref, key in wanted_refs.items():
+            cur = old.refs.get(ref)
+            if cur is not None and key != cur:
+                moves.add((cur, key))
+        for rec, key, _ in sensor_rows:
+            prev = old.sensors.get(rec.id)
+            if key is not None and prev is not None and prev.serving is not None and prev.ref == rec.model:
+                if key != prev.serving:
+                    moves.add((prev.serving, key))
+        moves = {
+            (cur, cand)
+            for cur, cand in moves
+            if cur in old.models and cur[0] == cand[0] and promotion.is_newer(cand[1], cur[1])
+        }
+        if not moves:
+            return {}
+
+        def judge() -> dict[tuple[Key, Key], str]:
+            out = {}
+            for cur, cand in moves:
+                try:
+                    manifest = self.store.manifest(*cand)
+                except Exception:
+                    continue  # unreadable: loading it reports why
+                why = promotion.refusal(old.models[cur].manifest, manifest, tolerance)
+                if why is not None and self._still_in_store(cur):
+                    out[(cur, cand)] = why
+            return out
+
+        refused = await asyncio.to_thread(judge)
+        for (cur, cand), why in refused.items():
+            if (cur, cand) not in self._refusals_reported:
+                self._refusals_reported.add((cur, cand))
+                self.metrics.promotions_refused.labels(cand[0]).inc()
+                log.warning(
+                    "promotion refused; the serving version keeps its traffic",
+                    extra={"model": cand[0], "candidate": cand[1], "serving": cur[1], "why": why},
+                )
+        return refused
 
     def _report_failure(self, key: Key, e: Exception) -> dict:
         message = f"{type(e).__name__}: {e}" if not str(e) else str(e)

@@ -132,6 +132,11 @@ class Settings(BaseSettings):
     # Threads for decoding and preprocessing frames (off the event loop).
     preprocess_threads: int = Field(default_factory=lambda: max(1, min(4, usable_cpus())), ge=1)
 
+    # Safe promotion (service/promotion.py): a served reference moves to a newer version only if that version's
+    # held-back score on the same validation frames is at most this fraction worse (0.05: 5 %, within the run-to-run
+    # spread of a retraining on the same data; a real regression is larger). None: no check. A rollback to an older
+    # version is never refused.
+    promotion_tolerance: float | None = Field(0.05, ge=0)
     # How often the serving table polls the store for changes (hot reload), in seconds.
     reload_poll_s: float = Field(1.0, gt=0)
     # A replaced model keeps its batcher this long so requests already routed to it finish.
