@@ -276,6 +276,7 @@ class AdapterBank(nn.Module):
         self._modules_by_name = dict(self.model.named_modules())
         self._names = {id(m): n for n, m in self._modules_by_name.items()}
         self._sd = self.model.state_dict(keep_vars=True)
+        self._parent_ptrs = {t.data_ptr() for t in self._sd.values()}
         self._last = _last_linear(self.model, arch)
         self._bn = _bn_names(self.model)
 
@@ -307,7 +308,9 @@ class AdapterBank(nn.Module):
         for e in entries.values():
             for t in e[1:]:
                 ts = t.values() if isinstance(t, dict) else [t]
-                size += sum(v.numel() * v.element_size() for v in ts)
+                # a tensor of the parent's kept beside a replaced one (a Linear's bias when only its weight is
+                # replaced) costs nothing more
+                size += sum(v.numel() * v.element_size() for v in ts if v.data_ptr() not in self._parent_ptrs)
         with self._lock:
             self._state.entries[key] = entries
             self._state.nbytes[key] = size
