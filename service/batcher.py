@@ -88,6 +88,11 @@ class Batcher:
         async with self._changed:
             self._changed.notify_all()
 
+    async def on_model_thread(self, fn, *args):
+        """Run ``fn(*args)`` on this version's model thread, between model calls (changing an adapter bank there
+        cannot race a forward pass)."""
+        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+
     def reserve(self, n: int, priority: Priority) -> Reservation:
         """``async with batcher.reserve(n, priority) as slots: ... await slots.run(images)``.
 
@@ -122,13 +127,14 @@ class Batcher:
         self._reserved -= n
         await self._notify()  # room freed for waiting streams
 
-    async def _queue(self, images: np.ndarray, priority: Priority) -> np.ndarray:
-        """Frames whose slots are reserved -> the line of their priority; their outputs once the model ran."""
+    async def _queue(self, images: np.ndarray, priority: Priority, adapter: str | None = None) -> np.ndarray:
+        """Frames whose slots are reserved -> the line of their priority; their outputs once the model ran.
+        ``adapter``: the calibration adapter these frames are answered with (batches may mix adapters)."""
         if self._closed:
             raise Reloaded(self.label)
         loop = asyncio.get_running_loop()
         futures = [loop.create_future() for _ in range(len(images))]
-        self._lines[priority].extend(zip(images, futures))
+        self._lines[priority].extend((img, adapter, fut) for img, fut in zip(images, futures))
         if priority is Priority.STREAM:
             self._last_stream_frame = time.monotonic()
         await self._notify()
@@ -212,23 +218,25 @@ class Batcher:
             self._observe_depth()
             if batch is None:
                 return
-            live = [(img, fut) for img, fut in batch if not fut.done()]
+            live = [(img, ad, fut) for img, ad, fut in batch if not fut.done()]
             if not live:
                 continue
-            images = np.stack([img for img, _ in live])
+            images = np.stack([img for img, _, _ in live])
+            adapters = [ad for _, ad, _ in live]
+            args = (images, adapters) if any(a is not None for a in adapters) else (images,)
             t0 = time.perf_counter()
             try:
-                out = await loop.run_in_executor(self._executor, self._predict, images)
+                out = await loop.run_in_executor(self._executor, self._predict, *args)
             except Exception as e:  # the model failed: every waiting request hears it, the batcher lives on
                 log.exception("model call failed", extra={"model": self.label, "batch": len(live)})
-                for _, fut in live:
+                for _, _, fut in live:
                     if not fut.done():
                         fut.set_exception(e)
                 continue
             self._observe_call(len(live), time.perf_counter() - t0)
             if self._metrics:
                 self._metrics.batch_size.labels(self.label).observe(len(live))
-            for i, (_, fut) in enumerate(live):
+            for i, (_, _, fut) in enumerate(live):
                 if not fut.done():
                     fut.set_result(out[i])
 
@@ -266,13 +274,13 @@ class Reservation:
         self._held = self.n
         return self
 
-    async def run(self, images: np.ndarray) -> np.ndarray:
+    async def run(self, images: np.ndarray, adapter: str | None = None) -> np.ndarray:
         """Queue the decoded frames in the reserved slots (the queue's count moves from reserved to queued)."""
         if len(images) != self._held:
             raise ValueError(f"{len(images)} frames for {self._held} reserved slots")
         self.batcher._reserved -= self._held
         self._held = 0
-        return await self.batcher._queue(images, self.priority)
+        return await self.batcher._queue(images, self.priority, adapter)
 
     async def __aexit__(self, *exc) -> None:
         if self._held:

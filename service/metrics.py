@@ -68,6 +68,30 @@ class Metrics:
             ["model"],
             registry=r,
         )
+        # Calibration adapters served in a backbone's bank (model: the backbone's name:version).
+        self.adapters = Gauge(
+            "tactile_adapters", "Calibration adapters resident in a model's bank", ["model"], registry=r
+        )
+        self.adapter_loads = Counter("tactile_adapter_loads", "Adapters loaded into a bank", ["model"], registry=r)
+        self.adapter_evictions = Counter(
+            "tactile_adapter_evictions",
+            "Unused adapters evicted over the adapter memory budget (LRU)",
+            ["model"],
+            registry=r,
+        )
+        self.adapter_hits = Counter(
+            "tactile_adapter_hits", "Requests whose adapter was resident", ["model"], registry=r
+        )
+        self.adapter_misses = Counter(
+            "tactile_adapter_misses", "Requests whose adapter had to be loaded first", ["model"], registry=r
+        )
+        self.adapter_load_seconds = Histogram(
+            "tactile_adapter_load_seconds",
+            "Time to read, verify and add an adapter",
+            ["model"],
+            buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5),
+            registry=r,
+        )
         self.promotions_refused = Counter(
             "tactile_promotions_refused",
             "Moves of a served reference to a newer version refused: worse on the same held-back frames",

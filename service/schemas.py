@@ -177,8 +177,11 @@ class LoadedVersion(BaseModel):
     version: str
     refs: list[str] = Field(description="References served by this version (name, name:production, ...)")
     sensors: list[str]
-    loaded_at: float
-    load_seconds: float
+    loaded_at: float | None = Field(None, description="Unix time it was loaded (an evicted adapter: null)")
+    load_seconds: float | None = None
+    adapters: list[str] = Field(default_factory=list, description="Calibration adapters served in its bank")
+    adapter_of: str | None = Field(None, description="For an adapter version: the backbone whose bank serves it")
+    resident: bool = Field(True, description="An adapter: in its bank now (else loaded again on its next frame)")
 
 
 class TargetInfo(BaseModel):

@@ -17,6 +17,8 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -90,9 +92,25 @@ class FrameDecoder:
         return np.stack(results)
 
 
+@dataclass
+class AdapterInfo:
+    """A calibration adapter resident in a served version's bank."""
+
+    key: tuple[str, str]  # its own store version (e.g. cal-franka_tactip_1:2)
+    nbytes: int
+    loaded_at: float
+    load_seconds: float
+    inflight: int = 0  # frames of it on their way through the model: never evicted while > 0
+
+
 @dataclass(eq=False)
 class ServedVersion:
-    """A loaded, warmed model version with its batcher: the one object a frame's path goes through."""
+    """A loaded, warmed model version with its batcher: the one object a frame's path goes through.
+
+    Calibrated sensors on this version are adapters in its bank (tactile.adapter_bank), not models of their own: a
+    batch mixes frames of any of them and of the version itself. Adapters load on first use or when the serving
+    table sees them bound, and the least recently used unused ones are evicted beyond ``adapter_budget_bytes``.
+    """
 
     name: str
     version: str
@@ -103,8 +121,15 @@ class ServedVersion:
     loaded_at: float
     load_seconds: float
     metrics: Metrics | None = None
+    # (name, version) of an adapter -> (config, tensors), verified against this version's weights (blocking; run in
+    # ``loader``). None: this version serves no adapters.
+    adapter_loader: Callable[[tuple[str, str]], tuple[dict, dict]] | None = None
+    loader: Any = None  # the executor adapter reads run in (the serving table's low-priority loader)
+    adapter_budget_bytes: int = 0  # 0: no limit
     # Decoded sensor reference frames, by base64 text: a sensor's is decoded once per version.
     _references: dict[str, tuple[np.ndarray | None, str | None]] = field(default_factory=dict, repr=False)
+    _adapters: OrderedDict = field(default_factory=OrderedDict, repr=False)  # label -> AdapterInfo, LRU first
+    _adapter_lock: asyncio.Lock | None = field(default=None, repr=False)
 
     @property
     def key(self) -> tuple[str, str]:
@@ -115,9 +140,14 @@ class ServedVersion:
         return f"{self.name}:{self.version}"
 
     async def infer(
-        self, frames: list[bytes], priority: Priority, sensor: SensorBinding | None = None
+        self,
+        frames: list[bytes],
+        priority: Priority,
+        sensor: SensorBinding | None = None,
+        adapter: tuple[str, str] | None = None,
     ) -> InferenceResult:
-        """Frames (PNG/JPEG bytes) -> contact targets in units, in input order.
+        """Frames (PNG/JPEG bytes) -> contact targets in units, in input order; ``adapter``: the calibration adapter
+        (a store version on this one) they are answered with.
 
         Raises :class:`~service.domain.QueueFull`, :class:`~service.domain.Reloaded` or
         :class:`~service.domain.BadFrame`.
@@ -126,19 +156,28 @@ class ServedVersion:
         if not frames:
             raise BadFrame("no frames given", code="no_frames")
         overrides = sensor.overrides if sensor is not None else None
-        async with self.batcher.reserve(len(frames), priority) as slots:
-            processed = await self.decoder.prepare(self.predictor, overrides, frames, priority)
-            outputs = await slots.run(processed)
+        name, version = adapter if adapter is not None else self.key
+        label = await self.ensure_adapter(adapter) if adapter is not None else None
+        info = self._adapters.get(label) if label is not None else None
+        if info is not None:
+            info.inflight += len(frames)
+        try:
+            async with self.batcher.reserve(len(frames), priority) as slots:
+                processed = await self.decoder.prepare(self.predictor, overrides, frames, priority)
+                outputs = await slots.run(processed, label)
+        finally:
+            if info is not None:
+                info.inflight -= len(frames)
         if self.metrics is not None:
-            self.metrics.frames.labels(self.label, priority.label).inc(len(processed))
+            self.metrics.frames.labels(f"{name}:{version}", priority.label).inc(len(processed))
         predictor = self.predictor
         t = len(predictor.target_names)
         values, distances = outputs[:, :t], outputs[:, t]  # Predictor.serve_processed: targets, then the distance
         reference, why = self._reference(sensor)
         trust = assess(predictor, processed, values, distances, reference, why)
         return InferenceResult(
-            model=self.name,
-            version=self.version,
+            model=name,
+            version=version,
             sensor=sensor.id if sensor is not None else None,
             target_names=tuple(predictor.target_names),
             units=dict(predictor.units),
@@ -160,8 +199,81 @@ class ServedVersion:
             self._references[text] = hit
         return hit
 
+    # -- adapters ------------------------------------------------------------------------------------------
+
+    def adapters(self) -> dict[str, AdapterInfo]:
+        return dict(self._adapters)
+
+    async def ensure_adapter(self, key: tuple[str, str]) -> str:
+        """Make adapter ``key`` resident (a hit, or a verified load from the store) and most recently used."""
+        label = f"{key[0]}:{key[1]}"
+        if label in self._adapters:
+            self._adapters.move_to_end(label)
+            self._count("adapter_hits")
+            return label
+        if self.adapter_loader is None:
+            raise RuntimeError(f"{self.label} serves no adapters")
+        if self._adapter_lock is None:
+            self._adapter_lock = asyncio.Lock()
+        async with self._adapter_lock:
+            if label in self._adapters:  # loaded while this one waited
+                self._adapters.move_to_end(label)
+                self._count("adapter_hits")
+                return label
+            self._count("adapter_misses")
+            t0 = time.perf_counter()
+            loop = asyncio.get_running_loop()
+            config, tensors = await loop.run_in_executor(self.loader, self.adapter_loader, key)
+            bank = await self.batcher.on_model_thread(self._add_to_bank, label, config, tensors)
+            seconds = time.perf_counter() - t0
+            self._adapters[label] = AdapterInfo(key, bank.nbytes(label), time.time(), seconds)
+            if self.metrics is not None:
+                self.metrics.adapter_loads.labels(self.label).inc()
+                self.metrics.adapter_load_seconds.labels(self.label).observe(seconds)
+            await self._evict(keep=label)
+            self._observe_adapters()
+        return label
+
+    def _add_to_bank(self, label: str, config: dict, tensors: dict):
+        bank = self.predictor.bank
+        if bank is None:
+            from tactile.adapter_bank import AdapterBank
+
+            bank = AdapterBank(self.predictor.model, self.predictor.meta.arch)
+            self.predictor.attach_bank(bank)
+        bank.add(label, config, tensors)
+        return bank
+
+    async def _evict(self, keep: str | None = None) -> None:
+        """Least recently used adapters with no frames in flight go while the bank is over its budget."""
+        budget = self.adapter_budget_bytes
+        while budget and sum(a.nbytes for a in self._adapters.values()) > budget:
+            victim = next((k for k, a in self._adapters.items() if k != keep and a.inflight == 0), None)
+            if victim is None:
+                return  # everything left is in use (or is the one just loaded): over budget until it is not
+            await self.drop_adapter(victim)
+            self._count("adapter_evictions")
+
+    async def drop_adapter(self, label: str) -> None:
+        if self._adapters.pop(label, None) is not None and self.predictor.bank is not None:
+            await self.batcher.on_model_thread(self.predictor.bank.remove, label)
+        self._observe_adapters()
+
+    def _count(self, name: str) -> None:
+        if self.metrics is not None:
+            getattr(self.metrics, name).labels(self.label).inc()
+
+    def _observe_adapters(self) -> None:
+        if self.metrics is not None:
+            self.metrics.adapters.labels(self.label).set(len(self._adapters))
+
     async def close(self) -> None:
         await self.batcher.close()
+        if self.metrics is not None:
+            try:
+                self.metrics.adapters.remove(self.label)
+            except KeyError:
+                pass
 
 
 def finite_or_none(v):

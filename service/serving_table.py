@@ -11,6 +11,7 @@ assignment. A version that fails to load (hash mismatch, bad tensors, anything) 
 from __future__ import annotations
 
 import asyncio
+import functools
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -43,9 +44,10 @@ class Route:
 
     version: ServedVersion
     sensor: SensorBinding | None = None
+    adapter: Key | None = None  # the calibration adapter (a store version on ``version``) that answers
 
     async def infer(self, frames: list[bytes], priority: Priority) -> InferenceResult:
-        return await self.version.infer(frames, priority, self.sensor)
+        return await self.version.infer(frames, priority, self.sensor, self.adapter)
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,14 @@ class Snapshot:
     failures: dict[Key, dict] = field(default_factory=dict)  # versions wanted but failing to load
     # Model names whose default reference points at nothing (an alias at a removed version): name -> why.
     unresolved: dict[str, str] = field(default_factory=dict)
+    # Adapter versions served in a backbone's bank (not as models of their own): adapter -> backbone.
+    adapters: dict[Key, Key] = field(default_factory=dict)
+
+    def route(self, key: Key, sensor: SensorBinding | None = None) -> Route:
+        """The route of a served key: a loaded version, or an adapter in its backbone's bank."""
+        if key in self.adapters:
+            return Route(self.models[self.adapters[key]], sensor, key)
+        return Route(self.models[key], sensor)
 
 
 class ServingTable:
@@ -204,7 +214,7 @@ class ServingTable:
         state = snap.sensors.get(sensor_id)
         if state is None or state.serving is None:
             await self._explain_missing_sensor(sensor_id, state, ask_store)
-        return Route(snap.models[state.serving], state.binding)
+        return snap.route(state.serving, state.binding)
 
     async def _explain_missing_sensor(self, sensor_id: str, state: SensorState | None, ask_store: bool):
         if state is None:
@@ -238,7 +248,7 @@ class ServingTable:
         if version is None:
             key = snap.refs.get(name)
             if key is not None:
-                return Route(snap.models[key])
+                return snap.route(key)
             if name in snap.unresolved:
                 raise NotServed("unresolvable", f"model {name}: {snap.unresolved[name]}")
             if name in snap.wanted_refs:
@@ -248,8 +258,8 @@ class ServingTable:
                 raise NotServed("loading", f"model {name} is loading")
         else:
             key = (name, version)
-            if key in snap.models:
-                return Route(snap.models[key])
+            if key in snap.models or key in snap.adapters:
+                return snap.route(key)
             if key in snap.failures:
                 raise NotServed("failed", f"model {label(key)} failed to load: {snap.failures[key]['message']}")
         await self._explain_missing_model(name, version)
@@ -377,14 +387,33 @@ class ServingTable:
                 sensor_rows = rows
             needed: list[Key] = list(dict.fromkeys([*wanted_refs.values(), *(k for _, k, _ in sensor_rows if k)]))
 
+            # Adapter versions are served in their backbone's bank: the backbone is what gets loaded.
+            parents = await asyncio.to_thread(self._adapter_parents, needed)
+            backbones = list(dict.fromkeys([k for k in needed if k not in parents] + list(parents.values())))
             models: dict[Key, ServedVersion] = {}
             failures: dict[Key, dict] = {}
-            for key in needed:
+            for key in backbones:
                 if key in old.models:
                     models[key] = old.models[key]
                     continue
                 try:
                     models[key] = await self._load(key)
+                except Exception as e:
+                    failures[key] = self._report_failure(key, e)
+            adapters: dict[Key, Key] = {}
+            for key, parent in parents.items():
+                if parent not in models:
+                    why = failures.get(parent, {}).get("message", "not loaded")
+                    failures[key] = {
+                        "version": key[1],
+                        "message": f"its parent {label(parent)}: {why}",
+                        "at": time.time(),
+                    }
+                    continue
+                try:
+                    # Resident before it takes traffic: a load that fails leaves the sensor on what it had.
+                    await models[parent].ensure_adapter(key)
+                    adapters[key] = parent
                 except Exception as e:
                     failures[key] = self._report_failure(key, e)
 
@@ -414,24 +443,29 @@ class ServingTable:
                 alive = set()
             for key in alive:
                 models[key] = old.models[key]
+            for key in fallbacks:  # an adapter that served before, on a backbone still served
+                parent = old.adapters.get(key)
+                if parent is not None and parent in models and await asyncio.to_thread(self._still_in_store, key):
+                    adapters[key] = parent
+            servable = models.keys() | adapters.keys()
 
             refs: dict[str, Key] = {}
             for ref, key in wanted_refs.items():
-                if key in models:
+                if key in servable:
                     refs[ref] = key
-                elif key in failures and ref in old.refs and old.refs[ref] in models:
+                elif key in failures and ref in old.refs and old.refs[ref] in servable:
                     refs[ref] = old.refs[ref]
             sensors: dict[str, SensorState] = {}
             for rec, key, err in sensor_rows:
                 prev = old.sensors.get(rec.id)
                 serving = None
                 error = err
-                if key is not None and key in models:
+                if key is not None and key in servable:
                     serving = key
                 elif key is not None and key in failures:
                     error = f"version {key[1]} of {key[0]} failed to load: {failures[key]['message']}"
                     # The previous version keeps serving this sensor while its new one cannot load.
-                    if prev is not None and prev.serving in models and prev.ref == rec.model:
+                    if prev is not None and prev.serving in servable and prev.ref == rec.model:
                         serving = prev.serving
                 sensors[rec.id] = SensorState(rec.id, rec.model, rec, key, serving, error)
 
@@ -439,9 +473,9 @@ class ServingTable:
                 st = sensors[sid]
                 sensors[sid] = SensorState(st.id, st.ref, st.record, store_key, st.serving, why)
             for (_, cand), why in refused.items():
-                if cand not in models:  # reported like a failed load: last_error, readiness, the sensors' error
+                if cand not in servable:  # reported like a failed load: last_error, readiness, the sensors' error
                     failures[cand] = {"version": cand[1], "message": f"refused for promotion: {why}", "at": time.time()}
-            new = Snapshot(generation, models, refs, wanted_refs, sensors, failures, unresolved)
+            new = Snapshot(generation, models, refs, wanted_refs, sensors, failures, unresolved, adapters)
             self._snapshot = new  # the atomic swap: readers see the old or the new snapshot, never a mix
             self.metrics.reloads.inc()
             for key in old.models.keys() - models.keys():
@@ -452,6 +486,10 @@ class ServingTable:
                 self._retire(old.models[key])
             for key in models:
                 self.metrics.loaded.labels(*key).set(1)
+            for key in old.adapters.keys() - adapters.keys():
+                parent = old.adapters[key]
+                if parent in models:  # its backbone stays: only the adapter goes (after the grace period)
+                    self._retire_adapter(models[parent], label(key))
             changed = old.models.keys() != models.keys() or old.refs != refs or old.unresolved != unresolved
             if changed or failures:
                 log.info(
@@ -564,9 +602,44 @@ class ServingTable:
         )
         batcher.start()
         log.info("model loaded and warmed", extra={"model": key[0], "version": key[1], "seconds": round(seconds, 3)})
-        return ServedVersion(
+        version = ServedVersion(
             key[0], key[1], predictor, batcher, self.decoder, manifest, time.time(), seconds, self.metrics
         )
+        sha = (manifest.get("files") or {}).get("model.safetensors")
+        version.adapter_loader = functools.partial(self._read_adapter, parent_sha256=sha)
+        version.loader = self._loader
+        version.adapter_budget_bytes = int(self.settings.adapter_memory_mib * 1024 * 1024)
+        return version
+
+    def _read_adapter(self, key: Key, parent_sha256: str):
+        from tactile.calibration import read_adapter
+
+        return read_adapter(self.store, key[0], key[1], parent_sha256)
+
+    def _retire_adapter(self, version: ServedVersion, adapter: str) -> None:
+        async def later():
+            await asyncio.sleep(self.settings.unload_grace_s)
+            if adapter not in {label(k) for k in self._snapshot.adapters}:  # not bound again meanwhile
+                await version.drop_adapter(adapter)
+                log.info("adapter unloaded", extra={"model": version.label, "adapter": adapter})
+
+        t = asyncio.get_running_loop().create_task(later())
+        self._retiring.add(t)
+        t.add_done_callback(self._retiring.discard)
+
+    def _adapter_parents(self, keys: list[Key]) -> dict[Key, Key]:
+        """Which of ``keys`` are adapter versions, and the backbone each applies to (blocking: manifests)."""
+        from tactile.calibration import adapter_parent
+
+        out = {}
+        for key in keys:
+            try:
+                parent = adapter_parent(self.store.manifest(*key))
+            except Exception:
+                continue  # unreadable: loading it reports why
+            if parent is not None:
+                out[key] = parent
+        return out
 
     def _retire(self, model: ServedVersion) -> None:
         """Unload a replaced version after a grace period, so requests already routed to it finish."""
@@ -607,6 +680,22 @@ class ServingTable:
                     "sensors": users,
                     "loaded_at": m.loaded_at,
                     "load_seconds": round(m.load_seconds, 3),
+                    "adapters": sorted(label(a) for a, p in snap.adapters.items() if p == key),
+                }
+            )
+        for key, parent in sorted(snap.adapters.items(), key=lambda kv: _version_sort(kv[0][1])):
+            if key[0] != name:
+                continue
+            info = snap.models[parent].adapters().get(label(key))  # None: evicted, reloaded on its next frame
+            loaded.append(
+                {
+                    "version": key[1],
+                    "refs": sorted(r for r, k in snap.refs.items() if k == key),
+                    "sensors": sorted(s.id for s in snap.sensors.values() if s.serving == key),
+                    "loaded_at": info.loaded_at if info else None,
+                    "load_seconds": round(info.load_seconds, 3) if info else None,
+                    "adapter_of": label(parent),
+                    "resident": info is not None,
                 }
             )
         failures = [f for k, f in snap.failures.items() if k[0] == name]

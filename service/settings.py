@@ -132,6 +132,10 @@ class Settings(BaseSettings):
     # Threads for decoding and preprocessing frames (off the event loop).
     preprocess_threads: int = Field(default_factory=lambda: max(1, min(4, usable_cpus())), ge=1)
 
+    # Calibration adapters kept resident per served backbone, in MiB (0: no limit); beyond it the least recently used
+    # adapter with no frames in flight is evicted and reloaded on its next frame. A CNN head/BN adapter is a few KB
+    # and a TacViT-Ti LoRA r 8 about 0.3 MB, so 256 MiB holds hundreds of fingertips.
+    adapter_memory_mib: float = Field(256.0, ge=0)
     # Safe promotion (service/promotion.py): a served reference moves to a newer version only if that version's
     # held-back score on the same validation frames is at most this fraction worse (0.05: 5 %, within the run-to-run
     # spread of a retraining on the same data; a real regression is larger). None: no check. A rollback to an older

@@ -436,6 +436,32 @@ def load_version(store, name: str, version: str, merge: bool = True):
     return model, read_manifest(manifest), manifest
 
 
+def adapter_parent(manifest: dict) -> tuple[str, str] | None:
+    """``(name, version)`` of the full checkpoint an adapter version applies to; None for a full checkpoint."""
+    if not is_adapter(manifest):
+        return None
+    parent = manifest.get("parent") or manifest["adapter"].get("parent")
+    pname, _, pversion = str(parent).partition(":")
+    return pname, pversion
+
+
+def read_adapter(store, name: str, version: str, parent_sha256: str) -> tuple[dict, dict]:
+    """``(config, tensors)`` of an adapter version, verified (sha256 of its files), for an adapter bank whose
+    parent's weights have ``parent_sha256``: an adapter fitted on other weights is refused."""
+    from model_store.errors import IntegrityError
+
+    manifest = store.manifest(name, version)
+    if not is_adapter(manifest):
+        raise IntegrityError(f"{name}:{version} is a full checkpoint, not an adapter")
+    ad = manifest["adapter"]
+    if ad.get("parent_sha256") != parent_sha256:
+        raise IntegrityError(
+            f"{name}:{version}: the adapter was fitted on weights {str(ad.get('parent_sha256'))[:12]}..., not on "
+            f"{str(parent_sha256)[:12]}...; refused"
+        )
+    return dict(ad.get("config") or {}), read_weights(store.weights_bytes(name, version))
+
+
 def validate_adapter(store) -> Callable[[Path, dict], None]:
     """A store ``publish(validate=...)`` hook for adapter versions: the adapter applies to its parent and the result
     gives finite outputs of the right shape for a blank frame."""

@@ -270,17 +270,44 @@ class Predictor:
             return np.empty((0, len(self.target_names)), np.float32)
         return self.spec.denormalise(self._run(self._serve_model, arr, self.precision))
 
-    def serve_processed(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+    def _run_bank(self, arr: np.ndarray, adapters: list) -> np.ndarray:
+        """``cat([outputs, features], 1)`` through the adapter bank (fp32, contiguous): each frame with its adapter."""
+        import torch
+
+        outs = []
+        with torch.inference_mode():
+            for i in range(0, len(arr), self.max_batch):
+                x = to_tensor(arr[i : i + self.max_batch]).float().contiguous()
+                ads = adapters[i : i + self.max_batch]
+                f = self.bank.features(x, ads)
+                y = self.bank.head_from_features(f, ads)
+                outs.append(torch.cat([y, f.to(y.dtype)], 1).float().numpy())
+        return np.concatenate(outs)
+
+    def attach_bank(self, bank) -> None:
+        """Serve calibration adapters of this model (a :class:`tactile.adapter_bank.AdapterBank` over
+        ``self.model``): frames naming an adapter in :meth:`serve_processed` go through it."""
+        self.bank = bank
+
+    bank = None
+
+    def serve_processed(self, images: np.ndarray | list[np.ndarray], adapters: list | None = None) -> np.ndarray:
         """``(B, S, S)`` uint8 -> ``(B, T + 1)`` float32: the targets in units, then each frame's embedding distance
         (:meth:`_distances`; NaN when the checkpoint has no usable reference). One model call where the model
         splits into features and head (every registered architecture does); otherwise a second call for the
-        embedding."""
+        embedding. ``adapters``: per frame, the bank adapter it is answered with (None: this model itself); a batch
+        naming any goes through the bank as a whole."""
         arr = self._batch(images)
         t = len(self.target_names)
         if len(arr) == 0:
             return np.empty((0, t + 1), np.float32)
         ref = self.reference
-        if self._joint is not None:
+        if adapters is not None and any(a is not None for a in adapters):
+            if self.bank is None:
+                raise CheckpointError("frames name adapters but no adapter bank is attached to this model")
+            both = self._run_bank(arr, list(adapters))
+            out, emb = both[:, :t], both[:, t:]
+        elif self._joint is not None:
             both = self._run(self._joint, arr, "fp32")
             out, emb = both[:, :t], both[:, t:]
         else:
