@@ -162,7 +162,7 @@ def publish_adapter(store, sensor: str, cfg: dict, ten: dict, validate: bool = T
     )
 
 
-def publish_merged(store, sensor: str, work: Path, validate: bool = True) -> None:
+def publish_merged(store, sensor: str, work: Path, validate: bool = True, into=None) -> None:
     """``full-<sensor>`` version 1: the adapter ``cal-<sensor>`` merged into a plain checkpoint of the parent."""
     from tactile.calibration import load_version
     from tactile.checkpoint import save_checkpoint, validate_checkpoint
@@ -170,7 +170,7 @@ def publish_merged(store, sensor: str, work: Path, validate: bool = True) -> Non
     model, meta, _ = load_version(store, f"cal-{sensor}", "1", merge=True)
     folder = save_checkpoint(model, meta, work / f"full-{sensor}")
     manifest = json.loads((folder / "manifest.json").read_text())
-    store.publish(
+    (into or store).publish(
         f"full-{sensor}",
         folder / "model.safetensors",
         manifest,
@@ -179,18 +179,26 @@ def publish_merged(store, sensor: str, work: Path, validate: bool = True) -> Non
     )
 
 
-def build_store(root: Path, parent_dir: Path, adapters: dict[str, tuple[dict, dict]], merged: bool, bind: str):
+def build_store(
+    root: Path, parent_dir: Path, adapters: dict[str, tuple[dict, dict]], merged: bool, bind: str, keep: bool = True
+):
     """A store with ``default:1`` from ``parent_dir``, an adapter version per sensor (and its merged full copy when
-    ``merged``), and the five hand sensors bound to ``bind``: "adapter", "full" or "parent"."""
+    ``merged``), and the five hand sensors bound to ``bind``: "adapter", "full" or "parent". With ``keep=False``
+    the adapters are fitted into a scratch store and only the merged copies land in ``root`` (the service loads
+    every model's latest, so an adapter left there would sit in the parent's bank)."""
     from model_store import ModelStore, SensorRecord
 
     store = ModelStore(root)
     publish_parent(store, parent_dir)
+    scratch = store
+    if not keep:
+        scratch = ModelStore(root.parent / f"{root.name}-scratch")
+        publish_parent(scratch, parent_dir)
     for i, (sensor, (cfg, ten)) in enumerate(adapters.items()):
         validate = i < len(SENSORS)  # the served ones are checked; the rest are copies of the same kinds
-        publish_adapter(store, sensor, cfg, {k: v.clone() for k, v in ten.items()}, validate=validate)
+        publish_adapter(scratch, sensor, cfg, {k: v.clone() for k, v in ten.items()}, validate=validate)
         if merged:
-            publish_merged(store, sensor, root.parent / "ckpt", validate=validate)
+            publish_merged(scratch, sensor, root.parent / f"ckpt-{root.name}", validate=validate, into=store)
     model_of = {"adapter": "cal-{}", "full": "full-{}", "parent": "default"}[bind]
     for s in SENSORS:
         store.put_sensor(SensorRecord(id=s, model=model_of.format(s)))
@@ -525,7 +533,9 @@ def main() -> None:
     stores = {}
     for bind in ("adapter", "full", "parent"):
         root = work / f"store-{bind}"
-        build_store(root, parent_dir, hand_adapters, merged=bind == "full", bind=bind)
+        # (a) holds the adapters, (b) only their merged copies, (c) nothing but the parent.
+        adapters = hand_adapters if bind != "parent" else {}
+        build_store(root, parent_dir, adapters, merged=bind == "full", bind=bind, keep=bind == "adapter")
         stores[bind] = root
     bar.update()
     configs = {
