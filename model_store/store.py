@@ -559,6 +559,10 @@ class SensorRecord(BaseModel):
     # The sensor's no-contact frame, processed and PNG-encoded, base64 (a few hundred bytes at model size):
     # the contact flag and reference-aware models compare against it. None = not captured.
     reference_frame: str | None = None
+    # A candidate model reference that a share of this sensor's HTTP frames also runs on, both answers recorded for
+    # comparison (the sensor's answers still come from ``model``). None = no canary.
+    canary: str | None = None
+    canary_share: float = Field(0.0, ge=0.0, le=1.0)
 
 
 class VerifyResult(BaseModel):
@@ -1399,6 +1403,8 @@ class ModelStore:
             if not replace and os.path.lexists(path):
                 raise ConflictError(f"sensor {record.id!r} exists; delete it first or replace it")
             self._resolve_number(record.model)
+            if record.canary is not None:
+                self._resolve_number(record.canary)
             change.write(path, _dumps(record.model_dump(mode="json")))
             change.bump_generation()
             change.apply()

@@ -13,6 +13,7 @@ from fastapi import FastAPI
 import tactile
 from model_store import ModelStore
 from service.calibration import CalibrationManager
+from service.canary import CanaryLog
 from service.errors import error_response, install_error_handlers
 from service.logs import get_logger
 from service.metrics import Metrics
@@ -29,6 +30,7 @@ from service.middleware import (
 )
 from service.routers import (
     calibrations,
+    canary,
     health,
     metrics,
     models,
@@ -63,6 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.store = store
         app.state.table = table
         app.state.decoder = decoder
+        app.state.canary = CanaryLog(app_metrics)
         # Calibration jobs run in a worker process; after one ends the serving table reloads the sensor's binding.
         app.state.calibrations = CalibrationManager(store, settings, on_change=table.poke)
         log.info(
@@ -90,6 +93,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             await app.state.calibrations.stop()
+            await app.state.canary.drain()
             await table.stop()
             decoder.close()
 
@@ -114,6 +118,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         models.router,
         sensors.router,
         calibrations.router,
+        canary.router,
         predict.router,
         stream.router,
         metrics.router,

@@ -92,6 +92,12 @@ class Metrics:
             buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5),
             registry=r,
         )
+        self.canary_frames = Counter(
+            "tactile_canary_frames",
+            "Frames also run on a sensor's canary candidate and compared",
+            ["sensor"],
+            registry=r,
+        )
         self.promotions_refused = Counter(
             "tactile_promotions_refused",
             "Moves of a served reference to a newer version refused: worse on the same held-back frames",

@@ -58,6 +58,7 @@ class SensorState:
     wanted: Key | None  # what the reference resolves to in the store now
     serving: Key | None  # what actually serves it (the previous version while a new one failed to load)
     error: str | None = None
+    canary: Key | None = None  # the candidate a share of its HTTP frames also runs on, when loaded
 
     @property
     def binding(self) -> SensorBinding:
@@ -242,6 +243,16 @@ class ServingTable:
             raise NotServed("failed", f"sensor {sensor_id!r}: its model failed to load: {state.error}")
         raise NotServed("loading", f"sensor {sensor_id!r}: model {label(state.wanted)} is loading")
 
+    def canary_for(self, sensor_id: str) -> tuple[Route, float] | None:
+        """The candidate route and share of a sensor's canary, when it has one that is loaded."""
+        snap = self._snapshot
+        state = snap.sensors.get(sensor_id)
+        if state is None or state.canary is None or not state.record.canary_share:
+            return None
+        if state.canary not in snap.models and state.canary not in snap.adapters:
+            return None
+        return snap.route(state.canary, state.binding), float(state.record.canary_share)
+
     async def route_for_model(self, name: str, version: str | None = None) -> Route:
         """A model by name (its default reference) or by explicit version, with its checkpoint's own preprocessing."""
         snap = self._snapshot
@@ -350,6 +361,11 @@ class ServingTable:
                     hit = (None, str(e))
                 resolved[rec.model] = hit
             sensors.append((rec, *hit))
+            if rec.canary:  # a candidate is resolved and loaded like any reference (it serves no traffic)
+                try:
+                    refs[f"canary:{rec.id}"] = store.resolve_key(rec.canary)
+                except Exception as e:
+                    log.warning("cannot resolve a canary", extra={"sensor": rec.id, "error": str(e)})
         return refs, unresolved, sensors
 
     def _still_in_store(self, key: Key) -> bool:
@@ -469,9 +485,13 @@ class ServingTable:
                         serving = prev.serving
                 sensors[rec.id] = SensorState(rec.id, rec.model, rec, key, serving, error)
 
+            for sid, st in sensors.items():
+                cand = refs.get(f"canary:{sid}")
+                if cand is not None and st.record.canary:
+                    sensors[sid] = SensorState(st.id, st.ref, st.record, st.wanted, st.serving, st.error, cand)
             for sid, (store_key, why) in held.items():
                 st = sensors[sid]
-                sensors[sid] = SensorState(st.id, st.ref, st.record, store_key, st.serving, why)
+                sensors[sid] = SensorState(st.id, st.ref, st.record, store_key, st.serving, why, st.canary)
             for (_, cand), why in refused.items():
                 if cand not in servable:  # reported like a failed load: last_error, readiness, the sensors' error
                     failures[cand] = {"version": cand[1], "message": f"refused for promotion: {why}", "at": time.time()}
@@ -512,7 +532,7 @@ class ServingTable:
         moves: set[tuple[Key, Key]] = set()
         for ref, key in wanted_refs.items():
             cur = old.refs.get(ref)
-            if cur is not None and key != cur:
+            if cur is not None and key != cur and not ref.startswith("canary:"):  # a canary serves no traffic
                 moves.add((cur, key))
         for rec, key, _ in sensor_rows:
             prev = old.sensors.get(rec.id)

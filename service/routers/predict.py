@@ -47,6 +47,9 @@ async def predict(request: Request, table: TableDep, settings: SettingsDep) -> P
             await form.close()
     route = await table.route_for_sensor(sensor)
     result = await route.infer(frames, Priority.BATCH)
+    candidate = table.canary_for(sensor)
+    if candidate is not None:  # a share of requests also runs on the sensor's candidate, after this answer
+        request.app.state.canary.maybe_compare(sensor, frames, result, candidate)
     return PredictResponse(
         sensor=sensor,
         model=result.model,
