@@ -449,6 +449,35 @@ def profile_worker(ckpt: str, threads: int, rows: int = 15) -> None:
         "profiled_ms_per_batch": round(total / 1000 / 5, 1),
         "top_ops": table,
     }
+    # The rest of a frame's path in the service, in this process: decode, preprocess, the parent's Predictor.
+    from service.rig import build_fingertips
+    from tactile.frames import decode_frame
+    from tactile.predictor import Predictor
+
+    payloads = [f for t in build_fingertips(SENSORS, 4, 0, 5) for f in t.frames]
+    pred = Predictor(parent, meta)
+    stages: dict[str, list[float]] = {"decode_ms": [], "preprocess_ms": [], "model_b1_ms": [], "model_b5_ms": []}
+    for rep in range(3):
+        imgs = []
+        for f in payloads:
+            t0 = time.perf_counter()
+            d = decode_frame(f)
+            t1 = time.perf_counter()
+            imgs.append(pred.preprocess(d))
+            t2 = time.perf_counter()
+            if rep:
+                stages["decode_ms"].append(t1 - t0)
+                stages["preprocess_ms"].append(t2 - t1)
+        for i in range(0, len(imgs) - 4, 5):
+            t0 = time.perf_counter()
+            pred.predict_processed(imgs[i : i + 1])
+            t1 = time.perf_counter()
+            pred.predict_processed(imgs[i : i + 5])
+            t2 = time.perf_counter()
+            if rep:
+                stages["model_b1_ms"].append(t1 - t0)
+                stages["model_b5_ms"].append(t2 - t1)
+    res["frame_path_in_process"] = {k: round(float(np.median(v)) * 1e3, 2) for k, v in stages.items()}
     print(json.dumps(res))
 
 
@@ -457,16 +486,17 @@ def profile_worker(ckpt: str, threads: int, rows: int = 15) -> None:
 
 def print_hand(title: str, rows: dict[str, dict], base: str | None) -> None:
     print(f"\n{title}")
-    hdr = f"{'configuration':<34} {'sent':>5} {'answered':>8} {'dropped':>7} {'lost':>4} {'p50 ms':>7} {'p99 ms':>7}"
+    w = max(34, *(len(n) for n in rows))
+    hdr = f"{'configuration':<{w}} {'sent':>5} {'answered':>8} {'dropped':>7} {'lost':>4} {'p50 ms':>7} {'p99 ms':>7}"
     print(hdr + f" {'cpu ms/frame':>12} {'cores':>5} {'batch':>5} {'RSS MiB':>7} {'cost vs (c)':>11}")
     ref = rows[base]["cpu_ms_per_answered"] if base and base in rows and "error" not in rows[base] else None
     for name, r in rows.items():
         if "error" in r:
-            print(f"{name:<34} ERROR {r['error']}")
+            print(f"{name:<{w}} ERROR {r['error']}")
             continue
         ratio = f"{r['cpu_ms_per_answered'] / ref:.2f}x" if ref else "-"
         print(
-            f"{name:<34} {r['sent']:>5} {r['answered']:>8} {r['dropped']:>7} {r['lost']:>4} {r['p50_ms']!s:>7} "
+            f"{name:<{w}} {r['sent']:>5} {r['answered']:>8} {r['dropped']:>7} {r['lost']:>4} {r['p50_ms']!s:>7} "
             f"{r['p99_ms']!s:>7} {r['cpu_ms_per_answered']:>12} {r['server_cpu_cores']:>5} {r['mean_batch_size']!s:>5} "
             f"{r['server_rss_mib']!s:>7} {ratio:>11}"
         )
@@ -481,7 +511,13 @@ def main() -> None:
     ap.add_argument("--counts", type=int, nargs="+", default=[1, 10, 100], help="sensors per memory point")
     ap.add_argument("--default-model", default=str(REPO / "service" / "default_model"))
     ap.add_argument("--vit-arch", default="tacvit_ti16_128")
-    ap.add_argument("--vit-threads", type=int, default=2, help="TACTILE_TORCH_THREADS for the TacViT server")
+    ap.add_argument(
+        "--vit-threads",
+        type=int,
+        nargs="+",
+        default=[2, 1],
+        help="TACTILE_TORCH_THREADS for the TacViT server (a run each)",
+    )
     ap.add_argument("--no-vit", action="store_true")
     ap.add_argument("--json", default=None, help="default: bench/results/adapters_<commit>.json")
     ap.add_argument("--memory-worker", nargs=3, metavar=("MODE", "N", "STORE"), help=argparse.SUPPRESS)
@@ -502,7 +538,8 @@ def main() -> None:
     t_start = time.perf_counter()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO)
     commit = commit.stdout.strip() or "unknown"
-    dirty = bool(subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True, cwd=REPO).stdout)
+    status = subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True, cwd=REPO).stdout
+    dirty = any(ln and not ln[3:].startswith("bench/results/") for ln in status.splitlines())
     work = Path(tempfile.mkdtemp(prefix="adapters-bench-"))
     parent_dir = Path(args.default_model)
     steps = ["frames", "stores", "hand (a)", "hand (b)", "hand (c)", "model only", "memory"]
@@ -600,24 +637,27 @@ def main() -> None:
             vit_bind = "(c) 1 uncalibrated model (adapters failed)"
         bar.update()
         step("vit hand")
-        env = {"TACTILE_TORCH_THREADS": str(args.vit_threads)}
-        srv = serve(work / "store-vit", vit_dir, work / "serve-vit.log", env)
-        try:
-            srv.start(timeout_s=300)
-            r = hand(srv, payloads, args.rate, args.vit_seconds, args.warmup)
-            r["ready_s"] = srv.ready_s
-            vit_rows[vit_bind] = r
-        except Exception as e:
-            vit_rows[vit_bind] = {"error": f"{type(e).__name__}: {e}", "log": str(srv.log_path)}
-        finally:
-            srv.stop()
+        for threads in args.vit_threads:
+            label = f"{vit_bind}, {threads} torch thread{'s' if threads > 1 else ''}"
+            srv = serve(
+                work / "store-vit", vit_dir, work / f"serve-vit-{threads}.log", {"TACTILE_TORCH_THREADS": str(threads)}
+            )
+            try:
+                srv.start(timeout_s=300)
+                r = hand(srv, payloads, args.rate, args.vit_seconds, args.warmup)
+                r["ready_s"] = srv.ready_s
+                vit_rows[label] = r
+            except Exception as e:
+                vit_rows[label] = {"error": f"{type(e).__name__}: {e}", "log": str(srv.log_path)}
+            finally:
+                srv.stop()
         bar.update()
         step("vit profile")
         out["hand_vit"] = {
-            "model": f"{args.vit_arch} @ 128 px (untrained, LoRA merged), TACTILE_TORCH_THREADS={args.vit_threads}",
+            "model": f"{args.vit_arch} @ 128 px (untrained, LoRA merged)",
             "rows": vit_rows,
         }
-        out["vit_profile"] = vit_profile(vit_dir, threads=args.vit_threads)
+        out["vit_profile"] = vit_profile(vit_dir, threads=max(args.vit_threads))
         bar.update()
     bar.close()
     out["wall_s"] = round(time.perf_counter() - t_start, 1)
@@ -669,6 +709,11 @@ def main() -> None:
         print(
             f"   in process, batch of 5, {vp['threads']} threads: adapter bank {vp['bank_batch5_ms']} ms "
             f"({vp['frames_per_s_bank']} frames/s), parent alone {vp['parent_batch5_ms']} ms; top ops (self CPU):"
+        )
+        fp = vp.get("frame_path_in_process") or {}
+        print(
+            f"   one frame's path in process (parent Predictor, median ms): decode {fp.get('decode_ms')}, "
+            f"preprocess {fp.get('preprocess_ms')}, model batch 1 {fp.get('model_b1_ms')}, batch 5 {fp.get('model_b5_ms')}"
         )
         for o in vp["top_ops"][:10]:
             print(f"     {o['op']:<40} {o['calls']:>6} calls {o['self_ms_per_batch']:>8} ms/batch {o['share']:>6.1%}")
