@@ -1,0 +1,230 @@
+"""HTTP clients: ``TactileClient`` (sync, httpx.Client) and ``AsyncTactileClient`` (httpx.AsyncClient)."""
+
+from __future__ import annotations
+
+import base64
+from pathlib import Path
+
+import httpx
+
+from tactile_client.errors import from_response
+from tactile_client.frames import many, to_bytes
+from tactile_client.results import Health, PredictResult
+
+DEFAULT_TIMEOUT = 30.0
+PAGE = 1000  # GET /v1/sensors: the service's largest page
+
+
+def _headers(api_key: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {api_key}"} if api_key else {}
+
+
+def _ws_url(base_url: str) -> str:
+    if base_url.startswith("https://"):
+        return "wss://" + base_url[len("https://") :]
+    if base_url.startswith("http://"):
+        return "ws://" + base_url[len("http://") :]
+    return base_url
+
+
+def _check(response: httpx.Response) -> httpx.Response:
+    if response.status_code >= 400:
+        raise from_response(response)
+    return response
+
+
+def _predict_parts(frames, sensor: str) -> tuple[dict, list]:
+    files = [("frames", (f"frame{i}.png", data, "application/octet-stream")) for i, data in enumerate(many(frames))]
+    return {"sensor": sensor}, files
+
+
+def _sensor_body(id, model, preprocess_overrides, notes, reference_frame, sample_frames, replace) -> dict:
+    body: dict = {"id": id, "model": model, "replace": bool(replace)}
+    if preprocess_overrides is not None:
+        body["preprocess_overrides"] = dict(preprocess_overrides)
+    if notes:
+        body["notes"] = notes
+    if reference_frame is not None:
+        body["reference_frame"] = base64.b64encode(to_bytes(reference_frame)).decode("ascii")
+    if sample_frames is not None:
+        body["sample_frames"] = [base64.b64encode(f).decode("ascii") for f in many(sample_frames)]
+    return body
+
+
+def _publish_parts(folder, aliases) -> tuple[dict, list]:
+    folder = Path(folder)
+    weights, manifest = folder / "model.safetensors", folder / "manifest.json"
+    for p in (weights, manifest):
+        if not p.is_file():
+            raise FileNotFoundError(f"{p} is missing: a checkpoint folder holds model.safetensors and manifest.json")
+    if isinstance(aliases, str):
+        aliases = (aliases,)
+    files = [
+        ("file", ("model.safetensors", weights.read_bytes(), "application/octet-stream")),
+        ("manifest", ("manifest.json", manifest.read_bytes(), "application/json")),
+    ]
+    return {"aliases": ",".join(aliases)}, files
+
+
+class TactileClient:
+    """A tactile-serve service over HTTP (and WebSocket for ``stream``/``hand``)."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, timeout: float = DEFAULT_TIMEOUT, **httpx_kwargs):
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        self.timeout = timeout
+        self._http = httpx.Client(base_url=self.base_url, headers=_headers(api_key), timeout=timeout, **httpx_kwargs)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> TactileClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def health(self) -> Health:
+        r = self._http.get("/v2/health/ready")
+        if r.status_code not in (200, 503):
+            raise from_response(r)
+        return Health.from_json(r.json(), r.status_code)
+
+    def models(self) -> list[dict]:
+        return _check(self._http.get("/v1/models")).json()
+
+    def model(self, name: str, version: str | None = None) -> dict:
+        params = {"version": version} if version else None
+        return _check(self._http.get(f"/v1/models/{name}", params=params)).json()
+
+    def sensors(self) -> list[dict]:
+        out: list[dict] = []
+        offset = 0
+        while True:
+            r = _check(self._http.get("/v1/sensors", params={"limit": PAGE, "offset": offset}))
+            out.extend(r.json())
+            nxt = r.headers.get("x-next-offset")
+            if nxt is None:
+                return out
+            offset = int(nxt)
+
+    def sensor(self, sensor_id: str) -> dict:
+        return _check(self._http.get(f"/v1/sensors/{sensor_id}")).json()
+
+    def predict(self, frames, sensor: str) -> PredictResult:
+        data, files = _predict_parts(frames, sensor)
+        return PredictResult.from_json(_check(self._http.post("/v1/predict", data=data, files=files)).json())
+
+    def register_sensor(
+        self,
+        id: str,
+        model: str,
+        preprocess_overrides: dict | None = None,
+        notes: str = "",
+        reference_frame=None,
+        sample_frames=None,
+        replace: bool = False,
+    ) -> dict:
+        body = _sensor_body(id, model, preprocess_overrides, notes, reference_frame, sample_frames, replace)
+        return _check(self._http.post("/v1/sensors", json=body)).json()
+
+    def delete_sensor(self, sensor_id: str) -> None:
+        _check(self._http.delete(f"/v1/sensors/{sensor_id}"))
+
+    def publish(self, name: str, folder, aliases=("staging",)) -> dict:
+        data, files = _publish_parts(folder, aliases)
+        return _check(self._http.post(f"/v1/models/{name}/versions", data=data, files=files)).json()
+
+    def stream(self, sensor: str, **kwargs):
+        """A context manager over ``WS /v1/stream?sensor=ID``: ``send(frame)``, iterate answers in order."""
+        from tactile_client.stream import Stream
+
+        return Stream(_ws_url(self.base_url), [sensor], single=True, api_key=self.api_key, **kwargs)
+
+    def hand(self, sensors, **kwargs):
+        """A context manager over one ``WS /v1/stream`` for several sensors: ``send(sensor, frame)``."""
+        from tactile_client.stream import Stream
+
+        return Stream(_ws_url(self.base_url), list(sensors), single=False, api_key=self.api_key, **kwargs)
+
+
+class AsyncTactileClient:
+    """The async twin of TactileClient (httpx.AsyncClient, websockets' asyncio client)."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, timeout: float = DEFAULT_TIMEOUT, **httpx_kwargs):
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        self.timeout = timeout
+        self._http = httpx.AsyncClient(
+            base_url=self.base_url, headers=_headers(api_key), timeout=timeout, **httpx_kwargs
+        )
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> AsyncTactileClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def health(self) -> Health:
+        r = await self._http.get("/v2/health/ready")
+        if r.status_code not in (200, 503):
+            raise from_response(r)
+        return Health.from_json(r.json(), r.status_code)
+
+    async def models(self) -> list[dict]:
+        return _check(await self._http.get("/v1/models")).json()
+
+    async def model(self, name: str, version: str | None = None) -> dict:
+        params = {"version": version} if version else None
+        return _check(await self._http.get(f"/v1/models/{name}", params=params)).json()
+
+    async def sensors(self) -> list[dict]:
+        out: list[dict] = []
+        offset = 0
+        while True:
+            r = _check(await self._http.get("/v1/sensors", params={"limit": PAGE, "offset": offset}))
+            out.extend(r.json())
+            nxt = r.headers.get("x-next-offset")
+            if nxt is None:
+                return out
+            offset = int(nxt)
+
+    async def sensor(self, sensor_id: str) -> dict:
+        return _check(await self._http.get(f"/v1/sensors/{sensor_id}")).json()
+
+    async def predict(self, frames, sensor: str) -> PredictResult:
+        data, files = _predict_parts(frames, sensor)
+        return PredictResult.from_json(_check(await self._http.post("/v1/predict", data=data, files=files)).json())
+
+    async def register_sensor(
+        self,
+        id: str,
+        model: str,
+        preprocess_overrides: dict | None = None,
+        notes: str = "",
+        reference_frame=None,
+        sample_frames=None,
+        replace: bool = False,
+    ) -> dict:
+        body = _sensor_body(id, model, preprocess_overrides, notes, reference_frame, sample_frames, replace)
+        return _check(await self._http.post("/v1/sensors", json=body)).json()
+
+    async def delete_sensor(self, sensor_id: str) -> None:
+        _check(await self._http.delete(f"/v1/sensors/{sensor_id}"))
+
+    async def publish(self, name: str, folder, aliases=("staging",)) -> dict:
+        data, files = _publish_parts(folder, aliases)
+        return _check(await self._http.post(f"/v1/models/{name}/versions", data=data, files=files)).json()
+
+    def stream(self, sensor: str, **kwargs):
+        from tactile_client.stream import AsyncStream
+
+        return AsyncStream(_ws_url(self.base_url), [sensor], single=True, api_key=self.api_key, **kwargs)
+
+    def hand(self, sensors, **kwargs):
+        from tactile_client.stream import AsyncStream
+
+        return AsyncStream(_ws_url(self.base_url), list(sensors), single=False, api_key=self.api_key, **kwargs)
