@@ -281,3 +281,39 @@ def test_stream_and_hand_reconnect_after_server_restart(tmp_path, default_dir):
         tc.close()
         if second is not None and second.thread.is_alive():
             second.__exit__(None, None, None)
+
+
+def test_async_stream_reconnects_after_server_restart(tmp_path, default_dir):
+    settings = make_settings(tmp_path, default_dir, ws_pending_frames=4)
+    first = LiveServer(settings)
+    first.__enter__()
+    servers = []
+
+    def restart_on_same_port():
+        servers.append(_live_on(settings, first.port))
+        servers[0].__enter__()
+
+    async def main():
+        async with AsyncTactileClient(first.http) as tc, tc.stream("sim_tip_1", retries=12, max_backoff_s=1.0) as s:
+            for f in FR:
+                await s.send(f)
+            await s.drain()
+            await asyncio.to_thread(first.__exit__, None, None, None)
+            restart = asyncio.create_task(asyncio.to_thread(restart_on_same_port))
+            for f in FR:
+                await s.send(f)
+            await s.drain()
+            await restart
+            for f in FR[:3]:
+                await s.send(f)
+            after = await s.drain()
+            return s.counts["sim_tip_1"], s.reconnects, after
+
+    try:
+        c, reconnects, after = asyncio.run(main())
+    finally:
+        if servers and servers[0].thread.is_alive():
+            servers[0].__exit__(None, None, None)
+    n = 2 * len(FR) + 3
+    assert reconnects >= 1 and c.sent == n and c.answered + c.dropped + c.lost == n and c.in_flight == 0
+    assert after and after[-1].seq == n - 1 and after[-1].socket_seq < n - 1
