@@ -23,7 +23,7 @@ from tactile_client import (
     unpack,
 )
 
-from support import KEY, SENSORS, LiveServer, frames, make_settings, tip_image
+from support import KEY, SENSORS, LiveServer, frames, make_settings, tip_image, wait_for
 from tactile.frames import encode_png
 
 FR = frames(6, seed=21)
@@ -83,6 +83,8 @@ def test_sensors_follow_pages(server):
         extra = [f"page_tip_{i:02d}" for i in range(3)]
         for s in extra:
             tc.register_sensor(s, "default", notes="paging")
+        # The list comes from the loaded table: a sensor registered a moment ago shows after the next reload.
+        wait_for(lambda: len(tc.sensors()) == len(SENSORS) + len(extra), what="the new sensors listed")
         import tactile_client.client as mod
 
         old, mod.PAGE = mod.PAGE, 2  # pages of two: the client must follow X-Next-Offset
