@@ -212,7 +212,7 @@ def test_an_override_of_the_input_size_is_refused_at_registration(tmp_path, defa
             )
         )
         c.app.state.table.poke()
-        wait_for(lambda: c.get("/v1/sensors/tip_old").status_code == 200, what="tip_old loaded")
+        wait_for(lambda: "tip_old" in c.app.state.table.snapshot.sensors, what="tip_old loaded")
         r = c.post("/v1/predict", json={"sensor": "tip_old", "frames": b64(FR[:1])})
         assert r.status_code == 422 and "size" in r.json()["error"], r.json()
 
