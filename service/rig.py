@@ -23,6 +23,7 @@ from typing import Annotated
 
 import numpy as np
 import typer
+from tactile_client.framing import pack
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
@@ -164,8 +165,7 @@ def _record_answer(tip: Fingertip, msg: dict, now: float) -> None:
 
 
 def _hand_message(sensor: str, frame: bytes) -> bytes:
-    sid = sensor.encode()
-    return bytes([len(sid)]) + sid + frame
+    return pack(sensor, frame)  # the one hand framing (tactile_client.framing), as the server reads it
 
 
 async def _sender(ws, tip: Fingertip, rate: float, t0: float, seconds: float, hand: bool) -> None:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
+from tactile_client.framing import FramingError, unpack
 
 from service.deps import MetricsDep, SettingsDep, TableDep
 from service.domain import NotServed, Priority, Reloaded
@@ -177,18 +178,11 @@ class StreamSocket:
                 pass
 
     def _split_hand_message(self, data: bytes):
-        """``[n][id][frame]`` -> (sensor id, frame) or an error message."""
-        if len(data) < 2 or data[0] == 0 or len(data) < 1 + data[0]:
-            return {
-                "error": "malformed hand message: expected [1 byte id length n > 0][n bytes sensor id][frame bytes]",
-                "code": "bad_framing",
-            }
-        n = data[0]
+        """``[n][id][frame]`` -> (sensor id, frame) or an error message (the framing is the client's own module)."""
         try:
-            sensor = bytes(data[1 : 1 + n]).decode("utf-8")
-        except UnicodeDecodeError:
-            return {"error": "malformed hand message: the sensor id is not UTF-8", "code": "bad_framing"}
-        return sensor, data[1 + n :]
+            return unpack(data)
+        except FramingError as e:
+            return {"error": str(e), "code": "bad_framing"}
 
     async def _open_lane(self, sensor: str) -> bool:
         # A hand socket asks the loaded table only: an unknown id costs a dict lookup, never a store read (a sensor
