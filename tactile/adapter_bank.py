@@ -32,7 +32,15 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from tactile.calibration import ADAPTER_FORMAT, CalibrationError, _bn_names, _last_linear, adapt_model
+from tactile.calibration import (
+    ADAPTER_FORMAT,
+    CalibrationError,
+    _bn_names,
+    _last_linear,
+    adapt_model,
+    check_lora_fit,
+    lora_pairs,
+)
 
 __all__ = ["AdapterBank"]
 
@@ -409,18 +417,7 @@ class AdapterBank(nn.Module):
         """Stored peft LoRA tensors -> {module name: (A^T, (alpha / r * B)^T)}, checked as ``_merge_lora_tensors``."""
         module = _inner_module(self._modules_by_name[lora.get("module", "encoder")])
         scale = float(lora["alpha"]) / float(lora["r"])
-        pairs: dict[str, dict[str, Any]] = {}
-        for k, v in tensors.items():
-            body = k[len("lora.") :]
-            for part in ("lora_A", "lora_B"):
-                marker = f".{part}.calibration.weight"
-                if body.endswith(marker) and body.startswith("model."):
-                    pairs.setdefault(body[len("model.") : -len(marker)], {})[part] = v
-                    break
-            else:
-                raise CalibrationError(f"adapter tensor {k!r} is not a LoRA A/B matrix of this adapter")
-        if not pairs:
-            raise CalibrationError("adapter names LoRA but holds no LoRA tensors")
+        pairs = lora_pairs(tensors)
         out = {}
         for path, ab in pairs.items():
             # by name in the unwrapped tree (a layer another adapter changes is a _Slot in the live one)
@@ -429,15 +426,8 @@ class AdapterBank(nn.Module):
             if target is None:
                 raise CalibrationError(f"adapter LoRA tensors name {path!r}, which the parent does not have")
             lin = _linear_of(target)
-            a, b = ab.get("lora_A"), ab.get("lora_B")
-            if (
-                lin is None
-                or a is None
-                or b is None
-                or tuple(a.shape) != (int(lora["r"]), lin.in_features)
-                or tuple(b.shape) != (lin.out_features, int(lora["r"]))
-            ):
-                raise CalibrationError(f"adapter LoRA tensors for {path!r} do not fit the parent's layer")
+            check_lora_fit(path, lin, ab, lora["r"])
+            a, b = ab["lora_A"], ab["lora_B"]
             w = lin.weight
             a_t = a.detach().to(w.device, w.dtype).T.contiguous()
             b_t = (scale * b.detach().to(w.device, w.dtype)).T.contiguous()

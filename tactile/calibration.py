@@ -312,14 +312,8 @@ def adapt_model(base, arch: str, config: dict, tensors: dict | None = None, merg
     return base.eval()
 
 
-def _merge_lora_tensors(model, lora: dict, tensors: dict) -> None:
-    """Fold stored peft LoRA tensors (``lora.model.<path>.lora_A.calibration.weight`` and ``lora_B``) into the
-    Linear layers they adapt: W += alpha / r * B @ A."""
-    torch = _torch()
-    if getattr(model, "has_lora", False):
-        model.merge_lora()
-    module = model.get_submodule(lora.get("module", "encoder"))
-    scale = float(lora["alpha"]) / float(lora["r"])
+def lora_pairs(tensors: dict) -> dict[str, dict[str, Any]]:
+    """Stored peft LoRA tensors (``lora.model.<path>.lora_A|lora_B.calibration.weight``) -> ``{path: {part: t}}``."""
     pairs: dict[str, dict[str, Any]] = {}
     for k, v in tensors.items():
         body = k[len("lora.") :]
@@ -332,21 +326,40 @@ def _merge_lora_tensors(model, lora: dict, tensors: dict) -> None:
             raise CalibrationError(f"adapter tensor {k!r} is not a LoRA A/B matrix of this adapter")
     if not pairs:
         raise CalibrationError("adapter names LoRA but holds no LoRA tensors")
+    return pairs
+
+
+def check_lora_fit(path: str, lin, ab: dict, r: int) -> None:
+    """CalibrationError unless ``lin`` is a Linear layer the pair ``ab`` of rank ``r`` fits."""
+    torch = _torch()
+    a, b = ab.get("lora_A"), ab.get("lora_B")
+    if (
+        not isinstance(lin, torch.nn.Linear)
+        or a is None
+        or b is None
+        or tuple(a.shape) != (int(r), lin.in_features)
+        or tuple(b.shape) != (lin.out_features, int(r))
+    ):
+        raise CalibrationError(f"adapter LoRA tensors for {path!r} do not fit the parent's layer")
+
+
+def _merge_lora_tensors(model, lora: dict, tensors: dict) -> None:
+    """Fold stored peft LoRA tensors (``lora.model.<path>.lora_A.calibration.weight`` and ``lora_B``) into the
+    Linear layers they adapt: W += alpha / r * B @ A."""
+    torch = _torch()
+    if getattr(model, "has_lora", False):
+        model.merge_lora()
+    module = model.get_submodule(lora.get("module", "encoder"))
+    scale = float(lora["alpha"]) / float(lora["r"])
+    pairs = lora_pairs(tensors)
     with torch.no_grad():
         for path, ab in pairs.items():
             try:
                 lin = module.get_submodule(path)
             except AttributeError:
                 raise CalibrationError(f"adapter LoRA tensors name {path!r}, which the parent does not have") from None
-            a, b = ab.get("lora_A"), ab.get("lora_B")
-            if (
-                not isinstance(lin, torch.nn.Linear)
-                or a is None
-                or b is None
-                or tuple(a.shape) != (int(lora["r"]), lin.in_features)
-                or tuple(b.shape) != (lin.out_features, int(lora["r"]))
-            ):
-                raise CalibrationError(f"adapter LoRA tensors for {path!r} do not fit the parent's layer")
+            check_lora_fit(path, lin, ab, lora["r"])
+            a, b = ab["lora_A"], ab["lora_B"]
             lin.weight += scale * (b.to(lin.weight.dtype) @ a.to(lin.weight.dtype))
     if lora.get("module", "encoder") == "encoder" and "lora_merged" in model.config:
         model.config["lora_merged"] = True
