@@ -219,26 +219,15 @@ def serve(store: Path, parent_dir: Path, log: Path, env_extra: dict | None = Non
     return Server("tactile-serve", cmd, env, port, "/v2/health/ready", log_path=log)
 
 
-def cpu_seconds(server: Server) -> float:
-    total = 0.0
-    for p in server.processes():
-        try:
-            t = p.cpu_times()
-            total += t.user + t.system
-        except Exception:
-            pass
-    return total
-
-
 def hand(server: Server, payloads: list[bytes], rate: float, seconds: float, warmup_s: float) -> dict:
     """Warm up (every sensor's first frames: adapter loads, allocator), then the measured hand stream."""
     import httpx
 
     ws_streams(server.port, SENSORS, payloads, streams=5, rate_hz=rate, duration_s=warmup_s, hand_socket=True)
-    c0, t0 = cpu_seconds(server), time.perf_counter()
+    c0, t0 = server.cpu_seconds(), time.perf_counter()
     r = ws_streams(server.port, SENSORS, payloads, streams=5, rate_hz=rate, duration_s=seconds, hand_socket=True)
     wall = time.perf_counter() - t0
-    cpu = cpu_seconds(server) - c0
+    cpu = server.cpu_seconds() - c0
     r["server_cpu_s"] = round(cpu, 2)
     r["server_cpu_cores"] = round(cpu / wall, 2)
     r["cpu_ms_per_answered"] = round(1000 * cpu / max(r["answered"], 1), 3)

@@ -226,6 +226,17 @@ class Server:
         except psutil.NoSuchProcess:
             return []
 
+    def cpu_seconds(self) -> float:
+        """User + system CPU seconds of the server and its children so far."""
+        total = 0.0
+        for p in self.processes():
+            try:
+                t = p.cpu_times()
+                total += t.user + t.system
+            except Exception:
+                pass
+        return total
+
     def stop(self) -> None:
         if self.proc is None or self.proc.poll() is not None:
             return
@@ -262,16 +273,6 @@ class ResourceMeter:
         self._t0 = 0.0
         self._cpu0 = 0.0
 
-    def _cpu_seconds(self) -> float:
-        total = 0.0
-        for p in self.server.processes():
-            try:
-                t = p.cpu_times()
-                total += t.user + t.system
-            except Exception:
-                pass
-        return total
-
     def _loop(self):
         while not self._stop.wait(self.interval):
             rss = 0
@@ -284,7 +285,7 @@ class ResourceMeter:
 
     def __enter__(self):
         self._t0 = time.perf_counter()
-        self._cpu0 = self._cpu_seconds()
+        self._cpu0 = self.server.cpu_seconds()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
         return self
@@ -293,7 +294,7 @@ class ResourceMeter:
         self._stop.set()
         self._thread.join(5)
         wall = time.perf_counter() - self._t0
-        self.cpu_pct = round(100.0 * (self._cpu_seconds() - self._cpu0) / max(wall, 1e-9), 1)
+        self.cpu_pct = round(100.0 * (self.server.cpu_seconds() - self._cpu0) / max(wall, 1e-9), 1)
         self.rss_mb = round(max(self.rss) / 2**20, 1) if self.rss else None
 
 
