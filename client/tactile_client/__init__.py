@@ -7,6 +7,7 @@ result = tc.predict(["frame0.png", "frame1.png"], sensor="sim_tip_0")
 print(result[0].targets, result.units, result[0].trust.ood_level)
 """
 
+from tactile_client.calibration import CalibrationFailed, CalibrationResult, read_bristol_dir
 from tactile_client.client import AsyncTactileClient, TactileClient
 from tactile_client.errors import (
     Conflict,
@@ -23,13 +24,16 @@ from tactile_client.errors import (
 from tactile_client.frames import encode_png
 from tactile_client.framing import pack, unpack
 from tactile_client.results import FramePrediction, Health, PredictResult, StreamAnswer, Trust
-from tactile_client.stream import AsyncStream, Counts, Stream
+from tactile_client.stream import AsyncStream, Counts, Disconnect, Stream
 
 __all__ = [
     "AsyncStream",
     "AsyncTactileClient",
+    "CalibrationFailed",
+    "CalibrationResult",
     "Conflict",
     "Counts",
+    "Disconnect",
     "Forbidden",
     "FramePrediction",
     "Health",
@@ -48,5 +52,6 @@ __all__ = [
     "Unresolvable",
     "encode_png",
     "pack",
+    "read_bristol_dir",
     "unpack",
 ]

@@ -2,16 +2,27 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
+import time
 from pathlib import Path
 
 import httpx
 
-from tactile_client.errors import from_response
+from tactile_client.calibration import (
+    CalibrationResult,
+    check_timeout,
+    finished,
+    read_bristol_dir,
+    reporter,
+    upload_parts,
+)
+from tactile_client.errors import TactileError, from_response
 from tactile_client.frames import many, to_bytes
 from tactile_client.results import Health, PredictResult
 
 DEFAULT_TIMEOUT = 30.0
+UPLOAD_TIMEOUT = 120.0  # a calibration upload: up to a few hundred frames in one request
 PAGE = 1000  # GET /v1/sensors: the service's largest page
 
 
@@ -135,6 +146,62 @@ class TactileClient:
         data, files = _publish_parts(folder, aliases)
         return _check(self._http.post(f"/v1/models/{name}/versions", data=data, files=files)).json()
 
+    def calibrate(
+        self,
+        sensor: str,
+        data_dir,
+        frames: int | None = 100,
+        wait: bool = True,
+        seed: int | None = None,
+        progress=True,
+        poll_s: float = 1.0,
+        timeout: float | None = None,
+    ) -> CalibrationResult:
+        """Calibrate ``sensor`` from a Bristol-layout folder (``targets_images.csv`` + ``processed_images/``):
+        upload ``frames`` rows (the first N; a seeded random N with ``seed``; None: all), then with ``wait`` follow
+        the job (a stderr progress bar unless ``progress`` is False, or a callable per poll) until it ends. Returns
+        the job's record; CalibrationFailed when it failed or was cancelled (Ctrl-C while waiting cancels it)."""
+        csv_bytes, files = read_bristol_dir(data_dir, frames, seed)
+        data, parts = upload_parts(csv_bytes, files, seed)
+        r = self._http.post(
+            f"/v1/sensors/{sensor}/calibrations", data=data, files=parts, timeout=max(self.timeout, UPLOAD_TIMEOUT)
+        )
+        job = CalibrationResult.from_json(_check(r).json())
+        if not wait:
+            return job
+        return self.wait_calibration(job.id, progress=progress, poll_s=poll_s, timeout=timeout)
+
+    def calibration(self, job_id: str) -> CalibrationResult:
+        return CalibrationResult.from_json(_check(self._http.get(f"/v1/calibrations/{job_id}")).json())
+
+    def calibrations(self, sensor: str) -> list[CalibrationResult]:
+        r = _check(self._http.get(f"/v1/sensors/{sensor}/calibrations"))
+        return [CalibrationResult.from_json(j) for j in r.json()]
+
+    def cancel_calibration(self, job_id: str) -> CalibrationResult:
+        return CalibrationResult.from_json(_check(self._http.delete(f"/v1/calibrations/{job_id}")).json())
+
+    def wait_calibration(
+        self, job_id: str, progress=True, poll_s: float = 1.0, timeout: float | None = None
+    ) -> CalibrationResult:
+        """Poll the job until it ends; its record, or CalibrationFailed. TimeoutError after ``timeout`` s."""
+        show, t0 = reporter(progress), time.monotonic()
+        job = self.calibration(job_id)
+        show(job)
+        try:
+            while not job.ended:
+                check_timeout(t0, timeout, job)
+                time.sleep(poll_s)
+                job = self.calibration(job_id)
+                show(job)
+        except KeyboardInterrupt:
+            try:
+                self.cancel_calibration(job_id)
+            except TactileError:
+                pass
+            raise
+        return finished(job)
+
     def stream(self, sensor: str, **kwargs):
         """A context manager over ``WS /v1/stream?sensor=ID``: ``send(frame)``, iterate answers in order."""
         from tactile_client.stream import Stream
@@ -218,6 +285,51 @@ class AsyncTactileClient:
     async def publish(self, name: str, folder, aliases=("staging",)) -> dict:
         data, files = _publish_parts(folder, aliases)
         return _check(await self._http.post(f"/v1/models/{name}/versions", data=data, files=files)).json()
+
+    async def calibrate(
+        self,
+        sensor: str,
+        data_dir,
+        frames: int | None = 100,
+        wait: bool = True,
+        seed: int | None = None,
+        progress=True,
+        poll_s: float = 1.0,
+        timeout: float | None = None,
+    ) -> CalibrationResult:
+        """As TactileClient.calibrate."""
+        csv_bytes, files = await asyncio.to_thread(read_bristol_dir, data_dir, frames, seed)
+        data, parts = upload_parts(csv_bytes, files, seed)
+        r = await self._http.post(
+            f"/v1/sensors/{sensor}/calibrations", data=data, files=parts, timeout=max(self.timeout, UPLOAD_TIMEOUT)
+        )
+        job = CalibrationResult.from_json(_check(r).json())
+        if not wait:
+            return job
+        return await self.wait_calibration(job.id, progress=progress, poll_s=poll_s, timeout=timeout)
+
+    async def calibration(self, job_id: str) -> CalibrationResult:
+        return CalibrationResult.from_json(_check(await self._http.get(f"/v1/calibrations/{job_id}")).json())
+
+    async def calibrations(self, sensor: str) -> list[CalibrationResult]:
+        r = _check(await self._http.get(f"/v1/sensors/{sensor}/calibrations"))
+        return [CalibrationResult.from_json(j) for j in r.json()]
+
+    async def cancel_calibration(self, job_id: str) -> CalibrationResult:
+        return CalibrationResult.from_json(_check(await self._http.delete(f"/v1/calibrations/{job_id}")).json())
+
+    async def wait_calibration(
+        self, job_id: str, progress=True, poll_s: float = 1.0, timeout: float | None = None
+    ) -> CalibrationResult:
+        show, t0 = reporter(progress), time.monotonic()
+        job = await self.calibration(job_id)
+        show(job)
+        while not job.ended:
+            check_timeout(t0, timeout, job)
+            await asyncio.sleep(poll_s)
+            job = await self.calibration(job_id)
+            show(job)
+        return finished(job)
 
     def stream(self, sensor: str, **kwargs):
         from tactile_client.stream import AsyncStream

@@ -101,7 +101,7 @@ class Health:
         )
 
 
-_META = ("seq", "sensor", "model", "version", "trust", "latency_ms", "dropped", "error", "code")
+_META = ("seq", "sensor", "model", "version", "trust", "latency_ms", "dropped", "error", "code", "replica")
 
 
 @dataclass(frozen=True)
@@ -120,25 +120,41 @@ class StreamAnswer:
     dropped: int | None
     error: str | None = None
     code: str | None = None
+    sent_at: float | None = None  # time.perf_counter() just before the frame was sent
+    received_at: float | None = None  # time.perf_counter() when its answer arrived
     raw: dict = field(repr=False, default_factory=dict)
 
     @property
     def ok(self) -> bool:
         return self.error is None
 
+    @property
+    def rtt_ms(self) -> float | None:
+        """End to end on the client: from just before the frame was sent to the arrival of its answer."""
+        if self.sent_at is None or self.received_at is None:
+            return None
+        return (self.received_at - self.sent_at) * 1000.0
+
     @classmethod
-    def from_json(cls, d: dict, sensor: str, seq: int | None) -> StreamAnswer:
+    def from_json(
+        cls, d: dict, sensor: str, seq: int | None, sent_at: float | None = None, received_at: float | None = None
+    ) -> StreamAnswer:
         return cls(
             sensor=d.get("sensor") or sensor,
             seq=seq,
             socket_seq=d.get("seq"),
             model=d.get("model"),
             version=None if d.get("version") is None else str(d["version"]),
-            targets={k: v for k, v in d.items() if k not in _META},
+            # Targets are the numbers beside the known fields (a field the service adds later is not a target).
+            targets={
+                k: v for k, v in d.items() if k not in _META and isinstance(v, (int, float)) and not isinstance(v, bool)
+            },
             trust=Trust.from_json(d["trust"]) if "trust" in d else None,
             latency_ms=d.get("latency_ms"),
             dropped=d.get("dropped"),
             error=d.get("error"),
             code=d.get("code"),
+            sent_at=sent_at,
+            received_at=received_at,
             raw=d,
         )

@@ -6,7 +6,9 @@ sensor's drops on that socket so far. So per socket ``answered + dropped == sent
 
 This client keeps, per sensor and over every socket of the stream, ``sent``, ``answered``, ``dropped`` and ``lost``.
 If the socket drops, it reconnects (bounded retries, exponential backoff); the frames in flight at the drop (sent,
-neither answered nor reported dropped) count as ``lost``. ``StreamAnswer.seq`` keeps counting across reconnects.
+neither answered nor reported dropped), and a frame whose send failed, count as ``lost``; ``disconnects`` records
+each drop. ``StreamAnswer.seq`` keeps counting across reconnects, and ``StreamAnswer.rtt_ms`` is the end-to-end
+latency on the client: from just before the frame was sent to the arrival of its answer.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import asyncio
 import json
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from urllib.parse import quote
 
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
@@ -50,10 +52,20 @@ class _Lane:
     sock_sent: int = 0
     sock_answered: int = 0
     sock_dropped: int = 0
+    sent_at: dict = field(default_factory=dict)  # stream seq -> perf_counter() just before it was sent
 
     @property
     def outstanding(self) -> int:
         return self.sock_sent - self.sock_answered - self.sock_dropped
+
+
+@dataclass(frozen=True)
+class Disconnect:
+    """A socket of the stream that went away: when (``time.monotonic()``), why, and the frames it took with it."""
+
+    at: float
+    reason: str
+    lost: int
 
 
 class _Accounting:
@@ -64,21 +76,36 @@ class _Accounting:
         self.lanes: dict[str, _Lane] = {s: _Lane(Counts()) for s in sensors}
         self.lock = threading.Lock()
         self.reconnects = 0
+        self.generation = 0  # which socket of the stream is the current one
+        self.disconnects: list[Disconnect] = []
         self.last_error: dict | None = None
+        self.info: dict = {}  # fields of the service's messages that answer no frame
 
     def lane(self, sensor: str) -> _Lane:
         if sensor not in self.lanes:
             self.lanes[sensor] = _Lane(Counts())
         return self.lanes[sensor]
 
-    def sent(self, sensor: str) -> None:
+    def sent(self, sensor: str, t: float, generation: int) -> int:
+        """Count a frame about to go out on socket ``generation``; its stream seq. Counted before the send, so its
+        answer can never arrive first; a frame meant for a socket already gone is lost."""
         with self.lock:
             lane = self.lane(sensor)
+            seq = lane.counts.sent
             lane.counts.sent += 1
+            if generation != self.generation:
+                lane.counts.lost += 1
+                return seq
             lane.sock_sent += 1
+            lane.sent_at[seq] = t
+            return seq
 
-    def answer(self, text: str | bytes) -> StreamAnswer | None:
+    def answer(self, text: str | bytes, received_at: float | None = None) -> StreamAnswer | None:
         d = json.loads(text)
+        if "seq" not in d and "error" not in d:
+            with self.lock:
+                self.info.update(d)  # a message about the socket (e.g. which replica serves it), not a frame's
+            return None
         sensor = d.get("sensor") or self.single
         with self.lock:
             if sensor is None or (self.single is not None and sensor != self.single):
@@ -97,15 +124,27 @@ class _Accounting:
             if d.get("dropped") is not None and int(d["dropped"]) > lane.sock_dropped:
                 lane.counts.dropped += int(d["dropped"]) - lane.sock_dropped
                 lane.sock_dropped = int(d["dropped"])
-            return StreamAnswer.from_json(d, sensor, seq)
+            times = lane.sent_at
+            if seq is None:  # answers come in order: it is the oldest frame waiting
+                sent_at = times.pop(next(iter(times))) if times else None
+            else:
+                while times and next(iter(times)) < seq:  # frames the service dropped get no answer
+                    del times[next(iter(times))]
+                sent_at = times.pop(seq, None)
+            return StreamAnswer.from_json(d, sensor, seq, sent_at, received_at)
 
-    def disconnected(self) -> None:
+    def disconnected(self, reason: str) -> None:
         """The socket is gone: what it had in flight is lost; the next socket numbers from 0 again."""
         with self.lock:
+            lost = 0
             for lane in self.lanes.values():
+                lost += max(0, lane.outstanding)
                 lane.counts.lost += max(0, lane.outstanding)
                 lane.base = lane.counts.sent
                 lane.sock_sent = lane.sock_answered = lane.sock_dropped = 0
+                lane.sent_at.clear()
+            self.generation += 1
+            self.disconnects.append(Disconnect(time.monotonic(), reason[:300], lost))
 
     def pending(self) -> int:
         with self.lock:
@@ -126,6 +165,11 @@ class _Accounting:
         return cls(404 if cls is NotFound else code, kind, message, body=err or None)
 
 
+def _reason(e: BaseException) -> str:
+    code = getattr(getattr(e, "rcvd", None), "code", None)
+    return f"{type(e).__name__} (close code {code}): {e}"
+
+
 class _Base:
     def __init__(
         self,
@@ -138,6 +182,7 @@ class _Base:
         max_backoff_s: float = 2.0,
         open_timeout: float = 10.0,
         answer_timeout: float = 30.0,
+        ping_interval: float | None = 20.0,
     ):
         self.url = ws_base.rstrip("/") + "/v1/stream" + (f"?sensor={quote(sensors[0], safe='')}" if single else "")
         self.single = single
@@ -148,7 +193,14 @@ class _Base:
         self.max_backoff_s = max_backoff_s
         self.open_timeout = open_timeout
         self.answer_timeout = answer_timeout
-        self.ws = None
+        # None: no client keepalive pings, so a client starved of CPU never closes a healthy socket (the server pings).
+        self.ping_interval = ping_interval
+        self._conn: tuple = (None, 0)  # (socket, its generation), replaced as one value on every reconnect
+        self._closed = False
+
+    @property
+    def ws(self):
+        return self._conn[0]
 
     def _message(self, args) -> tuple[str, bytes]:
         if self.single:
@@ -163,6 +215,9 @@ class _Base:
     def _delay(self, attempt: int) -> float:
         return min(self.max_backoff_s, self.backoff_s * 2**attempt)
 
+    def _closed_error(self) -> StreamClosed:
+        return StreamClosed(0, "closed", "the stream is closed")
+
     @property
     def counts(self) -> dict[str, Counts]:
         """Per sensor: sent, answered, dropped, lost (a copy)."""
@@ -172,24 +227,45 @@ class _Base:
     def reconnects(self) -> int:
         return self.acc.reconnects
 
+    @property
+    def disconnects(self) -> list[Disconnect]:
+        """Every socket of the stream that went away (not the one closed by ``close()``)."""
+        return list(self.acc.disconnects)
+
+    @property
+    def info(self) -> dict:
+        """Fields of the service's messages that answer no frame (merged)."""
+        return dict(self.acc.info)
+
     def pending(self) -> int:
         """Frames sent on the current socket with no answer (nor reported drop) yet."""
         return self.acc.pending()
 
 
 class Stream(_Base):
-    """Sync stream (websockets' sync client). ``send(frame)`` (hand: ``send(sensor, frame)``); iterating yields the
-    answers of the frames sent so far, in order, and stops when none is outstanding."""
+    """Sync stream (websockets' sync client). ``send(frame)`` (hand: ``send(sensor, frame)``) returns the frame's
+    seq; iterating yields the answers of the frames sent so far, in order, and stops when none is outstanding.
+    One thread may send while another receives."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._lock = threading.Lock()
 
     def _connect(self):
         from websockets.sync.client import connect
 
-        ws = connect(self.url, open_timeout=self.open_timeout, max_size=None, additional_headers=self.headers)
+        ws = connect(
+            self.url,
+            open_timeout=self.open_timeout,
+            max_size=None,
+            additional_headers=self.headers,
+            ping_interval=self.ping_interval,
+        )
         return ws.__enter__()  # the connection is its own context manager (websockets >= 17.1 warns otherwise)
 
     def __enter__(self) -> Stream:
         try:
-            self.ws = self._connect()
+            self._conn = (self._connect(), self.acc.generation)
         except (*_CONNECT_ERRORS, InvalidURI) as e:
             raise StreamClosed(0, "unreachable", f"cannot open {self.url}: {e}") from e
         return self
@@ -198,52 +274,67 @@ class Stream(_Base):
         self.close()
 
     def close(self) -> None:
-        if self.ws is not None:
-            self.ws.close()
-            self.ws = None
+        self._closed = True
+        ws, _ = self._conn
+        self._conn = (None, self.acc.generation)
+        if ws is not None:
+            ws.close()
 
-    def _reconnect(self, cause: ConnectionClosed | Exception) -> None:
-        self.acc.disconnected()
-        if isinstance(cause, ConnectionClosed):
-            permanent = self.acc.permanent(cause)
-            if permanent is not None:
-                raise permanent
-        last: Exception = cause
-        for attempt in range(self.retries):
-            time.sleep(self._delay(attempt))
-            try:
-                self.ws = self._connect()
-            except _CONNECT_ERRORS as e:
-                last = e
-                continue
-            self.acc.reconnects += 1
-            return
-        self.ws = None
-        raise StreamClosed(0, "unreachable", f"{self.url}: no reconnect after {self.retries} tries: {last}") from last
+    def _reconnect(self, failed, cause: Exception) -> None:
+        """``failed`` (a socket) went away: count its frames lost and open another, unless another thread did."""
+        with self._lock:
+            if self._closed:
+                raise self._closed_error() from cause
+            if self.ws is not failed:
+                return
+            self.acc.disconnected(_reason(cause))
+            if isinstance(cause, ConnectionClosed):
+                permanent = self.acc.permanent(cause)
+                if permanent is not None:
+                    self._conn = (None, self.acc.generation)
+                    raise permanent
+            last: Exception = cause
+            for attempt in range(self.retries):
+                time.sleep(self._delay(attempt))
+                try:
+                    self._conn = (self._connect(), self.acc.generation)
+                except _CONNECT_ERRORS as e:
+                    last = e
+                    continue
+                self.acc.reconnects += 1
+                return
+            self._conn = (None, self.acc.generation)
+            raise StreamClosed(
+                0, "unreachable", f"{self.url}: no reconnect after {self.retries} tries: {last}"
+            ) from last
 
-    def send(self, *args) -> None:
+    def send(self, *args) -> int:
+        """Send one frame; its seq. If the socket is gone the frame is lost and the stream reconnects (the next
+        frame goes out on the new socket): a controller wants the newest frame, not a late one."""
         sensor, data = self._message(args)
-        if self.ws is None:
-            raise StreamClosed(0, "closed", "the stream is closed")
+        ws, gen = self._conn
+        if ws is None:
+            raise self._closed_error()
+        seq = self.acc.sent(sensor, time.perf_counter(), gen)
         try:
-            self.ws.send(data)
+            ws.send(data)
         except (ConnectionClosed, OSError) as e:
-            self._reconnect(e)
-            self.ws.send(data)
-        self.acc.sent(sensor)
+            self._reconnect(ws, e)
+        return seq
 
     def recv(self, timeout: float | None = None) -> StreamAnswer | None:
         """The next answer; None on a timeout, a message about no frame, or a reconnect (in-flight frames lost)."""
-        if self.ws is None:
-            raise StreamClosed(0, "closed", "the stream is closed")
+        ws, _ = self._conn
+        if ws is None:
+            raise self._closed_error()
         try:
-            text = self.ws.recv(timeout=timeout)
+            text = ws.recv(timeout=timeout)
         except TimeoutError:
             return None
         except (ConnectionClosed, OSError) as e:
-            self._reconnect(e)
+            self._reconnect(ws, e)
             return None
-        return self.acc.answer(text)
+        return self.acc.answer(text, time.perf_counter())
 
     def __iter__(self):
         while self.pending() > 0:
@@ -260,16 +351,27 @@ class Stream(_Base):
 
 
 class AsyncStream(_Base):
-    """Async twin of Stream: ``async with``, ``await send(...)``, ``async for answer in stream``."""
+    """Async twin of Stream: ``async with``, ``await send(...)``, ``async for answer in stream``. One task may send
+    while another receives."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._lock = asyncio.Lock()
 
     async def _connect(self):
         from websockets.asyncio.client import connect
 
-        return await connect(self.url, open_timeout=self.open_timeout, max_size=None, additional_headers=self.headers)
+        return await connect(
+            self.url,
+            open_timeout=self.open_timeout,
+            max_size=None,
+            additional_headers=self.headers,
+            ping_interval=self.ping_interval,
+        )
 
     async def __aenter__(self) -> AsyncStream:
         try:
-            self.ws = await self._connect()
+            self._conn = (await self._connect(), self.acc.generation)
         except (*_CONNECT_ERRORS, InvalidURI) as e:
             raise StreamClosed(0, "unreachable", f"cannot open {self.url}: {e}") from e
         return self
@@ -278,51 +380,63 @@ class AsyncStream(_Base):
         await self.close()
 
     async def close(self) -> None:
-        if self.ws is not None:
-            await self.ws.close()
-            self.ws = None
+        self._closed = True
+        ws, _ = self._conn
+        self._conn = (None, self.acc.generation)
+        if ws is not None:
+            await ws.close()
 
-    async def _reconnect(self, cause: Exception) -> None:
-        self.acc.disconnected()
-        if isinstance(cause, ConnectionClosed):
-            permanent = self.acc.permanent(cause)
-            if permanent is not None:
-                raise permanent
-        last: Exception = cause
-        for attempt in range(self.retries):
-            await asyncio.sleep(self._delay(attempt))
-            try:
-                self.ws = await self._connect()
-            except _CONNECT_ERRORS as e:
-                last = e
-                continue
-            self.acc.reconnects += 1
-            return
-        self.ws = None
-        raise StreamClosed(0, "unreachable", f"{self.url}: no reconnect after {self.retries} tries: {last}") from last
+    async def _reconnect(self, failed, cause: Exception) -> None:
+        async with self._lock:
+            if self._closed:
+                raise self._closed_error() from cause
+            if self.ws is not failed:
+                return
+            self.acc.disconnected(_reason(cause))
+            if isinstance(cause, ConnectionClosed):
+                permanent = self.acc.permanent(cause)
+                if permanent is not None:
+                    self._conn = (None, self.acc.generation)
+                    raise permanent
+            last: Exception = cause
+            for attempt in range(self.retries):
+                await asyncio.sleep(self._delay(attempt))
+                try:
+                    self._conn = (await self._connect(), self.acc.generation)
+                except _CONNECT_ERRORS as e:
+                    last = e
+                    continue
+                self.acc.reconnects += 1
+                return
+            self._conn = (None, self.acc.generation)
+            raise StreamClosed(
+                0, "unreachable", f"{self.url}: no reconnect after {self.retries} tries: {last}"
+            ) from last
 
-    async def send(self, *args) -> None:
+    async def send(self, *args) -> int:
         sensor, data = self._message(args)
-        if self.ws is None:
-            raise StreamClosed(0, "closed", "the stream is closed")
+        ws, gen = self._conn
+        if ws is None:
+            raise self._closed_error()
+        seq = self.acc.sent(sensor, time.perf_counter(), gen)
         try:
-            await self.ws.send(data)
+            await ws.send(data)
         except (ConnectionClosed, OSError) as e:
-            await self._reconnect(e)
-            await self.ws.send(data)
-        self.acc.sent(sensor)
+            await self._reconnect(ws, e)
+        return seq
 
     async def recv(self, timeout: float | None = None) -> StreamAnswer | None:
-        if self.ws is None:
-            raise StreamClosed(0, "closed", "the stream is closed")
+        ws, _ = self._conn
+        if ws is None:
+            raise self._closed_error()
         try:
-            text = await asyncio.wait_for(self.ws.recv(), timeout)
+            text = await asyncio.wait_for(ws.recv(), timeout)
         except (TimeoutError, asyncio.TimeoutError):
             return None
         except (ConnectionClosed, OSError) as e:
-            await self._reconnect(e)
+            await self._reconnect(ws, e)
             return None
-        return self.acc.answer(text)
+        return self.acc.answer(text, time.perf_counter())
 
     async def __aiter__(self):
         while self.pending() > 0:

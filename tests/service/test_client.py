@@ -319,3 +319,126 @@ def test_async_stream_reconnects_after_server_restart(tmp_path, default_dir):
     n = 2 * len(FR) + 3
     assert reconnects >= 1 and c.sent == n and c.answered + c.dropped + c.lost == n and c.in_flight == 0
     assert after and after[-1].seq == n - 1 and after[-1].socket_seq < n - 1
+
+
+# ---- calibrate ------------------------------------------------------------------------------------------------
+
+TARGET_COLUMNS = {"z": "pose_z", "Rx": "pose_Rx", "Ry": "pose_Ry", "Fx": "force_x", "Fy": "force_y", "Fz": "force_z"}
+
+
+def _bristol_dir(folder, store_root, n: int, kind: str = "learnable", seed: int = 3):
+    """A Bristol-layout folder of ``n`` frames labelled from the served default model's own outputs: ``learnable``
+    a linear map of them (an adapter fits it), ``exact`` the outputs themselves (nothing beats the parent)."""
+    import csv
+
+    from model_store import ModelStore
+    from tactile.checkpoint import read_manifest
+    from tactile.frames import decode_frame
+    from tactile.predictor import Predictor
+
+    store = ModelStore(store_root)
+    info = store.resolve("default")
+    predictor = Predictor.from_files(store.weights_bytes(info.name, info.version), info.manifest)
+    meta = read_manifest(info.manifest)
+    fr = frames(n, seed=seed)
+    pred = predictor.predict([decode_frame(f) for f in fr])
+    if kind == "learnable":
+        norm = meta.targets.normalise(pred)
+        norm = (norm - norm.mean(0)) / (norm.std(0) + 1e-9) * 0.3 + 0.1
+        labels = meta.targets.denormalise(np.clip(norm, -0.9, 0.9))
+    else:
+        lo = np.array([meta.targets.ranges[t][0] for t in meta.targets.names])
+        hi = np.array([meta.targets.ranges[t][1] for t in meta.targets.names])
+        labels = np.clip(pred, lo, hi)
+    (folder / "processed_images").mkdir(parents=True)
+    with (folder / "targets_images.csv").open("w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(["sensor_image", *[TARGET_COLUMNS[t] for t in meta.targets.names]])
+        for i, (frame, row) in enumerate(zip(fr, labels)):
+            (folder / "processed_images" / f"image_{i + 1}.png").write_bytes(frame)
+            w.writerow([f"image_{i + 1}.png", *[f"{x:.6f}" for x in row]])
+    return folder
+
+
+@pytest.fixture
+def cal_server(tmp_path, default_dir):
+    settings = make_settings(tmp_path, default_dir, calibration_min_frames=10, calibration_niceness=0)
+    with LiveServer(settings) as live:
+        yield live, tmp_path / "store"
+
+
+def test_client_chooses_the_rows_as_tactile_calibrate_does(tmp_path):
+    from tactile.calibration import read_bristol_dir as cli_rows
+
+    data = tmp_path / "tip"
+    (data / "processed_images").mkdir(parents=True)
+    lines = ["sensor_image,pose_z,pose_Rx"] + [f"image_{i}.png,{i * 0.1:.1f},{-i}" for i in range(1, 31)]
+    (data / "targets_images.csv").write_text("\n".join(lines) + "\n")
+    for i in range(1, 31):
+        (data / "processed_images" / f"image_{i}.png").write_bytes(FR[i % len(FR)] + bytes([i]))
+    for n, seed in [(None, None), (7, None), (7, 3), (30, 5), (50, None)]:
+        assert tactile_client.read_bristol_dir(data, n, seed) == cli_rows(data, n, seed), (n, seed)
+    csv_bytes, files = tactile_client.read_bristol_dir(data, 5)
+    assert list(files) == [f"image_{i}.png" for i in range(1, 6)] and csv_bytes.count(b"\n") == 6
+    with pytest.raises(FileNotFoundError, match="not a directory"):
+        tactile_client.read_bristol_dir(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="targets"):
+        tactile_client.read_bristol_dir(data / "processed_images")
+    with pytest.raises(ValueError, match="at least 1"):
+        tactile_client.read_bristol_dir(data, 0)
+
+
+def test_calibrate_waits_with_progress_and_returns_the_job(cal_server, tmp_path, capsys):
+    live, store_root = cal_server
+    data = _bristol_dir(tmp_path / "tip_data", store_root, 30)
+    seen = []
+    with TactileClient(live.http, api_key=KEY) as tc:
+        job = tc.calibrate("sim_tip_0", data, frames=25, progress=seen.append, poll_s=0.1, timeout=120)
+        assert job.succeeded and job.status == "succeeded" and job.frames == 25 and job.model == "cal-sim_tip_0:1"
+        assert job.metrics["score_after"] < job.metrics["score_before"] and job.progress == 1.0
+        assert set(job.metrics["before"]) == set(TARGET_COLUMNS)
+        assert seen[-1] == job and {j.status for j in seen} >= {"succeeded"} and all(j.id == job.id for j in seen)
+        assert [j.id for j in tc.calibrations("sim_tip_0")] == [job.id]
+        assert tc.sensor("sim_tip_0")["model"] == "cal-sim_tip_0:1"
+        # The default progress is a bar on stderr.
+        queued = tc.calibrate("sim_tip_1", data, frames=12, wait=False)
+        assert queued.status in ("queued", "running") and queued.frames == 12
+        done = tc.wait_calibration(queued.id, poll_s=0.1, timeout=120)
+        assert done.succeeded and "calibrating sim_tip_1" in capsys.readouterr().err
+        with pytest.raises(Unauthorized):
+            TactileClient(live.http).calibrate("sim_tip_2", data, wait=False)
+        with pytest.raises(NotFound):
+            tc.calibrate("no_such_tip", data, wait=False)
+        with pytest.raises(FileNotFoundError):
+            tc.calibrate("sim_tip_2", tmp_path / "nothing_here")
+
+
+def test_a_calibration_that_does_not_help_raises_calibration_failed(cal_server, tmp_path):
+    live, store_root = cal_server
+    data = _bristol_dir(tmp_path / "exact", store_root, 24, kind="exact")
+
+    async def main():
+        async with AsyncTactileClient(live.http, api_key=KEY) as tc:
+            with pytest.raises(tactile_client.CalibrationFailed) as e:
+                await tc.calibrate("sim_tip_2", data, frames=None, progress=False, poll_s=0.1, timeout=120)
+            queued = await tc.calibrate("sim_tip_2", data, frames=10, seed=1, wait=False)
+            cancelled = await tc.cancel_calibration(queued.id)
+            with pytest.raises(tactile_client.CalibrationFailed) as c:
+                await tc.wait_calibration(queued.id, progress=False, poll_s=0.1, timeout=60)
+            return e.value, cancelled, c.value
+
+    failed, cancelled, c = asyncio.run(main())
+    assert failed.code == "failed" and failed.status == 0 and "does not help" in failed.message
+    assert failed.job.metrics["score_after"] >= failed.job.metrics["score_before"] and failed.job.frames == 24
+    assert cancelled.status == "cancelled" and c.code == "cancelled" and c.job.id == cancelled.id
+
+
+def test_messages_about_no_frame_are_not_counted_as_answers():
+    from tactile_client.stream import _Accounting
+
+    acc = _Accounting(["tip"], single=True)
+    acc.sent("tip", 1.0, acc.generation)
+    assert acc.answer('{"replica": "r-1"}') is None  # e.g. which replica serves the socket
+    assert acc.pending() == 1 and acc.counts()["tip"].answered == 0
+    a = acc.answer('{"seq": 0, "sensor": "tip", "z": 1.5, "replica": "r-1", "dropped": 0}', 1.25)
+    assert a.targets == {"z": 1.5} and a.rtt_ms == 250.0 and acc.pending() == 0
