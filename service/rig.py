@@ -1,6 +1,10 @@
-"""``tactile-rig``: a simulated five-fingertip hand streaming to a running ``tactile-serve``.
+"""``tactile-rig``: a hand of fingertips streaming to a running ``tactile-serve``, through ``tactile_client``.
 
-Each fingertip of the simulated hand (``tactile.sim.hand_fingertips``, the same seed as the default model's
+What each fingertip sends: by default the simulated hand; ``--frames DIR`` a folder of real frames (a Bristol-layout
+folder, whose CSV gives the ground truth, or any folder of PNG/JPEG images), cycled through; ``--camera N`` the live
+frames of OpenCV camera N.
+
+Each simulated fingertip of the simulated hand (``tactile.sim.hand_fingertips``, the same seed as the default model's
 training data, so ids and fingertips match ``sim_tip_0`` ...) presses, tilts and slides on a smooth loop of
 contact states. Frames are rendered and PNG-encoded before streaming starts (rendering live would compete
 with the server for the same cores), then sent at a fixed rate per fingertip over WebSocket: one hand socket
@@ -8,26 +12,33 @@ with the documented framing (``--mode hand``) or one socket per fingertip (``--m
 shows each fingertip's predictions against ground truth and end-to-end latency percentiles; the summary
 (also ``--json FILE``) gives sent / answered / dropped / lost counts.
 
-Latency is end to end on the client: from just before a frame is sent to the arrival of its answer.
+Latency is end to end on the client: from just before a frame is sent to the arrival of its answer
+(``StreamAnswer.rtt_ms``). The streams reconnect when a socket drops; the frames it had in flight count as lost.
 """
 
 from __future__ import annotations
 
 import asyncio
+import csv
 import json
 import math
+import re
+import threading
 import time
+from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
 import typer
-from tactile_client.framing import pack
+from tactile_client import AsyncTactileClient, StreamAnswer, TactileClient, TactileError
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
 SHOWN_TARGETS = ("z", "Rx", "Ry", "Fz")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+MAX_FOLDER_FRAMES = 10_000  # frames read from one --frames folder (the first ones, in order): bounds the memory
 
 
 @dataclass
@@ -36,15 +47,22 @@ class Fingertip:
 
     sensor: str
     frames: list[bytes]
-    truth: list[dict[str, float]]
+    truth: list[dict[str, float]]  # per frame, the targets known (empty dicts: no ground truth)
+    feed: object = None  # a CameraFeed: send its newest frame instead of ``frames``
+    offset: int = 0  # where in ``frames`` this fingertip starts (fingertips sharing a folder start apart)
     sent: int = 0
-    send_times: dict[int, float] = field(default_factory=dict)
     answered: int = 0
     errors: int = 0
     dropped: int = 0
     latencies_ms: list[float] = field(default_factory=list)
     abs_err: dict[str, list[float]] = field(default_factory=dict)
     last: dict = field(default_factory=dict)
+
+    def frame(self, k: int) -> bytes:
+        return self.feed.latest() if self.feed is not None else self.frames[(self.offset + k) % len(self.frames)]
+
+    def truth_of(self, seq: int) -> dict[str, float]:
+        return self.truth[(self.offset + seq) % len(self.truth)] if self.truth else {}
 
 
 def contact_loop(n: int, phase: float) -> np.ndarray:
@@ -78,6 +96,133 @@ def build_fingertips(sensors: list[str], frames_per_loop: int, sim_seed: int, n_
         ]
         out.append(Fingertip(sensor, [encode_png(im) for im in images], truth))
     return out
+
+
+def _natural(name: str):
+    return [int(x) if x.isdigit() else x for x in re.split(r"(\d+)", name)]
+
+
+def read_frames_dir(folder: Path) -> tuple[list[bytes], list[dict[str, float]], str]:
+    """Frames of ``folder`` in order, their ground truth, and what the folder was. A Bristol-layout folder
+    (``targets*.csv`` + ``processed_images/`` or ``images/``) gives its CSV rows' frames and the contact targets its
+    columns hold; any other folder its PNG/JPEG images in natural order (image_2 before image_10), without truth."""
+    from tactile.dataset import DatasetError, find_image_dir, find_targets_csv
+    from tactile.targets import CONTACT_TARGETS
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise typer.BadParameter(f"--frames {folder}: not a directory")
+    try:
+        csv_path, image_dir = find_targets_csv(folder), find_image_dir(folder)
+    except DatasetError:
+        csv_path = image_dir = None
+    if csv_path is not None:
+        with csv_path.open(newline="") as f:
+            rows = list(csv.DictReader(f))[:MAX_FOLDER_FRAMES]
+        columns = [(t.name, t.column) for t in CONTACT_TARGETS if rows and t.column in rows[0]]
+        frames, truth = [], []
+        for i, r in enumerate(rows):
+            path = image_dir / (r.get("sensor_image") or "")
+            if not path.is_file():
+                raise typer.BadParameter(f"--frames {folder}: row {i + 1} names {path.name!r}, not in {image_dir}")
+            try:
+                truth.append({name: float(r[col]) for name, col in columns})
+            except ValueError as e:
+                raise typer.BadParameter(f"--frames {folder}: row {i + 1} of {csv_path.name}: {e}") from None
+            frames.append(path.read_bytes())
+        if not frames:
+            raise typer.BadParameter(f"--frames {folder}: {csv_path.name} has no rows")
+        return frames, truth, f"{folder} (Bristol layout, {len(frames)} frames, truth: {[n for n, _ in columns]})"
+    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=lambda p: _natural(p.name))
+    if not files:
+        raise typer.BadParameter(f"--frames {folder}: no targets*.csv + processed_images/ and no PNG/JPEG images")
+    files = files[:MAX_FOLDER_FRAMES]
+    return [p.read_bytes() for p in files], [], f"{folder} ({len(files)} images, no ground truth)"
+
+
+def _one_per_sensor(option: str, values: list, sensors: list[str]) -> list:
+    """One value shared by every sensor, or one per sensor in order."""
+    if len(values) == 1:
+        return values * len(sensors)
+    if len(values) != len(sensors):
+        raise typer.BadParameter(
+            f"give {option} once (every sensor streams it) or once per sensor ({len(sensors)}: {', '.join(sensors)}), "
+            f"not {len(values)} times"
+        )
+    return values
+
+
+def folder_fingertips(sensors: list[str], folders: list[Path]) -> tuple[list[Fingertip], list[str]]:
+    by_folder: dict[Path, tuple] = {}
+    tips, described = [], []
+    assigned = _one_per_sensor("--frames", folders, sensors)
+    sharing = {f: [s for s, g in zip(sensors, assigned) if g == f] for f in assigned}
+    for sensor, folder in zip(sensors, assigned):
+        if folder not in by_folder:
+            by_folder[folder] = read_frames_dir(folder)
+            described.append(by_folder[folder][2])
+        frames, truth, _ = by_folder[folder]
+        k = sharing[folder].index(sensor)
+        tips.append(Fingertip(sensor, frames, truth, offset=k * len(frames) // len(sharing[folder])))
+    return tips, described
+
+
+class CameraFeed:
+    """OpenCV camera ``index`` read in a thread; ``latest()`` is the newest frame as PNG bytes."""
+
+    def __init__(self, index: int):
+        import cv2
+
+        self.index = index
+        self.cap = cv2.VideoCapture(index)
+        ok, image = self.cap.read() if self.cap.isOpened() else (False, None)
+        if not ok or image is None:
+            self.cap.release()
+            raise typer.BadParameter(f"--camera {index}: no camera opens at index {index} (cv2.VideoCapture)")
+        self._frame = self._encode(image)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=f"camera-{index}", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _encode(image) -> bytes:
+        import cv2
+
+        ok, buf = cv2.imencode(".png", image)
+        if not ok:
+            raise RuntimeError("cv2.imencode failed on a camera frame")
+        return buf.tobytes()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            ok, image = self.cap.read()
+            if not ok:
+                time.sleep(0.01)  # a camera that stalls: keep sending its last frame
+                continue
+            self._frame = self._encode(image)
+
+    def latest(self) -> bytes:
+        return self._frame
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.cap.release()
+
+
+def camera_fingertips(sensors: list[str], cameras: list[int]) -> tuple[list[Fingertip], list[CameraFeed]]:
+    feeds: dict[int, CameraFeed] = {}
+    tips = []
+    try:
+        for sensor, index in zip(sensors, _one_per_sensor("--camera", cameras, sensors)):
+            if index not in feeds:
+                feeds[index] = CameraFeed(index)
+            tips.append(Fingertip(sensor, [], [], feed=feeds[index]))
+    except BaseException:
+        for f in feeds.values():
+            f.close()
+        raise
+    return tips, list(feeds.values())
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -134,41 +279,30 @@ def render_table(tips: list[Fingertip], elapsed: float):
         ]
         for name in SHOWN_TARGETS:
             if name in t.last.get("pred", {}):
-                cells.append(f"{t.last['pred'][name]:6.2f} / {t.last['true'][name]:6.2f}")
+                true = t.last["true"].get(name)
+                cells.append(f"{t.last['pred'][name]:6.2f} / " + (f"{true:6.2f}" if true is not None else "     -"))
             else:
                 cells.append("-")
         table.add_row(*cells)
     return table
 
 
-def _record_answer(tip: Fingertip, msg: dict, now: float) -> None:
-    if "seq" not in msg:
-        tip.errors += 1
-        return
-    seq = int(msg["seq"])
-    sent_at = tip.send_times.pop(seq, None)
-    # Frames the server dropped never get an answer: forget their send times.
-    for old in [s for s in tip.send_times if s < seq]:
-        del tip.send_times[old]
-    if "error" in msg:
+def _record_answer(tip: Fingertip, answer: StreamAnswer) -> None:
+    if not answer.ok:
         tip.errors += 1
         return
     tip.answered += 1
-    tip.dropped = int(msg.get("dropped", tip.dropped))
-    if sent_at is not None:
-        tip.latencies_ms.append((now - sent_at) * 1000.0)
-    truth = tip.truth[seq % len(tip.truth)]
-    pred = {k: float(msg[k]) for k in truth if k in msg}
-    for k, v in pred.items():
-        tip.abs_err.setdefault(k, []).append(abs(v - truth[k]))
+    if answer.rtt_ms is not None:
+        tip.latencies_ms.append(answer.rtt_ms)
+    truth = tip.truth_of(answer.seq) if answer.seq is not None else {}
+    pred = {k: float(v) for k, v in answer.targets.items()}
+    for k, v in truth.items():
+        if k in pred:
+            tip.abs_err.setdefault(k, []).append(abs(pred[k] - v))
     tip.last = {"pred": pred, "true": truth}
 
 
-def _hand_message(sensor: str, frame: bytes) -> bytes:
-    return pack(sensor, frame)  # the one hand framing (tactile_client.framing), as the server reads it
-
-
-async def _sender(ws, tip: Fingertip, rate: float, t0: float, seconds: float, hand: bool) -> None:
+async def _sender(stream, tip: Fingertip, rate: float, t0: float, seconds: float, hand: bool) -> None:
     period = 1.0 / rate
     k = 0
     while True:
@@ -178,83 +312,80 @@ async def _sender(ws, tip: Fingertip, rate: float, t0: float, seconds: float, ha
         delay = due - time.perf_counter()
         if delay > 0:
             await asyncio.sleep(delay)
-        frame = tip.frames[k % len(tip.frames)]
-        tip.send_times[k] = time.perf_counter()
-        await ws.send(_hand_message(tip.sensor, frame) if hand else frame)
+        frame = tip.frame(k)
+        await (stream.send(tip.sensor, frame) if hand else stream.send(frame))
         tip.sent += 1
         k += 1
 
 
-async def _receiver(ws, tips: dict[str, Fingertip], done: asyncio.Event) -> None:
-    async for raw in ws:
-        now = time.perf_counter()
-        msg = json.loads(raw)
-        tip = tips.get(msg.get("sensor"))
-        if tip is None:
-            continue
-        _record_answer(tip, msg, now)
-        if done.is_set() and all(t.answered + t.dropped + t.errors >= t.sent for t in tips.values()):
-            return
+async def _receiver(stream, tips: dict[str, Fingertip], done: asyncio.Event) -> None:
+    while not (done.is_set() and stream.pending() == 0):
+        answer = await stream.recv(timeout=0.25)
+        if answer is not None and answer.sensor in tips:
+            _record_answer(tips[answer.sensor], answer)
 
 
 async def stream(
-    url: str, tips: list[Fingertip], rate: float, seconds: float, mode: str, live: bool, drain_s: float = 5.0
+    url: str,
+    tips: list[Fingertip],
+    rate: float,
+    seconds: float,
+    mode: str,
+    live: bool,
+    drain_s: float = 5.0,
+    api_key: str | None = None,
 ) -> dict:
-    import websockets
-
-    base = url.rstrip("/").replace("http://", "ws://").replace("https://", "wss://")
-    max_size = 16 * 1024 * 1024
-    if mode == "hand":
-        sockets = [(await websockets.connect(f"{base}/v1/stream", max_size=max_size), tips)]
-    else:
-        sockets = [
-            (await websockets.connect(f"{base}/v1/stream?sensor={t.sensor}", max_size=max_size), [t]) for t in tips
+    """Stream ``tips`` at ``rate`` frames/s each for ``seconds`` over one hand socket (``mode`` "hand") or one
+    socket per fingertip ("sockets"); wait up to ``drain_s`` for the last answers; the summary."""
+    async with AsyncTactileClient(url, api_key=api_key) as tc, AsyncExitStack() as stack:
+        if mode == "hand":
+            groups = [(await stack.enter_async_context(tc.hand([t.sensor for t in tips])), tips)]
+        else:
+            groups = [(await stack.enter_async_context(tc.stream(t.sensor)), [t]) for t in tips]
+        done = asyncio.Event()
+        t0 = time.perf_counter() + 0.05
+        senders = [
+            asyncio.create_task(_sender(s, t, rate, t0, seconds, mode == "hand")) for s, group in groups for t in group
         ]
-    done = asyncio.Event()
-    t0 = time.perf_counter() + 0.05
-    senders = [
-        asyncio.create_task(_sender(ws, t, rate, t0, seconds, mode == "hand")) for ws, group in sockets for t in group
-    ]
-    receivers = [asyncio.create_task(_receiver(ws, {t.sensor: t for t in group}, done)) for ws, group in sockets]
+        receivers = [asyncio.create_task(_receiver(s, {t.sensor: t for t in group}, done)) for s, group in groups]
 
-    async def show():
-        from rich.live import Live
+        async def show():
+            from rich.live import Live
 
-        with Live(render_table(tips, 0.0), refresh_per_second=4) as view:
-            while not done.is_set() or not all(r.done() for r in receivers):
+            with Live(render_table(tips, 0.0), refresh_per_second=4) as view:
+                while not done.is_set() or not all(r.done() for r in receivers):
+                    view.update(render_table(tips, time.perf_counter() - t0))
+                    await asyncio.sleep(0.25)
                 view.update(render_table(tips, time.perf_counter() - t0))
-                await asyncio.sleep(0.25)
-            view.update(render_table(tips, time.perf_counter() - t0))
 
-    display = asyncio.create_task(show()) if live else None
-    await asyncio.gather(*senders)
-    sent_done = time.perf_counter()
-    done.set()
-    # Wake receivers that already hold every answer.
-    try:
-        await asyncio.wait_for(asyncio.gather(*receivers), timeout=drain_s)
-    except asyncio.TimeoutError:
-        pass
-    for ws, _ in sockets:
-        await ws.close()
-    for r in receivers:
-        r.cancel()
-    if display:
-        await asyncio.gather(display, return_exceptions=True)
-    return summary(tips, sent_done - t0)
+        display = asyncio.create_task(show()) if live else None
+        try:
+            await asyncio.gather(*senders)
+            sent_done = time.perf_counter()
+            done.set()
+            try:
+                await asyncio.wait_for(asyncio.gather(*receivers), timeout=drain_s)
+            except asyncio.TimeoutError:
+                pass
+        finally:
+            done.set()
+            for task in (*senders, *receivers):
+                task.cancel()
+            await asyncio.gather(*senders, *receivers, return_exceptions=True)
+            if display:
+                await asyncio.gather(display, return_exceptions=True)
+        for s, group in groups:
+            counts = s.counts
+            for t in group:
+                t.dropped = counts[t.sensor].dropped
+        result = summary(tips, sent_done - t0)
+        result["total"]["reconnects"] = sum(s.reconnects for s, _ in groups)
+        return result
 
 
-def _default_sensors(url: str) -> list[str]:
-    import httpx
-
-    ids: list[str] = []
-    offset: str | None = "0"
-    while offset is not None:  # GET /v1/sensors is paged (X-Next-Offset while more follow)
-        r = httpx.get(url.rstrip("/") + "/v1/sensors", params={"limit": 1000, "offset": offset}, timeout=10)
-        r.raise_for_status()
-        ids += [s["id"] for s in r.json()]
-        offset = r.headers.get("x-next-offset")
-    return sorted(i for i in ids if str(i).startswith("sim_tip_"))
+def _default_sensors(url: str, api_key: str | None = None) -> list[str]:
+    with TactileClient(url, api_key=api_key, timeout=10) as tc:  # follows the pages of GET /v1/sensors
+        return sorted(str(s["id"]) for s in tc.sensors() if str(s["id"]).startswith("sim_tip_"))
 
 
 @app.command()
@@ -277,10 +408,33 @@ def main(
     ] = 120,
     live: Annotated[bool, typer.Option("--live/--no-live", help="Show the live table.")] = True,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON to this file.")] = None,
+    frames_dirs: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--frames",
+            help="Stream real frames from DIR instead of the simulated hand, cycling through them: a Bristol-layout "
+            "folder (targets_images.csv + processed_images/; its pose/force columns are the ground truth) or any "
+            "folder of PNG/JPEG images (natural order, no ground truth). Once: every sensor streams DIR (each from "
+            "its own starting frame); or once per sensor, in --sensors order. At most 10000 frames per folder.",
+            metavar="DIR",
+        ),
+    ] = None,
+    camera: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--camera",
+            help="Stream the live frames of OpenCV camera N (cv2.VideoCapture(N), sent as PNG, the newest at each "
+            "tick). Once: every sensor streams it; or once per sensor, in --sensors order.",
+            metavar="N",
+        ),
+    ] = None,
 ) -> None:
-    """Stream simulated fingertips to a running server and show predictions against ground truth."""
+    """Stream fingertips (simulated, a folder of frames, or a camera) to a running server; show predictions
+    against ground truth where there is one, with latency percentiles."""
     if mode not in ("hand", "sockets"):
         raise typer.BadParameter("--mode must be 'hand' or 'sockets'")
+    if frames_dirs and camera:
+        raise typer.BadParameter("give --frames or --camera, not both")
     try:
         ids = [s for s in sensors.split(",") if s] or _default_sensors(url)
     except Exception as e:  # the server is not there or not ready: say so plainly
@@ -289,13 +443,25 @@ def main(
     if not ids:
         typer.echo("error: the server has no sim_tip_* sensors; pass --sensors", err=True)
         raise typer.Exit(2)
-    typer.echo(f"rendering {frames_per_loop} frames for each of {', '.join(ids)} ...")
-    tips = build_fingertips(ids, frames_per_loop, sim_seed, max(hand_size, len(ids)))
+    feeds: list[CameraFeed] = []
+    if frames_dirs:
+        tips, described = folder_fingertips(ids, frames_dirs)
+        for d in described:
+            typer.echo(f"frames: {d}")
+    elif camera:
+        tips, feeds = camera_fingertips(ids, camera)
+        typer.echo(f"cameras: {', '.join(str(f.index) for f in feeds)} -> {', '.join(ids)}")
+    else:
+        typer.echo(f"rendering {frames_per_loop} frames for each of {', '.join(ids)} ...")
+        tips = build_fingertips(ids, frames_per_loop, sim_seed, max(hand_size, len(ids)))
     try:
         result = asyncio.run(stream(url, tips, rate, seconds, mode, live))
-    except OSError as e:
+    except (OSError, TactileError) as e:
         typer.echo(f"error: cannot stream to {url}: {e}", err=True)
         raise typer.Exit(2) from None
+    finally:
+        for f in feeds:
+            f.close()
     tot = result["total"]
     typer.echo(
         f"sent {tot['sent']}  answered {tot['answered']}  dropped {tot['dropped']}  errors {tot['errors']}  "
@@ -303,7 +469,7 @@ def main(
     )
     for row in result["fingertips"]:
         mae = "  ".join(f"{k} {v:.3g}" for k, v in row["mae"].items())
-        typer.echo(f"  {row['sensor']}: MAE {mae}")
+        typer.echo(f"  {row['sensor']}: MAE {mae or '- (no ground truth)'}")
     if json_out:
         json_out.write_text(json.dumps(result, indent=2))
     if tot["lost"]:
