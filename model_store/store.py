@@ -556,6 +556,9 @@ class SensorRecord(BaseModel):
     # The model reference this sensor was bound to before a calibration (or a rollback) re-bound it, so a rollback
     # is one call; None = never re-bound that way (a registration with "replace" starts a fresh record).
     previous_model: str | None = None
+    # The preprocessing overrides before a calibration changed them (it estimates the skin's rotation): a rollback
+    # restores them with ``previous_model``. None = the calibration left them as they were.
+    previous_preprocess_overrides: dict[str, Any] | None = None
     # The sensor's no-contact frame, processed and PNG-encoded, base64 (a few hundred bytes at model size):
     # the contact flag and reference-aware models compare against it. None = not captured.
     reference_frame: str | None = None

@@ -78,6 +78,16 @@ class CalibrationSet:
     values: np.ndarray  # (N, T) in units over the parent's targets; NaN where the CSV has no column
     labelled: tuple[str, ...]  # the parent's targets the CSV labels
     images: np.ndarray | None = None  # (N, S, S) uint8, preprocessed for the parent
+    # The decoded frames and the preprocessing ``images`` were made with: a calibration that estimates the skin's
+    # rotation preprocesses them again at other angles. None = only ``images`` is known (no rotation estimate).
+    decoded: list[np.ndarray] | None = None
+    params: Any = None  # tactile.preprocess.PreprocessParams
+
+    def at_rotation(self, degrees: float, idx=None) -> np.ndarray:
+        """The frames (all, or ``idx``) preprocessed as ``images`` were, but with the skin turned by ``degrees``."""
+        params = self.params.with_overrides(rotate_deg=float(degrees))
+        pick = range(len(self.decoded)) if idx is None else idx
+        return np.stack([preprocess(self.decoded[i], params) for i in pick])
 
 
 def parse_targets_csv(text: str | bytes, spec: TargetSpec, margin: float = RANGE_MARGIN) -> CalibrationSet:
@@ -171,12 +181,14 @@ def prepare_set(
         raise CalibrationError(f"{len(cal.names)} labelled frames; a calibration takes at most {max_frames}")
     params = meta.preprocess.with_overrides(**overrides) if overrides else meta.preprocess
     images = np.empty((len(cal.names), params.size, params.size), np.uint8)
+    decoded = []
     for k, name in enumerate(cal.names):
         try:
-            images[k] = preprocess(decode_frame(frames[name], max_side=max_side, max_bytes=max_bytes), params)
+            decoded.append(decode_frame(frames[name], max_side=max_side, max_bytes=max_bytes))
+            images[k] = preprocess(decoded[-1], params)
         except FrameError as e:
             raise CalibrationError(f"frame {name!r} (row {k + 1}): {e}") from None
-    cal.images = images
+    cal.images, cal.decoded, cal.params = images, decoded, params
     return cal
 
 
@@ -524,6 +536,18 @@ class CalibrationOptions:
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
     batch_size: int = 16
+    # Estimate the new skin's in-plane rotation against the parent's training sensor from the fitting frames
+    # (the parent's error over a grid of angles, coarse then fine) and fit at that angle. Two TacTips mounted at
+    # different angles see the same contact as rotated images; an affine map of the outputs alone cannot undo that
+    # for a CNN, whose filters are not rotation-invariant. Measured on franka_tactip_1 against the shipped tactip
+    # model (trained on cr_tactip): the zero-shot tilt error falls from 16 deg to 3-4 deg at the estimated 125 deg.
+    estimate_rotation: bool = True
+    rotation_step_deg: float = 15.0
+    rotation_fine_step_deg: float = 2.5
+    rotation_frames: int = 100  # at most this many fitting frames score each angle (cost: one pass per angle)
+    # The estimate replaces the sensor's angle only when the parent's error there is this much lower, so a sensor
+    # already aligned (the parent's own) keeps its angle rather than moving with noise.
+    rotation_min_gain: float = 0.1
 
 
 @dataclass
@@ -539,6 +563,8 @@ class CalibrationResult:
     method: str
     candidates: dict[str, float] = field(default_factory=dict)  # method -> cross-validated score
     seconds: float = 0.0
+    rotate_deg: float = 0.0  # the skin angle the adapter was fitted at (the sensor's preprocessing from now on)
+    rotation: dict | None = None  # the estimate: angle -> the parent's score there, and what was chosen
 
     @property
     def improved(self) -> bool:
@@ -556,6 +582,8 @@ class CalibrationResult:
             "method": self.method,
             "candidates": self.candidates,
             "seconds": round(self.seconds, 1),
+            "rotate_deg": self.rotate_deg,
+            "rotation": self.rotation,
         }
 
 
@@ -958,6 +986,42 @@ def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     return config, tensors, f"lora(r={options.lora_rank})+head+affine", {}
 
 
+def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.ndarray, options: CalibrationOptions):
+    """The skin angle at which ``parent`` fits frames ``idx`` of ``cal`` best, from a coarse grid refined around its
+    best point; the sensor's current angle is kept unless the best is ``rotation_min_gain`` better.
+
+    Returns ``(degrees, info)``; ``info`` records the current and best angles with the parent's scores there."""
+    current = float(cal.params.rotate_deg)
+    if len(idx) > options.rotation_frames:
+        idx = np.sort(np.random.default_rng(options.seed + 2).choice(idx, options.rotation_frames, replace=False))
+    vals = cal.values[idx]
+
+    def score(deg: float) -> float:
+        pred = spec.denormalise(_predict_norm(parent, cal.at_rotation(deg, idx)))
+        return norm_score(pred, vals, spec, cal.labelled)[0]
+
+    scores = {current: score(current)}
+    for d in np.arange(0.0, 360.0, options.rotation_step_deg):
+        scores.setdefault(float(d), score(float(d)))
+    best = min(scores, key=scores.get)
+    half = options.rotation_step_deg / 2
+    for d in np.arange(best - half, best + half + 1e-9, options.rotation_fine_step_deg):
+        deg = float(d) % 360.0
+        scores.setdefault(deg, score(deg))
+    best = min(scores, key=scores.get)
+    chosen = best if scores[best] < (1.0 - options.rotation_min_gain) * scores[current] else current
+    info = {
+        "current_deg": current,
+        "current_score": round(scores[current], 5),
+        "best_deg": best,
+        "best_score": round(scores[best], 5),
+        "chosen_deg": chosen,
+        "frames": len(idx),
+        "angles": len(scores),
+    }
+    return chosen, info
+
+
 def split_heldout(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Seeded (fit, held-back) indices; at least 3 frames on each side."""
     perm = np.random.default_rng(seed).permutation(n)
@@ -987,26 +1051,63 @@ def calibrate(
     spec = meta.targets
     fit, held = split_heldout(len(cal.names), options.holdout, options.seed)
     Y = np.asarray(spec.normalise(cal.values), np.float64)
-    progress(0.0, "starting")
-    sub = _Sub(progress, 0.02, 0.85)
-    if meta.arch in CNN_ARCHS:
-        config, tensors, method, cands = _fit_cnn(base_loader, meta, cal.images[fit], Y[fit], options, sub)
-    elif meta.arch.startswith("tacvit"):
-        config, tensors, method, cands = _fit_tacvit(base_loader, meta, cal.images[fit], Y[fit], options, sub)
-    else:
+    if meta.arch not in CNN_ARCHS and not meta.arch.startswith("tacvit"):
         raise CalibrationError(f"no calibration method for architecture {meta.arch!r}")
+    progress(0.0, "starting")
+    images, rotate_deg, rotation = cal.images, float(cal.params.rotate_deg) if cal.params else 0.0, None
+    if options.estimate_rotation and cal.decoded is not None:
+        progress(0.01, "estimating the skin's rotation")
+        chosen, rotation = estimate_rotation(base_loader(), spec, cal, fit, options)
+        if chosen != rotate_deg:
+            images, rotate_deg = cal.at_rotation(chosen), chosen
+    sub = _Sub(progress, 0.05, 0.85)
+    if meta.arch in CNN_ARCHS:
+        config, tensors, method, cands = _fit_cnn(base_loader, meta, images[fit], Y[fit], options, sub)
+    else:
+        config, tensors, method, cands = _fit_tacvit(base_loader, meta, images[fit], Y[fit], options, sub)
+    if rotation is not None and rotate_deg != rotation["current_deg"]:
+        method = f"rotate {rotate_deg:g} deg + {method}"
     progress(0.9, "before/after on the held-back frames")
     adapted = merge_adapter(adapt_model(base_loader(), meta.arch, config, {k: v.clone() for k, v in tensors.items()}))
     vals = cal.values[held]
+    # "Before" is the sensor as it is served now (its own angle); "after" the adapter at the angle it was fitted at.
     before = spec.denormalise(_predict_norm(current, cal.images[held]))
-    after = spec.denormalise(_predict_norm(adapted, cal.images[held]))
+    after = spec.denormalise(_predict_norm(adapted, images[held]))
     sb, pb = norm_score(before, vals, spec, cal.labelled)
     sa, pa = norm_score(after, vals, spec, cal.labelled)
     progress(1.0, "done")
-    return CalibrationResult(config, tensors, pb, pa, sb, sa, len(fit), len(held), method, cands, time.monotonic() - t0)
+    return CalibrationResult(
+        config,
+        tensors,
+        pb,
+        pa,
+        sb,
+        sa,
+        len(fit),
+        len(held),
+        method,
+        cands,
+        time.monotonic() - t0,
+        rotate_deg,
+        rotation,
+    )
 
 
 # ----------------------------------------------------------------------------------------------- against a store
+
+
+def rotate_reference(reference_frame: str, degrees: float) -> str:
+    """A sensor's stored no-contact frame (processed, PNG, base64) turned by ``degrees``, so it stays comparable
+    with its frames once their preprocessing turns the skin (at model size: the contact check is coarse)."""
+    import base64
+
+    import cv2
+
+    from tactile.preprocess import _rotate
+
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(reference_frame), np.uint8), cv2.IMREAD_GRAYSCALE)
+    ok, png = cv2.imencode(".png", _rotate(img, degrees, binary=True))
+    return base64.b64encode(png.tobytes()).decode("ascii")
 
 
 def adapter_name(sensor_id: str) -> str:
@@ -1092,12 +1193,25 @@ def calibrate_sensor(
             "config": result.config,
         },
     }
+
+    def rebound(fresh: SensorRecord, ref: str) -> SensorRecord:
+        """The sensor bound to ``ref``, at the skin angle the calibration was fitted at (the earlier binding and
+        preprocessing are kept for a rollback)."""
+        fields = {**fresh.model_dump(), "model": ref, "previous_model": fresh.model}
+        if float((fresh.preprocess_overrides or {}).get("rotate_deg", 0.0)) != result.rotate_deg:
+            fields["previous_preprocess_overrides"] = dict(fresh.preprocess_overrides or {})
+            fields["preprocess_overrides"] = {**(fresh.preprocess_overrides or {}), "rotate_deg": result.rotate_deg}
+            if fresh.reference_frame:
+                old_deg = float((fresh.preprocess_overrides or {}).get("rotate_deg", 0.0))
+                fields["reference_frame"] = rotate_reference(fresh.reference_frame, result.rotate_deg - old_deg)
+        else:
+            fields["previous_preprocess_overrides"] = None
+        return SensorRecord(**fields)
+
     fresh = store.get_sensor(sensor_id)
     if not result.tensors:
         # The parent alone beats the sensor's current adapter: bind the parent itself, no new version needed.
-        store.put_sensor(
-            SensorRecord(**{**fresh.model_dump(), "model": f"{pname}:{pversion}", "previous_model": fresh.model})
-        )
+        store.put_sensor(rebound(fresh, f"{pname}:{pversion}"))
         out.update(status="succeeded", model=f"{pname}:{pversion}")
         return out
     blob = save(
@@ -1106,8 +1220,7 @@ def calibrate_sensor(
     )
 
     def rebind(ref: str) -> SensorRecord:
-        fresh = store.get_sensor(sensor_id)
-        return SensorRecord(**{**fresh.model_dump(), "model": ref, "previous_model": fresh.model})
+        return rebound(store.get_sensor(sensor_id), ref)
 
     # The adapter version and the sensor's new binding are one store change: on a full disk (or any failure)
     # neither is made, never a served adapter the sensor does not use.

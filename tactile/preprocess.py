@@ -44,6 +44,11 @@ class PreprocessParams(BaseModel):
     # Circle mask radius in bbox pixels (scaled with the resize); None = no mask.
     circle_mask_radius: float | None = None
     input_mode: InputMode = "auto"
+    # In-plane rotation of the skin in degrees, counter-clockwise, applied to the frame (about the crop's centre)
+    # before it is resized. Two TacTips mounted at different angles to their tool frames see the same contact as
+    # rotated images: rotating the new one's frames onto the model's training sensor makes its tilt axes agree.
+    # 0 = as the camera sees it. Set at registration when the mounting is known; a calibration estimates it.
+    rotate_deg: float = Field(0.0, ge=-360.0, le=360.0)
 
     @field_validator("bbox")
     @classmethod
@@ -72,10 +77,10 @@ class PreprocessParams(BaseModel):
         return self.model_validate({**self.model_dump(), **overrides})
 
 
-# What a sensor may change about its model's preprocessing: where its skin sits in the camera frame, its lighting
-# (threshold) and what its frames are. Never ``size``: that is the model's input, and a different one makes every
+# What a sensor may change about its model's preprocessing: where its skin sits in the camera frame and at what
+# angle, its lighting (threshold) and what its frames are. Never ``size``: that is the model's input, and a different one makes every
 # prediction fail.
-OVERRIDE_KEYS = ("bbox", "thresh", "circle_mask_radius", "input_mode")
+OVERRIDE_KEYS = ("bbox", "thresh", "circle_mask_radius", "input_mode", "rotate_deg")
 
 
 class OverrideError(ValueError):
@@ -158,6 +163,15 @@ def _circle_mask(size: int, radius: float) -> np.ndarray:
     return mask
 
 
+def _rotate(image: np.ndarray, degrees: float, binary: bool) -> np.ndarray:
+    """Rotate about the image centre at full resolution (before any resize, so pins keep their shape); a binary
+    frame is snapped back to 0/255 so it stays what a processed frame is."""
+    h, w = image.shape
+    m = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), degrees, 1.0)
+    out = cv2.warpAffine(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return _binarise(out) if binary else out
+
+
 def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
     """Decoded frame (uint8, grey or BGR) -> processed uint8 ``(size, size)`` image."""
     if image.dtype != np.uint8:
@@ -167,7 +181,10 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
     grey = _to_grey(image)
     processed = params.input_mode == "processed" or (params.input_mode == "auto" and is_processed(grey))
     if processed:
-        return cv2.resize(_binarise(grey), (params.size, params.size), interpolation=cv2.INTER_AREA)
+        grey = _binarise(grey)
+        if params.rotate_deg % 360:
+            grey = _rotate(grey, params.rotate_deg, binary=True)
+        return cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
 
     if params.bbox is not None:
         x0, y0, x1, y1 = params.bbox
@@ -179,6 +196,8 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
                 'raw camera frame), send it as PNG or set preprocess_overrides {"input_mode": "processed"}'
             )
         grey = grey[y0:y1, x0:x1]
+    if params.rotate_deg % 360:
+        grey = _rotate(grey, params.rotate_deg, binary=False)
     crop_w = grey.shape[1]
     out = cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
     if params.thresh is not None:

@@ -557,3 +557,49 @@ def test_a_worker_killed_mid_job_fails_the_job_and_the_next_one_runs(tmp_path, d
         assert _wait_job(c, second["id"], states=("running",), timeout=60)["status"] == "running"
         c.delete(f"/v1/calibrations/{second['id']}", headers=AUTH)
         assert store.get_sensor("sim_tip_0").model == "default" and store.list_models() == ["default"]
+
+
+def test_a_turned_skin_is_found_and_the_sensor_is_bound_at_that_angle_and_rolled_back_with_it(tmp_path):
+    """Frames of a fingertip mounted a quarter turn off the parent's sensor, labelled with what the parent says about
+    the same contacts unturned: the calibration finds the angle (270 deg undoes a 90 deg counter-clockwise turn),
+    fits there, binds the sensor at it (the earlier preprocessing kept), and a rollback restores both."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from tactile.frames import encode_png
+
+    store = _store_with_parent(tmp_path)
+    store.put_sensor(SensorRecord(id="tip", model="base", preprocess_overrides={"input_mode": "raw"}))
+    fr = tip_frames(40, seed=5)
+    labels = np.clip(_parent_outputs(store, "base", fr), -10, 10)
+    meta = read_manifest(store.resolve("base").manifest)
+    lo, hi = meta.targets.bounds()
+    labels = np.clip(labels, lo, hi)
+    turned = [encode_png(np.ascontiguousarray(np.rot90(decode_frame(f)))) for f in fr]
+    names = [f"image_{i}.png" for i in range(len(fr))]
+    out = calibrate_sensor(store, "tip", _csv(names, labels), dict(zip(names, turned)))
+    assert out["status"] == "succeeded", out
+    rot = out["metrics"]["rotation"]
+    assert rot["chosen_deg"] == 270.0 and rot["best_score"] < 1e-4 < rot["current_score"], rot
+    assert out["metrics"]["rotate_deg"] == 270.0 and out["metrics"]["method"].startswith("rotate 270 deg")
+    rec = store.get_sensor("tip")
+    assert rec.preprocess_overrides == {"input_mode": "raw", "rotate_deg": 270.0}
+    assert rec.previous_preprocess_overrides == {"input_mode": "raw"} and rec.previous_model == "base"
+    # The service preprocesses the sensor's frames at that angle: its answer is the adapter's on the frame turned back.
+    settings = make_settings(tmp_path, tmp_path / "parent", store=store.root)
+    with TestClient(create_app(settings)) as client:
+        wait_for(lambda: client.get("/v2/health/ready").status_code == 200, 60, what="ready")
+        body = client.post(
+            "/v1/predict", json={"sensor": "tip", "frames": [__import__("base64").b64encode(turned[0]).decode()]}
+        ).json()
+        model, ameta, _ = load_version(store, *out["model"].split(":"))
+        expected = Predictor(model, ameta).predict([decode_frame(turned[0])], rec.preprocess_overrides)[0]
+        unturned = Predictor(model, ameta).predict([decode_frame(turned[0])], {"input_mode": "raw"})[0]
+        got = np.array([body["predictions"][0][t] for t in ameta.targets.names])
+        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+        assert not np.allclose(got, unturned, rtol=1e-3, atol=1e-3)
+        r = client.post("/v1/sensors/tip/rollback", headers=AUTH)
+        assert r.status_code == 200, r.text
+    rec = store.get_sensor("tip")
+    assert rec.model == "base" and rec.preprocess_overrides == {"input_mode": "raw"}
+    assert rec.previous_preprocess_overrides == {"input_mode": "raw", "rotate_deg": 270.0}

@@ -362,3 +362,29 @@ def test_the_older_sidecar_name_is_read_and_a_folder_without_one_warns(tmp_path)
     with pytest.warns(DatasetWarning, match="process_image_params.json"):
         g = read_sensor_folder(bare, size=32)
     assert g.preprocess.thresh is None
+
+
+def test_rotate_deg_turns_the_skin_before_the_resize():
+    """A quarter turn of a processed frame is exactly np.rot90 of its pixels (about the centre, counter-clockwise);
+    0 and 360 leave the frame as it was; a raw frame is turned after its crop, so the crop box stays the sensor's."""
+    rng = np.random.default_rng(0)
+    frame = np.where(rng.random((64, 64)) > 0.5, 255, 0).astype(np.uint8)
+    base = PreprocessParams(size=64)
+    same = preprocess(frame, base)
+    assert np.array_equal(preprocess(frame, base.with_overrides(rotate_deg=360.0)), same)
+    turned = preprocess(frame, base.with_overrides(rotate_deg=90.0))
+    assert np.array_equal(turned, np.rot90(same))
+    assert not np.array_equal(turned, same)
+    # A turned processed frame stays binary (what the model was trained on), also at an angle that interpolates.
+    assert set(np.unique(preprocess(frame, base.with_overrides(rotate_deg=33.0)))) <= {0, 255}
+    raw = (rng.random((100, 120)) * 200).astype(np.uint8)
+    p = PreprocessParams(size=32, bbox=(10, 0, 110, 100))
+    assert np.array_equal(preprocess(raw, p.with_overrides(rotate_deg=-90.0)), np.rot90(preprocess(raw, p), k=-1))
+
+
+def test_rotate_deg_is_a_sensor_override_and_is_range_checked():
+    from tactile.preprocess import OverrideError, validate_overrides
+
+    assert validate_overrides({"rotate_deg": 125.0}).rotate_deg == 125.0
+    with pytest.raises(OverrideError, match="rotate_deg"):
+        validate_overrides({"rotate_deg": 1000})
