@@ -6,6 +6,8 @@ the served models happen in the background, and ``/v2/health/ready`` answers 503
 
 from __future__ import annotations
 
+import fcntl
+import os
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -25,8 +27,10 @@ from service.middleware import (
     BodyTimeoutMiddleware,
     HostOriginMiddleware,
     MetricsMiddleware,
+    ReplicaHeaderMiddleware,
     RouteMatchMiddleware,
     WebSocketLimitMiddleware,
+    process_replica_id,
 )
 from service.routers import (
     calibrations,
@@ -47,7 +51,23 @@ from service.settings import Settings
 log = get_logger("app")
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def _seed_once(store: ModelStore, settings: Settings) -> None:
+    """Seed an empty store, holding an exclusive lock of the store's own (flock on ``.seed.lock``, released by the
+    kernel if this process dies): replicas starting together on one empty store (``tactile-serve --ray``) each
+    seeded it, publishing the shipped checkpoint as versions 1 and 2. The second one in finds it seeded."""
+    fd = os.open(store.root / ".seed.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        seed_store_if_empty(
+            store, settings.default_model_dir, settings.default_model_name, shipped=settings.shipped_models
+        )
+    finally:
+        os.close(fd)
+
+
+def create_app(settings: Settings | None = None, replica: str | None = None) -> FastAPI:
+    """The service's app. ``replica``: the id every response names in ``x-tactile-replica`` (and the first message of
+    a stream): Ray Serve's replica id under ``tactile-serve --ray``, else ``hostname:pid``."""
     settings = settings or Settings()
     app_metrics = Metrics()
 
@@ -83,11 +103,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         if not settings.api_key_configured:
             log.warning("no TACTILE_API_KEY set: uploads, alias moves and sensor registration are disabled")
-        table.start(
-            seed=lambda: seed_store_if_empty(
-                store, settings.default_model_dir, settings.default_model_name, shipped=settings.shipped_models
-            )
-        )
+        table.start(seed=lambda: _seed_once(store, settings))
         app.state.calibrations.start()
         try:
             yield
@@ -105,6 +121,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.metrics = app_metrics
+    app.state.replica = replica or process_replica_id()
     app.state.body_budget = BodyBudget(settings.max_inflight_body_bytes)
     install_error_handlers(app)
 
@@ -124,7 +141,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         metrics.router,
     ):
         app.include_router(r)
-    # Outermost last. From the outside in: metrics and the last-resort 500; the route match every inner layer goes
+    # Outermost last. From the outside in: the replica header; metrics and the last-resort 500; the route match every inner layer goes
     # by; stream socket limits; the body size limit (a body that can never fit is 413, whatever the load); load
     # shedding at the door (requests in flight, body bytes in flight); the body timeouts; the Host/Origin
     # allowlist (after the door's refusals, which depend on no name and show nothing); the routes.
@@ -135,4 +152,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(WebSocketLimitMiddleware, settings=settings, metrics=app_metrics)
     app.add_middleware(RouteMatchMiddleware, router=app.router)
     app.add_middleware(MetricsMiddleware, metrics=app_metrics)
+    app.add_middleware(ReplicaHeaderMiddleware, replica=app.state.replica)
     return app

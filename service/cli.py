@@ -1,4 +1,7 @@
-"""``tactile-serve [--host H] [--port P] [--store DIR]``: the service under uvicorn (one worker)."""
+"""``tactile-serve [--host H] [--port P] [--store DIR]``: the service under uvicorn (one worker).
+
+``tactile-serve --ray [--replicas N|auto] [--address RAY_ADDRESS]``: the same app as a Ray Serve application
+(service/ray_serve.py; needs the ``ray`` extra, imported only then)."""
 
 from __future__ import annotations
 
@@ -19,7 +22,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--port", type=int, help="port (TACTILE_PORT, default 8000)")
     parser.add_argument("--store", help="model store directory (TACTILE_STORE, default ~/.local/share/tactile/store)")
     parser.add_argument("--log-level", help="log level (TACTILE_LOG_LEVEL, default INFO)")
+    ray = parser.add_argument_group("Ray Serve (pip install -e '.[ray]'; see docs/scale-out.md)")
+    ray.add_argument("--ray", action="store_true", help="deploy the app on Ray Serve instead of one uvicorn")
+    ray.add_argument(
+        "--replicas", default="1", help="replicas (a number, or 'auto' for the autoscaling defaults); default 1"
+    )
+    ray.add_argument("--address", help="Ray cluster to deploy on (e.g. ray://head:10001 or auto); default: a local Ray")
+    ray.add_argument("--replica-cpus", type=float, default=1.0, help="CPUs Ray reserves per replica (default 1)")
     args = parser.parse_args(argv)
+    if not args.ray and (args.address is not None or args.replicas != "1" or args.replica_cpus != 1.0):
+        parser.error("--replicas, --address and --replica-cpus need --ray")
+    replicas = args.replicas
+    if replicas != "auto":
+        if not replicas.isdigit() or int(replicas) < 1:
+            parser.error(f"--replicas must be a positive number or 'auto', not {replicas!r}")
+        replicas = int(replicas)
+    if args.replica_cpus <= 0:
+        parser.error("--replica-cpus must be positive")
 
     from service.settings import Settings
 
@@ -42,12 +61,22 @@ def main(argv: list[str] | None = None) -> None:
         print(f"tactile-serve: {e}", file=sys.stderr)
         raise SystemExit(2) from None
 
-    import uvicorn
-
-    from service.app import create_app
     from service.logs import configure_logging
 
     configure_logging(settings.log_level, settings.log_json)
+    if args.ray:
+        try:
+            from service import ray_serve
+        except ImportError as e:
+            print(f"tactile-serve: --ray needs Ray Serve: pip install -e '.[ray]' ({e})", file=sys.stderr)
+            raise SystemExit(2) from None
+        ray_serve.main(settings, replicas, args.address, args.replica_cpus)
+        return
+
+    import uvicorn
+
+    from service.app import create_app
+
     uvicorn.Server(uvicorn_config(create_app(settings), settings)).run()
 
 
@@ -95,9 +124,13 @@ def guarded_protocol(settings):
     """
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
+    from service.middleware import REPLICA_HEADER, process_replica_id
+
     header_timeout = settings.header_timeout_s
     limit = settings.connection_limit()
     retry = str(settings.retry_after_s).encode()
+    # These answers are written before the app sees the request; they name the replica as the app's answers do.
+    replica = [REPLICA_HEADER + b": " + process_replica_id().encode("latin-1", "replace") + b"\r\n"]
     timeout_response = _raw_json_response(
         408,
         b"Request Timeout",
@@ -106,6 +139,7 @@ def guarded_protocol(settings):
             "status": 408,
             "code": "header_timeout",
         },
+        replica,
     )
     full_response = _raw_json_response(
         503,
@@ -115,7 +149,7 @@ def guarded_protocol(settings):
             "status": 503,
             "code": "too_many_connections",
         },
-        [b"retry-after: " + retry + b"\r\n"],
+        [b"retry-after: " + retry + b"\r\n", *replica],
     )
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):

@@ -11,6 +11,8 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import json
+import os
+import socket
 import time
 import uuid
 from urllib.parse import urlsplit
@@ -459,6 +461,35 @@ class AdmissionMiddleware:
             else:
                 del self.per_client[client]
             budget.release(held)
+
+
+def process_replica_id() -> str:
+    """This process's replica id when it is not a Ray Serve replica: ``hostname:pid``, stable for its lifetime."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+REPLICA_HEADER = b"x-tactile-replica"
+
+
+class ReplicaHeaderMiddleware:
+    """Every HTTP response says which replica answered (``x-tactile-replica``), so operators and tests behind a load
+    balancer or Ray Serve's proxy can see how requests spread. Outermost, so the last-resort 500 carries it too."""
+
+    def __init__(self, app: ASGIApp, replica: str):
+        self.app = app
+        self.header = (REPLICA_HEADER, replica.encode("latin-1", "replace"))
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_replica(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", ()), self.header]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_replica)
 
 
 class MetricsMiddleware:

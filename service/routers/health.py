@@ -18,9 +18,9 @@ async def live() -> LiveResponse:
     return LiveResponse()
 
 
-@router.get("/v2/health/ready", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}})
-async def ready(table: TableDep):
-    """200 once every served model is loaded and warmed, 503 before."""
+def readiness(table) -> ReadyResponse:
+    """This process's readiness: what ``/v2/health/ready`` answers, and what a Ray Serve replica's health check
+    goes by (service/ray_serve.py)."""
     snap = table.snapshot
     users: dict = {}
     for s in snap.sensors.values():
@@ -30,7 +30,7 @@ async def ready(table: TableDep):
     for key in sorted(snap.models):
         refs = sorted(r for r, k in snap.refs.items() if k == key)
         served.append(ReadyVersion(model=key[0], version=key[1], refs=refs, sensors=users.get(key, 0)))
-    body = ReadyResponse(
+    return ReadyResponse(
         ready=table.ready,
         models=served,
         loading=sorted(label(k) for k in table.loading()),
@@ -41,6 +41,12 @@ async def ready(table: TableDep):
         seconds_to_ready=table.ready_after_s,
         error=table.initial_error,
     )
+
+
+@router.get("/v2/health/ready", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}})
+async def ready(table: TableDep):
+    """200 once every served model is loaded and warmed, 503 before."""
+    body = readiness(table)
     return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
 
 

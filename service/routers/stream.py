@@ -7,7 +7,9 @@ Protocol (also in docs/service.md):
 * Each frame gets a sequence number ``seq`` (per sensor, per socket, from 0) when it arrives, and one JSON answer
   ``{"seq", "sensor", "model", "version", <targets...>, "trust", "latency_ms", "dropped"}`` (``trust``: see
   tactile.trust) or, when that frame cannot be used,
-  ``{"seq", "sensor", "error", "code"}``. Answers of one sensor come in ``seq`` order.
+  ``{"seq", "sensor", "error", "code"}``. Answers of one sensor come in ``seq`` order. The socket's first message,
+  whatever it is, also carries ``"replica"``: the id of the replica serving the socket (the handshake's
+  ``x-tactile-replica`` header says the same).
 * Each sensor of a socket holds at most ``TACTILE_WS_PENDING_FRAMES`` unprocessed frames; when a new frame arrives and
   the buffer is full the *oldest* is dropped (a controller wants the newest contact state) and ``dropped`` counts the
   sensor's dropped frames so far. Answered + dropped = sent, always; memory stays bounded.
@@ -66,6 +68,9 @@ class StreamSocket:
         self.lanes: dict[str, Lane] = {}
         self.outbox: asyncio.Queue[str | None] = asyncio.Queue(maxsize=settings.ws_send_buffer)
         self.closed = False
+        # The first message of a socket (an answer or an error) names the replica serving it, as HTTP responses
+        # do in x-tactile-replica: behind Ray Serve's proxy a socket stays on one replica for its whole life.
+        self.replica = getattr(ws.app.state, "replica", None)
         # Pending frames hold their bytes against the process's in-flight budget (TACTILE_MAX_INFLIGHT_BODY_BYTES),
         # shared with HTTP bodies: many hand sockets with big frames cannot grow the process without bound.
         self.budget = getattr(ws.app.state, "body_budget", None)
@@ -87,6 +92,9 @@ class StreamSocket:
 
     async def emit(self, message: dict) -> None:
         if not self.closed:
+            if self.replica is not None:
+                message = {**message, "replica": self.replica}
+                self.replica = None
             # Valid JSON always: a non-finite value is null, as in the HTTP answers (json.dumps would write NaN).
             await self.outbox.put(json.dumps(json_safe(message), allow_nan=False))
 
@@ -308,7 +316,8 @@ async def stream(
     metrics: MetricsDep,
     sensor: str | None = None,
 ):
-    await websocket.accept()
+    replica = getattr(websocket.app.state, "replica", None)
+    await websocket.accept(headers=[(b"x-tactile-replica", replica.encode("latin-1", "replace"))] if replica else None)
     metrics.ws_connections.inc()
     try:
         await StreamSocket(websocket, table, settings, metrics, sensor).run()
