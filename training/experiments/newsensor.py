@@ -35,6 +35,12 @@ def main(argv=None) -> int:
     ap.add_argument("--test", type=int, default=None, help="score on this many test frames (default: all the rest)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="results/calibration")
+    ap.add_argument(
+        "--no-rotation",
+        dest="rotation",
+        action="store_false",
+        help="do not let the calibration estimate the skin's rotation (what it did before 2026-12-21)",
+    )
     args = ap.parse_args(argv)
 
     out = Path(args.out)
@@ -53,7 +59,7 @@ def main(argv=None) -> int:
 
     from tactile.calibration import RANGE_MARGIN, CalibrationOptions, CalibrationSet, calibrate, norm_score
     from tactile.checkpoint import load_model, read_manifest
-    from tactile.dataset import load_processed_frames, read_sensor_folder
+    from tactile.dataset import load_processed_frames, read_frame_file, read_sensor_folder
     from tactile.predictor import Predictor
 
     torch.set_num_threads(args.threads)
@@ -64,7 +70,8 @@ def main(argv=None) -> int:
         spec = meta.targets
         folder = read_sensor_folder(args.data, targets=spec.names, size=meta.preprocess.size)
         t0 = time.monotonic()
-        images = load_processed_frames(folder, folder.preprocess.with_overrides(size=meta.preprocess.size))
+        params = folder.preprocess.with_overrides(size=meta.preprocess.size)
+        images = load_processed_frames(folder, params)
         print(
             f"{parent}: {meta.arch}, {len(images)} frames of {folder.sensor_id} read in {time.monotonic() - t0:.0f} s",
             flush=True,
@@ -91,7 +98,9 @@ def main(argv=None) -> int:
                     pred, method = base_pred, "parent"
                 else:
                     idx = np.array(pool[:n])
-                    cal = CalibrationSet([str(i) for i in idx], values[idx], labelled, images[idx])
+                    # The decoded frames too, as an upload has them: the calibration may turn the skin.
+                    decoded = [read_frame_file(folder.frame_paths[i]) for i in idx] if args.rotation else None
+                    cal = CalibrationSet([str(i) for i in idx], values[idx], labelled, images[idx], decoded, params)
                     try:
                         res = calibrate(
                             lambda: load_model(weights, meta), meta, parent_model, cal, CalibrationOptions(seed=seed)
@@ -112,7 +121,14 @@ def main(argv=None) -> int:
                     from tactile.calibration import adapt_model, merge_adapter
 
                     adapted = merge_adapter(adapt_model(load_model(weights, meta), meta.arch, res.config, res.tensors))
-                    pred = Predictor(adapted, meta).predict_processed(images[test])
+                    test_images = images[test]
+                    if res.rotate_deg != params.rotate_deg:  # served at the angle it was fitted at
+                        test_images = load_processed_frames(
+                            folder, params.with_overrides(rotate_deg=res.rotate_deg), test
+                        )
+                    pred = Predictor(adapted, meta).predict_processed(test_images)
+                    if not res.improved:  # refused: the sensor keeps its parent, as the service does
+                        pred = base_pred
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
                 score, per = norm_score(pred, values[test], spec, labelled)
                 row = {
