@@ -5,7 +5,9 @@ Everything here talks to loopback only and every loop is bounded by a duration a
 
 from __future__ import annotations
 
+import asyncio
 import base64
+import contextlib
 import json
 import os
 import platform
@@ -177,48 +179,118 @@ def make_bench_checkpoint(out_dir: Path, arch: str, size: int, seed: int = 0) ->
 
 @dataclass
 class Server:
-    """A server subprocess on 127.0.0.1 with a psutil handle for CPU and RSS sampling."""
+    """A server subprocess on 127.0.0.1 (tactile-serve, or a comparison server with its own ready path), with a
+    psutil handle for CPU and RSS sampling when psutil is there. The one harness of the benchmarks and the
+    reliability checks: ``Server.tactile_serve(...)`` builds a tactile-serve; ``start()`` = ``launch()`` +
+    ``wait_ready()``."""
 
     name: str
     cmd: list[str]
     env: dict
     port: int
-    ready_path: str
+    ready_path: str = "/v2/health/ready"
     proc: subprocess.Popen | None = None
     ready_s: float | None = None
     log_path: Path | None = None
+    store: Path | None = None
     _ps: object = None
+
+    @classmethod
+    def tactile_serve(
+        cls,
+        store: Path,
+        default_dir: Path,
+        log: Path | None,
+        *,
+        api_key: str | None = None,
+        port: int | None = None,
+        **env,
+    ) -> Server:
+        """``tactile-serve --store STORE`` seeded from ``default_dir`` (no shipped models), the caller's TACTILE_*
+        variables removed, ``env`` added (names as given, e.g. ``TACTILE_WS_PENDING_FRAMES=8``)."""
+        port = port or free_port()
+        e = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
+        e.update(TACTILE_DEFAULT_MODEL_DIR=str(default_dir), TACTILE_SHIPPED_MODELS="{}", TACTILE_LOG_LEVEL="WARNING")
+        if api_key:
+            e["TACTILE_API_KEY"] = api_key
+        e.update({k: str(v) for k, v in env.items()})
+        exe = Path(sys.executable).with_name("tactile-serve")
+        cmd = [str(exe)] if exe.exists() else [sys.executable, "-c", "from service.cli import main; main()"]
+        cmd += ["--host", "127.0.0.1", "--port", str(port), "--store", str(store)]
+        return cls("tactile-serve", cmd, e, port, "/v2/health/ready", log_path=log, store=store)
 
     @property
     def base(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout_s: float = 300.0) -> None:
-        import httpx
-        import psutil
+    http = base
 
-        log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
+    @property
+    def ws(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    @property
+    def log(self) -> Path | None:
+        return self.log_path
+
+    def launch(self) -> None:
+        """Start the process (its output appended to ``log_path``); does not wait."""
+        log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
+        try:
+            self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+        finally:
+            if log is not subprocess.DEVNULL:
+                log.close()  # the child has its own copy
+        try:
+            import psutil
+
+            self._ps = psutil.Process(self.proc.pid)
+        except ImportError:  # CPU and RSS of children need psutil (the bench extra); rss_mib() reads /proc
+            self._ps = None
+
+    def _log_tail(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-2000:] if self.log_path else ""
+        except OSError:
+            return ""
+
+    def wait_ready(self, timeout: float = 120.0, interval_s: float = 0.1) -> float:
+        """Until ``ready_path`` answers 200; the seconds it took. RuntimeError (with the log's tail) when the
+        process exits first, TimeoutError after ``timeout``."""
+        import httpx
+
         t0 = time.perf_counter()
-        self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-        self._ps = psutil.Process(self.proc.pid)
         while True:
             try:
                 if httpx.get(self.base + self.ready_path, timeout=2).status_code == 200:
-                    break
+                    self.ready_s = round(time.perf_counter() - t0, 2)
+                    return time.perf_counter() - t0
             except httpx.HTTPError:
                 pass
             if self.proc.poll() is not None:
                 raise RuntimeError(
-                    f"{self.name} exited with {self.proc.returncode} before it was ready (log: {self.log_path})"
+                    f"{self.name} exited with {self.proc.returncode} before it was ready (log: {self.log_path})\n"
+                    + self._log_tail()
                 )
-            if time.perf_counter() - t0 > timeout_s:
-                self.stop()
-                raise RuntimeError(f"{self.name} not ready after {timeout_s:.0f} s (log: {self.log_path})")
-            time.sleep(0.1)
+            if time.perf_counter() - t0 > timeout:
+                raise TimeoutError(f"{self.name} not ready after {timeout:.0f} s (log: {self.log_path})")
+            time.sleep(interval_s)
+
+    def start(self, timeout_s: float = 300.0) -> None:
+        """Launch and wait until ready; RuntimeError (the process stopped) when it exits or is not ready in time."""
+        t0 = time.perf_counter()
+        self.launch()
+        try:
+            self.wait_ready(timeout_s)
+        except TimeoutError as e:
+            self.stop()
+            raise RuntimeError(str(e)) from None
         self.ready_s = round(time.perf_counter() - t0, 2)
 
     def processes(self):
         """The server and its children (LitServe runs its model in worker processes)."""
+        if self._ps is None:
+            return []
         import psutil
 
         try:
@@ -237,16 +309,33 @@ class Server:
                 pass
         return total
 
+    def rss_mib(self) -> float:
+        """The server process's resident memory (MiB), from /proc."""
+        try:
+            with open(f"/proc/{self.proc.pid}/status") as f:
+                for line in f:
+                    if line.startswith("VmRSS:"):
+                        return int(line.split()[1]) / 1024
+        except OSError:
+            pass
+        return float("nan")
+
+    def metrics(self) -> str:
+        import httpx
+
+        return httpx.get(self.base + "/metrics", timeout=10).text
+
     def stop(self) -> None:
         if self.proc is None or self.proc.poll() is not None:
             return
-        import psutil
-
         kids = []
-        try:
-            kids = self._ps.children(recursive=True)
-        except psutil.NoSuchProcess:
-            pass
+        if self._ps is not None:
+            import psutil
+
+            try:
+                kids = self._ps.children(recursive=True)
+            except psutil.NoSuchProcess:
+                pass
         self.proc.terminate()
         try:
             self.proc.wait(20)
@@ -256,7 +345,7 @@ class Server:
         for k in kids:  # only the children of the server we started
             try:
                 k.kill()
-            except psutil.NoSuchProcess:
+            except Exception:
                 pass
 
 
@@ -303,11 +392,55 @@ class ResourceMeter:
 
 @dataclass
 class HttpClientSpec:
-    """How to post a batch of frames to one server: a URL and a function frames -> (json body)."""
+    """How to post a batch of frames to one server: a URL and a function frames -> (json body). For tactile-serve,
+    ``HttpClientSpec.tactile(base_url, sensor)``: requests go through ``tactile_client`` (the same JSON body)."""
 
     url: str
-    body: object  # callable(list[str] b64 frames) -> dict
-    count: object  # callable(response json) -> number of predictions answered
+    body: object = None  # callable(list[str] b64 frames) -> dict
+    count: object = None  # callable(response json) -> number of predictions answered
+    sensor: str | None = None  # set: tactile-serve at base URL ``url``, through TactileClient.predict
+
+    @classmethod
+    def tactile(cls, base_url: str, sensor: str) -> HttpClientSpec:
+        return cls(base_url, sensor=sensor)
+
+
+class _Refused(Exception):
+    """A non-200 answer: ``kind`` is what the load drivers count ("HTTP 503")."""
+
+    def __init__(self, kind: str):
+        self.kind = kind
+
+
+@contextlib.contextmanager
+def _poster(spec: HttpClientSpec, payloads: list[str], timeout_s: float):
+    """A function posting a list of base64 frames and returning how many predictions came back; raises _Refused
+    or the transport's error. tactile-serve through ``tactile_client`` (base64 JSON, as the other servers get)."""
+    import httpx
+
+    if spec.sensor is not None:
+        from tactile_client import TactileClient, TactileError
+
+        raw = {p: base64.b64decode(p) for p in payloads}  # the client encodes frames itself
+        with TactileClient(spec.url, timeout=timeout_s) as tc:
+
+            def post(frames: list[str]) -> int:
+                try:
+                    return len(tc.predict([raw[f] for f in frames], sensor=spec.sensor, encoding="json"))
+                except TactileError as e:
+                    raise _Refused(f"HTTP {e.status}") from None
+
+            yield post
+        return
+    with httpx.Client(timeout=timeout_s) as c:
+
+        def post(frames: list[str]) -> int:
+            r = c.post(spec.url, json=spec.body(frames))
+            if r.status_code != 200:
+                raise _Refused(f"HTTP {r.status_code}")
+            return spec.count(r.json())
+
+        yield post
 
 
 def http_load(
@@ -334,7 +467,7 @@ def http_load(
 
     def client(i: int):
         rng = np.random.default_rng(seed + i)
-        with httpx.Client(timeout=timeout_s) as c:
+        with _poster(spec, payloads, timeout_s) as post:
             while time.perf_counter() < deadline:
                 with lock:
                     if issued[0] >= max_requests:
@@ -343,21 +476,21 @@ def http_load(
                 idx = rng.integers(0, len(payloads), batch)
                 t = time.perf_counter()
                 try:
-                    r = c.post(spec.url, json=spec.body([payloads[j] for j in idx]))
+                    n = post([payloads[j] for j in idx])
+                except _Refused as e:
+                    with lock:
+                        errors.append(e.kind)
+                    continue
                 except httpx.HTTPError as e:
                     with lock:
                         errors.append(type(e).__name__)
                     continue
                 dt = time.perf_counter() - t
                 with lock:
-                    if r.status_code == 200:
-                        n = spec.count(r.json())
-                        if n != batch:
-                            errors.append(f"answered {n} of {batch}")
-                        lat.append(dt)
-                        frames_done[0] += n
-                    else:
-                        errors.append(f"HTTP {r.status_code}")
+                    if n != batch:
+                        errors.append(f"answered {n} of {batch}")
+                    lat.append(dt)
+                    frames_done[0] += n
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
@@ -403,7 +536,7 @@ def http_streams(
     start = time.perf_counter() + 0.2
 
     def stream(k: int):
-        with httpx.Client(timeout=timeout_s) as c:
+        with _poster(spec, payloads, timeout_s) as post:
             i = 0
             while i < ticks:
                 t_tick = start + i * period + k * period / streams  # stagger the fingertips within a tick
@@ -412,9 +545,8 @@ def http_streams(
                     time.sleep(t_tick - now)
                 t = time.perf_counter()
                 try:
-                    r = c.post(spec.url, json=spec.body([payloads[(k * 7 + i) % len(payloads)]]))
-                    ok = r.status_code == 200
-                except httpx.HTTPError:
+                    ok = post([payloads[(k * 7 + i) % len(payloads)]]) == 1
+                except (_Refused, httpx.HTTPError):
                     ok = False
                 done = time.perf_counter()
                 with lock:
@@ -463,95 +595,81 @@ def ws_streams(
     duration_s: float,
     hand_socket: bool = False,
 ) -> dict:
-    """``streams`` fingertips at ``rate_hz`` on ``WS /v1/stream``: one socket per fingertip (or one hand socket),
-    a sender paced by the clock and a reader per socket; end-to-end latency from client-side timestamps.
-    Every frame sent is answered or counted in the server's ``dropped``."""
-    from websockets.sync.client import connect
+    """``streams`` fingertips at ``rate_hz`` on ``WS /v1/stream`` through ``tactile_client``'s async streams: one
+    socket per fingertip (or one hand socket), senders paced by the clock and a reader per socket in one event
+    loop; end-to-end latency from the client's timestamps (``StreamAnswer.rtt_ms``). Every frame sent is answered
+    or counted in the server's ``dropped``; ``lost`` is what is neither (error answers included)."""
+    if hand_socket and streams > len(sensors):
+        raise ValueError("a hand socket carries each sensor once")
+    return asyncio.run(_ws_streams(port, sensors, payloads, streams, rate_hz, duration_s, hand_socket))
+
+
+async def _ws_streams(port, sensors, payloads, streams, rate_hz, duration_s, hand_socket) -> dict:
+    from tactile_client import AsyncTactileClient
 
     period = 1.0 / rate_hz
     ticks = int(round(duration_s * rate_hz))
     lat: list[float] = []
     server_lat: list[float] = []
-    lock = threading.Lock()
-    answered = [0]
-    dropped: dict[str, int] = {}
     late_sends = [0]
     errors: list[str] = []
-    start = time.perf_counter() + 0.3
 
     def tip_id(k: int) -> str:
         return sensors[k % len(sensors)]
 
-    def run_socket(tips: list[int]):
-        url = f"ws://127.0.0.1:{port}/v1/stream" + ("" if hand_socket else f"?sensor={tip_id(tips[0])}")
-        sent_at: dict[tuple[str, int], float] = {}
-        expected = len(tips) * ticks
-        # Socket-local seq per fingertip: with several streams on one sensor id over a hand socket the server
-        # keys its seq by sensor, so stream k uses its own sensor id (sensors are reused only across sockets).
-        with connect(url, max_size=None, open_timeout=30) as ws:
+    groups = [list(range(streams))] if hand_socket else [[k] for k in range(streams)]
+    async with AsyncTactileClient(f"http://127.0.0.1:{port}") as tc, contextlib.AsyncExitStack() as stack:
+        socks = []
+        for g in groups:
+            s = (
+                tc.hand([tip_id(k) for k in g], open_timeout=30)
+                if hand_socket
+                else tc.stream(tip_id(g[0]), open_timeout=30)
+            )
+            socks.append(await stack.enter_async_context(s))
+        start = time.perf_counter() + 0.3
+        sending = [True]
 
-            def reader():
-                seen = 0
-                while True:
-                    total_dropped = sum(dropped.get(f"{id(ws)}:{s}", 0) for s in {tip_id(k) for k in tips})
-                    if seen + total_dropped >= expected:
-                        return
-                    try:
-                        a = json.loads(ws.recv(timeout=15))
-                    except TimeoutError:
-                        with lock:
-                            errors.append("answer timeout")
-                        return
-                    now = time.perf_counter()
-                    if "error" in a:
-                        with lock:
-                            errors.append(a.get("code", "error"))
-                        if "seq" not in a:
-                            continue
-                        seen += 1
-                        continue
-                    s = a["sensor"]
-                    t = sent_at.pop((s, a["seq"]), None)
-                    seen += 1
-                    with lock:
-                        dropped[f"{id(ws)}:{s}"] = a.get("dropped", 0)
-                        answered[0] += 1
-                        if t is not None:
-                            lat.append(now - t)
-                        server_lat.append(a.get("latency_ms", float("nan")) / 1000.0)
-
-            rd = threading.Thread(target=reader, daemon=True)
-            rd.start()
-            seq = {tip_id(k): 0 for k in tips}
+        async def sender(s, tips: list[int]):
             for i in range(ticks):
                 for k in tips:
                     t_tick = start + i * period + k * period / max(streams, 1)
                     now = time.perf_counter()
                     if now < t_tick:
-                        time.sleep(t_tick - now)
+                        await asyncio.sleep(t_tick - now)
                     elif now - t_tick > period:
                         late_sends[0] += 1
-                    s = tip_id(k)
                     frame = payloads[(k * 7 + i) % len(payloads)]
-                    msg = bytes([len(s)]) + s.encode() + frame if hand_socket else frame
-                    sent_at[(s, seq[s])] = time.perf_counter()
-                    seq[s] += 1
-                    ws.send(msg)
-            rd.join(30)
+                    await (s.send(tip_id(k), frame) if hand_socket else s.send(frame))
 
-    if hand_socket:
-        if streams > len(sensors):
-            raise ValueError("a hand socket carries each sensor once")
-        groups = [list(range(streams))]
-    else:
-        groups = [[k] for k in range(streams)]
-    threads = [threading.Thread(target=run_socket, args=(g,)) for g in groups]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join(duration_s + 60)
+        async def reader(s):
+            last = time.perf_counter()
+            while sending[0] or s.pending() > 0:
+                a = await s.recv(timeout=0.25)  # short: notice soon that the senders are done
+                if a is None:
+                    if s.pending() > 0 and time.perf_counter() - last > 15:
+                        errors.append("answer timeout")
+                        return
+                    continue
+                last = time.perf_counter()
+                if not a.ok:
+                    errors.append(a.code or "error")
+                    continue
+                if a.rtt_ms is not None:
+                    lat.append(a.rtt_ms / 1000.0)
+                server_lat.append((a.latency_ms if a.latency_ms is not None else float("nan")) / 1000.0)
+
+        readers = [asyncio.create_task(reader(s)) for s in socks]
+        await asyncio.gather(*(sender(s, g) for s, g in zip(socks, groups)))
+        sending[0] = False
+        try:
+            await asyncio.wait_for(asyncio.gather(*readers), timeout=30)
+        except asyncio.TimeoutError:
+            errors.append("drain timeout")
+        counts = [c for s in socks for c in s.counts.values()]
     total = streams * ticks
-    n_dropped = sum(dropped.values())
+    answered = len(server_lat)
+    n_dropped = sum(c.dropped for c in counts)
     return {
         "shape": "streams",
         "transport": "ws-hand" if hand_socket else "ws",
@@ -559,12 +677,12 @@ def ws_streams(
         "rate_hz": rate_hz,
         "duration_s": duration_s,
         "offered": total,
-        "sent": total,
-        "answered": answered[0],
+        "sent": sum(c.sent for c in counts),
+        "answered": answered,
         "dropped": n_dropped,
-        "lost": total - answered[0] - n_dropped,
+        "lost": total - answered - n_dropped,
         "late_sends": late_sends[0],
-        "answered_per_s": round(answered[0] / duration_s, 2),
+        "answered_per_s": round(answered / duration_s, 2),
         "p50_ms": pct_ms(lat, 50),
         "p99_ms": pct_ms(lat, 99),
         "max_ms": pct_ms(lat, 100),

@@ -114,11 +114,7 @@ def make_server(kind: str, ckpt: Path, work: Path, log_dir: Path) -> Server:
 
 def client_spec(kind: str, server: Server) -> HttpClientSpec:
     if kind.startswith("tactile"):
-        return HttpClientSpec(
-            server.base + "/v1/predict",
-            lambda fr: {"sensor": SENSORS[0], "frames": fr},
-            lambda js: len(js["predictions"]),
-        )
+        return HttpClientSpec.tactile(server.base, SENSORS[0])  # through tactile_client, the same JSON body
     return HttpClientSpec(server.base + "/predict", lambda fr: {"frames": fr}, lambda js: len(js["predictions"]))
 
 

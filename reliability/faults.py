@@ -103,29 +103,34 @@ async def engineer(server: rig.Server, ckpts: list[Path], every_s: float, stop: 
             await asyncio.sleep(every_s)
 
 
-async def flooder(url: str, frames: list[bytes], stop: asyncio.Event, stats: dict) -> None:
-    import websockets
+async def flooder(base_url: str, sensor: str, frames: list[bytes], stop: asyncio.Event, stats: dict) -> None:
+    """Send frames on ``sensor``'s stream as fast as the socket takes them (no pacing), reading every answer."""
+    from tactile_client import AsyncTactileClient
 
-    async with websockets.connect(url, max_size=None) as ws:
+    async with AsyncTactileClient(base_url) as tc, tc.stream(sensor, retries=0) as s:
 
         async def reader():
-            async for text in ws:
-                a = json.loads(text)
-                stats["answered" if "Fz" in a else "errors"] += 1
-                stats["dropped"] = max(stats["dropped"], a.get("dropped", 0))
+            while True:
+                a = await s.recv(timeout=1.0)
+                if a is not None:
+                    stats["answered" if a.ok else "errors"] += 1
+                    stats["dropped"] = max(stats["dropped"], a.dropped or 0)
 
         rx = asyncio.create_task(reader())
         i = 0
-        while not stop.is_set():
-            await ws.send(frames[i % len(frames)])
-            stats["sent"] += 1
-            i += 1
-            if i % 50 == 0:
-                await asyncio.sleep(0)  # let the other tasks of this client run
-        rx.cancel()
+        try:
+            while not stop.is_set():
+                await s.send(frames[i % len(frames)])
+                stats["sent"] += 1
+                i += 1
+                if i % 50 == 0:
+                    await asyncio.sleep(0)  # let the other tasks of this client run
+        finally:
+            rx.cancel()
+            await asyncio.gather(rx, return_exceptions=True)
 
 
-def _bad_client(kind: str, url: str, frames: list[bytes], seconds: float, out, go) -> None:
+def _bad_client(kind: str, base_url: str, sensor: str, frames: list[bytes], seconds: float, out, go) -> None:
     """A misbehaving client in its own process (so it cannot starve the rig's event loop): "flood" or "slow".
 
     It is started before the baseline and waits for ``go``: a spawned interpreter's start-up (imports on the
@@ -138,12 +143,12 @@ def _bad_client(kind: str, url: str, frames: list[bytes], seconds: float, out, g
         if kind == "flood":
             stats = {"sent": 0, "answered": 0, "errors": 0, "dropped": 0}
             try:
-                await flooder(url, frames, stop, stats)
+                await flooder(base_url, sensor, frames, stop, stats)
             except Exception as e:  # noqa: BLE001 - report how the flooder's socket ended
                 stats["ended"] = type(e).__name__
             return stats
-        slow = rig.Stream("slow_tip")
-        await rig.run_stream(url, slow, frames, 30, stop, read=False, drain_s=0)
+        slow = rig.Stream(sensor)
+        await rig.run_stream(base_url, slow, frames, 30, stop, read=False, drain_s=0)
         return {"sent": slow.sent, "disconnects": [r for _, r in slow.disconnects]}
 
     out.put(asyncio.run(main()))
@@ -166,10 +171,7 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
     stop_all, stop_faults = asyncio.Event(), asyncio.Event()
     streams = [rig.Stream(t) for t in rig.TIPS]
     tips = [
-        asyncio.create_task(
-            rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], args.rate / 5, stop_all)
-        )
-        for s in streams
+        asyncio.create_task(rig.run_stream(server.http, s, frames[s.sensor], args.rate / 5, stop_all)) for s in streams
     ]
     rss = []
     events: list = []
@@ -191,7 +193,8 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
             target=_bad_client,
             args=(
                 "slow",
-                f"{server.ws}/v1/stream?sensor=slow_tip",
+                server.http,
+                "slow_tip",
                 frames["sim_tip_0"],
                 args.fault_s,
                 results["slow"],
@@ -202,7 +205,8 @@ async def run(server: rig.Server, ckpts: list[Path], args, frames: dict[str, lis
             target=_bad_client,
             args=(
                 "flood",
-                f"{server.ws}/v1/stream?sensor=flood_tip",
+                server.http,
+                "flood_tip",
                 frames["sim_tip_0"],
                 args.fault_s,
                 results["flood"],

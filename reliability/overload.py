@@ -115,9 +115,7 @@ async def run(server: rig.Server, args, frames):
         bodies = multipart_bodies(frames, rig.TIPS, args.load_frames, 64)
         t_load = time.monotonic()
         ws_tasks = [
-            asyncio.create_task(
-                rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames, target / 2 / len(streams), stop)
-            )
+            asyncio.create_task(rig.run_stream(server.http, s, frames, target / 2 / len(streams), stop))
             for s in streams
         ]
         inflight: set = set()

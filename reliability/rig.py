@@ -1,5 +1,6 @@
-"""Shared pieces of the long reliability checks: a real ``tactile-serve`` on loopback, the five-fingertip rig that
-streams to it over WebSocket on a fixed schedule, and samplers for server memory and latency.
+"""Shared pieces of the long reliability checks: a real ``tactile-serve`` on loopback (``bench.common.Server``, the
+one server harness of the benchmarks and these checks), the five-fingertip rig that streams to it over WebSocket on
+a fixed schedule through ``tactile_client``'s async streams, and samplers for server memory and latency.
 
 Everything runs on 127.0.0.1 and is bounded in time. The model is ``service/default_model/`` when it exists (what
 the service seeds an empty store with), else a fresh simple_cnn checkpoint at 128 px (the Bristol CNN size), built
@@ -13,9 +14,6 @@ import json
 import os
 import re
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -25,6 +23,12 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from bench import common  # noqa: E402
+from bench.common import free_port  # noqa: E402, F401 - the scripts' rig.free_port
+
 KEY = "reliability-key-" + os.urandom(6).hex()
 TIPS = [f"sim_tip_{i}" for i in range(5)]
 RESULTS = REPO / "reliability" / "results"
@@ -61,74 +65,14 @@ def _write_sensors(folder: Path) -> None:
     path.write_text(json.dumps(existing + extra))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``tactile-serve`` in a subprocess on 127.0.0.1, its JSON log in ``log``."""
+class Server(common.Server):
+    """``tactile-serve`` in a subprocess on 127.0.0.1 with the rig's API key, launched at once (``wait_ready()``
+    next); its JSON log in ``log``. ``env``: TACTILE_* variables, e.g. ``TACTILE_WS_PENDING_FRAMES=8``."""
 
     def __init__(self, store: Path, default_dir: Path, log: Path, **env: str):
-        self.port = free_port()
-        self.store = store
-        self.log = log
-        e = {k: v for k, v in os.environ.items() if not k.startswith("TACTILE_")}
-        e.update(
-            TACTILE_DEFAULT_MODEL_DIR=str(default_dir),
-            TACTILE_SHIPPED_MODELS="{}",
-            TACTILE_API_KEY=KEY,
-            TACTILE_LOG_LEVEL="WARNING",
-        )
-        e.update({k: str(v) for k, v in env.items()})
-        exe = Path(sys.executable).with_name("tactile-serve")
-        cmd = [str(exe), "--host", "127.0.0.1", "--port", str(self.port), "--store", str(store)]
-        self.proc = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=log.open("ab"))
-
-    @property
-    def http(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    @property
-    def ws(self) -> str:
-        return f"ws://127.0.0.1:{self.port}"
-
-    def wait_ready(self, timeout: float = 120) -> float:
-        import httpx
-
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"tactile-serve exited: {self.log.read_text()[-2000:]}")
-            try:
-                if httpx.get(self.http + "/v2/health/ready", timeout=2).status_code == 200:
-                    return time.monotonic() - t0
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise TimeoutError("tactile-serve not ready")
-
-    def rss_mib(self) -> float:
-        with open(f"/proc/{self.proc.pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-        return float("nan")
-
-    def metrics(self) -> str:
-        import httpx
-
-        return httpx.get(self.http + "/metrics", timeout=10).text
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        spec = common.Server.tactile_serve(store, default_dir, log, api_key=KEY, **env)
+        super().__init__(spec.name, spec.cmd, spec.env, spec.port, spec.ready_path, log_path=log, store=store)
+        self.launch()
 
 
 def server_5xx(metrics_text: str) -> dict[str, float]:
@@ -165,8 +109,9 @@ def tip_frames(sensor: str, shipped_model: bool, n: int = 64) -> list[bytes]:
 
 @dataclass
 class Stream:
-    """One fingertip's socket(s): what was sent when, what came back. Counts are summed over connections (the
-    server numbers frames per socket), so a reconnect after a dropped connection is accounted for, not hidden."""
+    """One fingertip's record over its socket(s): what was sent, what came back. The counts are
+    ``tactile_client``'s, over every connection, so a reconnect after a dropped connection is accounted for, not
+    hidden: ``unanswered_at_disconnect`` is the client's ``lost`` (frames in flight when a socket went away)."""
 
     sensor: str
     sent: int = 0
@@ -182,6 +127,18 @@ class Stream:
     @property
     def lost(self) -> int:
         return self.sent - self.answered - sum(self.errors.values()) - self.dropped
+
+    def record(self, answer) -> None:
+        """One ``tactile_client.StreamAnswer``."""
+        if not answer.ok:
+            code = answer.code or "?"
+            self.errors[code] = self.errors.get(code, 0) + 1
+            self.error_examples.setdefault(code, str(answer.error)[:300])
+            return
+        self.answered += 1
+        self.versions[answer.version] = self.versions.get(answer.version, 0) + 1
+        if answer.rtt_ms is not None:
+            self.latencies.append((time.monotonic(), answer.rtt_ms / 1000.0, answer.latency_ms))
 
     def summary(self) -> dict:
         lat = np.array([x[1] for x in self.latencies]) * 1000 if self.latencies else np.array([np.nan])
@@ -202,7 +159,7 @@ class Stream:
 
 
 async def run_stream(
-    url: str,
+    base_url: str,
     stream: Stream,
     frames: list[bytes],
     rate_hz: float,
@@ -211,83 +168,66 @@ async def run_stream(
     read: bool = True,
     drain_s: float = 15.0,
 ) -> None:
-    """Send frames at ``rate_hz`` on a fixed schedule (open loop: never waits for answers) until ``stop``; read the
-    answers concurrently (unless ``read`` is False: a slow consumer); then wait up to ``drain_s`` for the tail.
-    A connection that dies is recorded (with the frames it left unanswered, which then count as lost) and reopened."""
-    import websockets
+    """Send frames on ``WS /v1/stream?sensor=<stream.sensor>`` of the service at ``base_url`` at ``rate_hz`` on a
+    fixed schedule (open loop: never waits for answers) until ``stop``; read the answers concurrently (unless
+    ``read`` is False: a slow consumer, whose socket is expected to be cut and is not reopened); then wait up to
+    ``drain_s`` for the tail. A connection that dies is recorded and reopened by the client (every 0.5 s until it
+    opens again); the frames it left unanswered count as lost."""
+    from tactile_client import AsyncTactileClient, TactileError
 
     period = 1.0 / rate_hz
-    t_next = time.monotonic()
-    i = 0
-    while not stop.is_set():
-        conn = {"sent": 0, "answered": 0, "errors": 0, "dropped": 0}
-        send_times: dict[int, float] = {}
+    # No client keepalive pings: a starved client must not close a healthy socket (the server pings).
+    options = dict(open_timeout=30, close_timeout=2, ping_interval=None, backoff_s=0.5, max_backoff_s=0.5)
+    options["retries"] = 0 if not read else 10**6
+    async with AsyncTactileClient(base_url) as tc:
+        s = tc.stream(stream.sensor, **options)
+        done_sending = asyncio.Event()
+
+        async def receiver():
+            while not (done_sending.is_set() and s.pending() == 0):
+                answer = await s.recv(timeout=1.0)
+                if answer is not None:
+                    stream.record(answer)
+
+        rx = None
         try:
-            # No client keepalive pings: a starved client must not close a healthy socket (the server pings).
-            async with websockets.connect(
-                url, max_size=None, open_timeout=30, close_timeout=2, ping_interval=None
-            ) as ws:
-                done_sending = asyncio.Event()
-
-                async def receiver():
-                    while True:
-                        if (
-                            done_sending.is_set()
-                            and conn["answered"] + conn["errors"] + conn["dropped"] >= conn["sent"]
-                        ):
-                            return
-                        try:
-                            text = await asyncio.wait_for(ws.recv(), timeout=1.0)
-                        except asyncio.TimeoutError:
-                            continue
-                        now = time.monotonic()
-                        a = json.loads(text)
-                        if "error" in a:
-                            conn["errors"] += 1
-                            stream.errors[a.get("code", "?")] = stream.errors.get(a.get("code", "?"), 0) + 1
-                            stream.error_examples.setdefault(a.get("code", "?"), str(a.get("error"))[:300])
-                            send_times.pop(a.get("seq"), None)
-                            continue
-                        conn["answered"] += 1
-                        stream.answered += 1
-                        if a.get("dropped", 0) > conn["dropped"]:
-                            stream.dropped += a["dropped"] - conn["dropped"]
-                            conn["dropped"] = a["dropped"]
-                        stream.versions[a["version"]] = stream.versions.get(a["version"], 0) + 1
-                        t_sent = send_times.pop(a.get("seq"), None)
-                        if t_sent is not None:
-                            stream.latencies.append((now, now - t_sent, a.get("latency_ms")))
-
-                rx = asyncio.create_task(receiver()) if read else None
-                while not stop.is_set():
-                    now = time.monotonic()
-                    if now < t_next:
-                        await asyncio.sleep(t_next - now)
-                    send_times[conn["sent"]] = time.monotonic()
-                    await ws.send(frames[i % len(frames)])
-                    conn["sent"] += 1
-                    stream.sent += 1
-                    i += 1
-                    t_next += period
-                    if time.monotonic() - t_next > 1.0:  # fell more than a second behind (CPU starved): do not burst
-                        t_next = time.monotonic()
-                    if rx is not None and rx.done():
-                        rx.result()  # re-raise the receiver's failure (connection closed)
-                done_sending.set()
-                if rx is not None:
-                    try:
-                        await asyncio.wait_for(rx, timeout=drain_s)
-                    except asyncio.TimeoutError:
-                        pass
-                return
-        except (websockets.ConnectionClosed, OSError, asyncio.TimeoutError) as e:
-            code = getattr(getattr(e, "rcvd", None), "code", None)
-            stream.disconnects.append((time.monotonic(), f"{type(e).__name__} (close code {code}): {e}"[:200]))
-            if read:
-                stream.unanswered_at_disconnect += conn["sent"] - conn["answered"] - conn["errors"] - conn["dropped"]
-            else:
-                return  # a slow consumer's socket is expected to be cut
-            await asyncio.sleep(0.5)
+            while not stop.is_set():
+                try:
+                    await s.__aenter__()
+                    break
+                except TactileError as e:  # not up (yet): keep trying, as a rig on a robot would
+                    stream.disconnects.append((time.monotonic(), f"open: {e}"[:200]))
+                    await asyncio.sleep(0.5)
+            rx = asyncio.create_task(receiver()) if read else None
+            t_next = time.monotonic()
+            i = 0
+            while not stop.is_set():
+                now = time.monotonic()
+                if now < t_next:
+                    await asyncio.sleep(t_next - now)
+                await s.send(frames[i % len(frames)])
+                i += 1
+                t_next += period
+                if time.monotonic() - t_next > 1.0:  # fell more than a second behind (CPU starved): do not burst
+                    t_next = time.monotonic()
+                if rx is not None and rx.done():
+                    rx.result()  # re-raise the receiver's failure
+            done_sending.set()
+            if rx is not None:
+                try:
+                    await asyncio.wait_for(rx, timeout=drain_s)
+                except asyncio.TimeoutError:
+                    pass
+        except TactileError:
+            pass  # the socket was cut for good (a slow consumer), or a reconnect gave up: recorded below
+        finally:
+            if rx is not None and not rx.done():
+                rx.cancel()
+                await asyncio.gather(rx, return_exceptions=True)
+            await s.close()
+            c = s.counts[stream.sensor]
+            stream.sent, stream.dropped, stream.unanswered_at_disconnect = c.sent, c.dropped, c.lost
+            stream.disconnects += [(d.at, d.reason) for d in s.disconnects]
 
 
 def windows(latencies: list, t0: float, width_s: float) -> list[tuple[float, float, float, int]]:

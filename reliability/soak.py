@@ -34,12 +34,7 @@ async def soak(server: rig.Server, minutes: float, rate: float, sample_s: float,
     rss: list[tuple[float, float]] = []
     http_status: dict[int, int] = {}
     t0 = time.monotonic()
-    tasks = [
-        asyncio.create_task(
-            rig.run_stream(f"{server.ws}/v1/stream?sensor={s.sensor}", s, frames[s.sensor], per_tip, stop)
-        )
-        for s in streams
-    ]
+    tasks = [asyncio.create_task(rig.run_stream(server.http, s, frames[s.sensor], per_tip, stop)) for s in streams]
 
     async def http_probe():
         async with httpx.AsyncClient(base_url=server.http, timeout=30) as http:

@@ -304,11 +304,11 @@ def _record_answer(tip: Fingertip, answer: StreamAnswer) -> None:
 
 async def _sender(stream, tip: Fingertip, rate: float, t0: float, seconds: float, hand: bool) -> None:
     period = 1.0 / rate
+    # Frames k with k / rate < seconds, counted, not timed: (t0 + k / rate) - t0 rounds, and sent one extra now and then.
+    n = math.ceil(seconds * rate - 1e-9)
     k = 0
-    while True:
+    while k < n:
         due = t0 + k * period
-        if due - t0 >= seconds:
-            return
         delay = due - time.perf_counter()
         if delay > 0:
             await asyncio.sleep(delay)

@@ -44,9 +44,14 @@ def _check(response: httpx.Response) -> httpx.Response:
     return response
 
 
-def _predict_parts(frames, sensor: str) -> tuple[dict, list]:
-    files = [("frames", (f"frame{i}.png", data, "application/octet-stream")) for i, data in enumerate(many(frames))]
-    return {"sensor": sensor}, files
+def _predict_request(frames, sensor: str, encoding: str) -> dict:
+    """httpx keyword arguments of ``POST /v1/predict``: multipart (raw frame bytes, any size) or JSON (base64)."""
+    if encoding == "multipart":
+        files = [("frames", (f"frame{i}.png", d, "application/octet-stream")) for i, d in enumerate(many(frames))]
+        return {"data": {"sensor": sensor}, "files": files}
+    if encoding == "json":
+        return {"json": {"sensor": sensor, "frames": [base64.b64encode(f).decode("ascii") for f in many(frames)]}}
+    raise ValueError(f"encoding is 'multipart' or 'json', not {encoding!r}")
 
 
 def _sensor_body(id, model, preprocess_overrides, notes, reference_frame, sample_frames, replace) -> dict:
@@ -122,9 +127,11 @@ class TactileClient:
     def sensor(self, sensor_id: str) -> dict:
         return _check(self._http.get(f"/v1/sensors/{sensor_id}")).json()
 
-    def predict(self, frames, sensor: str) -> PredictResult:
-        data, files = _predict_parts(frames, sensor)
-        return PredictResult.from_json(_check(self._http.post("/v1/predict", data=data, files=files)).json())
+    def predict(self, frames, sensor: str, encoding: str = "multipart") -> PredictResult:
+        """Predictions for ``frames`` (bytes, paths or uint8 arrays; one or many) in input order. ``encoding``
+        "multipart" sends the frames' bytes as they are; "json" sends them base64 in a JSON body."""
+        r = self._http.post("/v1/predict", **_predict_request(frames, sensor, encoding))
+        return PredictResult.from_json(_check(r).json())
 
     def register_sensor(
         self,
@@ -262,9 +269,9 @@ class AsyncTactileClient:
     async def sensor(self, sensor_id: str) -> dict:
         return _check(await self._http.get(f"/v1/sensors/{sensor_id}")).json()
 
-    async def predict(self, frames, sensor: str) -> PredictResult:
-        data, files = _predict_parts(frames, sensor)
-        return PredictResult.from_json(_check(await self._http.post("/v1/predict", data=data, files=files)).json())
+    async def predict(self, frames, sensor: str, encoding: str = "multipart") -> PredictResult:
+        r = await self._http.post("/v1/predict", **_predict_request(frames, sensor, encoding))
+        return PredictResult.from_json(_check(r).json())
 
     async def register_sensor(
         self,

@@ -119,6 +119,13 @@ class _Accounting:
             else:
                 self.last_error = d  # e.g. the single sensor is unknown: the service closes the socket next
                 return None
+            if seq is not None:
+                # A lane answers in seq order and drops its oldest frames: frames before this one that got no answer
+                # were dropped, even when this answer (an error answer) carries no "dropped" count.
+                gap = int(d["seq"]) - lane.sock_answered - lane.sock_dropped
+                if gap > 0:
+                    lane.counts.dropped += gap
+                    lane.sock_dropped += gap
             lane.counts.answered += 1
             lane.sock_answered += 1
             if d.get("dropped") is not None and int(d["dropped"]) > lane.sock_dropped:
@@ -183,6 +190,7 @@ class _Base:
         open_timeout: float = 10.0,
         answer_timeout: float = 30.0,
         ping_interval: float | None = 20.0,
+        close_timeout: float = 10.0,
     ):
         self.url = ws_base.rstrip("/") + "/v1/stream" + (f"?sensor={quote(sensors[0], safe='')}" if single else "")
         self.single = single
@@ -195,6 +203,7 @@ class _Base:
         self.answer_timeout = answer_timeout
         # None: no client keepalive pings, so a client starved of CPU never closes a healthy socket (the server pings).
         self.ping_interval = ping_interval
+        self.close_timeout = close_timeout
         self._conn: tuple = (None, 0)  # (socket, its generation), replaced as one value on every reconnect
         self._closed = False
 
@@ -260,6 +269,7 @@ class Stream(_Base):
             max_size=None,
             additional_headers=self.headers,
             ping_interval=self.ping_interval,
+            close_timeout=self.close_timeout,
         )
         return ws.__enter__()  # the connection is its own context manager (websockets >= 17.1 warns otherwise)
 
@@ -367,6 +377,7 @@ class AsyncStream(_Base):
             max_size=None,
             additional_headers=self.headers,
             ping_interval=self.ping_interval,
+            close_timeout=self.close_timeout,
         )
 
     async def __aenter__(self) -> AsyncStream:

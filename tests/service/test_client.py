@@ -115,6 +115,10 @@ def test_predict_bytes_path_and_array_equal_the_service_json(server, tmp_path):
             assert frame.trust.ood_score == pytest.approx(trust["ood_score"])
         one = tc.predict(str(path), sensor="sim_tip_0")  # one frame, as a str path
         assert len(one) == 1 and one[0].targets == pytest.approx(want["predictions"][1], rel=1e-6, abs=1e-6)
+        as_json = tc.predict([FR[0], path, img], sensor="sim_tip_0", encoding="json")  # base64 in a JSON body
+        assert [f.targets for f in as_json] == [f.targets for f in got]
+        with pytest.raises(ValueError, match="multipart"):
+            tc.predict(FR[0], sensor="sim_tip_0", encoding="xml")
 
 
 def test_predict_a_large_frame_multipart(server):
@@ -442,3 +446,22 @@ def test_messages_about_no_frame_are_not_counted_as_answers():
     assert acc.pending() == 1 and acc.counts()["tip"].answered == 0
     a = acc.answer('{"seq": 0, "sensor": "tip", "z": 1.5, "replica": "r-1", "dropped": 0}', 1.25)
     assert a.targets == {"z": 1.5} and a.rtt_ms == 250.0 and acc.pending() == 0
+
+
+def test_frames_skipped_before_an_error_answer_count_as_dropped():
+    """Error answers (e.g. "loading" while a restarted service warms up) carry no "dropped": the frames before
+    the answered seq that got no answer were dropped (a lane answers in order and drops its oldest)."""
+    from tactile_client.stream import _Accounting
+
+    acc = _Accounting(["tip"], single=True)
+    for _ in range(5):
+        acc.sent("tip", 0.0, acc.generation)
+    for seq in (1, 2, 3, 4):
+        a = acc.answer(f'{{"seq": {seq}, "sensor": "tip", "error": "loading", "code": "loading"}}', 0.1)
+        assert a.seq == seq and not a.ok
+    c = acc.counts()["tip"]
+    assert (c.sent, c.answered, c.dropped, c.lost, acc.pending()) == (5, 4, 1, 0, 0)
+    # A later "dropped" count that includes the inferred drop is not counted twice.
+    acc.sent("tip", 0.0, acc.generation)
+    acc.answer('{"seq": 5, "sensor": "tip", "z": 1.0, "dropped": 1}', 0.2)
+    assert acc.counts()["tip"].dropped == 1 and acc.pending() == 0
