@@ -42,11 +42,14 @@ from service.routers import (
     predict,
     sensors,
     stream,
+    ui,
+    watch,
 )
 from service.seed import seed_store_if_empty
 from service.served import FrameDecoder
 from service.serving_table import ServingTable
 from service.settings import Settings
+from service.watch import WatchHub
 
 log = get_logger("app")
 
@@ -81,7 +84,12 @@ def create_app(settings: Settings | None = None, replica: str | None = None) -> 
             max_bytes=settings.max_frame_bytes,
             max_pixels=settings.max_frame_pixels,
         )
-        table = ServingTable(store, settings, app_metrics, decoder)
+        # The live view's hub (GET /ui, WS /v1/watch): every served version mirrors its answers to it while anyone
+        # watches; it asks the table which answers are a sensor's canary runs, not its answers.
+        hub = WatchHub(settings, app_metrics)
+        table = ServingTable(store, settings, app_metrics, decoder, watch=hub)
+        hub.table = table
+        app.state.watch = hub
         app.state.store = store
         app.state.table = table
         app.state.decoder = decoder
@@ -138,6 +146,8 @@ def create_app(settings: Settings | None = None, replica: str | None = None) -> 
         canary.router,
         predict.router,
         stream.router,
+        watch.router,
+        ui.router,
         metrics.router,
     ):
         app.include_router(r)

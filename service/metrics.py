@@ -112,6 +112,15 @@ class Metrics:
             ["limit"],
             registry=r,
         )
+        # The live view (WS /v1/watch, service/watch.py).
+        self.watch_viewers = Gauge("tactile_watch_viewers", "Open /v1/watch viewer sockets", registry=r)
+        self.watch_messages = Counter("tactile_watch_messages", "Messages sent to /v1/watch viewers", registry=r)
+        self.watch_dropped = Counter(
+            "tactile_watch_dropped",
+            "Answers not sent to a viewer because a newer one of the same sensor replaced them first (the rate "
+            "bound, or a slow viewer)",
+            registry=r,
+        )
 
     def answered(self, endpoint: str, method: str, status: int, seconds: float | None = None) -> None:
         """One HTTP request or one stream frame answered: the request metrics, labelled by the matched route's

@@ -7,6 +7,7 @@
 2. decoding (header checks first) and preprocessing, with the sensor's overrides, in the shared priority pool;
 3. the dynamic batcher runs the model on the stack, stream frames ahead of HTTP frames;
 4. the outputs become contact targets in units, each with its trust fields (tactile.trust).
+5. while anyone watches the live view (service/watch.py), the answer is mirrored to it; never waited on.
 
 Only the priority differs between transports. Failures are the domain errors of :mod:`service.domain` (and the
 store's), mapped to HTTP and WebSocket answers in :mod:`service.errors` alone.
@@ -126,6 +127,7 @@ class ServedVersion:
     adapter_loader: Callable[[tuple[str, str]], tuple[dict, dict]] | None = None
     loader: Any = None  # the executor adapter reads run in (the serving table's low-priority loader)
     adapter_budget_bytes: int = 0  # 0: no limit
+    watch: Any = None  # service.watch.WatchHub: answers are mirrored to live viewers while there are any
     # Decoded sensor reference frames, by base64 text: a sensor's is decoded once per version.
     _references: dict[str, tuple[np.ndarray | None, str | None]] = field(default_factory=dict, repr=False)
     _adapters: OrderedDict = field(default_factory=OrderedDict, repr=False)  # label -> AdapterInfo, LRU first
@@ -175,7 +177,7 @@ class ServedVersion:
         values, distances = outputs[:, :t], outputs[:, t]  # Predictor.serve_processed: targets, then the distance
         reference, why = self._reference(sensor)
         trust = assess(predictor, processed, values, distances, reference, why)
-        return InferenceResult(
+        result = InferenceResult(
             model=name,
             version=version,
             sensor=sensor.id if sensor is not None else None,
@@ -186,6 +188,10 @@ class ServedVersion:
             latency_ms=(time.perf_counter() - t0) * 1000.0,
             trust=[x.to_dict() for x in trust],
         )
+        watch = self.watch
+        if watch is not None and watch.viewers:  # nobody watching: this test is all a frame costs
+            watch.publish(result, processed, priority)
+        return result
 
     def _reference(self, sensor: SensorBinding | None) -> tuple[np.ndarray | None, str | None]:
         text = sensor.reference_frame if sensor is not None else None

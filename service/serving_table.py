@@ -95,8 +95,9 @@ class Snapshot:
 
 
 class ServingTable:
-    def __init__(self, store, settings: Settings, metrics: Metrics, decoder: FrameDecoder | None = None):
+    def __init__(self, store, settings: Settings, metrics: Metrics, decoder: FrameDecoder | None = None, watch=None):
         self.store = store
+        self.watch = watch  # service.watch.WatchHub every loaded version mirrors its answers to (the live view)
         self.settings = settings
         self.metrics = metrics
         self._own_decoder = decoder is None
@@ -629,6 +630,7 @@ class ServingTable:
         version.adapter_loader = functools.partial(self._read_adapter, parent_sha256=sha)
         version.loader = self._loader
         version.adapter_budget_bytes = int(self.settings.adapter_memory_mib * 1024 * 1024)
+        version.watch = self.watch
         return version
 
     def _read_adapter(self, key: Key, parent_sha256: str):

@@ -160,6 +160,17 @@ class Settings(BaseSettings):
     # costs neither its own CPU nor the event loop's. 250 is 4x a 60 Hz rig; a burst of a quarter second is free.
     ws_max_fps_per_sensor: float = Field(250.0, ge=0)
 
+    # The live view (GET /ui, WS /v1/watch; service/watch.py). Viewers get each sensor's latest prediction at most
+    # watch_max_hz times a second (newer ones replace unsent older ones: a slow viewer drops, the serving path never
+    # waits) and its preprocessed frame, downsampled to watch_thumbnail_px, at most watch_thumbnail_hz (0: none).
+    # Off by default, ui_require_key makes /v1/watch and the page's own data need the API key; without it anyone who
+    # can reach the port sees sensor ids, predictions, trust, versions and frames.
+    ui_require_key: bool = False
+    watch_max_hz: float = Field(20.0, gt=0, le=100)
+    watch_thumbnail_hz: float = Field(5.0, ge=0, le=30)
+    watch_thumbnail_px: int = Field(64, ge=8, le=256)
+    watch_max_viewers: int = Field(16, ge=1)
+
     # Serving speed (docs/performance.md): fp32, bf16 (autocast) or bf16-weights (a bf16 copy of the model, the
     # fastest on AMX CPUs); channels_last for CNNs; torch.compile of the serving copy (slower start, see the doc).
     precision: Literal["fp32", "bf16", "bf16-weights"] = "fp32"

@@ -74,6 +74,7 @@ class StreamSocket:
         # Pending frames hold their bytes against the process's in-flight budget (TACTILE_MAX_INFLIGHT_BODY_BYTES),
         # shared with HTTP bodies: many hand sockets with big frames cannot grow the process without bound.
         self.budget = getattr(ws.app.state, "body_budget", None)
+        self.watch = getattr(ws.app.state, "watch", None)
 
     # ---- sending: one task, so answers are never interleaved and a slow reader only blocks its own socket ----
 
@@ -251,6 +252,8 @@ class StreamSocket:
             self._release(old)
             lane.dropped += 1
             self.metrics.dropped.labels(lane.sensor).inc()
+            if self.watch is not None:
+                self.watch.note_dropped(lane.sensor)  # the live view shows each sensor's dropped frames
         lane.pending.append((lane.seq, frame, time.perf_counter()))
         lane.seq += 1
         lane.wake.set()
