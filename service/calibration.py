@@ -8,6 +8,11 @@ threads for the GIL, and loses to them for the CPU. The job's state lives in the
 
 On start-up, a job found ``running`` was interrupted by a stop or a crash of the service: it is marked failed,
 saying so; ``queued`` jobs are queued again.
+
+Several processes may share one store (``tactile-serve --ray`` replicas): each runs a job only after claiming it
+(service/job_claims.py: an O_EXCL claim file in the job's folder), so a job runs once, not once per replica; an idle
+manager takes queued jobs that other processes uploaded; a ``running`` job is marked interrupted only when its
+claim's owner is gone; a sensor's "one job at a time" and the queue bound are checked against the store.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from collections import deque
 
 from model_store.calibrations import FINAL, CalibrationJobs
 from model_store.errors import NotFoundError
+from service import job_claims
 from service.logs import get_logger
 from service.settings import Settings
 from service.workers import cancel_and_wait
@@ -59,11 +65,19 @@ class CalibrationManager:
         self._task: asyncio.Task | None = None
         self._ctx = multiprocessing.get_context("spawn")
         self._lock = threading.RLock()  # the queue step runs in a thread; cancel comes from requests
+        self._final: set[str] = set()  # jobs seen in a final state (which they never leave): not read again
+        self._scanned = 0.0
+        self._beat = 0.0
 
     # ---- life cycle ---------------------------------------------------------------------------------------
 
     def recover(self) -> None:
         for rec in self.jobs.list():
+            if rec["status"] in ("running", "queued") and job_claims.claim_alive(self.jobs.path(rec["id"])):
+                continue  # another process on this store runs it (or is about to)
+            if rec["status"] == "queued" and job_claims.claim_alive(self.jobs.path(rec["id"])) is False:
+                # Claimed, and its claimer died before the worker started: interrupted like a running job.
+                rec = {**rec, "status": "running"}
             if rec["status"] == "running":
                 self.jobs.update(rec["id"], status="failed", error=INTERRUPTED, stage="failed")
                 self.jobs.drop_inputs(rec["id"])
@@ -85,14 +99,10 @@ class CalibrationManager:
     # ---- queue --------------------------------------------------------------------------------------------
 
     def active_for(self, sensor: str) -> str | None:
-        """The queued or running job of ``sensor``, if any."""
-        for job_id in ([self._current] if self._current else []) + list(self._queue):
-            try:
-                rec = self.jobs.get(job_id)
-            except NotFoundError:
-                continue
-            if rec["sensor"] == sensor and rec["status"] not in FINAL:
-                return job_id
+        """The queued or running job of ``sensor``, if any, whichever process on this store has it."""
+        for rec in self.jobs.list(sensor):
+            if rec["status"] not in FINAL:
+                return rec["id"]
         return None
 
     def queue_full(self) -> bool:
@@ -101,15 +111,30 @@ class CalibrationManager:
     def submit(self, sensor: str, create) -> dict:
         """Create (``create()`` writes the job to the store) and queue a job, unless the sensor already has one or
         the queue is full: the check and the queueing happen under one lock, so two uploads cannot both pass."""
-        with self._lock:
+        with self._lock, job_claims.submit_lock(self.jobs.root):
             active = self.active_for(sensor)
             if active:
                 raise JobConflict(active)
-            if self.queue_full():
+            if self.queue_full() or self._queued_in_store() >= self.settings.calibration_queue_size:
                 raise QueueFull()
             rec = create()
             self._queue.append(rec["id"])
             return rec
+
+    def _queued_in_store(self) -> int:
+        return sum(1 for rec in self._unfinished() if rec["status"] == "queued")
+
+    def _unfinished(self) -> list[dict]:
+        """The store's jobs not (yet) seen final, oldest first (job ids start with their UTC creation time)."""
+        out = []
+        for rec in self.jobs.list():
+            if rec["id"] in self._final:
+                continue
+            if rec["status"] in FINAL:
+                self._final.add(rec["id"])
+            else:
+                out.append(rec)
+        return out
 
     def cancel(self, job_id: str) -> dict:
         """Cancel a queued or running job: the worker is killed (a running job's partial work is discarded: it
@@ -180,7 +205,7 @@ class CalibrationManager:
             ),
         )
         self._current = job_id
-        self._started_at = time.monotonic()
+        self._started_at = self._beat = time.monotonic()
         self._proc.start()
         log.info("calibration started", extra={"job": job_id, "pid": self._proc.pid})
 
@@ -200,6 +225,9 @@ class CalibrationManager:
         if self._proc is not None:
             job_id = self._current
             if self._proc.is_alive():
+                if time.monotonic() - self._beat >= job_claims.HEARTBEAT_S:
+                    job_claims.heartbeat(self.jobs.path(job_id))
+                    self._beat = time.monotonic()
                 # The worker stops itself at its budget; this is the backstop for one that hangs.
                 if time.monotonic() - self._started_at > self.settings.calibration_time_budget_s + 60:
                     self._kill()
@@ -225,11 +253,19 @@ class CalibrationManager:
                 self.jobs.drop_inputs(job_id)
             log.info("calibration ended", extra={"job": job_id, "status": self.jobs.get(job_id)["status"]})
             self._finish()
+        if self._proc is None and not self._queue and time.monotonic() - self._scanned >= job_claims.HEARTBEAT_S:
+            # Idle: take the queued jobs uploaded through other processes on this store (their claim decides).
+            self._scanned = time.monotonic()
+            self._queue.extend(
+                r["id"]
+                for r in self._unfinished()
+                if r["status"] == "queued" and not (self.jobs.path(r["id"]) / job_claims.CLAIM).exists()
+            )
         while self._queue and self._proc is None:
             job_id = self._queue.popleft()
             try:
                 status = self.jobs.get(job_id)["status"]
             except NotFoundError:  # its folder was removed by hand
                 continue
-            if status == "queued":
+            if status == "queued" and job_claims.try_claim(self.jobs.path(job_id)):
                 self._launch(job_id)
