@@ -166,13 +166,20 @@
       plots[name] = new uPlot(
         {
           width,
-          height: 60,
+          height: 70,
           legend: { show: false },
           cursor: { show: false },
           scales: { x: { time: true } },
           axes: [
             { show: false },
-            { size: 34, font: "10px system-ui", gap: 2, ticks: { show: false }, grid: { stroke: "#eef0f4" } },
+            {
+              size: 38,
+              space: 16,
+              font: "10px system-ui",
+              gap: 2,
+              ticks: { show: false },
+              grid: { stroke: "#eef0f4" },
+            },
           ],
           series: [{}, { stroke: box.colour, width: 1.5, points: { show: false } }],
         },
