@@ -89,10 +89,23 @@ class TactileClient:
         self.base_url = base_url.rstrip("/")
         self.api_key = api_key
         self.timeout = timeout
-        self._http = httpx.Client(base_url=self.base_url, headers=_headers(api_key), timeout=timeout, **httpx_kwargs)
+        self._httpx_kwargs = httpx_kwargs
+        self._client: httpx.Client | None = None
+
+    @property
+    def _http(self) -> httpx.Client:
+        # Made on first use: an httpx client costs tens of ms of CPU (its TLS context), which a client that only
+        # streams never needs.
+        if self._client is None:
+            self._client = httpx.Client(
+                base_url=self.base_url, headers=_headers(self.api_key), timeout=self.timeout, **self._httpx_kwargs
+            )
+        return self._client
 
     def close(self) -> None:
-        self._http.close()
+        if self._client is not None:
+            self._client.close()
+            self._client = None
 
     def __enter__(self) -> TactileClient:
         return self
@@ -229,12 +242,21 @@ class AsyncTactileClient:
         self.base_url = base_url.rstrip("/")
         self.api_key = api_key
         self.timeout = timeout
-        self._http = httpx.AsyncClient(
-            base_url=self.base_url, headers=_headers(api_key), timeout=timeout, **httpx_kwargs
-        )
+        self._httpx_kwargs = httpx_kwargs
+        self._client: httpx.AsyncClient | None = None
+
+    @property
+    def _http(self) -> httpx.AsyncClient:
+        if self._client is None:  # made on first use, as in TactileClient
+            self._client = httpx.AsyncClient(
+                base_url=self.base_url, headers=_headers(self.api_key), timeout=self.timeout, **self._httpx_kwargs
+            )
+        return self._client
 
     async def aclose(self) -> None:
-        await self._http.aclose()
+        if self._client is not None:
+            await self._client.aclose()
+            self._client = None
 
     async def __aenter__(self) -> AsyncTactileClient:
         return self

@@ -29,6 +29,7 @@ from tactile_client.results import StreamAnswer
 
 PERMANENT_CLOSE = {1008: "policy", 1009: "message_too_big"}  # the service closed for a reason a retry does not fix
 _CONNECT_ERRORS = (OSError, InvalidHandshake, TimeoutError, asyncio.TimeoutError)
+_TIMEOUT = getattr(asyncio, "timeout", None)  # Python >= 3.11; recv() may be cancelled safely (websockets' docs)
 
 
 @dataclass
@@ -441,7 +442,13 @@ class AsyncStream(_Base):
         if ws is None:
             raise self._closed_error()
         try:
-            text = await asyncio.wait_for(ws.recv(), timeout)
+            if timeout is None:
+                text = await ws.recv()
+            elif _TIMEOUT is not None:
+                async with _TIMEOUT(timeout):  # no task per call, unlike wait_for (Python < 3.12)
+                    text = await ws.recv()
+            else:
+                text = await asyncio.wait_for(ws.recv(), timeout)
         except (TimeoutError, asyncio.TimeoutError):
             return None
         except (ConnectionClosed, OSError) as e:
