@@ -26,7 +26,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from websockets.sync.client import connect
+from tactile_client import TactileClient
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -120,21 +120,18 @@ def main() -> None:
 
         tip = tips["sim_tip_0"]
         samples: list[tuple[str, float]] = []
-        with connect(f"ws://127.0.0.1:{port}/v1/stream?sensor=sim_tip_0", max_size=None) as ws:
-            sent_at: dict[int, tuple[float, str]] = {}
-            answers: list[dict] = []
+        phases: dict[int, str] = {}
+        with TactileClient(base) as tc, tc.stream("sim_tip_0") as ws:
+            answered = [0]
 
             def reader():
-                while not stop.is_set() or len(answers) + (answers[-1]["dropped"] if answers else 0) < len(sent_at):
-                    try:
-                        a = json.loads(ws.recv(timeout=5))
-                    except TimeoutError:
-                        if stop.is_set():
-                            return
+                while not stop.is_set() or ws.pending() > 0:
+                    a = ws.recv(timeout=1)
+                    if a is None:
                         continue
-                    answers.append(a)
-                    t_sent, phase = sent_at[a["seq"]]
-                    samples.append((phase, time.perf_counter() - t_sent))
+                    answered[0] += 1
+                    if a.rtt_ms is not None:
+                        samples.append((phases[a.seq], a.rtt_ms / 1000.0))
 
             rd = threading.Thread(target=reader, daemon=True)
             rd.start()
@@ -151,23 +148,23 @@ def main() -> None:
                     break
                 phase = "none" if job_thread is None else ("during" if running.is_set() else "between")
                 time.sleep(max(0.0, start + i * period - time.perf_counter()))
-                sent_at[i] = (time.perf_counter(), phase)
+                phases[i] = phase  # before the send: the answer may come before send() returns
                 ws.send(tip.frames[i % len(tip.frames)])
                 i += 1
             stop.set()
             rd.join(30)
-        dropped = answers[-1]["dropped"] if answers else 0
+            dropped = ws.counts["sim_tip_0"].dropped
         out = {
             "rate_hz": args.rate,
             "sent": i,
-            "answered": len(answers),
+            "answered": answered[0],
             "dropped": dropped,
             "jobs": job_log,
             "phases": {},
         }
         for phase in ("none", "during"):
             lat = [d for p, d in samples if p == phase]
-            sent = sum(1 for s, p in sent_at.values() if p == phase)
+            sent = sum(1 for p in phases.values() if p == phase)
             out["phases"][phase] = {
                 "sent": sent,
                 "answered": len(lat),
