@@ -603,3 +603,25 @@ def test_a_turned_skin_is_found_and_the_sensor_is_bound_at_that_angle_and_rolled
     rec = store.get_sensor("tip")
     assert rec.model == "base" and rec.preprocess_overrides == {"input_mode": "raw"}
     assert rec.previous_preprocess_overrides == {"input_mode": "raw", "rotate_deg": 270.0}
+
+
+def test_the_rotation_estimate_on_real_sensors_finds_franka_turned_and_leaves_cr_tactip_alone(real_data):
+    """The shipped tactip model was trained on cr_tactip: 40 labelled frames of cr_tactip keep its angle (0), 40 of
+    franka_tactip_1 find it turned (the full 3000-frame scan's best is 120-125 deg), where the parent's error is less
+    than half what it is at 0 deg."""
+    from pathlib import Path
+
+    from tactile.calibration import CalibrationOptions, estimate_rotation, read_bristol_dir
+
+    parent = Path(__file__).resolve().parents[2] / "service" / "tactip_model"
+    meta = read_manifest(parent)
+    model = load_model((parent / "model.safetensors").read_bytes(), meta)
+    found = {}
+    for sensor in ("cr_tactip", "franka_tactip_1"):
+        csv_text, fr = read_bristol_dir(real_data / sensor, n=40, seed=0)
+        cal = prepare_set(csv_text, fr, meta)
+        deg, info = estimate_rotation(model, meta.targets, cal, np.arange(40), CalibrationOptions())
+        found[sensor] = (deg, info)
+    assert found["cr_tactip"][0] == 0.0, found["cr_tactip"]
+    deg, info = found["franka_tactip_1"]
+    assert 110.0 <= deg <= 135.0 and info["best_score"] < 0.5 * info["current_score"], info
