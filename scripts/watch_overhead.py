@@ -8,7 +8,8 @@ alternating, and the messages a reading viewer gets.
 Prints one row per rig run (the rig's own end-to-end p50/p99, client side) and, for the runs with viewers, what each
 reading viewer received per second and what the service counted (``tactile_watch_messages_total``,
 ``tactile_watch_dropped_total``; messages handed to the stalled viewer = the service's count minus what the reading
-viewers received).
+viewers received). With ``--server-pid`` also the server's CPU time per answered frame (from /proc), and the CPU the
+two reading viewers (this process) used, since on one small box the viewers' own work competes with the server.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import argparse
 import asyncio
 import base64
 import json
+import os
 import re
+import resource
 import socket
 import subprocess
 import sys
@@ -98,6 +101,17 @@ class ReadingViewers:
         self._thread.join(10)
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def own_cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def rig(url: str, seconds: float, rate: float) -> dict:
     exe = Path(sys.executable).with_name("tactile-rig")
     with tempfile.TemporaryDirectory() as tmp:
@@ -116,6 +130,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--rate", type=float, default=60.0, help="frames per second per fingertip")
+    p.add_argument("--server-pid", type=int, default=None, help="the tactile-serve process, for its CPU time")
     args = p.parse_args()
     base = args.url.rstrip("/")
     parts = urlsplit(base)
@@ -124,6 +139,8 @@ def main() -> None:
     for k in range(args.rounds):
         for viewers in (0, 3):
             before = httpx.get(base + "/metrics").text
+            cpu0 = cpu_seconds(args.server_pid) if args.server_pid else None
+            own0 = own_cpu_seconds()
             if viewers == 0:
                 total, seen = rig(base, args.seconds, args.rate), None
             else:
@@ -136,19 +153,22 @@ def main() -> None:
                 finally:
                     stalled.close()
             after = httpx.get(base + "/metrics").text
+            cpu = cpu_seconds(args.server_pid) - cpu0 if args.server_pid else None
+            own = own_cpu_seconds() - own0
             sent = _metric(after, "tactile_watch_messages_total") - _metric(before, "tactile_watch_messages_total")
             dropped = _metric(after, "tactile_watch_dropped_total") - _metric(before, "tactile_watch_dropped_total")
-            rows.append((k, viewers, total, seen, sent, dropped))
+            rows.append((k, viewers, total, seen, sent, dropped, cpu, own))
     print(f"tactile-rig --rate {args.rate:g} --seconds {args.seconds:g} against {base}; 0 vs 3 viewers, alternating")
     print(
         f"{'round':>5} {'viewers':>7} {'sent':>6} {'answered':>8} {'dropped':>7} {'answers/s':>9} "
-        f"{'p50 ms':>7} {'p99 ms':>7} | {'msgs/s':>7} {'items/s':>7} {'thumbs/s':>8} {'KB/s':>6} "
-        f"{'to stalled':>10} {'watch dropped':>13}"
+        f"{'p50 ms':>7} {'p99 ms':>7} {'srv ms/ans':>10} | {'msgs/s':>7} {'items/s':>7} {'thumbs/s':>8} {'KB/s':>6} "
+        f"{'to stalled':>10} {'watch dropped':>13} {'viewers CPU %':>13}"
     )
-    for k, viewers, t, seen, sent, dropped in rows:
+    for k, viewers, t, seen, sent, dropped, cpu, own in rows:
+        per_answer = f"{1000 * cpu / t['answered']:>10.2f}" if cpu is not None and t["answered"] else f"{'-':>10}"
         line = (
             f"{k:>5} {viewers:>7} {t['sent']:>6} {t['answered']:>8} {t['dropped']:>7} {t['answered_per_s']:>9.1f} "
-            f"{t['p50_ms']:>7.1f} {t['p99_ms']:>7.1f} |"
+            f"{t['p50_ms']:>7.1f} {t['p99_ms']:>7.1f} {per_answer} |"
         )
         if seen:
             secs = t["seconds"]
@@ -156,15 +176,20 @@ def main() -> None:
             stalled_got = sent - sum(c["messages"] for c in seen)
             line += (
                 f" {per['messages'] / secs:>7.1f} {per['items'] / secs:>7.1f} {per['thumbnails'] / secs:>8.1f} "
-                f"{per['bytes'] / secs / 1024:>6.1f} {stalled_got:>10.0f} {dropped:>13.0f}"
+                f"{per['bytes'] / secs / 1024:>6.1f} {stalled_got:>10.0f} {dropped:>13.0f} {100 * own / secs:>13.1f}"
             )
         print(line)
     for viewers in (0, 3):
         sel = [r[2] for r in rows if r[1] == viewers]
+        cpus = [r[6] / r[2]["answered"] for r in rows if r[1] == viewers and r[6] is not None and r[2]["answered"]]
+        cpu_text = f", server {1000 * sorted(cpus)[len(cpus) // 2]:.2f} ms CPU per answer" if cpus else ""
         p50 = sorted(t["p50_ms"] for t in sel)[len(sel) // 2]
         p99 = sorted(t["p99_ms"] for t in sel)[len(sel) // 2]
         ans = sum(t["answered"] for t in sel) / sum(t["seconds"] for t in sel)
-        print(f"median of {len(sel)} runs, {viewers} viewers: p50 {p50:.1f} ms, p99 {p99:.1f} ms, {ans:.1f} answers/s")
+        print(
+            f"median of {len(sel)} runs, {viewers} viewers: p50 {p50:.1f} ms, p99 {p99:.1f} ms, {ans:.1f} answers/s"
+            + cpu_text
+        )
 
 
 if __name__ == "__main__":

@@ -47,6 +47,9 @@ class SensorLive:
     answered: int = 0  # frames answered while watched
     latencies: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
     times: deque = field(default_factory=lambda: deque(maxlen=WINDOW))  # monotonic time of each answer
+    stats: dict | None = None  # the last _stats, shared by every viewer until a new answer comes
+    stats_at: float = -1e9  # monotonic time it was computed
+    stats_answered: int = -1  # answered when it was computed
     thumb: str | None = None  # data: URL of the last thumbnail made
     thumb_seq: int = -1  # frame_seq it was made from
     thumb_at: float = -1e9  # monotonic time it was made
@@ -126,16 +129,18 @@ class WatchHub:
         live.answered += n
         live.latencies.append(result.latency_ms)
         live.times.append(now)
+        dropped = 0
         for v in self.viewers:
             if v.sensor is not None and v.sensor != sensor:
                 continue
             if sensor in v.dirty:
                 v.dropped += 1
-                if self.metrics is not None:
-                    self.metrics.watch_dropped.inc()
+                dropped += 1
             else:
                 v.dirty.add(sensor)
             v.wake.set()
+        if dropped and self.metrics is not None:
+            self.metrics.watch_dropped.inc(dropped)
 
     def note_dropped(self, sensor: str) -> None:
         """A stream lane of ``sensor`` dropped a frame (the client outpaced the model)."""
@@ -163,7 +168,7 @@ class WatchHub:
             if live is None:
                 continue
             item = dict(live.latest)
-            item.update(self._stats(sensor, live, now))
+            item.update(self._stats_for(sensor, live, now))
             if viewer.thumbnails and self._thumb_period is not None:
                 thumb = self._thumbnail_for(viewer, sensor, live, now)
                 if thumb is not None:
@@ -177,15 +182,26 @@ class WatchHub:
             self.metrics.watch_messages.inc()
         return {"type": "predictions", "t": round(time.time(), 3), "items": items, "viewer_dropped": viewer.dropped}
 
+    def _stats_for(self, sensor: str, live: SensorLive, now: float) -> dict:
+        """The sensor's window statistics: recomputed when it has new answers, at most once a watch period (the
+        sort of 256 latencies is most of what a message costs; several viewers share one)."""
+        if live.stats is None or (
+            live.stats_answered != live.answered and now - live.stats_at >= 1.0 / self.settings.watch_max_hz
+        ):
+            live.stats = self._stats(sensor, live, now)
+            live.stats_at, live.stats_answered = now, live.answered
+        else:
+            live.stats["stream_dropped"] = self.stream_dropped.get(sensor, 0)
+        return live.stats
+
     def _stats(self, sensor: str, live: SensorLive, now: float) -> dict:
-        lat = np.fromiter(live.latencies, np.float64, len(live.latencies))
-        p50, p99 = np.percentile(lat, (50, 99)) if len(lat) else (None, None)
+        lat = sorted(live.latencies)
         times = live.times
         span = times[-1] - times[0] if len(times) > 1 else 0.0
         rate = (len(times) - 1) / span if span > 0 and now - times[-1] < 2.0 else 0.0
         return {
-            "p50_ms": None if p50 is None else round(float(p50), 3),
-            "p99_ms": None if p99 is None else round(float(p99), 3),
+            "p50_ms": round(_percentile(lat, 50), 3) if lat else None,
+            "p99_ms": round(_percentile(lat, 99), 3) if lat else None,
             "answers_per_s": round(rate, 2),
             "answered": live.answered,
             "stream_dropped": self.stream_dropped.get(sensor, 0),
@@ -213,3 +229,11 @@ class WatchHub:
             return ""
         self.thumbnails_made += 1
         return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def _percentile(ordered: list[float], q: float) -> float:
+    """``np.percentile(ordered, q)`` (linear interpolation) of a sorted list, without numpy's per-call overhead."""
+    pos = (len(ordered) - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, len(ordered) - 1)
+    return ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo)

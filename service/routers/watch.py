@@ -102,6 +102,14 @@ async def _refuse(ws: WebSocket, refused: Refused) -> None:
         pass
 
 
+def _dumps(message: dict) -> str:
+    """Valid JSON: a non-finite value is null, as in every answer (the walk only when there is one, which is rare)."""
+    try:
+        return json.dumps(message, allow_nan=False)
+    except ValueError:
+        return json.dumps(json_safe(message), allow_nan=False)
+
+
 async def _sender(ws: WebSocket, hub, viewer: Viewer, period: float) -> None:
     """Send ``viewer`` what is new, at most once a ``period``; blocks (on a slow viewer) only this task."""
     loop = asyncio.get_running_loop()
@@ -117,7 +125,7 @@ async def _sender(ws: WebSocket, hub, viewer: Viewer, period: float) -> None:
             continue
         next_at = loop.time() + period
         try:
-            await ws.send_text(json.dumps(json_safe(message), allow_nan=False))
+            await ws.send_text(_dumps(message))
         except (WebSocketDisconnect, RuntimeError, OSError):
             return  # the viewer is gone; the handler sees it go
 

@@ -430,3 +430,34 @@ def test_the_vendored_files_are_the_ones_recorded():
     assert set(listed) == {"uPlot.iife.min.js", "uPlot.min.css", "uPlot.LICENSE.txt"}
     for name, digest in listed.items():
         assert hashlib.sha256((UI / "static" / name).read_bytes()).hexdigest() == digest, name
+
+
+# ---- the hub alone ------------------------------------------------------------------------------------------------
+
+
+def test_hub_statistics_and_slots():
+    from service.domain import Priority
+    from service.served import InferenceResult
+    from service.settings import Settings
+    from service.watch import WINDOW, Viewer, WatchHub
+
+    hub = WatchHub(Settings(watch_thumbnail_hz=0.0))
+    viewer = Viewer(None, thumbnails=True)
+    hub.add(viewer)
+    rng = np.random.default_rng(3)
+    latencies = rng.uniform(1, 50, 300)
+    frame = np.zeros((1, 8, 8), np.uint8)
+    for i, ms in enumerate(latencies):
+        values = {"z": float(i)}
+        result = InferenceResult("m", "1", "s", ("z",), {"z": "mm"}, np.zeros((1, 1)), [values], float(ms), [{}])
+        hub.publish(result, frame, Priority.BATCH)
+    (item,) = hub.take(viewer)["items"]
+    # The newest answer; the percentiles over the last WINDOW latencies, as numpy computes them.
+    assert item["values"] == {"z": 299.0} and item["transport"] == "http" and item["answered"] == 300
+    window = latencies[-WINDOW:]
+    assert item["p50_ms"] == round(float(np.percentile(window, 50)), 3)
+    assert item["p99_ms"] == round(float(np.percentile(window, 99)), 3)
+    assert "thumbnail" not in item  # TACTILE_WATCH_THUMBNAIL_HZ=0: none
+    assert viewer.dropped == 299 and hub.take(viewer) is None  # one slot per sensor: 299 replaced, nothing new
+    hub.remove(viewer)
+    assert hub.sensors == {} and not hub.viewers
