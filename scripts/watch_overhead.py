@@ -182,13 +182,13 @@ def main() -> None:
     for viewers in (0, 3):
         sel = [r[2] for r in rows if r[1] == viewers]
         cpus = [r[6] / r[2]["answered"] for r in rows if r[1] == viewers and r[6] is not None and r[2]["answered"]]
-        cpu_text = f", server {1000 * sorted(cpus)[len(cpus) // 2]:.2f} ms CPU per answer" if cpus else ""
+        cpu_text = f", median server CPU {1000 * sorted(cpus)[len(cpus) // 2]:.2f} ms per answer" if cpus else ""
         p50 = sorted(t["p50_ms"] for t in sel)[len(sel) // 2]
         p99 = sorted(t["p99_ms"] for t in sel)[len(sel) // 2]
         ans = sum(t["answered"] for t in sel) / sum(t["seconds"] for t in sel)
         print(
-            f"median of {len(sel)} runs, {viewers} viewers: p50 {p50:.1f} ms, p99 {p99:.1f} ms, {ans:.1f} answers/s"
-            + cpu_text
+            f"{len(sel)} runs, {viewers} viewers: median p50 {p50:.1f} ms, median p99 {p99:.1f} ms, "
+            f"{ans:.1f} answers/s over all" + cpu_text
         )
 
 
