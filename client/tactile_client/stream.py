@@ -17,6 +17,7 @@ import asyncio
 import json
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from urllib.parse import quote
 
@@ -53,7 +54,9 @@ class _Lane:
     sock_sent: int = 0
     sock_answered: int = 0
     sock_dropped: int = 0
-    sent_at: dict = field(default_factory=dict)  # stream seq -> perf_counter() just before it was sent
+    # (stream seq, perf_counter() just before it was sent) of the frames in flight, oldest first (answers and drops
+    # come in seq order, so both end at the front)
+    sent_at: deque = field(default_factory=deque)
 
     @property
     def outstanding(self) -> int:
@@ -98,7 +101,7 @@ class _Accounting:
                 lane.counts.lost += 1
                 return seq
             lane.sock_sent += 1
-            lane.sent_at[seq] = t
+            lane.sent_at.append((seq, t))
             return seq
 
     def answer(self, text: str | bytes, received_at: float | None = None) -> StreamAnswer | None:
@@ -132,13 +135,14 @@ class _Accounting:
             if d.get("dropped") is not None and int(d["dropped"]) > lane.sock_dropped:
                 lane.counts.dropped += int(d["dropped"]) - lane.sock_dropped
                 lane.sock_dropped = int(d["dropped"])
-            times = lane.sent_at
+            times, sent_at = lane.sent_at, None
             if seq is None:  # answers come in order: it is the oldest frame waiting
-                sent_at = times.pop(next(iter(times))) if times else None
+                sent_at = times.popleft()[1] if times else None
             else:
-                while times and next(iter(times)) < seq:  # frames the service dropped get no answer
-                    del times[next(iter(times))]
-                sent_at = times.pop(seq, None)
+                while times and times[0][0] < seq:  # frames the service dropped get no answer
+                    times.popleft()
+                if times and times[0][0] == seq:
+                    sent_at = times.popleft()[1]
             return StreamAnswer.from_json(d, sensor, seq, sent_at, received_at)
 
     def disconnected(self, reason: str) -> None:
