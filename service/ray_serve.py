@@ -179,12 +179,16 @@ def replica_pids() -> dict[str, int]:
 class ReplicaLossMiddleware:
     """In Ray's proxy: a stream socket whose replica went away (killed, crashed, drained) is closed with
     :data:`CLOSE_REPLICA_LOST` and a reason. Without it the proxy ends such a socket with no close frame at all, and
-    the client cannot tell a lost replica from a network fault."""
+    the client cannot tell a lost replica from a network fault. HTTP answers the proxy wrote itself carry
+    ``x-tactile-replica: proxy``."""
 
     def __init__(self, app):
         self.app = app
 
     async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] == "http":
+            await self.app(scope, receive, self._named(send))
+            return
         if scope["type"] != "websocket":
             await self.app(scope, receive, send)
             return
@@ -218,6 +222,20 @@ class ReplicaLossMiddleware:
                 except Exception:  # the client is gone as well
                     pass
 
+    @staticmethod
+    def _named(send):
+        """An answer no replica wrote (the proxy's own 500 for a request whose replica died, its 503s) says so:
+        ``x-tactile-replica: proxy``."""
+
+        async def named_send(message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", ()))
+                if not any(k.lower() == b"x-tactile-replica" for k, _ in headers):
+                    message = {**message, "headers": [*headers, (b"x-tactile-replica", b"proxy")]}
+            await send(message)
+
+        return named_send
+
 
 def proxy_middlewares() -> list:
     """Ray's proxy callback (``RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH=service.ray_serve:proxy_middlewares``)."""
@@ -249,6 +267,10 @@ def deploy(
         # A local Ray's processes (the proxy's among them) inherit this environment: the proxy installs
         # ReplicaLossMiddleware. A cluster's nodes need it in theirs (docs/scale-out.md).
         os.environ.setdefault("RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH", PROXY_CALLBACK)
+        # Ray starts its workers (the replicas and the proxy among them) at niceness 15, below everything else on
+        # the machine: on a busy box they lost the cores to any other process (seen at 19 under a niced driver).
+        # A replica serves streams; it runs at the priority a plain tactile-serve would.
+        os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(num_cpus=num_cpus, include_dashboard=False, configure_logging=False, log_to_driver=log_to_driver)
     else:
         ray.init(address=address, configure_logging=False, log_to_driver=log_to_driver)

@@ -9,12 +9,14 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
 pytest.importorskip("ray.serve", reason="Ray Serve is the optional extra: pip install -e '.[ray]'")
 
 import httpx
+from fastapi import WebSocket  # module level: the stand-in routes' annotations are strings (future import)
 from websockets.sync.client import connect
 
 from support import AUTH, SENSORS, build_default_model, frames, make_checkpoint, make_settings, wait_for
@@ -150,6 +152,7 @@ def test_a_version_published_through_one_replica_reaches_both(ray_app, tmp_path)
         "both replicas on version 2",
     )
     took = time.monotonic() - t0
+    print(f"version 2 served by both replicas {took:.2f} s after the publish (reload poll {POLL_S} s)")
     assert publisher in after and took < POLL_S + 10
     # A sensor registered through one replica is served by both.
     r = httpx.post(base + "/v1/sensors", json={"id": "ray_tip", "model": "default"}, headers=AUTH)
@@ -217,6 +220,8 @@ def test_a_killed_replicas_stream_closes_and_the_client_reconnects(ray_app):
         assert s.reconnects >= 1
         c = s.counts[SENSORS[0]]
         assert c.in_flight == 0 and c.answered + c.dropped + c.lost == c.sent, c
+        # Through the proxy the service stays ready: the other replica answers.
+        assert all(_get(base + "/v2/health/ready") == 200 for _ in range(5))
         assert time.monotonic() - t_kill < 60
     finally:
         s.close()
@@ -224,3 +229,73 @@ def test_a_killed_replicas_stream_closes_and_the_client_reconnects(ray_app):
     # Ray replaces the killed replica: two replicas answer again, one of them new.
     seen = wait_for(_when(lambda: _replicas_seen(base, 20), lambda s: len(s) == 2), 90, 0.5, "two replicas again")
     assert victim not in seen
+
+
+def test_the_serve_config_file_is_valid_and_builds_this_application():
+    import yaml
+    from ray.serve.schema import ServeDeploySchema
+
+    from service import ray_serve
+
+    root = Path(__file__).resolve().parents[2]
+    config = ServeDeploySchema.model_validate(yaml.safe_load((root / "docker" / "ray-serve.yaml").read_text()))
+    (app,) = config.applications
+    assert app.import_path == "service.ray_serve:build" and app.route_prefix == "/"
+    (dep,) = app.deployments
+    assert dep.name == ray_serve.DEPLOYMENT and dep.max_ongoing_requests == ray_serve.MAX_ONGOING_REQUESTS
+    assert {k: dep.autoscaling_config[k] for k in ray_serve.AUTOSCALING} == ray_serve.AUTOSCALING
+    assert ray_serve.build(app.args) is not None  # the builder accepts the file's settings
+    with pytest.raises(Exception, match="reload_poll_s"):
+        ray_serve.build({**app.args, "reload_poll_s": -1})
+    # The compose file: a head and a worker, the same store volume and the proxy callback on both.
+    compose = yaml.safe_load((root / "docker" / "compose.ray.yaml").read_text())
+    head, worker = compose["services"]["ray-head"], compose["services"]["ray-worker"]
+    for node in (head, worker):
+        assert "tactile-store:/store" in node["volumes"]
+        assert node["environment"]["RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH"] == ray_serve.PROXY_CALLBACK
+    assert "serve deploy docker/ray-serve.yaml" in head["command"] and "ray-head:6379" in worker["command"]
+
+
+def test_the_proxy_middleware_closes_an_orphaned_stream_and_names_its_own_answers():
+    """ReplicaLossMiddleware on stand-in apps: what Ray's proxy does when a replica dies (the socket's ASGI call
+    ends with no close) and when it answers a request itself (no x-tactile-replica)."""
+    from fastapi import FastAPI
+    from fastapi.responses import PlainTextResponse
+    from fastapi.testclient import TestClient
+    from starlette.websockets import WebSocketDisconnect
+
+    from service.ray_serve import CLOSE_REPLICA_LOST, proxy_middlewares
+
+    app = FastAPI()
+
+    @app.websocket("/orphaned")
+    async def orphaned(ws: WebSocket):
+        await ws.accept()
+        await ws.send_text("one answer")  # then the replica is gone: no close frame
+
+    @app.websocket("/closed")
+    async def closed(ws: WebSocket):
+        await ws.accept()
+        await ws.close(1000)
+
+    @app.get("/proxy-error")
+    async def proxy_error():
+        return PlainTextResponse("Internal Server Error", status_code=500)
+
+    @app.get("/replica")
+    async def replica():
+        return PlainTextResponse("ok", headers={"x-tactile-replica": "r1"})
+
+    for m in proxy_middlewares():
+        app.add_middleware(m.cls, *m.args, **m.kwargs)
+    with TestClient(app) as c:
+        with c.websocket_connect("/orphaned") as ws:
+            assert ws.receive_text() == "one answer"
+            close = ws.receive()
+        assert close["type"] == "websocket.close" and close["code"] == CLOSE_REPLICA_LOST == 1012
+        assert "replica" in close["reason"]
+        with pytest.raises(WebSocketDisconnect) as e, c.websocket_connect("/closed") as ws:
+            ws.receive_text()
+        assert e.value.code == 1000  # a socket the app closed keeps its own code
+        assert c.get("/proxy-error").headers["x-tactile-replica"] == "proxy"
+        assert c.get("/replica").headers.get_list("x-tactile-replica") == ["r1"]
