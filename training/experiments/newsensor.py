@@ -141,6 +141,7 @@ def main(argv=None) -> int:
                     **{t: round(v, 4) for t, v in per.items()},
                     "method": method,
                     "seconds": round(time.monotonic() - t1, 1),
+                    "rotation": args.rotation,
                 }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
@@ -151,6 +152,12 @@ def main(argv=None) -> int:
     return 0
 
 
+def _label(r: dict) -> str:
+    """A curve's name: the parent, and whether its calibrations could turn the skin (rows written before
+    2026-12-21 carry no "rotation" field: they could not)."""
+    return f"{r['arch']} ({Path(r['parent']).name}{', rotation estimated' if r.get('rotation') else ''})"
+
+
 def _table(rows, path: Path, targets) -> None:
     lines = [
         "| parent | frames | seeds | "
@@ -158,16 +165,14 @@ def _table(rows, path: Path, targets) -> None:
         + " | s per calibration |",
         "|" + "---|" * (len(targets) + 4),
     ]
-    keys = sorted({(r["arch"], r["parent"], r["frames"]) for r in rows}, key=lambda k: (k[1], k[2]))
-    for arch, parent, n in keys:
-        rs = [r for r in rows if r["parent"] == parent and r["frames"] == n and "score" in r]
+    keys = sorted({(_label(r), r["frames"]) for r in rows})
+    for label, n in keys:
+        rs = [r for r in rows if _label(r) == label and r["frames"] == n and "score" in r]
         if not rs:
             continue
         cells = [f"{np.mean([r[t] for r in rs]):.3f} ± {np.std([r[t] for r in rs]):.3f}" for t in targets]
         lines.append(
-            f"| {arch} ({Path(parent).name}) | {n} | {len(rs)} | "
-            + " | ".join(cells)
-            + f" | {np.mean([r['seconds'] for r in rs]):.0f} |"
+            f"| {label} | {n} | {len(rs)} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in rs]):.0f} |"
         )
     path.write_text("\n".join(lines) + "\n")
 
@@ -180,20 +185,20 @@ def _figure(rows, path: Path, targets) -> None:
 
     fig, axes = plt.subplots(1, len(targets), figsize=(4 * len(targets), 3.4))
     axes = np.atleast_1d(axes)
-    for parent in sorted({r["parent"] for r in rows}):
-        rs = [r for r in rows if r["parent"] == parent and "score" in r]
+    for label in sorted({_label(r) for r in rows}):
+        rs = [r for r in rows if _label(r) == label and "score" in r]
         ns = sorted({r["frames"] for r in rs})
         for ax, t in zip(axes, targets):
             m = [np.mean([r[t] for r in rs if r["frames"] == n]) for n in ns]
             s = [np.std([r[t] for r in rs if r["frames"] == n]) for n in ns]
-            ax.errorbar(ns, m, yerr=s, marker="o", capsize=3, label=f"{rs[0]['arch']} ({Path(parent).name})")
+            ax.errorbar(ns, m, yerr=s, marker="o", capsize=3, label=label)
     units = {"z": "mm", "Rx": "deg", "Ry": "deg", "Fx": "N", "Fy": "N", "Fz": "N"}
     for ax, t in zip(axes, targets):
         ax.set_xscale("symlog", linthresh=25)
         ax.set_xlabel("calibration frames")
         ax.set_ylabel(f"{t} MAE ({units.get(t, '')})")
         ax.grid(alpha=0.3)
-    axes[0].legend()
+    axes[0].legend(fontsize=7, loc="upper right")
     fig.suptitle("new fingertip: test MAE vs calibration frames")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
