@@ -127,7 +127,19 @@ def test_the_live_view_shows_five_streaming_fingertips_and_the_models_page(serve
             )
             first = _cards(driver)
             time.sleep(2.0)
-            second = _cards(driver)
+
+            def moved() -> dict | None:
+                # Every card shows new numbers and more answers than 2 s ago. On a 2-core box shared with other
+                # work (and the rig and the browser) a fingertip may get no answer for a while: wait for it.
+                now = _cards(driver)
+                changed = all(
+                    now[s]["values"] != first[s]["values"]
+                    and int(now[s]["stats"]["answered"]) > int(first[s]["stats"]["answered"])
+                    for s in TIPS
+                )
+                return now if changed else None
+
+            second = wait_for(moved, 20, 0.25, what="every card's numbers to change")
             assert sorted(second) == TIPS
             for sensor in TIPS:
                 a, b = first[sensor], second[sensor]
