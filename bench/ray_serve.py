@@ -319,14 +319,15 @@ def main() -> None:
                 if kind == "ray-2"
                 else None
             )
-            for name, hand in (("ws_hand", True), ("ws_5_sockets", False)):
+            # One fingertip (60 frames/s: what the proxy's per-message cost alone adds), then the hand.
+            for name, n, hand in (("ws_1_socket", 1, False), ("ws_hand", 5, True), ("ws_5_sockets", 5, False)):
                 row[name] = cpu_metered(
                     server,
-                    lambda hand=hand: ws_streams(
+                    lambda n=n, hand=hand: ws_streams(
                         server.port,
                         SENSORS,
                         frames,
-                        streams=5,
+                        streams=n,
                         rate_hz=args.rate,
                         duration_s=args.seconds,
                         hand_socket=hand,
@@ -358,15 +359,18 @@ def print_tables(out: dict) -> None:
     )
     cores = m["cpus"] or 1
     print(
-        "\n| server | HTTP frames/s | frames/s per core | frames per CPU-s | server CPU % | hand p50 / p99 ms |"
-        " hand answered/dropped/lost | 5 sockets p50 / p99 ms | 5 sockets answered/dropped/lost |"
+        "\n| server | HTTP frames/s | frames/s per core | frames per CPU-s | server CPU % | 1 x 60 Hz p50 / p99 ms |"
+        " 1 x 60 Hz answered/dropped/lost | hand p50 / p99 ms | hand answered/dropped/lost | 5 sockets p50 / p99 ms |"
+        " 5 sockets answered/dropped/lost |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for kind, row in out["servers"].items():
         h, wh, w5 = row["http"], row["ws_hand"], row["ws_5_sockets"]
+        w1 = row.get("ws_1_socket") or {"p50_ms": None, "p99_ms": None, "answered": "", "dropped": "", "lost": ""}
         print(
             f"| {kind} ({h['clients']} clients x {h['batch']}) | {h['frames_per_s']} | "
             f"{round(h['frames_per_s'] / cores, 1)} | {h['frames_per_cpu_s']} | {h['server_cpu_pct']} | "
+            f"{w1['p50_ms']} / {w1['p99_ms']} | {w1['answered']}/{w1['dropped']}/{w1['lost']} | "
             f"{wh['p50_ms']} / {wh['p99_ms']} | {wh['answered']}/{wh['dropped']}/{wh['lost']} | "
             f"{w5['p50_ms']} / {w5['p99_ms']} | {w5['answered']}/{w5['dropped']}/{w5['lost']} |"
         )
@@ -375,7 +379,7 @@ def print_tables(out: dict) -> None:
             print(
                 f"| {kind} ({same['clients']} clients x {same['batch']}) | {same['frames_per_s']} | "
                 f"{round(same['frames_per_s'] / cores, 1)} | {same['frames_per_cpu_s']} | {same['server_cpu_pct']} |"
-                " | | | |"
+                " | | | | | |"
             )
     base = out["servers"].get("uvicorn", {}).get("http", {}).get("frames_per_s")
     for kind in ("ray-1", "ray-2"):
