@@ -292,11 +292,22 @@ def test_training_is_deterministic(sensors):
 def test_two_epochs_give_the_losses_and_weights_recorded_at_b1a9b58(sensors):
     """What a seeded run computes, pinned: the values are those the trainer gave at commit b1a9b58 (2026-12-15, before
     fit() was split into train_one_epoch, validate, the resume-state functions and finalise), so a refactor of the
-    loop that changes the order of random draws, the loss or the schedule fails here. The tolerance allows float
-    differences between CPUs, not a changed computation."""
+    loop that changes the order of random draws, the loss or the schedule fails here. Two CPU families' kernels give
+    different float32 sums that two epochs amplify to ~2e-3, so b1a9b58's values on each are pinned (run there on
+    both, 2026-12-15 and 2026-12-21); the tolerance allows float noise within a family, not a changed computation."""
+    recorded_at_b1a9b58 = {
+        "Intel Xeon (AVX-512, AMX)": (
+            [0.3674759070078532, 0.28331879443592495],
+            [0.43194505241182113, 0.449029803276062],
+        ),
+        "AMD EPYC (no AVX-512)": ([0.3675563467873467, 0.28379159834649825], [0.4319936964246962, 0.4479771123992073]),
+    }
     res, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2)
-    assert [h["train_loss"] for h in res.history] == pytest.approx([0.3674759070078532, 0.28331879443592495], rel=1e-4)
-    assert [h["val_score"] for h in res.history] == pytest.approx([0.43194505241182113, 0.449029803276062], rel=1e-4)
+    got = ([h["train_loss"] for h in res.history], [h["val_score"] for h in res.history])
+    assert any(
+        got[0] == pytest.approx(loss, rel=1e-4) and got[1] == pytest.approx(val, rel=1e-4)
+        for loss, val in recorded_at_b1a9b58.values()
+    ), f"{got} matches none of b1a9b58's {recorded_at_b1a9b58}"
     assert [h["lr"] for h in res.history] == [0.001, 0.001] and res.best_epoch == 1
     weight_sum = sum(float(v.double().abs().sum()) for v in res.model.state_dict().values())
     assert weight_sum == pytest.approx(11156.781718325428, rel=1e-5)
