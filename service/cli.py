@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> None:
     ray.add_argument(
         "--replicas", default="1", help="replicas (a number, or 'auto' for the autoscaling defaults); default 1"
     )
-    ray.add_argument("--address", help="Ray cluster to deploy on (e.g. ray://head:10001 or auto); default: a local Ray")
+    ray.add_argument("--address", help="Ray cluster to deploy on (auto, or HEAD:6379); default: a new local Ray")
     ray.add_argument("--replica-cpus", type=float, default=1.0, help="CPUs Ray reserves per replica (default 1)")
     args = parser.parse_args(argv)
     if not args.ray and (args.address is not None or args.replicas != "1" or args.replica_cpus != 1.0):

@@ -271,7 +271,14 @@ def deploy(
         # the machine: on a busy box they lost the cores to any other process (seen at 19 under a niced driver).
         # A replica serves streams; it runs at the priority a plain tactile-serve would.
         os.environ.setdefault("RAY_worker_niceness", "0")
-        ray.init(num_cpus=num_cpus, include_dashboard=False, configure_logging=False, log_to_driver=log_to_driver)
+        # address="local": a new instance even where `ray start` left a cluster (ray.init() alone would join it).
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            configure_logging=False,
+            log_to_driver=log_to_driver,
+        )
     else:
         ray.init(address=address, configure_logging=False, log_to_driver=log_to_driver)
     serve.start(http_options={"host": settings.host, "port": settings.port})
