@@ -15,6 +15,8 @@ COPY tactile ./tactile
 COPY training ./training
 COPY model_store ./model_store
 COPY service ./service
+# The stream route and tactile-rig share the hand framing with the client package (tactile_client.framing).
+COPY client ./client
 RUN pip install --no-cache-dir .
 
 # The store lives on a volume: published versions and registered sensors survive container restarts.
