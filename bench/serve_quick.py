@@ -28,8 +28,8 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from tactile_client import TactileClient
 from tqdm import tqdm
-from websockets.sync.client import connect
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -170,13 +170,11 @@ def main() -> None:
         }
 
         # --- one socket, closed loop --------------------------------------------------------------------
-        with connect(f"ws://127.0.0.1:{port}/v1/stream?sensor={sensor}", max_size=None) as ws:
+        with TactileClient(f"http://127.0.0.1:{port}") as tc, tc.stream(sensor, answer_timeout=30) as ws:
             rtts = []
             for i in tqdm(range(args.stream_frames), desc="stream closed-loop", unit="frame"):
-                t = time.perf_counter()
                 ws.send(pool[i % len(pool)])
-                json.loads(ws.recv(timeout=30))
-                rtts.append(time.perf_counter() - t)
+                rtts.append(ws.drain()[-1].rtt_ms / 1000.0)  # send to answer, on the client's clock
         out["stream_closed_loop"] = {
             "frames": len(rtts),
             "p50_ms": pct(rtts[10:], 50),
@@ -185,14 +183,16 @@ def main() -> None:
         }
 
         # --- one socket at a fixed rate -----------------------------------------------------------------
-        with connect(f"ws://127.0.0.1:{port}/v1/stream?sensor={sensor}", max_size=None) as ws:
-            sent_at: dict[int, float] = {}
+        with TactileClient(f"http://127.0.0.1:{port}") as tc, tc.stream(sensor, answer_timeout=30) as ws:
             answers = []
 
             def reader():
-                while len(answers) + (answers[-1]["dropped"] if answers else 0) < args.stream_frames:
-                    a = json.loads(ws.recv(timeout=30))
-                    answers.append({**a, "rtt": time.perf_counter() - sent_at[a["seq"]]})
+                while len(answers) < args.stream_frames and (
+                    ws.counts[sensor].sent < args.stream_frames or ws.pending() > 0
+                ):
+                    a = ws.recv(timeout=1)
+                    if a is not None:
+                        answers.append(a)
 
             rd = threading.Thread(target=reader)
             rd.start()
@@ -201,18 +201,18 @@ def main() -> None:
             for i in tqdm(range(args.stream_frames), desc=f"stream {args.rate:g} Hz", unit="frame"):
                 target = start + i * period
                 time.sleep(max(0.0, target - time.perf_counter()))
-                sent_at[i] = time.perf_counter()
                 ws.send(pool[i % len(pool)])
             rd.join(60)
-        rtts = [a["rtt"] for a in answers]
+            dropped = ws.counts[sensor].dropped
+        rtts = [a.rtt_ms / 1000.0 for a in answers if a.rtt_ms is not None]
         out["stream_paced"] = {
             "rate_hz": args.rate,
             "sent": args.stream_frames,
             "answered": len(answers),
-            "dropped": answers[-1]["dropped"] if answers else None,
+            "dropped": dropped,
             "p50_ms": pct(rtts, 50),
             "p99_ms": pct(rtts, 99),
-            "server_latency_p50_ms": round(float(np.median([a["latency_ms"] for a in answers])), 2),
+            "server_latency_p50_ms": round(float(np.median([a.latency_ms for a in answers if a.latency_ms])), 2),
         }
     finally:
         proc.terminate()
