@@ -196,34 +196,14 @@ def read_bristol_dir(root: str | Path, n: int | None = None, seed: int | None = 
     """A Bristol-layout folder (targets_images.csv + processed_images/) -> (CSV bytes, {file: bytes}).
 
     ``n`` keeps the first N rows, or a seeded random N when ``seed`` is given; the CSV is rewritten with only those
-    rows, so what is uploaded is exactly what is used."""
-    from tactile.dataset import DatasetError, find_image_dir, find_targets_csv
+    rows, so what is uploaded is exactly what is used. The rows are chosen by the client library's reader (it must
+    work without this package), so ``tactile-calibrate`` and ``TactileClient.calibrate`` send the same frames."""
+    from tactile_client.calibration import read_bristol_dir as read
 
-    root = Path(root)
     try:
-        csv_path, image_dir = find_targets_csv(root), find_image_dir(root)
-    except DatasetError as e:
+        return read(root, n, seed)
+    except (FileNotFoundError, ValueError) as e:
         raise CalibrationError(str(e)) from None
-    with csv_path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        header = reader.fieldnames or []
-        rows = list(reader)
-    if n is not None and n < len(rows):
-        if seed is None:
-            rows = rows[:n]
-        else:
-            keep = np.sort(np.random.default_rng(seed).choice(len(rows), n, replace=False))
-            rows = [rows[i] for i in keep]
-    out = io.StringIO()
-    w = csv.DictWriter(out, fieldnames=header, lineterminator="\n")
-    w.writeheader()
-    w.writerows(rows)
-    frames = {}
-    for r in rows:
-        p = image_dir / r.get("sensor_image", "")
-        if p.is_file():  # a missing frame is reported by prepare_set, naming its row
-            frames[p.name] = p.read_bytes()
-    return out.getvalue().encode(), frames
 
 
 # ----------------------------------------------------------------------------------------------- the adapted model
