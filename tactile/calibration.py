@@ -1083,11 +1083,23 @@ def rotate_reference(reference_frame: str, degrees: float) -> str:
 
     import cv2
 
-    from tactile.preprocess import _rotate
+    from tactile.preprocess import rotate_frame
 
     img = cv2.imdecode(np.frombuffer(base64.b64decode(reference_frame), np.uint8), cv2.IMREAD_GRAYSCALE)
-    ok, png = cv2.imencode(".png", _rotate(img, degrees, binary=True))
+    ok, png = cv2.imencode(".png", rotate_frame(img, degrees, binary=True))
     return base64.b64encode(png.tobytes()).decode("ascii")
+
+
+def with_preprocess_overrides(record, overrides: dict) -> dict:
+    """The fields of sensor ``record`` with its ``preprocess_overrides`` replaced by ``overrides``, the current ones
+    kept in ``previous_preprocess_overrides`` and a stored reference frame turned by the change of ``rotate_deg``.
+    One path for a calibration that turns the skin and for the rollback that turns it back."""
+    current = dict(record.preprocess_overrides or {})
+    fields = {**record.model_dump(), "preprocess_overrides": overrides, "previous_preprocess_overrides": current}
+    turn = float(overrides.get("rotate_deg", 0.0)) - float(current.get("rotate_deg", 0.0))
+    if record.reference_frame and turn % 360:
+        fields["reference_frame"] = rotate_reference(record.reference_frame, turn)
+    return fields
 
 
 def adapter_name(sensor_id: str) -> str:
@@ -1177,16 +1189,12 @@ def calibrate_sensor(
     def rebound(fresh: SensorRecord, ref: str) -> SensorRecord:
         """The sensor bound to ``ref``, at the skin angle the calibration was fitted at (the earlier binding and
         preprocessing are kept for a rollback)."""
-        fields = {**fresh.model_dump(), "model": ref, "previous_model": fresh.model}
-        if float((fresh.preprocess_overrides or {}).get("rotate_deg", 0.0)) != result.rotate_deg:
-            fields["previous_preprocess_overrides"] = dict(fresh.preprocess_overrides or {})
-            fields["preprocess_overrides"] = {**(fresh.preprocess_overrides or {}), "rotate_deg": result.rotate_deg}
-            if fresh.reference_frame:
-                old_deg = float((fresh.preprocess_overrides or {}).get("rotate_deg", 0.0))
-                fields["reference_frame"] = rotate_reference(fresh.reference_frame, result.rotate_deg - old_deg)
+        overrides = dict(fresh.preprocess_overrides or {})
+        if float(overrides.get("rotate_deg", 0.0)) != result.rotate_deg:
+            fields = with_preprocess_overrides(fresh, {**overrides, "rotate_deg": result.rotate_deg})
         else:
-            fields["previous_preprocess_overrides"] = None
-        return SensorRecord(**fields)
+            fields = {**fresh.model_dump(), "previous_preprocess_overrides": None}
+        return SensorRecord(**{**fields, "model": ref, "previous_model": fresh.model})
 
     fresh = store.get_sensor(sensor_id)
     if not result.tensors:

@@ -163,7 +163,7 @@ def _circle_mask(size: int, radius: float) -> np.ndarray:
     return mask
 
 
-def _rotate(image: np.ndarray, degrees: float, binary: bool) -> np.ndarray:
+def rotate_frame(image: np.ndarray, degrees: float, binary: bool) -> np.ndarray:
     """Rotate about the image centre at full resolution (before any resize, so pins keep their shape); a binary
     frame is snapped back to 0/255 so it stays what a processed frame is."""
     h, w = image.shape
@@ -183,7 +183,7 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
     if processed:
         grey = _binarise(grey)
         if params.rotate_deg % 360:
-            grey = _rotate(grey, params.rotate_deg, binary=True)
+            grey = rotate_frame(grey, params.rotate_deg, binary=True)
         return cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
 
     if params.bbox is not None:
@@ -197,7 +197,7 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
             )
         grey = grey[y0:y1, x0:x1]
     if params.rotate_deg % 360:
-        grey = _rotate(grey, params.rotate_deg, binary=False)
+        grey = rotate_frame(grey, params.rotate_deg, binary=False)
     crop_w = grey.shape[1]
     out = cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
     if params.thresh is not None:

@@ -246,19 +246,13 @@ async def rollback_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, table: 
     record = await _store_call(store.get_sensor, sensor_id)
     if not record.previous_model:
         raise ApiError(409, f"sensor {sensor_id!r} has no earlier binding to roll back to", code="conflict")
-    fields = {**record.model_dump(), "model": record.previous_model, "previous_model": record.model}
+    fields = record.model_dump()
     if record.previous_preprocess_overrides is not None:
         # The calibration also turned the skin (rotate_deg): its preprocessing goes back with the binding.
-        fields["preprocess_overrides"] = record.previous_preprocess_overrides
-        fields["previous_preprocess_overrides"] = record.preprocess_overrides
-        if record.reference_frame:
-            from tactile.calibration import rotate_reference
+        from tactile.calibration import with_preprocess_overrides
 
-            turn = float(record.previous_preprocess_overrides.get("rotate_deg", 0.0)) - float(
-                (record.preprocess_overrides or {}).get("rotate_deg", 0.0)
-            )
-            fields["reference_frame"] = rotate_reference(record.reference_frame, turn)
-    new = SensorRecord(**fields)
+        fields = with_preprocess_overrides(record, record.previous_preprocess_overrides)
+    new = SensorRecord(**{**fields, "model": record.previous_model, "previous_model": record.model})
     await _store_call(store.put_sensor, new)
     table.poke()
     return {"id": sensor_id, "model": new.model, "previous_model": new.previous_model}
