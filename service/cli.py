@@ -124,13 +124,13 @@ def guarded_protocol(settings):
     """
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-    from service.middleware import REPLICA_HEADER, process_replica_id
+    from service.middleware import process_replica_id, replica_header
 
     header_timeout = settings.header_timeout_s
     limit = settings.connection_limit()
     retry = str(settings.retry_after_s).encode()
     # These answers are written before the app sees the request; they name the replica as the app's answers do.
-    replica = [REPLICA_HEADER + b": " + process_replica_id().encode("latin-1", "replace") + b"\r\n"]
+    replica = [b": ".join(replica_header(process_replica_id())) + b"\r\n"]
     timeout_response = _raw_json_response(
         408,
         b"Request Timeout",

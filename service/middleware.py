@@ -471,13 +471,19 @@ def process_replica_id() -> str:
 REPLICA_HEADER = b"x-tactile-replica"
 
 
+def replica_header(replica: str) -> tuple[bytes, bytes]:
+    """The ``x-tactile-replica`` header naming ``replica``: on HTTP responses, a stream's handshake and the raw
+    answers the connection guard writes before the app sees a request."""
+    return REPLICA_HEADER, replica.encode("latin-1", "replace")
+
+
 class ReplicaHeaderMiddleware:
     """Every HTTP response says which replica answered (``x-tactile-replica``), so operators and tests behind a load
     balancer or Ray Serve's proxy can see how requests spread. Outermost, so the last-resort 500 carries it too."""
 
     def __init__(self, app: ASGIApp, replica: str):
         self.app = app
-        self.header = (REPLICA_HEADER, replica.encode("latin-1", "replace"))
+        self.header = replica_header(replica)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":

@@ -33,6 +33,7 @@ from service.deps import MetricsDep, SettingsDep, TableDep
 from service.domain import NotServed, Priority, Reloaded
 from service.errors import stream_answer
 from service.logs import get_logger
+from service.middleware import replica_header
 from service.served import json_safe
 
 router = APIRouter(tags=["stream"])
@@ -320,7 +321,7 @@ async def stream(
     sensor: str | None = None,
 ):
     replica = getattr(websocket.app.state, "replica", None)
-    await websocket.accept(headers=[(b"x-tactile-replica", replica.encode("latin-1", "replace"))] if replica else None)
+    await websocket.accept(headers=[replica_header(replica)] if replica else None)
     metrics.ws_connections.inc()
     try:
         await StreamSocket(websocket, table, settings, metrics, sensor).run()
