@@ -92,14 +92,17 @@ def main(argv=None) -> int:
                     np.random.default_rng(2000 + seed).choice(test, min(args.test, len(test)), replace=False)
                 )
             base_pred = Predictor(parent_model, meta).predict_processed(images[test])
+            # The pool's decoded frames, as an upload has them (the calibration may turn the skin), read once per
+            # seed: every N takes a prefix of the pool. The test frames at each angle an adapter was fitted at, too.
+            pool_decoded = [read_frame_file(folder.frame_paths[i]) for i in pool] if args.rotation else None
+            test_at = {params.rotate_deg: images[test]}
             for n in args.frames:
                 t1 = time.monotonic()
                 if n == 0:
                     pred, method = base_pred, "parent"
                 else:
                     idx = np.array(pool[:n])
-                    # The decoded frames too, as an upload has them: the calibration may turn the skin.
-                    decoded = [read_frame_file(folder.frame_paths[i]) for i in idx] if args.rotation else None
+                    decoded = pool_decoded[:n] if pool_decoded is not None else None
                     cal = CalibrationSet([str(i) for i in idx], values[idx], labelled, images[idx], decoded, params)
                     try:
                         res = calibrate(
@@ -121,12 +124,11 @@ def main(argv=None) -> int:
                     from tactile.calibration import adapt_model, merge_adapter
 
                     adapted = merge_adapter(adapt_model(load_model(weights, meta), meta.arch, res.config, res.tensors))
-                    test_images = images[test]
-                    if res.rotate_deg != params.rotate_deg:  # served at the angle it was fitted at
-                        test_images = load_processed_frames(
+                    if res.rotate_deg not in test_at:  # served at the angle it was fitted at
+                        test_at[res.rotate_deg] = load_processed_frames(
                             folder, params.with_overrides(rotate_deg=res.rotate_deg), test
                         )
-                    pred = Predictor(adapted, meta).predict_processed(test_images)
+                    pred = Predictor(adapted, meta).predict_processed(test_at[res.rotate_deg])
                     if not res.improved:  # refused: the sensor keeps its parent, as the service does
                         pred = base_pred
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
