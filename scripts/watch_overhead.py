@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import base64
 import json
 import os
 import re
@@ -32,6 +31,9 @@ from urllib.parse import urlsplit
 
 import httpx
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.support import stalled_watch_socket  # noqa: E402
+
 
 def _metric(text: str, name: str) -> float:
     m = re.search(rf"^{name} ([0-9.e+-]+)$", text, re.M)
@@ -39,23 +41,11 @@ def _metric(text: str, name: str) -> float:
 
 
 def stalled_viewer(host: str, port: int) -> socket.socket:
-    """A /v1/watch socket that completes its handshake and never reads (a tiny receive buffer)."""
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
-    sock.connect((host, port))
-    key = base64.b64encode(b"0123456789abcdef").decode()
-    sock.sendall(
-        (
-            f"GET /v1/watch HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
-        ).encode()
-    )
-    head = b""
-    while b"\r\n\r\n" not in head:
-        head += sock.recv(1)
-    if not head.startswith(b"HTTP/1.1 101"):
-        raise SystemExit(f"watch_overhead: /v1/watch refused the stalled viewer: {head[:200]!r}")
-    return sock
+    """A /v1/watch socket that completes its handshake and never reads (tests.support's, as the tests use)."""
+    try:
+        return stalled_watch_socket(host, port)
+    except RuntimeError as e:
+        raise SystemExit(f"watch_overhead: {e}") from None
 
 
 class ReadingViewers:

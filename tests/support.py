@@ -198,3 +198,25 @@ class LiveServer:
         self.server.should_exit = True
         self.thread.join(20)
         self.sock.close()
+
+
+def stalled_watch_socket(host: str, port: int) -> socket.socket:
+    """A ``/v1/watch`` socket that completes its handshake and then never reads: the kernel's receive buffer is
+    tiny, so the server's writes back up within a few messages. Raises RuntimeError when the upgrade is refused."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
+    sock.connect((host, port))
+    key = base64.b64encode(b"0123456789abcdef").decode()
+    sock.sendall(
+        (
+            f"GET /v1/watch HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        ).encode()
+    )
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += sock.recv(1)
+    if not head.startswith(b"HTTP/1.1 101"):
+        sock.close()
+        raise RuntimeError(f"/v1/watch refused the stalled viewer: {head[:200]!r}")
+    return sock

@@ -22,7 +22,18 @@ from starlette.websockets import WebSocketDisconnect
 from model_store import ModelStore
 from service.rig import build_fingertips, stream
 from service.routers.ui import FILES
-from support import AUTH, KEY, LiveServer, b64, frames, make_checkpoint, make_settings, running, wait_for
+from support import (
+    AUTH,
+    KEY,
+    LiveServer,
+    b64,
+    frames,
+    make_checkpoint,
+    make_settings,
+    running,
+    stalled_watch_socket,
+    wait_for,
+)
 from tactile.checkpoint import validate_checkpoint
 from tactile.frames import decode_frame
 
@@ -200,26 +211,6 @@ def test_watch_sends_at_most_its_rates(tmp_path, default_dir, hand):
         assert server.app.state.watch.thumbnails_made <= 2 * 2 * (span + 1)
 
 
-def _stalled_viewer(port: int) -> socket.socket:
-    """A /v1/watch socket that completes its handshake and then never reads: the kernel's receive buffer is tiny,
-    so the server's writes back up within a few messages."""
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
-    sock.connect(("127.0.0.1", port))
-    key = base64.b64encode(b"0123456789abcdef").decode()
-    sock.sendall(
-        (
-            f"GET /v1/watch HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
-        ).encode()
-    )
-    head = b""
-    while b"\r\n\r\n" not in head:
-        head += sock.recv(1)
-    assert head.startswith(b"HTTP/1.1 101"), head
-    return sock
-
-
 def test_a_stalled_viewer_does_not_slow_a_60hz_stream(tmp_path, default_dir, hand):
     # Frequent thumbnails make each viewer's traffic large, so a stalled one backs up within a second.
     settings = make_settings(tmp_path, default_dir, watch_max_hz=50.0, watch_thumbnail_hz=30.0)
@@ -252,7 +243,7 @@ def test_a_stalled_viewer_does_not_slow_a_60hz_stream(tmp_path, default_dir, han
                 a_runs, b_runs = [], []
                 for _ in range(3):
                     a_runs.append(await run())
-                    stalled = await asyncio.to_thread(_stalled_viewer, server.port)
+                    stalled = await asyncio.to_thread(stalled_watch_socket, "127.0.0.1", server.port)
                     try:
                         await asyncio.to_thread(wait_for, lambda: len(hub.viewers) == 2, what="the stalled viewer")
                         (slow,) = (v for v in hub.viewers if v.sent < 3)
