@@ -28,6 +28,11 @@ import numpy as np
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--parent", nargs="+", help="checkpoint folder(s) (model.safetensors + manifest.json)")
+    ap.add_argument(
+        "--name",
+        nargs="+",
+        help="a name per --parent for the table and figure (default: the checkpoint folder's name)",
+    )
     ap.add_argument("--data", help="the new fingertip's Bristol-layout folder")
     ap.add_argument("--from-json", nargs="+", help="only draw the table and figure from earlier runs' JSON files")
     ap.add_argument("--frames", nargs="+", type=int, default=[0, 25, 50, 100, 400])
@@ -54,6 +59,9 @@ def main(argv=None) -> int:
         return 0
     if not args.parent or not args.data:
         ap.error("--parent and --data are required (or --from-json)")
+    if args.name and len(args.name) != len(args.parent):
+        ap.error(f"--name gives {len(args.name)} names for {len(args.parent)} --parent folders")
+    names = args.name or [Path(p).name for p in args.parent]
 
     import torch
 
@@ -64,7 +72,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     rows = []
-    for parent in args.parent:
+    for parent, name in zip(args.parent, names):
         meta = read_manifest(parent)
         weights = (Path(parent) / "model.safetensors").read_bytes()
         spec = meta.targets
@@ -112,6 +120,7 @@ def main(argv=None) -> int:
                         rows.append(
                             {
                                 "parent": str(parent),
+                                "name": name,
                                 "arch": meta.arch,
                                 "seed": seed,
                                 "frames": n,
@@ -135,6 +144,7 @@ def main(argv=None) -> int:
                 score, per = norm_score(pred, values[test], spec, labelled)
                 row = {
                     "parent": str(parent),
+                    "name": name,
                     "arch": meta.arch,
                     "seed": seed,
                     "frames": n,
@@ -157,7 +167,8 @@ def main(argv=None) -> int:
 def _label(r: dict) -> str:
     """A curve's name: the parent, and whether its calibrations could turn the skin (rows written before
     2026-12-21 carry no "rotation" field: they could not)."""
-    return f"{r['arch']} ({Path(r['parent']).name}{', rotation estimated' if r.get('rotation') else ''})"
+    name = r.get("name") or Path(r["parent"]).name
+    return f"{r['arch']} ({name}{', rotation estimated' if r.get('rotation') else ''})"
 
 
 def _table(rows, path: Path, targets) -> None:
