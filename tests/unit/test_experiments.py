@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from training.experiments.cli import app
 from training.experiments.profiles import (
+    ALL_PROTOCOLS,
     CPU,
     PAPER,
     REAL_CROSS,
@@ -138,6 +139,22 @@ def test_rerun_skips_finished_runs_and_force_redoes_them(smoke):
     after = (run_dir / "metrics.json").stat().st_ino, (run_dir / "metrics.json").stat().st_mtime_ns
     assert after != before  # rewritten, by replacing the whole run folder: no temp folders left behind
     assert not list(run_dir.parent.glob(".*tmp*"))
+
+
+def test_train_seed_changes_the_training_and_keeps_the_data_and_splits(smoke, tmp_path):
+    import shutil
+
+    out, _ = smoke
+    other = tmp_path / "seed7"
+    shutil.copytree(out / "data", other / "data")  # the same hand: the profile seed made it
+    unit = f"sim/{TR1_TE1}/cnn/sensor=sim_tip_0"
+    run_study(SMOKE, StudyOptions(out=other, real_root=out / "no-real", threads=1, only=unit, train_seed=7))
+    a = json.loads((out / "runs" / unit / "metrics.json").read_text())
+    b = json.loads((other / "runs" / unit / "metrics.json").read_text())
+    assert a["train"]["seed"] == SMOKE.seed and b["train"]["seed"] == 7 and b["seed"] == SMOKE.seed
+    assert (a["train_frames"], a["val_frames"]) == (b["train_frames"], b["val_frames"])
+    assert a["evaluations"][0]["frames"] == b["evaluations"][0]["frames"]
+    assert a["train"]["history"][0]["train_loss"] != b["train"]["history"][0]["train_loss"]
 
 
 def test_report_rerenders_from_the_runs_and_keeps_the_last_runs_setup_facts(smoke, tmp_path):
@@ -315,6 +332,32 @@ def test_report_states_where_we_are_worse_from_the_numbers(tmp_path):
     )
 
 
+def test_report_before_sets_an_earlier_studys_means_beside_this_ones(tmp_path):
+    from training.experiments.tables import write_tables
+
+    units = plan_units(SMOKE, SIM, [])
+    before, now = tmp_path / "before", tmp_path / "now"
+    # Before: TacViT twice the CNN's error; now: half of it.
+    old = build_tables(
+        SMOKE, units, _fake_metrics(units, lambda f, t: {"cnn": 0.5, "tacvit": 1.0, "tacvit_pt": 1.0}[f])
+    )
+    before.mkdir()
+    write_tables(old, before)
+    new = build_tables(
+        SMOKE, units, _fake_metrics(units, lambda f, t: {"cnn": 0.5, "tacvit": 0.25, "tacvit_pt": 1.0}[f])
+    )
+    now.mkdir()
+    write_report(SMOKE, new, now, {"device": "cpu", "cpu_count": 2, "wall_s": 1.0}, None, before)
+    text = (now / "report.md").read_text()
+    assert f"## Before and after: against `{before}`" in text
+    section = text.split("## Before and after")[1].split("\n## ")[0]
+    tr4 = section.split("Tr4-TeU:")[1]
+    assert "| paper TacViT | 0.0800 | 2.71 | 1.83 | 0.180 | 0.160 | 0.430 |" in tr4
+    assert "| before: TacViT / CNN | 2.00 | 2.00 |" in tr4 and "| now: TacViT / CNN | 0.500 | 0.500 |" in tr4
+    with pytest.raises(ValueError, match="tables.json"):
+        write_report(SMOKE, new, now, {"device": "cpu"}, None, tmp_path / "nowhere")
+
+
 def test_profiles_are_consistent():
     for p in (SMOKE, CPU, PAPER):
         assert p.baseline.arch == "simple_cnn"
@@ -322,7 +365,13 @@ def test_profiles_are_consistent():
         assert len(keys) == len(set(keys))
         if any(f.init == "tactile" for f in p.families):
             assert p.pretrain is not None
-    assert CPU.family("tacvit").config["patch_size"] == 8 and CPU.size % 8 == 0
+        if any(f.init == "simsup" for f in p.families):
+            assert p.sim_pretrain is not None
+    # The cpu study runs the ablation's winner on every protocol.
+    winner = CPU.family("tacvit_convflat_sim")
+    assert winner.config["patch_size"] == 8 and CPU.size % 8 == 0
+    assert winner.init == "simsup" and winner.protocols == ALL_PROTOCOLS
+    assert (winner.config["stem"], winner.config["pooling"]) == ("conv", "flatten")
     assert PAPER.family("tacvit").arch == "tacvit_b16_224" and PAPER.family("tacvit").init == "imagenet"
 
 
@@ -433,6 +482,8 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
             "newsensor",
             "--parent",
             str(parent),
+            "--name",
+            "tiny-cnn",
             "--data",
             str(tmp_path / "hand" / "sim_tip_1"),
             "--frames",
@@ -450,6 +501,6 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     rows = json.loads((out / "calibration_curve.json").read_text())
     assert [r["frames"] for r in rows] == [0, 12] and rows[0]["method"] == "parent"
     assert all(r["test_frames"] == 10 and r["z"] >= 0 for r in rows)
-    assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in (
-        out / "calibration_curve.md"
-    ).read_text()
+    table = (out / "calibration_curve.md").read_text()
+    assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in table
+    assert "| simple_cnn_lite (tiny-cnn, rotation estimated) | 12 | 1 |" in table

@@ -55,6 +55,12 @@ def run(
         "shared machine 1 is much faster: OpenMP threads spin-wait at barriers when "
         "other jobs hold the cores",
     ),
+    train_seed: int | None = typer.Option(
+        None,
+        "--train-seed",
+        help="training seed (initialisation, batch order, augmentation); the data and splits keep the profile "
+        "seed. Default: the profile seed. Another value in another --out measures run-to-run spread.",
+    ),
 ) -> None:
     """Run (or resume) a study and write its tables, figures and report."""
     from training.experiments.runner import StudyError, StudyOptions, default_real_root, run_study
@@ -66,6 +72,7 @@ def run(
         )
     opts = StudyOptions(
         out=out,
+        train_seed=train_seed,
         force=force,
         only=only,
         real_root=real_data or default_real_root(),
@@ -87,6 +94,11 @@ def report(
     profile: str = typer.Option("smoke", "--profile"),
     out: Path = typer.Option(..., "--out", help="an existing study folder"),
     real_data: Path | None = typer.Option(None, "--real-data"),
+    before: Path | None = typer.Option(
+        None,
+        "--before",
+        help="an earlier study folder: report.md then sets its mean MAEs beside this study's (before / after)",
+    ),
 ) -> None:
     """Rebuild tables, figures and report.md from the finished runs, training nothing."""
     from training.experiments.protocols import plan_units, read_metrics
@@ -97,6 +109,8 @@ def report(
     metrics = read_metrics(out)
     if not metrics:
         raise typer.BadParameter(f"{out}: no finished runs (runs/**/metrics.json)", param_hint="--out")
+    if before is not None and not (before / "tables.json").is_file():
+        raise typer.BadParameter(f"{before}: no tables.json (not a study folder)", param_hint="--before")
     sim = sorted({s for m in metrics if m["domain"] == "sim" for s in m["train_sensors"]})
     real_root = real_data or default_real_root()
     real = [s for s in prof.real.sensors if (real_root / s).is_dir() or any(s in m["train_sensors"] for m in metrics)]
@@ -104,7 +118,7 @@ def report(
     # The setup facts (device, wall time, runs trained) belong to the `run` that trained the runs: keep what its
     # study.json recorded rather than the zeros of an invocation that trained nothing.
     run_info = {**(_last_run_info(out) or {}), "real_sensors": real, "rerendered": True}
-    finish_outputs(prof, units, out, metrics, load_meta(out / PRETRAIN_DIR) or None, run_info)
+    finish_outputs(prof, units, out, metrics, load_meta(out / PRETRAIN_DIR) or None, run_info, before)
     _console().print(f"wrote {out / 'report.md'}")
 
 

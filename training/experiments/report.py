@@ -241,10 +241,53 @@ def _constant_section(tables: dict, out: Path) -> list[str]:
     return lines
 
 
+def _before_section(tables: dict, before: Path) -> list[str]:
+    """Each protocol's mean MAE per family in an earlier study (``before``'s tables.json) beside this one's, with
+    the paper's Tr4-TeU numbers, and TacViT / CNN before and now: what changing the recipe bought."""
+    try:
+        old = json.loads((Path(before) / "tables.json").read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--before {before}: cannot read its tables.json ({e})") from None
+    lines = [
+        f"## Before and after: against `{before}`",
+        "",
+        "Mean MAE over the test fingertips, per protocol: the earlier study's families, then this one's (same "
+        "protocols, splits and seeds when both come from the same profile's data), and each TacViT family's "
+        "MAE / the CNN's of the same study.",
+        "",
+    ]
+    for proto, t in tables.items():
+        o = old.get(proto)
+        if not o:
+            continue
+        targets = [tg for tg in t["targets"] if tg in o["targets"]]
+        lines += [f"{proto}:", "", "| | " + " | ".join(targets) + " |", "|---|" + "---|" * len(targets)]
+        if proto == TR4_TEU:
+            for key, name in (("tacvit", "paper TacViT"), ("cnn", "paper CNN")):
+                lines.append(f"| {name} | " + " | ".join(_fmt(PAPER_TR4_TEU[key].get(tg)) for tg in targets) + " |")
+        for tag, tt in (("before", o), ("now", t)):
+            for f in tt["families"]:
+                cells = [_fmt((tt["mean"].get(f) or {}).get(tg)) for tg in targets]
+                lines.append(f"| {tag}: {tt['family_labels'][f]} | " + " | ".join(cells) + " |")
+        for tag, tt in (("before", o), ("now", t)):
+            for f in _vit_families(tt):
+                cells = [_fmt((tt["ratio_to_cnn"].get(f) or {}).get(tg)) for tg in targets]
+                lines.append(f"| {tag}: {tt['family_labels'][f]} / CNN | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
 MISSING_ = "—"
 
 
-def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pretrain_meta: dict | None) -> Path:
+def write_report(
+    profile: Profile,
+    tables: dict,
+    out: Path,
+    run_info: dict,
+    pretrain_meta: dict | None,
+    before: Path | None = None,
+) -> Path:
     out = Path(out)
     lines = [
         f"# Experiment report — profile `{profile.name}`",
@@ -286,6 +329,18 @@ def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pret
             f"- Tactile pretraining took {pretrain_meta['seconds'].get('total', 0) / 60:.1f} min "
             f"(of which rendering and reading frames {pretrain_meta['seconds'].get('data', 0) / 60:.1f} min)."
         )
+    from training.experiments.runner import SIM_PRETRAIN_DIR
+
+    sim_meta = out / SIM_PRETRAIN_DIR / "sim_pretrain.json"
+    if sim_meta.is_file():
+        sm = json.loads(sim_meta.read_text())
+        cfg, last = sm.get("config", {}), (sm.get("history") or [{}])[-1]
+        lines.append(
+            f"- Supervised sim pretraining (the `simsup` families' start): {sm.get('frames')} labelled frames of "
+            f"{cfg.get('fingertips')} random fingertips (spread {cfg.get('spread')}, seed {cfg.get('seed')}, none "
+            f"of them the hand's), {cfg.get('epochs')} epochs, {sm.get('seconds', {}).get('total', 0) / 60:.1f} min; "
+            f"validation score after its last epoch {last.get('val_score', float('nan')):.3f}."
+        )
     lines.append(
         f"- Simulated hand: {profile.sim.sensors} fingertips × {profile.sim.per_sensor} frames (seed "
         f"{profile.sim.seed}); real sensors: {', '.join(run_info.get('real_sensors') or []) or 'absent (skipped)'}"
@@ -312,6 +367,8 @@ def write_report(profile: Profile, tables: dict, out: Path, run_info: dict, pret
             "are not like for like — the ratios are the comparable part."
         )
         lines.append("")
+    if before is not None:
+        lines += _before_section(tables, before)
     lines += _constant_section(tables, out)
     lines += _gap_section(tables)
     if REAL_CROSS in tables and REAL_OWN in tables:

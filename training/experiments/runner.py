@@ -187,6 +187,10 @@ class StudyOptions:
     store: Path | None = None
     save_checkpoints: bool = True
     threads: int | None = None
+    # The training seed (initialisation, batch order, augmentation), apart from the profile seed that fixes the data
+    # and splits: a second study with another training seed on the same frames measures run-to-run spread.
+    # None = the profile seed.
+    train_seed: int | None = None
 
 
 def ensure_pretrained_encoder(
@@ -445,7 +449,10 @@ def _run_units(todo, profile, data, out, init_paths, device, opts, console, fail
                 )
 
             def train_fn(**kw):
+                if opts.train_seed is not None:
+                    kw["seed"] = opts.train_seed
                 model, info, meta = train_family(**kw, on_epoch=on_epoch, threads=opts.threads)
+                info = {**info, "seed": kw["seed"]}
                 if opts.save_checkpoints:
                     _stash_checkpoint(model, meta, out, u)
                 return model, info
@@ -503,7 +510,13 @@ def _move_checkpoint(out: Path, u: RunUnit) -> None:
 
 
 def finish_outputs(
-    profile: Profile, units: Sequence[RunUnit], out: Path, metrics: list[dict], pretrain_meta, run_info: dict
+    profile: Profile,
+    units: Sequence[RunUnit],
+    out: Path,
+    metrics: list[dict],
+    pretrain_meta,
+    run_info: dict,
+    before: Path | None = None,
 ) -> dict:
     from training.experiments.plots import write_plots
     from training.experiments.report import write_report
@@ -512,7 +525,7 @@ def finish_outputs(
     tables = build_tables(profile, units, metrics)
     written = write_tables(tables, out)
     figs = write_plots(profile, units, out, list(tables))
-    report = write_report(profile, tables, out, run_info, pretrain_meta)
+    report = write_report(profile, tables, out, run_info, pretrain_meta, before)
     study = {
         "profile": _profile_dict(profile),
         "run_info": run_info,
