@@ -175,39 +175,6 @@ SMOKE = Profile(
     plot_dpi=40,  # the figures are only checked to exist; rendering them is most of a smoke run's time
 )
 
-CPU = Profile(
-    name="cpu",
-    description="the committed run on the 2-core development machine (46 min with --threads 2 on an idle box)",
-    size=64,
-    # 5 x 250 frames: 187 test-free frames per fingertip (169 train + 18 val); Tr4 trains on ~675.
-    # Measured here with --threads 1 while other jobs held the cores: the CPU TacViT trains at 50-80 img/s,
-    # MAE pretraining at ~90-180 img/s (2 threads: 10-14 img/s, OpenMP barriers starve under contention;
-    # idle 2 threads: 135 img/s), and the CNN at 64 px at only 20-35 img/s (its 9x9 conv on 32x32x32 dominates).
-    # Attempts at 10 and 6 epochs ran at 200-330 s per CNN Tr4 fold (ETA > 2 h) while an un-niced training of
-    # another job held the cores, so the committed run uses 5 epochs.
-    sim=SimData(sensors=5, per_sensor=250, seed=0),
-    # 500 of each real sensor's 3000 frames (337 train, 38 val, 125 test).
-    real=RealData(limit=500),
-    splits=Splits(test_fraction=0.25, val_fraction=0.1),
-    families=(
-        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, dict(CPU_CNN_TRAIN), role="cnn"),
-        Family("tacvit", "TacViT", "tacvit_ti16_128", dict(CPU_VIT), dict(CPU_VIT_TRAIN)),
-        # Pretrained TacViT only where the question is asked: the unseen sim fingertip and the unseen real sensor.
-        Family(
-            "tacvit_pt",
-            "TacViT (tactile-pretrained)",
-            "tacvit_ti16_128",
-            dict(CPU_VIT),
-            dict(CPU_VIT_TRAIN),
-            init="tactile",
-            protocols=(TR4_TEU, REAL_CROSS),
-        ),
-    ),
-    # 5000 frames of 200 random fingertips (+ ~750 real train/val frames), 8 epochs: ~4-5 min, since the MAE
-    # encoder sees only a quarter of the 64 patches.
-    pretrain=Pretrain(sim_fingertips=200, frames_per_fingertip=25, epochs=8, batch_size=64, lr=1e-3),
-)
-
 # TacViT priors without ImageNet weights, each measured on the cpu profile's own data, splits and seed (so its
 # CNN and patch-stem TacViT runs are the cpu study's) on the questions that matter: the unseen simulated fingertip
 # (Tr4-TeU) and the unseen real sensor (real Tr1-TeU, trained on cr_tactip, tested on franka_tactip_1).
@@ -216,6 +183,42 @@ CPU_VIT_FLAT = {**CPU_VIT, "pooling": "flatten"}
 # The stem: a stack of stride-2 3x3 convolutions to the same 8x8 grid instead of one 8x8 patch projection.
 CPU_VIT_CONV = {**CPU_VIT, "stem": "conv"}
 CPU_VIT_CONV_FLAT = {**CPU_VIT, "stem": "conv", "pooling": "flatten"}
+CPU = Profile(
+    name="cpu",
+    description="the committed run on the 2-core development machine: the CNN and the ablation's TacViT recipe",
+    size=64,
+    # 5 x 250 frames: 187 test-free frames per fingertip (169 train + 18 val); Tr4 trains on ~675.
+    # Measured here with --threads 1 while other jobs held the cores: the CPU TacViT trains at 50-80 img/s,
+    # MAE pretraining at ~90-180 img/s (2 threads: 10-14 img/s, OpenMP barriers starve under contention;
+    # idle 2 threads: 135 img/s), and the CNN at 64 px at only 20-35 img/s (its 9x9 conv on 32x32x32 dominates).
+    sim=SimData(sensors=5, per_sensor=250, seed=0),
+    # 500 of each real sensor's 3000 frames (337 train, 38 val, 125 test).
+    real=RealData(limit=500),
+    splits=Splits(test_fraction=0.25, val_fraction=0.1),
+    families=(
+        Family("cnn", "CNN", "simple_cnn", {"image_size": 64}, dict(CPU_CNN_TRAIN), role="cnn"),
+        # What the ablation (results/ablation*, docs/experiments.md) kept: a convolutional stem, the flattened token
+        # grid as the read-out, and supervised pretraining on 100 random simulated fingertips. The first recipe
+        # (patch stem, mean read-out; from scratch and MAE-pretrained) is the 2026-12-14 study in
+        # results/cpu_2026-12-14/, the "before" of this one (`tactile-experiments report --before`): it sat at the
+        # constant on tilt and shear. It is not rerun: on a 2-core box without AVX-512 the CNN alone trains 3x
+        # slower than on the AMX box that study ran on, and both TacViTs would not fit in 90 minutes.
+        Family(
+            "tacvit_convflat_sim",
+            "TacViT (conv stem, flatten, sim-pretrained)",
+            "tacvit_ti16_128",
+            dict(CPU_VIT_CONV_FLAT),
+            dict(CPU_VIT_TRAIN),
+            init="simsup",
+        ),
+    ),
+    # 100 random fingertips (spread 1.5, their own seed, none of them the hand's) x 20 labelled frames, 5 epochs:
+    # ~5 min of training on an idle 2-core box (17 min measured while two other trainings held the cores).
+    sim_pretrain=Pretrain(
+        sim_fingertips=100, frames_per_fingertip=20, use_real=False, epochs=5, batch_size=64, lr=1e-3
+    ),
+)
+
 _ABLATION_PROTOCOLS = (TR4_TEU, REAL_CROSS)
 ABLATION = replace(
     CPU,
