@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -211,9 +212,12 @@ def _figure(rows, path: Path, targets) -> None:
         ax.set_xlabel("calibration frames")
         ax.set_ylabel(f"{t} MAE ({units.get(t, '')})")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, loc="upper right")
+    # The legend goes under the panels: inside one it hides the zero-shot points, which sit at the top.
+    handles, names = axes[0].get_legend_handles_labels()
+    ncol = min(len(names), 2) or 1
+    fig.legend(handles, names, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
     fig.suptitle("new fingertip: test MAE vs calibration frames")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06 + 0.06 * math.ceil(len(names) / ncol), 1, 1))
     fig.savefig(path, dpi=120)
 
 
