@@ -197,8 +197,13 @@ def _figure(rows, path: Path, targets) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(targets), figsize=(4 * len(targets), 3.4))
-    axes = np.atleast_1d(axes)
+    # At most three panels a row: six targets (a simulated fingertip's forces too) in one row are unreadable.
+    cols = min(3, len(targets))
+    rows_ = math.ceil(len(targets) / cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(4 * cols, 3.2 * rows_ + 0.4), squeeze=False)
+    for ax in axes.flat[len(targets) :]:
+        ax.set_visible(False)
+    axes = axes.flat[: len(targets)]
     for label in sorted({_label(r) for r in rows}):
         rs = [r for r in rows if _label(r) == label and "score" in r]
         ns = sorted({r["frames"] for r in rs})
@@ -217,7 +222,7 @@ def _figure(rows, path: Path, targets) -> None:
     ncol = min(len(names), 2) or 1
     fig.legend(handles, names, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
     fig.suptitle("new fingertip: test MAE vs calibration frames")
-    fig.tight_layout(rect=(0, 0.06 + 0.06 * math.ceil(len(names) / ncol), 1, 1))
+    fig.tight_layout(rect=(0, (0.06 + 0.06 * math.ceil(len(names) / ncol)) / rows_, 1, 1))
     fig.savefig(path, dpi=120)
 
 
