@@ -358,6 +358,23 @@ def test_report_before_sets_an_earlier_studys_means_beside_this_ones(tmp_path):
         write_report(SMOKE, new, now, {"device": "cpu"}, None, tmp_path / "nowhere")
 
 
+def test_report_before_leaves_out_protocols_this_study_did_not_run(tmp_path):
+    """A study run with --only 'sim/Tr4-TeU/*' (a second training seed) has no other protocol: no empty tables."""
+    from training.experiments.tables import write_tables
+
+    units = plan_units(SMOKE, SIM, [])
+    before, now = tmp_path / "before", tmp_path / "now"
+    before.mkdir()
+    write_tables(build_tables(SMOKE, units, _fake_metrics(units, lambda f, t: 0.5)), before)
+    only_tr4 = [m for m in _fake_metrics(units, lambda f, t: 0.25) if m["id"].startswith("sim/Tr4-TeU/")]
+    now.mkdir()
+    write_report(SMOKE, build_tables(SMOKE, units, only_tr4), now, {"device": "cpu"}, None, before)
+    section = (now / "report.md").read_text().split("## Before and after")[1].split("\n## ")[0]
+    assert "Tr4-TeU:" in section and "| now: CNN | 0.250 |" in section
+    assert "Tr1-Te1:" not in section and "Tr5-Te1:" not in section
+    assert "## Real sensors" not in (now / "report.md").read_text()
+
+
 def test_profiles_are_consistent():
     for p in (SMOKE, CPU, PAPER):
         assert p.baseline.arch == "simple_cnn"

@@ -258,9 +258,10 @@ def _before_section(tables: dict, before: Path) -> list[str]:
     ]
     for proto, t in tables.items():
         o = old.get(proto)
-        if not o:
+        targets = [tg for tg in t["targets"] if o and tg in o["targets"]]
+        # A study run with --only has protocols without a finished run: they have no row to set beside.
+        if not targets or not any(t["mean"].get(f) for f in t["families"]):
             continue
-        targets = [tg for tg in t["targets"] if tg in o["targets"]]
         lines += [f"{proto}:", "", "| | " + " | ".join(targets) + " |", "|---|" + "---|" * len(targets)]
         if proto == TR4_TEU:
             for key, name in (("tacvit", "paper TacViT"), ("cnn", "paper CNN")):
@@ -373,13 +374,15 @@ def write_report(
     lines += _gap_section(tables)
     if REAL_CROSS in tables and REAL_OWN in tables:
         a, b = tables[REAL_CROSS], tables[REAL_OWN]
-        lines += ["## Real sensors: unseen sensor vs own held-back split", ""]
+        real = []
         for f in a["families"]:
             if f not in b["families"]:
                 continue
             parts = [f"{tg} {_fmt(_ratio(a['mean'][f][tg], b['mean'][f][tg]))}×" for tg in a["targets"]]
-            lines.append(f"- {a['family_labels'][f]}: cross-sensor / own-sensor mean MAE: {', '.join(parts)}.")
-        lines.append("")
+            if parts:  # none when neither real protocol ran (a study run with --only)
+                real.append(f"- {a['family_labels'][f]}: cross-sensor / own-sensor mean MAE: {', '.join(parts)}.")
+        if real:
+            lines += ["## Real sensors: unseen sensor vs own held-back split", "", *real, ""]
     lines += _pretrain_section(tables, pretrain_meta)
     incomplete = {p: t["missing_runs"] for p, t in tables.items() if t["missing_runs"]}
     if incomplete or run_info.get("failed"):
