@@ -1,18 +1,22 @@
 """Rebuild ``service/tactip_model/``: the real-TacTip generalist an empty store is seeded with, as model ``tactip``.
 
 What it is trained on, and why:
-- real ``cr_tactip`` frames (the train part of a seeded train / val / test split of its folder; val stops early,
-  test is held back and only measured), so the model works on a real TacTip as it comes;
-- labelled frames of many random simulated fingertips (``tactile-sim generate --spread 1.5``), so it has seen
-  fingertips that differ in lens, lighting and pin layout rather than one sensor's look;
+- labelled frames of 100 random simulated fingertips (``training.sim_pretrain``: spread 1.5, 20 frames each, 5
+  epochs), as the start: it has seen fingertips that differ in lens, lighting and pin layout rather than one
+  sensor's look;
+- then real ``cr_tactip`` frames (the train part of a seeded train / val / test split of its folder; val stops
+  early, test is held back and only measured), so the model works on a real TacTip as it comes. On 2026-12-22 this
+  start beat mixing 40 x 25 simulated frames into the real training set (the build until then) by 42-44 % on tilt and
+  18 % on depth on the held-back cr_tactip frames (docs/training.md); ``--sim-fingertips 40 --no-sim-pretrain`` is
+  that earlier recipe;
 - never ``franka_tactip_1``: that sensor is the new fingertip of every evaluation here. Its frames are read only
   to record, in the manifest, how the generalist does on it zero-shot (nothing is chosen on that figure).
 
 ``simple_cnn_lite`` at 96 px: small enough to commit (< 1 MB) and to serve a 5 x 60 Hz hand on two cores, with a
 pin ~5 px wide (at 64 px, 3.5 px). The manifest records the data (paths, hashes, frame counts, split seed), the
-settings, the held-back test MAE on cr_tactip and the zero-shot MAE on franka_tactip_1.
+settings, the sim pretraining, the held-back test MAE on cr_tactip and the zero-shot MAE on franka_tactip_1.
 
-    python scripts/build_tactip_model.py [--real-data ../shared/data/tactip_real] [--epochs 30]
+    python scripts/build_tactip_model.py [--real-data ../shared/data/tactip_real] [--epochs 20]
 """
 
 from __future__ import annotations
@@ -35,13 +39,26 @@ TRAIN_SENSOR = "cr_tactip"
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--real-data", type=Path, default=ROOT.parent / "shared" / "data" / "tactip_real")
-    ap.add_argument("--sim-fingertips", type=int, default=40, help="random simulated fingertips (default 40)")
+    ap.add_argument(
+        "--sim-fingertips",
+        type=int,
+        default=0,
+        help="random simulated fingertips mixed into the real frames (0 = none)",
+    )
     ap.add_argument("--sim-frames", type=int, default=25, help="labelled frames per simulated fingertip (default 25)")
+    ap.add_argument(
+        "--sim-pretrain",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="first train on 100 random simulated fingertips x 20 frames (training.sim_pretrain), then start from it",
+    )
     ap.add_argument("--size", type=int, default=96)
-    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--arch", default="simple_cnn_lite")
     ap.add_argument("--filters", type=int, default=None, help="conv filters (default: the architecture's)")
+    ap.add_argument("--fc-units", type=int, default=None, help="fully connected width (default: the architecture's)")
     ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--max-shift", type=int, default=2, help="random translation augmentation in pixels (0 = off)")
     ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
@@ -65,34 +82,51 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="tactip_build_"))
     try:
         sim_root = work / "sim"
-        generate(
-            sim_root,
-            n_sensors=args.sim_fingertips,
-            per_sensor=args.sim_frames,
-            seed=args.seed + 7,
-            spread=1.5,
-            prefix="rand_tip",
-            overwrite=True,
-            progress=True,
-        )
-        sim_dirs = sorted(p for p in sim_root.iterdir() if (p / "targets_images.csv").is_file())
+        sim_dirs = []
+        if args.sim_fingertips > 0:  # 0: real frames only, to measure what the simulated fingertips add
+            generate(
+                sim_root,
+                n_sensors=args.sim_fingertips,
+                per_sensor=args.sim_frames,
+                seed=args.seed + 7,
+                spread=1.5,
+                prefix="rand_tip",
+                overwrite=True,
+                progress=True,
+            )
+            sim_dirs = sorted(p for p in sim_root.iterdir() if (p / "targets_images.csv").is_file())
         cr = read_sensor_folder(real, size=args.size)
         sims = [read_sensor_folder(d, size=args.size) for d in sim_dirs]
         split = sensor_split(len(cr), cr.sensor_id, args.seed, args.test_fraction, args.val_fraction)
         spec = merged_target_spec([cr, *sims])
         train_parts = [(cr, split.train)] + [(f, np.arange(len(f))) for f in sims]
         val_parts = [(cr, split.val)]
-        model = {"image_size": args.size, **({"filters": args.filters} if args.filters else {})}
+        model = {"image_size": args.size}
+        if args.filters:
+            model["filters"] = args.filters
+        if args.fc_units:
+            model["fc_units"] = args.fc_units
+        init = None
+        if args.sim_pretrain:
+            from training.sim_pretrain import SimPretrainConfig, sim_pretrain
+
+            init = str(
+                sim_pretrain(
+                    work / "sim_pretrained",
+                    SimPretrainConfig(arch=args.arch, model=model, size=args.size, threads=args.threads),
+                )
+            )
         cfg = TrainConfig(
             arch=args.arch,
             model=model,
+            init_checkpoint=init,
             epochs=args.epochs,
             batch_size=args.batch_size,
             precision=args.precision,
             lr=1e-3,
             lr_schedule="cosine",
             patience=args.epochs,
-            max_shift=2,
+            max_shift=args.max_shift,
             seed=args.seed,
             val_fraction=args.val_fraction,
             threads=args.threads,
@@ -137,6 +171,8 @@ def main() -> None:
             },
             "excluded": [NEW_FINGERTIP],
         }
+        if init:  # the start it fine-tuned from (its folder is temporary): what it was trained on, and how long
+            provenance["sim_pretrain"] = json.loads((Path(init) / "sim_pretrain.json").read_text())
         # Temp sim folders are gone after the build; say what they were instead of where.
         for rec in provenance.get("data", []):
             if rec.get("sensor_id", "").startswith("rand_tip"):

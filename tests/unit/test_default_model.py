@@ -55,7 +55,10 @@ def test_the_shipped_tactip_generalist_never_saw_the_new_fingertip_and_records_i
     ck = _tactip_manifest()
     assert (TACTIP_DIR / "model.safetensors").stat().st_size < 20 * 2**20
     sensors = {d["sensor_id"] for d in ck["provenance"]["data"]}
-    assert "cr_tactip" in sensors and any(s.startswith("rand_tip") for s in sensors)
+    # It has seen the simulator: random fingertips mixed into its data, or a sim pretraining it started from.
+    pre = ck["provenance"].get("sim_pretrain") or {}
+    assert "cr_tactip" in sensors
+    assert any(s.startswith("rand_tip") for s in sensors) or pre.get("frames", 0) > 0
     assert "franka_tactip_1" not in sensors and ck["provenance"]["excluded"] == ["franka_tactip_1"]
     assert set(ck["metrics"]["test_mae"]) == {"z", "Rx", "Ry"} and ck["metrics"]["test"]["sensor"] == "cr_tactip"
     assert ck["training"]["epochs_run"] >= 1 and ck["training"]["seed"] == ck["metrics"]["test"]["split_seed"]
