@@ -52,6 +52,12 @@ def main() -> None:
         default=True,
         help="first train on 100 random simulated fingertips x 20 frames (training.sim_pretrain), then start from it",
     )
+    ap.add_argument(
+        "--sim-pretrain-fingertips",
+        type=int,
+        default=100,
+        help="random fingertips of the sim pretraining (default 100)",
+    )
     ap.add_argument("--size", type=int, default=96)
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--arch", default="simple_cnn_lite")
@@ -113,7 +119,13 @@ def main() -> None:
             init = str(
                 sim_pretrain(
                     work / "sim_pretrained",
-                    SimPretrainConfig(arch=args.arch, model=model, size=args.size, threads=args.threads),
+                    SimPretrainConfig(
+                        arch=args.arch,
+                        model=model,
+                        size=args.size,
+                        fingertips=args.sim_pretrain_fingertips,
+                        threads=args.threads,
+                    ),
                 )
             )
         cfg = TrainConfig(
