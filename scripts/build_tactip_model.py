@@ -50,7 +50,8 @@ def main() -> None:
         "--sim-pretrain",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="first train on 100 random simulated fingertips x 20 frames (training.sim_pretrain), then start from it",
+        help="first train on --sim-pretrain-fingertips random simulated fingertips x 20 frames "
+        "(training.sim_pretrain), then start from it",
     )
     ap.add_argument(
         "--sim-pretrain-fingertips",

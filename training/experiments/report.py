@@ -259,8 +259,8 @@ def _before_section(tables: dict, before: Path) -> list[str]:
     for proto, t in tables.items():
         o = old.get(proto)
         targets = [tg for tg in t["targets"] if o and tg in o["targets"]]
-        # A study run with --only has protocols without a finished run: they have no row to set beside.
-        if not targets or not any(t["mean"].get(f) for f in t["families"]):
+        # Targets come from finished runs: a protocol that a study run with --only skipped has none.
+        if not targets:
             continue
         lines += [f"{proto}:", "", "| | " + " | ".join(targets) + " |", "|---|" + "---|" * len(targets)]
         if proto == TR4_TEU:
