@@ -510,6 +510,8 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
             "0",
             "--test",
             "10",
+            "--option",
+            "gd_epochs=3",
             "--out",
             str(out),
         ],
@@ -517,7 +519,27 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     assert res.exit_code == 0, res.output
     rows = json.loads((out / "calibration_curve.json").read_text())
     assert [r["frames"] for r in rows] == [0, 12] and rows[0]["method"] == "parent"
+    assert rows[1]["options"] == {"gd_epochs": 3}
     assert all(r["test_frames"] == 10 and r["z"] >= 0 for r in rows)
     table = (out / "calibration_curve.md").read_text()
     assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in table
     assert "| simple_cnn_lite (tiny-cnn, rotation estimated) | 12 | 1 |" in table
+
+
+def test_newsensor_options_are_typed_and_a_bad_one_is_named():
+    from training.experiments.newsensor import calibration_overrides
+
+    assert calibration_overrides(["gd_epochs=80", "lr=3e-4", "estimate_rotation=false"]) == {
+        "gd_epochs": 80,
+        "lr": 3e-4,
+        "estimate_rotation": False,
+    }
+    for bad, why in (
+        ("gd_epoch=80", "FIELD one of"),
+        ("gd_epochs", "FIELD one of"),
+        ("seed=3", "FIELD one of"),  # --seeds chooses it
+        ("gd_epochs=many", "is not a int"),
+        ("estimate_rotation=maybe", "is not a bool"),
+    ):
+        with pytest.raises(ValueError, match=why):
+            calibration_overrides([bad])

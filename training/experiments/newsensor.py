@@ -47,6 +47,13 @@ def main(argv=None) -> int:
         action="store_false",
         help="do not let the calibration estimate the skin's rotation (what it did before 2026-12-21)",
     )
+    ap.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set a tactile.calibration.CalibrationOptions field for every calibration (repeatable), e.g. gd_epochs=80",
+    )
     args = ap.parse_args(argv)
 
     out = Path(args.out)
@@ -71,6 +78,10 @@ def main(argv=None) -> int:
     from tactile.dataset import load_processed_frames, read_frame_file, read_sensor_folder
     from tactile.predictor import Predictor
 
+    try:
+        overrides = calibration_overrides(args.option)
+    except ValueError as e:
+        ap.error(str(e))
     torch.set_num_threads(args.threads)
     rows = []
     for parent, name in zip(args.parent, names):
@@ -115,7 +126,11 @@ def main(argv=None) -> int:
                     cal = CalibrationSet([str(i) for i in idx], values[idx], labelled, images[idx], decoded, params)
                     try:
                         res = calibrate(
-                            lambda: load_model(weights, meta), meta, parent_model, cal, CalibrationOptions(seed=seed)
+                            lambda: load_model(weights, meta),
+                            meta,
+                            parent_model,
+                            cal,
+                            CalibrationOptions(seed=seed, **overrides),
                         )
                     except TimeoutError as e:
                         rows.append(
@@ -155,6 +170,7 @@ def main(argv=None) -> int:
                     "method": method,
                     "seconds": round(time.monotonic() - t1, 1),
                     "rotation": args.rotation,
+                    **({"options": overrides} if overrides else {}),
                 }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
@@ -163,6 +179,34 @@ def main(argv=None) -> int:
     _figure(rows, out / "calibration_curve.png", labelled)
     print(f"wrote {out}/calibration_curve.{{json,md,png}}")
     return 0
+
+
+def calibration_overrides(items: list[str]) -> dict:
+    """``FIELD=VALUE`` strings -> CalibrationOptions fields, each VALUE parsed as that field's type."""
+    import dataclasses
+
+    from tactile.calibration import CalibrationOptions
+
+    fields = {f.name: f for f in dataclasses.fields(CalibrationOptions)}
+    defaults = CalibrationOptions()
+    out: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or key not in fields or key == "seed":
+            known = ", ".join(n for n in fields if n != "seed")
+            raise ValueError(f"--option {item!r}: expected FIELD=VALUE with FIELD one of: {known}")
+        kind = type(getattr(defaults, key))
+        try:
+            if kind is bool:
+                if raw.strip().lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(raw)
+                out[key] = raw.strip().lower() in ("true", "1")
+            else:
+                out[key] = kind(raw)
+        except ValueError:
+            raise ValueError(f"--option {item!r}: {raw!r} is not a {kind.__name__}") from None
+    return out
 
 
 def _label(r: dict) -> str:
