@@ -509,9 +509,12 @@ class CalibrationOptions:
     lora_rank: int = 4
     lora_epochs: int = 60
     # Gradient fine-tuning of the CNN's batch-norm parameters, last convolution and output layer: epochs, capped so
-    # that epochs x frames stays under gd_frame_passes (the cost is one forward + backward per frame pass).
-    gd_epochs: int = 40
-    gd_frame_passes: int = 4000
+    # that epochs x frames stays under gd_frame_passes (the cost is one forward + backward per frame pass). Measured
+    # on franka_tactip_1 against the tactip parent (2026-12-22, 2 seeds): 40 epochs / 4000 passes left the fit
+    # short of converged; 200 / 16000 took 100 frames from 0.23 mm, 1.70 / 1.92 deg to 0.20 mm, 1.57 / 1.82 deg and
+    # 400 frames (53 epochs) from 0.175 mm, 1.46 / 1.70 deg to 0.14 mm, 1.09 / 1.29 deg, in 2-4x the time.
+    gd_epochs: int = 200
+    gd_frame_passes: int = 16000
     cnn_lora_rank: int = 8  # LoRA on the CNN's fully connected layers during fine-tuning
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
@@ -801,24 +804,32 @@ def _fit_cnn_gd(
     for n, p in model.named_parameters():
         p.requires_grad_(n in train)
     params = [p for p in model.parameters() if p.requires_grad]
-    epochs = max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, len(images))))
+    # The cosine schedule runs over the epochs this fit can afford: planned from the caps, then shortened once the
+    # first epochs show what one costs, so a fit cut by the time budget still anneals to a low learning rate
+    # instead of stopping at a high one.
+    plan = {"epochs": max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, len(images))))}
     opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda e: 0.5 * (1.0 + math.cos(math.pi * min(e, plan["epochs"]) / plan["epochs"]))
+    )
     x_all = to_tensor(images)
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
     mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
     g = torch.Generator().manual_seed(options.seed)
     t0 = time.monotonic()
-    for ep in range(epochs):
-        if ep and (time.monotonic() - t0) / ep * (ep + 1) > seconds:
-            break  # the next epoch would overrun this fit's share of the time budget
+    ep = 0
+    while ep < plan["epochs"]:
         model.train()
         for m in model.modules():  # the statistics stay the new fingertip's (AdaBN); only the parameters train
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
         _masked_epoch(model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size)
+        ep += 1
+        elapsed = time.monotonic() - t0
+        affordable = ep + int(max(0.0, seconds - elapsed) // (elapsed / ep))
+        plan["epochs"] = max(ep, min(plan["epochs"], affordable))
         sched.step()
-        progress(p0 + (p1 - p0) * (ep + 1) / epochs, f"fine-tuning epoch {ep + 1}/{epochs}")
+        progress(p0 + (p1 - p0) * ep / plan["epochs"], f"fine-tuning epoch {ep}/{plan['epochs']}")
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
@@ -844,7 +855,7 @@ def _fit_cnn_gd(
         "head": True,
         "affine": True,
         "lora": lora,
-        "epochs": ep + 1,
+        "epochs": ep,
     }
     return config, tensors
 

@@ -209,6 +209,44 @@ def _store_with_parent(tmp_path) -> ModelStore:
     return store
 
 
+def test_a_fine_tune_cut_by_its_time_share_shortens_its_schedule_and_still_anneals(tmp_path):
+    """A CNN fine-tune that cannot afford its planned epochs plans fewer once the first ones show their cost, so
+    its cosine schedule still reaches its end (a fit stopped mid-schedule would keep a high learning rate)."""
+    from tactile.calibration import CalibrationOptions, _fit_cnn_gd, _Progress
+
+    ckpt = make_checkpoint(tmp_path / "p", size=32)
+    meta = read_manifest(ckpt)
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 2, (24, 32, 32), dtype=np.uint8) * 255
+    Y = rng.uniform(-0.5, 0.5, (24, len(meta.targets.names)))
+    stages: list[str] = []
+    progress = _Progress(lambda f, eta, stage: stages.append(stage), None, 600.0)
+
+    def fit(seconds: float, epochs: int) -> dict:
+        stages.clear()
+        cfg, _ = _fit_cnn_gd(
+            lambda: load_model(ckpt / "model.safetensors", meta),
+            meta,
+            images,
+            Y,
+            CalibrationOptions(gd_epochs=epochs, gd_frame_passes=10**9),
+            progress,
+            0.0,
+            1.0,
+            seconds,
+        )
+        return cfg
+
+    uncut = fit(600.0, 3)
+    assert uncut["epochs"] == 3 and stages[-1] == "fine-tuning epoch 3/3"
+    t0 = time.monotonic()
+    cut = fit(1.0, 100_000)
+    assert time.monotonic() - t0 < 30
+    assert 1 <= cut["epochs"] < 100_000
+    # The last epoch run is the last one planned: the schedule was shortened to fit, not abandoned part-way.
+    assert stages[-1] == f"fine-tuning epoch {cut['epochs']}/{cut['epochs']}", stages[-3:]
+
+
 def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):
     from typer.testing import CliRunner
 
