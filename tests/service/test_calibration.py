@@ -646,8 +646,10 @@ def test_a_turned_skin_is_found_and_the_sensor_is_bound_at_that_angle_and_rolled
 def test_the_rotation_estimate_on_real_sensors_finds_franka_turned_and_leaves_cr_tactip_alone(real_data):
     """The shipped tactip model was trained on cr_tactip: 40 labelled frames of cr_tactip keep its angle (0), 40 of
     franka_tactip_1 find it turned (the full 3000-frame scan's best is 120-125 deg), where the parent's error is
-    well under its error at 0 deg: 0.53x for the parent built on 2026-12-22, 0.46x for the one before it (whose bound
-    was 0.5x; the rebuilt parent is better unturned, 13.5 against 16.2 deg of tilt, so the ratio rose)."""
+    well under its error at 0 deg. The ratio depends on the parent: 0.46x for the build until 2026-12-22 (whose bound
+    was 0.5x), 0.53x for the 20-epoch sim-pretrained build (better unturned: 13.5 against 16.2 deg of tilt) and 0.58x
+    for the 120-epoch build shipped since (117.5 deg; more fitted to cr_tactip, its depth error zero-shot is larger).
+    A parent that needs a bound above 0.6x should be looked at, not the bound moved."""
     from pathlib import Path
 
     from tactile.calibration import CalibrationOptions, estimate_rotation, read_bristol_dir
