@@ -807,18 +807,17 @@ def _fit_cnn_gd(
     # The cosine schedule runs over the epochs this fit can afford: planned from the caps, then shortened once the
     # first epochs show what one costs, so a fit cut by the time budget still anneals to a low learning rate
     # instead of stopping at a high one.
-    plan = {"epochs": max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, len(images))))}
+    planned = max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, len(images))))
     opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda e: 0.5 * (1.0 + math.cos(math.pi * min(e, plan["epochs"]) / plan["epochs"]))
-    )
     x_all = to_tensor(images)
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
     mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
     g = torch.Generator().manual_seed(options.seed)
     t0 = time.monotonic()
     ep = 0
-    while ep < plan["epochs"]:
+    while ep < planned:
+        for group in opt.param_groups:
+            group["lr"] = options.lr * 0.5 * (1.0 + math.cos(math.pi * ep / planned))
         model.train()
         for m in model.modules():  # the statistics stay the new fingertip's (AdaBN); only the parameters train
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
@@ -827,9 +826,8 @@ def _fit_cnn_gd(
         ep += 1
         elapsed = time.monotonic() - t0
         affordable = ep + int(max(0.0, seconds - elapsed) // (elapsed / ep))
-        plan["epochs"] = max(ep, min(plan["epochs"], affordable))
-        sched.step()
-        progress(p0 + (p1 - p0) * ep / plan["epochs"], f"fine-tuning epoch {ep}/{plan['epochs']}")
+        planned = max(ep, min(planned, affordable))
+        progress(p0 + (p1 - p0) * ep / planned, f"fine-tuning epoch {ep}/{planned}")
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)

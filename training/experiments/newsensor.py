@@ -182,29 +182,25 @@ def main(argv=None) -> int:
 
 
 def calibration_overrides(items: list[str]) -> dict:
-    """``FIELD=VALUE`` strings -> CalibrationOptions fields, each VALUE parsed as that field's type."""
+    """``FIELD=VALUE`` strings -> CalibrationOptions fields, each VALUE parsed (by pydantic) as that field's type."""
     import dataclasses
+
+    from pydantic import TypeAdapter, ValidationError
 
     from tactile.calibration import CalibrationOptions
 
-    fields = {f.name: f for f in dataclasses.fields(CalibrationOptions)}
     defaults = CalibrationOptions()
+    names = [f.name for f in dataclasses.fields(CalibrationOptions) if f.name != "seed"]  # --seeds chooses it
     out: dict = {}
     for item in items:
         key, sep, raw = item.partition("=")
         key = key.strip()
-        if not sep or key not in fields or key == "seed":
-            known = ", ".join(n for n in fields if n != "seed")
-            raise ValueError(f"--option {item!r}: expected FIELD=VALUE with FIELD one of: {known}")
+        if not sep or key not in names:
+            raise ValueError(f"--option {item!r}: expected FIELD=VALUE with FIELD one of: {', '.join(names)}")
         kind = type(getattr(defaults, key))
         try:
-            if kind is bool:
-                if raw.strip().lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(raw)
-                out[key] = raw.strip().lower() in ("true", "1")
-            else:
-                out[key] = kind(raw)
-        except ValueError:
+            out[key] = TypeAdapter(kind).validate_python(raw.strip())
+        except ValidationError:
             raise ValueError(f"--option {item!r}: {raw!r} is not a {kind.__name__}") from None
     return out
 
