@@ -178,15 +178,16 @@ def main() -> None:
         provenance = {
             **result.meta.provenance,
             "built_by": "scripts/build_tactip_model.py",
-            "sim": {
+            "excluded": [NEW_FINGERTIP],
+        }
+        if args.sim_fingertips:  # simulated fingertips mixed into the real frames (none by default)
+            provenance["sim"] = {
                 "fingertips": args.sim_fingertips,
                 "frames_per_fingertip": args.sim_frames,
                 "seed": args.seed + 7,
                 "spread": 1.5,
                 "prefix": "rand_tip",
-            },
-            "excluded": [NEW_FINGERTIP],
-        }
+            }
         if init:  # the start it fine-tuned from (its folder is temporary): what it was trained on, and how long
             provenance["sim_pretrain"] = json.loads((Path(init) / "sim_pretrain.json").read_text())
         # Temp sim folders are gone after the build; say what they were instead of where.

@@ -524,6 +524,14 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     table = (out / "calibration_curve.md").read_text()
     assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in table
     assert "| simple_cnn_lite (tiny-cnn, rotation estimated) | 12 | 1 |" in table
+    # A calibration that runs past its time budget is a failed row that still says what it was run with.
+    args = ["newsensor", "--parent", str(parent), "--data", str(tmp_path / "hand" / "sim_tip_1"), "--frames", "0"]
+    args += ["12", "--seeds", "0", "--test", "10", "--option", "time_budget_s=0.001", "--out", str(tmp_path / "cut")]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    rows = json.loads((tmp_path / "cut" / "calibration_curve.json").read_text())
+    assert rows[1]["method"].startswith("failed: the calibration ran past its time budget"), rows[1]
+    assert rows[1]["options"] == {"time_budget_s": 0.001}
 
 
 def test_newsensor_options_are_typed_and_a_bad_one_is_named():

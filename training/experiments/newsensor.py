@@ -142,6 +142,7 @@ def main(argv=None) -> int:
                                 "frames": n,
                                 "method": f"failed: {e}",
                                 "seconds": round(time.monotonic() - t1, 1),
+                                **({"options": overrides} if overrides else {}),
                             }
                         )
                         print(json.dumps(rows[-1]), flush=True)
