@@ -531,6 +531,11 @@ class CalibrationOptions:
     # The estimate replaces the sensor's angle only when the parent's error there is this much lower, so a sensor
     # already aligned (the parent's own) keeps its angle rather than moving with noise.
     rotation_min_gain: float = 0.1
+    # Once the held-back frames have judged the recipe (before/after), fit it again on every uploaded frame and
+    # serve that: with 100 frames the served adapter learns from 100 rather than 75. The before/after figures stay
+    # those of the fit that never saw the held-back frames, so they estimate the served adapter without having
+    # seen its frames (the refit has more data, so they are if anything pessimistic).
+    refit_all: bool = True
 
 
 @dataclass
@@ -548,6 +553,7 @@ class CalibrationResult:
     seconds: float = 0.0
     rotate_deg: float = 0.0  # the skin angle the adapter was fitted at (the sensor's preprocessing from now on)
     rotation: dict | None = None  # the estimate: angle -> the parent's score there, and what was chosen
+    served_frames: int = 0  # frames the served adapter was fitted on (fit_frames, or all of them after a refit)
 
     @property
     def improved(self) -> bool:
@@ -567,6 +573,7 @@ class CalibrationResult:
             "seconds": round(self.seconds, 1),
             "rotate_deg": self.rotate_deg,
             "rotation": self.rotation,
+            "served_frames": self.served_frames or self.fit_frames,
         }
 
 
@@ -692,8 +699,11 @@ LAMBDAS_AFFINE = (1e-3, 1e-2, 1e-1, 1.0)
 LAMBDAS_HEAD = (0.003, 0.03, 0.3, 3.0, 30.0)
 
 
-def _fit_cnn_closed(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
-    """Choose (k-fold CV) and fit the closed-form CNN adapter on the fitting frames (Y normalised, NaN unlabelled)."""
+def _fit_cnn_closed(
+    base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress, only: str = ""
+):
+    """Choose (k-fold CV) and fit the closed-form CNN adapter on the fitting frames (Y normalised, NaN unlabelled);
+    ``only`` names the candidate to fit instead of choosing (a refit of an already judged choice)."""
     import copy
 
     torch = _torch()
@@ -734,7 +744,7 @@ def _fit_cnn_closed(base_loader, meta: CheckpointMeta, images, Y, options: Calib
         for lam in LAMBDAS_HEAD:
             s = _cv_mae(F, Y, w0, b0, lam * scale, folds, 1.0)
             cand[f"{prefix}head(l={lam:g})"] = (s, (vname, "head", lam * scale))
-    best = min(cand, key=lambda k: cand[k][0])
+    best = only or min(cand, key=lambda k: cand[k][0])
     scores = {k: round(v[0], 5) for k, v in cand.items()}
     progress(0.8, "fitting " + best)
     choice = cand[best][1]
@@ -858,18 +868,38 @@ def _fit_cnn_gd(
     return config, tensors
 
 
-def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
+def _gd_passes(options: CalibrationOptions, frames: int) -> int:
+    """Frame passes a full fine-tune on ``frames`` frames plans (epochs capped by ``gd_frame_passes``)."""
+    return max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, frames))) * frames
+
+
+def _fit_cnn(
+    base_loader,
+    meta: CheckpointMeta,
+    images,
+    Y,
+    options: CalibrationOptions,
+    progress: _Progress,
+    refit_frames: int = 0,
+):
     """The closed-form candidates by k-fold CV; then, on an inner split of the fitting frames, the best of them
-    against gradient fine-tuning; the winner is fitted again on all the fitting frames."""
+    against gradient fine-tuning; the winner is fitted again on all the fitting frames.
+
+    Returns ``(config, tensors, method, candidates, refit)``: ``refit(images, Y, progress)`` fits the same choice
+    on the ``refit_frames`` uploaded frames once the held-back ones have judged it, or returns None when the time
+    left cannot afford that."""
     n = len(images)
+    margin = 30 + 0.1 * options.time_budget_s  # seconds kept back for the before/after check
     inner_tr, inner_val = split_heldout(n, options.inner_val, options.seed + 1)
     cfg_c, ten_c, method_c, cands = _fit_cnn_closed(
         base_loader, meta, images[inner_tr], Y[inner_tr], options, _scaled(progress, 0.0, 0.1)
     )
     # The budget's share: the trial run a third of what is left, the final run (on more frames) most of the rest.
+    t_trial = time.monotonic()
     cfg_g, ten_g = _fit_cnn_gd(
         base_loader, meta, images[inner_tr], Y[inner_tr], options, progress, 0.1, 0.45, progress.left() / 3
     )
+    trial_s = time.monotonic() - t_trial
     scores = {}
     for label, cfg, ten in (("closed", cfg_c, ten_c), ("gd", cfg_g, ten_g)):
         m = merge_adapter(adapt_model(base_loader(), meta.arch, cfg, {k: v.clone() for k, v in ten.items()}))
@@ -883,6 +913,15 @@ def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationO
         "inner-val fine-tuned bn-params+last-conv+lora(fc)+head+affine": round(scores["gd"], 5),
     }
     if scores["gd"] < scores["closed"]:
+        # The refit is planned only when the trial's cost per frame pass says the judged fit and the refit both
+        # fit, unshortened, in the time left. Otherwise the judged fit gets all of it and is served as it is: a
+        # fine-tune halved to make room for a refit, or a refit cut short, is worse than one full fit (on the
+        # simulated fingertip with a loaded box, 7 epochs instead of 15-19 at 400 frames).
+        per_pass = trial_s / (cfg_g["epochs"] * len(inner_tr))
+        left = progress.left() - margin
+        need_refit = per_pass * _gd_passes(options, refit_frames) if refit_frames else math.inf
+        refit_planned = per_pass * _gd_passes(options, n) + need_refit <= left
+        t_fit = time.monotonic()
         cfg, ten = _fit_cnn_gd(
             base_loader,
             meta,
@@ -892,8 +931,18 @@ def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationO
             progress,
             0.45,
             0.95,
-            max(1.0, progress.left() - 30 - 0.1 * options.time_budget_s),
+            max(1.0, left - need_refit if refit_planned else left),
         )
+        per_pass = (time.monotonic() - t_fit) / (cfg["epochs"] * n)
+
+        def refit_gd(images_all, Y_all, sub):
+            seconds = sub.left() - 10 - 0.05 * options.time_budget_s
+            # The judged fit's epochs (fewer when the frame-pass cap says so) on all the frames, or no refit.
+            epochs = min(cfg["epochs"], max(1, options.gd_frame_passes // len(images_all)))
+            if not refit_planned or per_pass * epochs * len(images_all) > seconds:
+                return None
+            return _fit_cnn_gd(base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds)
+
         return (
             cfg,
             ten,
@@ -902,9 +951,15 @@ def _fit_cnn(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationO
                 f"({cfg['epochs']} epochs)"
             ),
             cands,
+            refit_gd,
         )
     cfg, ten, method, more = _fit_cnn_closed(base_loader, meta, images, Y, options, _scaled(progress, 0.45, 0.95))
-    return cfg, ten, method, {**cands, **more}
+
+    def refit_closed(images_all, Y_all, sub):
+        cfg, ten, _, _ = _fit_cnn_closed(base_loader, meta, images_all, Y_all, options, sub, only=method)
+        return cfg, ten
+
+    return cfg, ten, method, {**cands, **more}, refit_closed
 
 
 def _scaled(progress, a: float, b: float) -> _Sub:
@@ -924,9 +979,24 @@ class _Sub:
         return self.parent.left()
 
 
-def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: CalibrationOptions, progress: _Progress):
-    """A fresh LoRA adapter plus the head's last layer by AdamW on the fitting frames, then the affine map."""
+def _fit_tacvit(
+    base_loader,
+    meta: CheckpointMeta,
+    images,
+    Y,
+    options: CalibrationOptions,
+    progress: _Progress,
+    refit_frames: int = 0,
+    seconds: float | None = None,
+):
+    """A fresh LoRA adapter plus the head's last layer by AdamW on the fitting frames, then the affine map; it stops
+    early when the next epochs would not fit in ``seconds`` (default: the rest of the budget).
+
+    Returns ``(config, tensors, method, candidates, refit)`` like :func:`_fit_cnn`; the refit is planned only when
+    the first epoch's cost says this fit's epochs and the refit's both fit in the time left."""
     torch = _torch()
+    if seconds is None:
+        seconds = progress.left() - 10
     from tactile.preprocess import to_tensor
 
     model = base_loader()
@@ -943,12 +1013,20 @@ def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
     g = torch.Generator().manual_seed(options.seed)
     t0 = time.monotonic()
     epochs = options.lora_epochs
+    refit_planned = False
     for ep in range(epochs):
         model.train()
         _masked_epoch(model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size)
         progress(0.05 + 0.8 * (ep + 1) / epochs, f"LoRA epoch {ep + 1}/{epochs}")
-        per_epoch = (time.monotonic() - t0) / (ep + 1)
-        if progress.left() < 2 * per_epoch + 10:  # leave time for the affine fit and the before/after check
+        elapsed = time.monotonic() - t0
+        per_epoch = elapsed / (ep + 1)
+        if ep == 0 and refit_frames:
+            need_refit = per_epoch * epochs * refit_frames / len(images)
+            refit_planned = per_epoch * epochs + need_refit <= seconds
+            if refit_planned:
+                seconds -= need_refit
+        # Leave time for the affine fit and the before/after check.
+        if progress.left() < 2 * per_epoch + 10 or elapsed + per_epoch > seconds:
             break
     model.eval()
     for p in model.parameters():
@@ -972,7 +1050,17 @@ def _fit_tacvit(base_loader, meta: CheckpointMeta, images, Y, options: Calibrati
         "lora": lora,
         "epochs": ep + 1,
     }
-    return config, tensors, f"lora(r={options.lora_rank})+head+affine", {}
+
+    per_frame_epoch = (time.monotonic() - t0) / ((ep + 1) * len(images))
+
+    def refit(images_all, Y_all, sub):
+        # The judged fit's epochs on all the frames, or no refit (see _fit_cnn).
+        if not refit_planned or per_frame_epoch * (ep + 1) * len(images_all) > sub.left() - 10:
+            return None
+        cfg, ten, _, _, _ = _fit_tacvit(base_loader, meta, images_all, Y_all, options, sub, seconds=sub.left() - 10)
+        return cfg, ten
+
+    return config, tensors, f"lora(r={options.lora_rank})+head+affine", {}, refit
 
 
 def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.ndarray, options: CalibrationOptions):
@@ -1049,14 +1137,15 @@ def calibrate(
         chosen, rotation = estimate_rotation(base_loader(), spec, cal, fit, options)
         if chosen != rotate_deg:
             images, rotate_deg = cal.at_rotation(chosen), chosen
-    sub = _Sub(progress, 0.05, 0.85)
-    if meta.arch in CNN_ARCHS:
-        config, tensors, method, cands = _fit_cnn(base_loader, meta, images[fit], Y[fit], options, sub)
-    else:
-        config, tensors, method, cands = _fit_tacvit(base_loader, meta, images[fit], Y[fit], options, sub)
+    refitting = options.refit_all
+    sub = _Sub(progress, 0.05, 0.5 if refitting else 0.85)
+    fit_method = _fit_cnn if meta.arch in CNN_ARCHS else _fit_tacvit
+    config, tensors, method, cands, refit = fit_method(
+        base_loader, meta, images[fit], Y[fit], options, sub, len(images) if refitting else 0
+    )
     if rotation is not None and rotate_deg != rotation["current_deg"]:
         method = f"rotate {rotate_deg:g} deg + {method}"
-    progress(0.9, "before/after on the held-back frames")
+    progress(0.5 if refitting else 0.9, "before/after on the held-back frames")
     adapted = merge_adapter(adapt_model(base_loader(), meta.arch, config, {k: v.clone() for k, v in tensors.items()}))
     vals = cal.values[held]
     # "Before" is the sensor as it is served now (its own angle); "after" the adapter at the angle it was fitted at.
@@ -1064,6 +1153,15 @@ def calibrate(
     after = spec.denormalise(_predict_norm(adapted, images[held]))
     sb, pb = norm_score(before, vals, spec, cal.labelled)
     sa, pa = norm_score(after, vals, spec, cal.labelled)
+    served = len(fit)
+    if refitting and sa < sb and tensors:
+        # Judged on frames it never saw, the recipe is now fitted on all of them; the figures above stay the judge's.
+        refitted = refit(images, Y, _Sub(progress, 0.55, 0.98))
+        if refitted is None:
+            method = f"{method}, not refitted (the time left could not afford it)"
+        else:
+            (config, tensors), served = refitted, len(images)
+            method = f"{method}, refitted on all {served} frames"
     progress(1.0, "done")
     return CalibrationResult(
         config,
@@ -1079,6 +1177,7 @@ def calibrate(
         time.monotonic() - t0,
         rotate_deg,
         rotation,
+        served,
     )
 
 

@@ -325,6 +325,85 @@ def test_calibration_that_cannot_help_is_refused_and_keeps_the_binding(tmp_path)
     assert store.get_sensor("tip").model == "base" and store.list_models() == ["base"]
 
 
+def test_the_served_adapter_is_refitted_on_every_frame_once_the_held_back_ones_have_judged_it(tmp_path):
+    """The held-back frames judge the recipe on a fit that never saw them; the adapter served is the same recipe
+    fitted again on all the uploaded frames, and the before/after figures stay the judged fit's."""
+    from tactile.calibration import CalibrationOptions, calibrate
+
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(24, store, "base")
+    info = store.resolve("base")
+    meta = read_manifest(info.manifest)
+    weights = store.weights_bytes(info.name, info.version)
+    cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
+
+    def run(refit: bool):
+        opts = CalibrationOptions(refit_all=refit, gd_epochs=3, estimate_rotation=False)
+        return calibrate(lambda: load_model(weights, meta), meta, load_model(weights, meta), cal, opts)
+
+    judged, served = run(False), run(True)
+    assert judged.improved and served.improved
+    assert judged.served_frames == judged.fit_frames == 18 and judged.heldout_frames == 6
+    assert served.served_frames == 24 and served.metrics()["served_frames"] == 24
+    assert served.method == f"{judged.method}, refitted on all 24 frames"
+    assert (served.before, served.after) == (judged.before, judged.after)
+    assert served.tensors.keys() == judged.tensors.keys()
+    assert any(not torch.equal(served.tensors[k], judged.tensors[k]) for k in judged.tensors)
+    # A refused calibration is not refitted: nothing of it is served.
+    names, fr, labels = _upload(24, store, "base", kind="exact")
+    cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
+    refused = run(True)
+    assert not refused.improved and refused.served_frames == refused.fit_frames == 18
+
+
+def test_a_fine_tune_is_refitted_only_when_the_time_left_affords_the_epochs_it_was_judged_with(tmp_path, monkeypatch):
+    """The fine-tune's refit runs the judged fit's epochs on all the frames, or not at all: a refit cut short by the
+    budget would not be the recipe the held-back frames judged."""
+    import tactile.calibration as calibration
+
+    store = _store_with_parent(tmp_path)
+    info = store.resolve("base")
+    meta = read_manifest(info.manifest)
+    weights = store.weights_bytes(info.name, info.version)
+    # Labels from the parent with its last convolution changed: what the fine-tune (which trains it) can learn.
+    teacher = load_model(weights, meta)
+    conv = teacher.get_submodule(calibration._last_conv(teacher))
+    with torch.no_grad():
+        conv.weight.mul_(-2.0)
+    fr = tip_frames(24, seed=3)
+    names = [f"image_{i}.png" for i in range(24)]
+    norm = meta.targets.normalise(Predictor(teacher, meta).predict([decode_frame(f) for f in fr]))
+    norm = (norm - norm.mean(0)) / (norm.std(0) + 1e-9) * 0.3
+    cal = prepare_set(_csv(names, meta.targets.denormalise(np.clip(norm, -0.9, 0.9))), dict(zip(names, fr)), meta)
+    closed = calibration._fit_cnn_closed
+
+    def only_identity(*args, **kwargs):  # the closed-form side offers nothing, so the fine-tune wins its comparison
+        _, _, _, scores = closed(*args, **kwargs)
+        return {"format": 1, "kind": "cnn", "bn_stats": False, "head": False, "affine": False}, {}, "identity", scores
+
+    monkeypatch.setattr(calibration, "_fit_cnn_closed", only_identity)
+    opts = calibration.CalibrationOptions(gd_epochs=30, lr=3e-3, estimate_rotation=False)
+
+    def run():
+        return calibration.calibrate(lambda: load_model(weights, meta), meta, load_model(weights, meta), cal, opts)
+
+    served = run()
+    assert served.improved and served.method.startswith("fine-tuned"), served.method
+    assert served.method.endswith("refitted on all 24 frames") and served.served_frames == 24
+    assert served.config["epochs"] == 30
+    # The same calibration with no time left after the held-back check: the judged fit is served as it is.
+    left = calibration._Sub.left
+    monkeypatch.setattr(calibration._Sub, "left", lambda self: 0.0 if self.a == 0.55 else left(self))
+    kept = run()
+    assert kept.method.endswith("not refitted (the time left could not afford it)") and kept.served_frames == 18
+    assert (kept.before, kept.after) == (served.before, served.after)
+    # Too little time for both from the start: no refit is planned, and the judged fit is not shortened for one.
+    margin = 30 + 0.1 * opts.time_budget_s  # what _fit_cnn keeps back for the before/after check
+    monkeypatch.setattr(calibration._Sub, "left", lambda self: margin + 0.01 if self.a == 0.05 else left(self))
+    tight = run()
+    assert tight.method.endswith("not refitted (the time left could not afford it)") and tight.served_frames == 18
+
+
 # ------------------------------------------------------------------------------------------------ service
 
 
