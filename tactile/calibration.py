@@ -817,7 +817,7 @@ def _fit_cnn_gd(
     # The cosine schedule runs over the epochs this fit can afford: planned from the caps, then shortened once the
     # first epochs show what one costs, so a fit cut by the time budget still anneals to a low learning rate
     # instead of stopping at a high one.
-    planned = max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, len(images))))
+    planned = _gd_epochs(options, len(images))
     opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
     x_all = to_tensor(images)
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
@@ -868,9 +868,15 @@ def _fit_cnn_gd(
     return config, tensors
 
 
+def _gd_epochs(options: CalibrationOptions, frames: int) -> int:
+    """Epochs a full fine-tune on ``frames`` frames plans: ``gd_epochs``, capped so that epochs x frames stays
+    under ``gd_frame_passes``."""
+    return max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, frames)))
+
+
 def _gd_passes(options: CalibrationOptions, frames: int) -> int:
-    """Frame passes a full fine-tune on ``frames`` frames plans (epochs capped by ``gd_frame_passes``)."""
-    return max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, frames))) * frames
+    """Frame passes (forward + backward of one frame) a full fine-tune on ``frames`` frames plans."""
+    return _gd_epochs(options, frames) * frames
 
 
 def _fit_cnn(
@@ -938,7 +944,7 @@ def _fit_cnn(
         def refit_gd(images_all, Y_all, sub):
             seconds = sub.left() - 10 - 0.05 * options.time_budget_s
             # The judged fit's epochs (fewer when the frame-pass cap says so) on all the frames, or no refit.
-            epochs = min(cfg["epochs"], max(1, options.gd_frame_passes // len(images_all)))
+            epochs = min(cfg["epochs"], _gd_epochs(options, len(images_all)))
             if not refit_planned or per_pass * epochs * len(images_all) > seconds:
                 return None
             return _fit_cnn_gd(base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds)
