@@ -573,7 +573,7 @@ class CalibrationResult:
             "seconds": round(self.seconds, 1),
             "rotate_deg": self.rotate_deg,
             "rotation": self.rotation,
-            "served_frames": self.served_frames or self.fit_frames,
+            "served_frames": self.served_frames,
         }
 
 
@@ -868,6 +868,11 @@ def _fit_cnn_gd(
     return config, tensors
 
 
+def _check_reserve_s(options: CalibrationOptions) -> float:
+    """Seconds the CNN fits leave at the end of the budget for the before/after check."""
+    return 30 + 0.1 * options.time_budget_s
+
+
 def _gd_epochs(options: CalibrationOptions, frames: int) -> int:
     """Epochs a full fine-tune on ``frames`` frames plans: ``gd_epochs``, capped so that epochs x frames stays
     under ``gd_frame_passes``."""
@@ -895,7 +900,7 @@ def _fit_cnn(
     on the ``refit_frames`` uploaded frames once the held-back ones have judged it, or returns None when the time
     left cannot afford that."""
     n = len(images)
-    margin = 30 + 0.1 * options.time_budget_s  # seconds kept back for the before/after check
+    margin = _check_reserve_s(options)
     inner_tr, inner_val = split_heldout(n, options.inner_val, options.seed + 1)
     cfg_c, ten_c, method_c, cands = _fit_cnn_closed(
         base_loader, meta, images[inner_tr], Y[inner_tr], options, _scaled(progress, 0.0, 0.1)
@@ -923,10 +928,10 @@ def _fit_cnn(
         # fit, unshortened, in the time left. Otherwise the judged fit gets all of it and is served as it is: a
         # fine-tune halved to make room for a refit, or a refit cut short, is worse than one full fit (on the
         # simulated fingertip with a loaded box, 7 epochs instead of 15-19 at 400 frames).
-        per_pass = trial_s / (cfg_g["epochs"] * len(inner_tr))
+        trial_per_pass = trial_s / (cfg_g["epochs"] * len(inner_tr))
         left = progress.left() - margin
-        need_refit = per_pass * _gd_passes(options, refit_frames) if refit_frames else math.inf
-        refit_planned = per_pass * _gd_passes(options, n) + need_refit <= left
+        need_refit = trial_per_pass * _gd_passes(options, refit_frames) if refit_frames else math.inf
+        refit_planned = trial_per_pass * _gd_passes(options, n) + need_refit <= left
         t_fit = time.monotonic()
         cfg, ten = _fit_cnn_gd(
             base_loader,
@@ -939,7 +944,7 @@ def _fit_cnn(
             0.95,
             max(1.0, left - need_refit if refit_planned else left),
         )
-        per_pass = (time.monotonic() - t_fit) / (cfg["epochs"] * n)
+        per_pass = (time.monotonic() - t_fit) / (cfg["epochs"] * n)  # the judged fit's own cost, for the refit
 
         def refit_gd(images_all, Y_all, sub):
             seconds = sub.left() - 10 - 0.05 * options.time_budget_s

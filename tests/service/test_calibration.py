@@ -398,7 +398,7 @@ def test_a_fine_tune_is_refitted_only_when_the_time_left_affords_the_epochs_it_w
     assert kept.method.endswith("not refitted (the time left could not afford it)") and kept.served_frames == 18
     assert (kept.before, kept.after) == (served.before, served.after)
     # Too little time for both from the start: no refit is planned, and the judged fit is not shortened for one.
-    margin = 30 + 0.1 * opts.time_budget_s  # what _fit_cnn keeps back for the before/after check
+    margin = calibration._check_reserve_s(opts)
     monkeypatch.setattr(calibration._Sub, "left", lambda self: margin + 0.01 if self.a == 0.05 else left(self))
     tight = run()
     assert tight.method.endswith("not refitted (the time left could not afford it)") and tight.served_frames == 18

@@ -82,6 +82,7 @@ def main(argv=None) -> int:
         overrides = calibration_overrides(args.option)
     except ValueError as e:
         ap.error(str(e))
+    options = {"options": overrides} if overrides else {}  # what every row records of them
     torch.set_num_threads(args.threads)
     rows = []
     for parent, name in zip(args.parent, names):
@@ -118,6 +119,7 @@ def main(argv=None) -> int:
             test_at = {params.rotate_deg: images[test]}
             for n in args.frames:
                 t1 = time.monotonic()
+                run = {"parent": str(parent), "name": name, "arch": meta.arch, "seed": seed, "frames": n}
                 if n == 0:
                     pred, method = base_pred, "parent"
                 else:
@@ -134,16 +136,7 @@ def main(argv=None) -> int:
                         )
                     except TimeoutError as e:
                         rows.append(
-                            {
-                                "parent": str(parent),
-                                "name": name,
-                                "arch": meta.arch,
-                                "seed": seed,
-                                "frames": n,
-                                "method": f"failed: {e}",
-                                "seconds": round(time.monotonic() - t1, 1),
-                                **({"options": overrides} if overrides else {}),
-                            }
+                            {**run, "method": f"failed: {e}", "seconds": round(time.monotonic() - t1, 1), **options}
                         )
                         print(json.dumps(rows[-1]), flush=True)
                         continue
@@ -160,18 +153,14 @@ def main(argv=None) -> int:
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
                 score, per = norm_score(pred, values[test], spec, labelled)
                 row = {
-                    "parent": str(parent),
-                    "name": name,
-                    "arch": meta.arch,
-                    "seed": seed,
-                    "frames": n,
+                    **run,
                     "test_frames": len(test),
                     "score": round(score, 5),
                     **{t: round(v, 4) for t, v in per.items()},
                     "method": method,
                     "seconds": round(time.monotonic() - t1, 1),
                     "rotation": args.rotation,
-                    **({"options": overrides} if overrides else {}),
+                    **options,
                 }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
