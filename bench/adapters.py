@@ -71,11 +71,12 @@ def cnn_adapter(model, kind: str, seed: int) -> tuple[dict, dict]:
             c = model.get_submodule(n).num_features
             ten[f"{n}.weight"] = 1 + 0.1 * torch.randn(c, generator=g)
             ten[f"{n}.bias"] = 0.1 * torch.randn(c, generator=g)
-    if "convs" in parts:
-        conv = [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)][-1]
-        cfg["convs"] = [conv]
-        for k, v in model.get_submodule(conv).state_dict().items():
-            ten[f"{conv}.{k}"] = v * (1 + 0.1 * torch.randn(v.shape, generator=g))
+    if "convs" in parts or "all-convs" in parts:  # the last convolution, or every one (CalibrationOptions.gd_convs)
+        convs = [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)]
+        cfg["convs"] = convs if "all-convs" in parts else convs[-1:]
+        for conv in cfg["convs"]:
+            for k, v in model.get_submodule(conv).state_dict().items():
+                ten[f"{conv}.{k}"] = v * (1 + 0.1 * torch.randn(v.shape, generator=g))
     if "lora" in parts:
         cfg["lora"] = {"r": 8, "alpha": 16, "module": "fc", "targets": ["1", "4"]}
         for t in ("1", "4"):
@@ -507,6 +508,14 @@ def main() -> None:
         default=[2, 1],
         help="TACTILE_TORCH_THREADS for the TacViT server (a run each)",
     )
+    ap.add_argument(
+        "--cnn-kinds",
+        nargs=len(SENSORS),
+        default=CNN_KINDS,
+        metavar="KIND",
+        help=f"the hand's {len(SENSORS)} CNN adapters, '+'-joined parts of bn_stats, bn_params, convs (the last one), "
+        f"all-convs, lora, head, affine (default: {' '.join(CNN_KINDS)})",
+    )
     ap.add_argument("--no-vit", action="store_true")
     ap.add_argument("--json", default=None, help="default: bench/results/adapters_<commit>.json")
     ap.add_argument("--memory-worker", nargs=3, metavar=("MODE", "N", "STORE"), help=argparse.SUPPRESS)
@@ -555,7 +564,7 @@ def main() -> None:
     step("stores")
     meta = read_manifest(parent_dir / "manifest.json")
     parent = load_model(parent_dir / "model.safetensors", meta).eval()
-    hand_adapters = {s: cnn_adapter(parent, k, seed=i) for i, (s, k) in enumerate(zip(SENSORS, CNN_KINDS))}
+    hand_adapters = {s: cnn_adapter(parent, k, seed=i) for i, (s, k) in enumerate(zip(SENSORS, args.cnn_kinds))}
     stores = {}
     for bind in ("adapter", "full", "parent"):
         root = work / f"store-{bind}"
@@ -588,8 +597,8 @@ def main() -> None:
         if "error" not in r and "error" not in hand_rows[base]:
             r["cost_vs_uncalibrated"] = round(r["cpu_ms_per_answered"] / hand_rows[base]["cpu_ms_per_answered"], 2)
             r["p50_vs_uncalibrated"] = round(r["p50_ms"] / hand_rows[base]["p50_ms"], 2)
-    out["hand_cnn"] = {"model": f"{meta.arch} @ {meta.preprocess.size} px (service/default_model)", "rows": hand_rows}
-    out["hand_cnn"]["adapter_kinds"] = dict(zip(SENSORS, CNN_KINDS))
+    out["hand_cnn"] = {"model": f"{meta.arch} @ {meta.preprocess.size} px ({args.default_model})", "rows": hand_rows}
+    out["hand_cnn"]["adapter_kinds"] = dict(zip(SENSORS, args.cnn_kinds))
 
     step("model only")
     out["model_only_cnn"] = model_only(parent, meta.arch, hand_adapters, meta.preprocess.size, 300, threads=1)

@@ -543,11 +543,13 @@ def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
             t = model.num_targets
             tensors["affine.weight"] = torch.eye(t) + 0.1 * torch.randn(t, t, generator=g)
             tensors["affine.bias"] = 0.1 * torch.randn(t, generator=g)
-        if "convs" in kind:  # what gradient fine-tuning publishes: also the last conv, BN parameters, LoRA on fc
-            conv = [n for n, m in model.named_modules() if isinstance(m, nn.Conv2d)][-1]
-            cfg.update(bn_params=True, convs=[conv], lora={"r": 8, "alpha": 16, "module": "fc", "targets": ["1", "4"]})
-            w = model.get_submodule(conv).weight.detach()
-            tensors[f"{conv}.weight"] = w * (1 + 0.1 * torch.randn(w.shape, generator=g))
+        if "convs" in kind:  # what gradient fine-tuning publishes: also the last conv (or all), BN parameters, LoRA
+            convs = [n for n, m in model.named_modules() if isinstance(m, nn.Conv2d)]
+            convs = convs if "all-convs" in kind else convs[-1:]
+            cfg.update(bn_params=True, convs=convs, lora={"r": 8, "alpha": 16, "module": "fc", "targets": ["1", "4"]})
+            for conv in convs:
+                w = model.get_submodule(conv).weight.detach()
+                tensors[f"{conv}.weight"] = w * (1 + 0.1 * torch.randn(w.shape, generator=g))
             for n in _bn_names(model):
                 c = model.get_submodule(n).num_features
                 tensors[f"{n}.weight"] = 1 + 0.1 * torch.randn(c, generator=g)
@@ -593,6 +595,8 @@ def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
         ("simple_cnn_lite", 64, {}, "bn_stats+affine", cnn_adapter),
         ("simple_cnn_lite", 64, {}, "bn_stats+head", cnn_adapter),
         ("simple_cnn_lite", 64, {}, "bn_stats+bn_params+convs+lora+head+affine", cnn_adapter),
+        ("simple_cnn_lite", 96, {}, "bn_stats+bn_params+convs+lora+head+affine", cnn_adapter),
+        ("simple_cnn_lite", 96, {}, "bn_stats+bn_params+all-convs+lora+head+affine", cnn_adapter),
         ("tacvit_test", 32, {"lora_r": 0}, "lora r=4 + head + affine", vit_adapter),
         ("tacvit_ti16_128", 128, {"lora_r": 0, "num_layers": 4}, "lora r=4 + head + affine", vit_adapter),
     ]

@@ -365,9 +365,13 @@ def _copy_tensor(sd: dict, tensors: dict, k: str) -> None:
     sd[k].copy_(tensors.pop(k))
 
 
-def _last_conv(model) -> str:
+def _conv_names(model) -> list[str]:
     torch = _torch()
-    return [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)][-1]
+    return [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)]
+
+
+def _last_conv(model) -> str:
+    return _conv_names(model)[-1]
 
 
 def _inject_lora(model, lora: dict) -> None:
@@ -515,6 +519,17 @@ class CalibrationOptions:
     # 400 frames (53 epochs) from 0.175 mm, 1.46 / 1.70 deg to 0.14 mm, 1.09 / 1.29 deg, in 2-4x the time.
     gd_epochs: int = 200
     gd_frame_passes: int = 16000
+    # Random whole-pixel shifts of the frames in each fine-tuning batch (the parents' own training augmentation).
+    # Off: 2 px, measured on 2026-12-22 (2 seeds each), was no consistent gain. franka_tactip_1 on the tactip
+    # parent: score 3 % lower at 25 and 100 frames, 2.4 % higher at 400 (Ry 1.24 -> 1.33 deg); the held-out
+    # simulated fingertip: 1.9 % higher at 100 frames, 0.6 % lower at 400.
+    gd_max_shift: int = 0
+    # Convolutions the fine-tune trains, counted from the last; None = every one. A new fingertip differs from the
+    # parent's in lens, lighting and wear, which the first convolutions see, not only the last. Measured on
+    # 2026-12-22 (2 seeds each) against the last convolution alone: franka_tactip_1 on the tactip parent, score 14 %
+    # lower at 25 frames, 9 % at 100 and 8 % at 400 (100 frames: Rx 1.40 -> 1.27, Ry 1.65 -> 1.32 deg); the held-out
+    # simulated fingertip on its simple_cnn parent level (score 1 % higher at 100 frames, 1 % lower at 400).
+    gd_convs: int | None = None
     cnn_lora_rank: int = 8  # LoRA on the CNN's fully connected layers during fine-tuning
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
@@ -776,11 +791,26 @@ def _fit_cnn_closed(
     return config, tensors, best, scores
 
 
-def _masked_epoch(model, opt, x_all, y, mask, perm, batch_size: int) -> None:
-    """One pass over ``perm`` in mini-batches: masked MSE (unlabelled targets add nothing), one step each."""
+def shift_frames(x, max_shift: int, generator):
+    """Each frame of ``x`` (B, 1, H, W) moved by its own random whole-pixel (dx, dy) in [-max_shift, max_shift],
+    zero fill: the translation augmentation the parents were trained with (``TactileDataset``), on frames that are
+    already tensors."""
+    torch = _torch()
+    if max_shift <= 0:
+        return x
+    h, w = x.shape[-2:]
+    padded = torch.nn.functional.pad(x, (max_shift, max_shift, max_shift, max_shift))
+    offsets = torch.randint(0, 2 * max_shift + 1, (len(x), 2), generator=generator).tolist()
+    return torch.stack([padded[i, :, oy : oy + h, ox : ox + w] for i, (oy, ox) in enumerate(offsets)])
+
+
+def _masked_epoch(model, opt, x_all, y, mask, perm, batch_size: int, max_shift: int = 0, shift_gen=None) -> None:
+    """One pass over ``perm`` in mini-batches: masked MSE (unlabelled targets add nothing), one step each; each
+    batch randomly shifted by up to ``max_shift`` pixels when that is above 0."""
     for i in range(0, len(perm), batch_size):
         b = perm[i : i + batch_size]
-        loss = (((model(x_all[b]) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+        x = shift_frames(x_all[b], max_shift, shift_gen) if max_shift > 0 else x_all[b]
+        loss = (((model(x) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -797,20 +827,22 @@ def _fit_cnn_gd(
     p1: float,
     seconds: float,
 ):
-    """AdaBN, then AdamW on the batch-norm scales and shifts, the last convolution and the output layer (a few
-    thousand parameters of the 1.5 M), then the affine map on top."""
+    """AdaBN, then AdamW on the batch-norm scales and shifts, the convolutions (``options.gd_convs``: all by
+    default), LoRA on the fully connected layers and the output layer, then the affine map on top. The large
+    fully connected weights stay the parent's (LoRA only), so the adapter stays small."""
     torch = _torch()
     from tactile.preprocess import to_tensor
 
     model = base_loader()
     _adabn(model, images)
-    last, conv = _last_linear(model, meta.arch), _last_conv(model)
+    last, convs = _last_linear(model, meta.arch), _conv_names(model)
+    convs = convs[-max(1, options.gd_convs) :] if options.gd_convs is not None else convs
     bns = _bn_names(model)
     fc_linears = [n for n, m in model.fc.named_children() if isinstance(m, torch.nn.Linear)]
     lora = {"r": options.cnn_lora_rank, "alpha": 2 * options.cnn_lora_rank, "module": "fc", "targets": fc_linears}
     _inject_lora(model, lora)
     train = {f"{b}.{p}" for b in bns for p in ("weight", "bias")} | {f"{last}.weight", f"{last}.bias"}
-    train |= {n for n, _ in model.named_parameters() if n.startswith(conv + ".") or "lora_" in n}
+    train |= {n for n, _ in model.named_parameters() if n.startswith(tuple(c + "." for c in convs)) or "lora_" in n}
     for n, p in model.named_parameters():
         p.requires_grad_(n in train)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -823,6 +855,8 @@ def _fit_cnn_gd(
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
     mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
     g = torch.Generator().manual_seed(options.seed)
+    shift = options.gd_max_shift
+    shift_gen = torch.Generator().manual_seed(options.seed + 2)  # apart from g: no shift draws the same batches
     t0 = time.monotonic()
     ep = 0
     while ep < planned:
@@ -832,7 +866,9 @@ def _fit_cnn_gd(
         for m in model.modules():  # the statistics stay the new fingertip's (AdaBN); only the parameters train
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
-        _masked_epoch(model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size)
+        _masked_epoch(
+            model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size, shift, shift_gen
+        )
         ep += 1
         elapsed = time.monotonic() - t0
         affordable = ep + int(max(0.0, seconds - elapsed) // (elapsed / ep))
@@ -843,7 +879,7 @@ def _fit_cnn_gd(
         p.requires_grad_(False)
     sd = model.state_dict()
     keys = [f"{b}.{s}" for b in bns for s in ("running_mean", "running_var", "weight", "bias")]
-    keys += [k for k in sd if k.startswith(conv + ".")] + [f"{last}.weight", f"{last}.bias"]
+    keys += [k for k in sd if k.startswith(tuple(c + "." for c in convs))] + [f"{last}.weight", f"{last}.bias"]
     tensors = {k: sd[k].detach().clone().contiguous() for k in keys}
     tensors.update(
         {f"lora.{n}": p.detach().clone().contiguous() for n, p in model.fc.named_parameters() if "lora_" in n}
@@ -859,11 +895,12 @@ def _fit_cnn_gd(
         "kind": "cnn",
         "bn_stats": True,
         "bn_params": True,
-        "convs": [conv],
+        "convs": convs,
         "head": True,
         "affine": True,
         "lora": lora,
         "epochs": ep,
+        "max_shift": shift,
     }
     return config, tensors
 
@@ -921,7 +958,7 @@ def _fit_cnn(
     cands = {
         **cands,
         f"inner-val {method_c}": round(scores["closed"], 5),
-        "inner-val fine-tuned bn-params+last-conv+lora(fc)+head+affine": round(scores["gd"], 5),
+        f"inner-val fine-tuned bn-params+{'+'.join(cfg_g['convs'])}+lora(fc)+head+affine": round(scores["gd"], 5),
     }
     if scores["gd"] < scores["closed"]:
         # The refit is planned only when the trial's cost per frame pass says the judged fit and the refit both
@@ -954,12 +991,13 @@ def _fit_cnn(
                 return None
             return _fit_cnn_gd(base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds)
 
+        shifts = f", {cfg['max_shift']}-px shifts" if cfg["max_shift"] else ""
         return (
             cfg,
             ten,
             (
-                f"fine-tuned bn-params+{cfg['convs'][0]}+lora(fc, r={cfg['lora']['r']})+head+affine "
-                f"({cfg['epochs']} epochs)"
+                f"fine-tuned bn-params+{'+'.join(cfg['convs'])}+lora(fc, r={cfg['lora']['r']})+head+affine "
+                f"({cfg['epochs']} epochs{shifts})"
             ),
             cands,
             refit_gd,

@@ -247,6 +247,92 @@ def test_a_fine_tune_cut_by_its_time_share_shortens_its_schedule_and_still_annea
     assert stages[-1] == f"fine-tuning epoch {cut['epochs']}/{cut['epochs']}", stages[-3:]
 
 
+def test_the_fine_tune_shifts_its_frames_when_asked(tmp_path):
+    """With ``gd_max_shift`` each fine-tuning frame is moved by its own random whole-pixel offset (zero fill); the
+    adapter's config records the shift it was fitted with."""
+    from tactile.calibration import (
+        CalibrationOptions,
+        _fit_cnn_gd,
+        _last_linear,
+        _Progress,
+        shift_frames,
+    )
+
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.uniform(0.1, 1.0, (64, 1, 12, 12)).astype(np.float32))
+    out = shift_frames(x, 2, torch.Generator().manual_seed(0))
+    assert out.shape == x.shape
+    padded = torch.nn.functional.pad(x, (2, 2, 2, 2))
+    offsets = []
+    for i in range(len(x)):
+        found = [
+            (oy, ox)
+            for oy in range(5)
+            for ox in range(5)
+            if torch.equal(out[i], padded[i, :, oy : oy + 12, ox : ox + 12])
+        ]
+        assert len(found) == 1, i  # a translation of its own frame by at most 2 px, nothing else
+        offsets.append(found[0])
+    assert len(set(offsets)) > 10  # each frame its own offset, not one for the batch
+    assert shift_frames(x, 0, None) is x
+
+    ckpt = make_checkpoint(tmp_path / "p", size=32)
+    meta = read_manifest(ckpt)
+    images = rng.integers(0, 2, (24, 32, 32), dtype=np.uint8) * 255
+    Y = rng.uniform(-0.5, 0.5, (24, len(meta.targets.names)))
+    progress = _Progress(lambda f, eta, stage: None, None, 600.0)
+
+    def fit(options):
+        torch.manual_seed(0)  # the LoRA factors' initialisation: the same in both fits
+        return _fit_cnn_gd(
+            lambda: load_model(ckpt / "model.safetensors", meta), meta, images, Y, options, progress, 0.0, 1.0, 600.0
+        )
+
+    cfg_s, ten_s = fit(CalibrationOptions(gd_epochs=3, gd_max_shift=2))
+    cfg_0, ten_0 = fit(CalibrationOptions(gd_epochs=3))
+    assert (cfg_s["max_shift"], cfg_0["max_shift"]) == (2, 0)
+    # The shifts reach the training: the same fit on unshifted frames learns another output layer.
+    last = _last_linear(load_model(ckpt / "model.safetensors", meta), meta.arch)
+    assert not torch.allclose(ten_s[f"{last}.weight"], ten_0[f"{last}.weight"])
+
+
+def test_the_fine_tune_trains_every_convolution_unless_told_fewer(tmp_path):
+    """A new fingertip's lens and lighting reach the first convolutions, so by default the fine-tune trains them
+    all and the adapter carries every one; ``gd_convs`` keeps it to the last ones."""
+    from tactile.calibration import CalibrationOptions, _conv_names, _fit_cnn_gd, _Progress
+
+    ckpt = make_checkpoint(tmp_path / "p", size=32)
+    meta = read_manifest(ckpt)
+    parent = load_model(ckpt / "model.safetensors", meta).state_dict()
+    names = _conv_names(load_model(ckpt / "model.safetensors", meta))
+    assert len(names) > 1
+    rng = np.random.default_rng(1)
+    images = rng.integers(0, 2, (24, 32, 32), dtype=np.uint8) * 255
+    Y = rng.uniform(-0.5, 0.5, (24, len(meta.targets.names)))
+    progress = _Progress(lambda f, eta, stage: None, None, 600.0)
+
+    def fit(**kw):
+        return _fit_cnn_gd(
+            lambda: load_model(ckpt / "model.safetensors", meta),
+            meta,
+            images,
+            Y,
+            CalibrationOptions(gd_epochs=2, **kw),
+            progress,
+            0.0,
+            1.0,
+            600.0,
+        )
+
+    cfg, ten = fit()
+    assert cfg["convs"] == names
+    for c in names:  # each one trained, not copied
+        assert not torch.allclose(ten[f"{c}.weight"], parent[f"{c}.weight"]), c
+    cfg1, ten1 = fit(gd_convs=1)
+    assert cfg1["convs"] == names[-1:]
+    assert not any(k.startswith(tuple(c + "." for c in names[:-1])) for k in ten1)
+
+
 def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):
     from typer.testing import CliRunner
 

@@ -174,12 +174,13 @@ def main(argv=None) -> int:
 def calibration_overrides(items: list[str]) -> dict:
     """``FIELD=VALUE`` strings -> CalibrationOptions fields, each VALUE parsed (by pydantic) as that field's type."""
     import dataclasses
+    import typing
 
     from pydantic import TypeAdapter, ValidationError
 
     from tactile.calibration import CalibrationOptions
 
-    defaults = CalibrationOptions()
+    kinds = typing.get_type_hints(CalibrationOptions)  # the declared types: a None default says nothing of its type
     names = [f.name for f in dataclasses.fields(CalibrationOptions) if f.name != "seed"]  # --seeds chooses it
     out: dict = {}
     for item in items:
@@ -187,11 +188,11 @@ def calibration_overrides(items: list[str]) -> dict:
         key = key.strip()
         if not sep or key not in names:
             raise ValueError(f"--option {item!r}: expected FIELD=VALUE with FIELD one of: {', '.join(names)}")
-        kind = type(getattr(defaults, key))
+        kind = kinds[key]
         try:
             out[key] = TypeAdapter(kind).validate_python(raw.strip())
         except ValidationError:
-            raise ValueError(f"--option {item!r}: {raw!r} is not a {kind.__name__}") from None
+            raise ValueError(f"--option {item!r}: {raw!r} is not a {getattr(kind, '__name__', kind)}") from None
     return out
 
 
