@@ -552,6 +552,12 @@ class CalibrationOptions:
     # seen its frames (the refit has more data, so they are if anything pessimistic).
     refit_all: bool = True
 
+    def __post_init__(self) -> None:
+        if self.gd_convs is not None and self.gd_convs < 1:
+            raise ValueError(f"gd_convs must be at least 1 (or None for every convolution), not {self.gd_convs}")
+        if self.gd_max_shift < 0:
+            raise ValueError(f"gd_max_shift must be 0 (off) or a number of pixels, not {self.gd_max_shift}")
+
 
 @dataclass
 class CalibrationResult:
@@ -836,7 +842,7 @@ def _fit_cnn_gd(
     model = base_loader()
     _adabn(model, images)
     last, convs = _last_linear(model, meta.arch), _conv_names(model)
-    convs = convs[-max(1, options.gd_convs) :] if options.gd_convs is not None else convs
+    convs = convs[-options.gd_convs :] if options.gd_convs is not None else convs
     bns = _bn_names(model)
     fc_linears = [n for n, m in model.fc.named_children() if isinstance(m, torch.nn.Linear)]
     lora = {"r": options.cnn_lora_rank, "alpha": 2 * options.cnn_lora_rank, "module": "fc", "targets": fc_linears}
@@ -856,7 +862,7 @@ def _fit_cnn_gd(
     mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
     g = torch.Generator().manual_seed(options.seed)
     shift = options.gd_max_shift
-    shift_gen = torch.Generator().manual_seed(options.seed + 2)  # apart from g: no shift draws the same batches
+    shift_gen = torch.Generator().manual_seed(options.seed + 2)  # its own: without shifts g draws as before
     t0 = time.monotonic()
     ep = 0
     while ep < planned:

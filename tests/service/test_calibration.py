@@ -331,6 +331,9 @@ def test_the_fine_tune_trains_every_convolution_unless_told_fewer(tmp_path):
     cfg1, ten1 = fit(gd_convs=1)
     assert cfg1["convs"] == names[-1:]
     assert not any(k.startswith(tuple(c + "." for c in names[:-1])) for k in ten1)
+    for bad in ({"gd_convs": 0}, {"gd_max_shift": -1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            CalibrationOptions(**bad)
 
 
 def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):

@@ -542,12 +542,15 @@ def test_newsensor_options_are_typed_and_a_bad_one_is_named():
         "lr": 3e-4,
         "estimate_rotation": False,
     }
+    assert calibration_overrides(["gd_convs=1"]) == {"gd_convs": 1}  # a field whose default is None
     for bad, why in (
         ("gd_epoch=80", "FIELD one of"),
         ("gd_epochs", "FIELD one of"),
         ("seed=3", "FIELD one of"),  # --seeds chooses it
         ("gd_epochs=many", "is not a int"),
         ("estimate_rotation=maybe", "is not a bool"),
+        ("gd_convs=some", "is not a int | None"),
+        ("gd_convs=0", "gd_convs must be at least 1"),
     ):
         with pytest.raises(ValueError, match=why):
             calibration_overrides([bad])

@@ -193,6 +193,10 @@ def calibration_overrides(items: list[str]) -> dict:
             out[key] = TypeAdapter(kind).validate_python(raw.strip())
         except ValidationError:
             raise ValueError(f"--option {item!r}: {raw!r} is not a {getattr(kind, '__name__', kind)}") from None
+    try:  # values of the right type that the options still refuse (gd_convs=0, ...): before any calibration runs
+        CalibrationOptions(**out)
+    except ValueError as e:
+        raise ValueError(f"--option: {e}") from None
     return out
 
 
