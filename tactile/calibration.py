@@ -370,10 +370,6 @@ def _conv_names(model) -> list[str]:
     return [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)]
 
 
-def _last_conv(model) -> str:
-    return _conv_names(model)[-1]
-
-
 def _inject_lora(model, lora: dict) -> None:
     """A fresh LoRA adapter (peft) on a submodule: the (merged) TacViT encoder's attention projections, or the
     CNN's fully connected layers (``module`` "fc", targets "1" and "4")."""
@@ -815,7 +811,7 @@ def _masked_epoch(model, opt, x_all, y, mask, perm, batch_size: int, max_shift: 
     batch randomly shifted by up to ``max_shift`` pixels when that is above 0."""
     for i in range(0, len(perm), batch_size):
         b = perm[i : i + batch_size]
-        x = shift_frames(x_all[b], max_shift, shift_gen) if max_shift > 0 else x_all[b]
+        x = shift_frames(x_all[b], max_shift, shift_gen)  # the batch itself when max_shift is 0
         loss = (((model(x) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
         opt.zero_grad()
         loss.backward()
@@ -843,12 +839,13 @@ def _fit_cnn_gd(
     _adabn(model, images)
     last, convs = _last_linear(model, meta.arch), _conv_names(model)
     convs = convs[-options.gd_convs :] if options.gd_convs is not None else convs
+    conv_prefixes = tuple(c + "." for c in convs)
     bns = _bn_names(model)
     fc_linears = [n for n, m in model.fc.named_children() if isinstance(m, torch.nn.Linear)]
     lora = {"r": options.cnn_lora_rank, "alpha": 2 * options.cnn_lora_rank, "module": "fc", "targets": fc_linears}
     _inject_lora(model, lora)
     train = {f"{b}.{p}" for b in bns for p in ("weight", "bias")} | {f"{last}.weight", f"{last}.bias"}
-    train |= {n for n, _ in model.named_parameters() if n.startswith(tuple(c + "." for c in convs)) or "lora_" in n}
+    train |= {n for n, _ in model.named_parameters() if n.startswith(conv_prefixes) or "lora_" in n}
     for n, p in model.named_parameters():
         p.requires_grad_(n in train)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -861,7 +858,6 @@ def _fit_cnn_gd(
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
     mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
     g = torch.Generator().manual_seed(options.seed)
-    shift = options.gd_max_shift
     shift_gen = torch.Generator().manual_seed(options.seed + 2)  # its own: without shifts g draws as before
     t0 = time.monotonic()
     ep = 0
@@ -872,9 +868,8 @@ def _fit_cnn_gd(
         for m in model.modules():  # the statistics stay the new fingertip's (AdaBN); only the parameters train
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
-        _masked_epoch(
-            model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size, shift, shift_gen
-        )
+        perm = torch.randperm(len(x_all), generator=g)
+        _masked_epoch(model, opt, x_all, y, mask, perm, options.batch_size, options.gd_max_shift, shift_gen)
         ep += 1
         elapsed = time.monotonic() - t0
         affordable = ep + int(max(0.0, seconds - elapsed) // (elapsed / ep))
@@ -885,7 +880,7 @@ def _fit_cnn_gd(
         p.requires_grad_(False)
     sd = model.state_dict()
     keys = [f"{b}.{s}" for b in bns for s in ("running_mean", "running_var", "weight", "bias")]
-    keys += [k for k in sd if k.startswith(tuple(c + "." for c in convs))] + [f"{last}.weight", f"{last}.bias"]
+    keys += [k for k in sd if k.startswith(conv_prefixes)] + [f"{last}.weight", f"{last}.bias"]
     tensors = {k: sd[k].detach().clone().contiguous() for k in keys}
     tensors.update(
         {f"lora.{n}": p.detach().clone().contiguous() for n, p in model.fc.named_parameters() if "lora_" in n}
@@ -906,7 +901,7 @@ def _fit_cnn_gd(
         "affine": True,
         "lora": lora,
         "epochs": ep,
-        "max_shift": shift,
+        "max_shift": options.gd_max_shift,
     }
     return config, tensors
 

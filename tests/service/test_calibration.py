@@ -456,7 +456,7 @@ def test_a_fine_tune_is_refitted_only_when_the_time_left_affords_the_epochs_it_w
     weights = store.weights_bytes(info.name, info.version)
     # Labels from the parent with its last convolution changed: what the fine-tune (which trains it) can learn.
     teacher = load_model(weights, meta)
-    conv = teacher.get_submodule(calibration._last_conv(teacher))
+    conv = teacher.get_submodule(calibration._conv_names(teacher)[-1])
     with torch.no_grad():
         conv.weight.mul_(-2.0)
     fr = tip_frames(24, seed=3)
