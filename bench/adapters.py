@@ -254,8 +254,11 @@ def hand(server: Server, payloads: list[bytes], rate: float, seconds: float, war
     return r
 
 
-def model_only(parent, arch: str, adapters: dict, size: int, repeats: int, threads: int) -> dict:
-    """ms per mixed batch of five in process (median, interleaved): parent, adapter bank, five merged models."""
+def model_only(
+    parent, arch: str, adapters: dict, size: int, repeats: int, threads: int, channels_last: bool = False
+) -> dict:
+    """ms per mixed batch of five in process (median, interleaved): parent, adapter bank, five merged models.
+    ``channels_last``: all three NHWC, as the service serves a CNN by default (``TACTILE_CHANNELS_LAST``)."""
     import copy
 
     import torch
@@ -264,13 +267,17 @@ def model_only(parent, arch: str, adapters: dict, size: int, repeats: int, threa
     from tactile.calibration import adapt_model
 
     torch.set_num_threads(threads)
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    parent = copy.deepcopy(parent).to(memory_format=layout).eval()
     bank = AdapterBank(parent, arch)
     merged = []
     for k, (cfg, ten) in adapters.items():
         bank.add(k, cfg, {n: v.clone() for n, v in ten.items()})
-        merged.append(adapt_model(copy.deepcopy(parent), arch, cfg, {n: v.clone() for n, v in ten.items()}))
+        m = adapt_model(copy.deepcopy(parent), arch, cfg, {n: v.clone() for n, v in ten.items()})
+        merged.append(m.to(memory_format=layout))
     keys = list(adapters)
     x = torch.rand(len(keys), 1, size, size, generator=torch.Generator().manual_seed(0))
+    x = x.contiguous(memory_format=layout)
     fns = [lambda: parent(x), lambda: bank(x, keys), lambda: [m(x[i : i + 1]) for i, m in enumerate(merged)]]
     ts: list[list[float]] = [[] for _ in fns]
     with torch.inference_mode():
@@ -286,6 +293,7 @@ def model_only(parent, arch: str, adapters: dict, size: int, repeats: int, threa
     return {
         "threads": threads,
         "repeats": repeats,
+        "channels_last": channels_last,
         "parent_ms": round(med[0], 3),
         "bank_mixed_ms": round(med[1], 3),
         "five_merged_ms": round(med[2], 3),
@@ -602,6 +610,9 @@ def main() -> None:
 
     step("model only")
     out["model_only_cnn"] = model_only(parent, meta.arch, hand_adapters, meta.preprocess.size, 300, threads=1)
+    out["model_only_cnn_channels_last"] = model_only(
+        parent, meta.arch, hand_adapters, meta.preprocess.size, 300, threads=1, channels_last=True
+    )
     bar.update()
 
     # ---- 2. memory and load time per sensor -----------------------------------------------------------------
@@ -668,12 +679,13 @@ def main() -> None:
     print_hand(
         f"1. hand of five at {args.rate:g} Hz each, {args.seconds:g} s, {out['hand_cnn']['model']}", hand_rows, base
     )
-    mo = out["model_only_cnn"]
-    print(
-        f"   model only, mixed batch of 5, {mo['threads']} thread: parent {mo['parent_ms']} ms, adapter bank "
-        f"{mo['bank_mixed_ms']} ms ({mo['bank_ratio']}x), five merged models {mo['five_merged_ms']} ms "
-        f"({mo['five_merged_ratio']}x)"
-    )
+    for key in ("model_only_cnn", "model_only_cnn_channels_last"):
+        mo = out[key]
+        print(
+            f"   model only, mixed batch of 5, {mo['threads']} thread, {'NHWC' if mo['channels_last'] else 'NCHW'}: "
+            f"parent {mo['parent_ms']} ms, adapter bank {mo['bank_mixed_ms']} ms ({mo['bank_ratio']}x), five merged "
+            f"models {mo['five_merged_ms']} ms ({mo['five_merged_ratio']}x)"
+        )
     print(f"\n2. memory and load time per sensor ({out['memory_model']}), a fresh process per row")
     print(
         f"{'mode':<22} {'sensors':>7} {'RSS MiB':>8} {'growth MiB':>10} {'KiB/sensor':>10} {'load s':>8} {'ms/sensor':>9}"

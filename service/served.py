@@ -241,12 +241,7 @@ class ServedVersion:
         return label
 
     def _add_to_bank(self, label: str, config: dict, tensors: dict):
-        bank = self.predictor.bank
-        if bank is None:
-            from tactile.adapter_bank import AdapterBank
-
-            bank = AdapterBank(self.predictor.model, self.predictor.meta.arch)
-            self.predictor.attach_bank(bank)
+        bank = self.predictor.ensure_bank()
         bank.add(label, config, tensors)
         return bank
 

@@ -53,6 +53,18 @@ BMM_MAX_ELEMENTS = 1 << 16
 _BN = nn.modules.batchnorm._BatchNorm
 
 
+def _nhwc(t: torch.Tensor) -> bool:
+    """Strictly channels_last (a tensor with one channel is contiguous in both layouts)."""
+    return t.dim() == 4 and not t.is_contiguous() and t.is_contiguous(memory_format=torch.channels_last)
+
+
+def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """``t`` on ``ref``'s device, in its dtype and memory format: a convolution an adapter replaces in a
+    channels_last parent gets channels_last weights, as the parent's own layers have."""
+    t = t.to(ref.device, ref.dtype)
+    return t.contiguous(memory_format=torch.channels_last) if _nhwc(ref) else t
+
+
 def _inner_module(m: nn.Module) -> nn.Module:
     """The model a peft ``LoraModel`` wraps (what adapter LoRA paths are relative to), else the module itself."""
     return m.model if hasattr(m, "merge_and_unload") and isinstance(getattr(m, "model", None), nn.Module) else m
@@ -179,9 +191,12 @@ def _run_bn(slot: _Slot, prep, args, kwargs):
     (x,) = args
     scale, shift = prep
     view = (x.shape[0], x.shape[1]) + (1,) * (x.dim() - 2)
+    # out= keeps x's memory format: addcmul's own output would follow the (B, C, 1, 1) shift and come back
+    # NCHW from an NHWC (channels_last) input, and the next pooling then runs ~5x slower on the mixed layout
     if x.dtype == scale.dtype:
-        return torch.addcmul(shift.view(view), x, scale.view(view))
-    return torch.addcmul(shift.view(view), x.float(), scale.view(view)).to(x.dtype)  # as batch norm on bf16 does
+        return torch.addcmul(shift.view(view), x, scale.view(view), out=torch.empty_like(x))
+    xf = x.float()  # as batch norm on bf16 does
+    return torch.addcmul(shift.view(view), xf, scale.view(view), out=torch.empty_like(xf)).to(x.dtype)
 
 
 def _lowrank(x: torch.Tensor, a_t: torch.Tensor, b_t: torch.Tensor) -> torch.Tensor:
@@ -191,8 +206,15 @@ def _lowrank(x: torch.Tensor, a_t: torch.Tensor, b_t: torch.Tensor) -> torch.Ten
     return y.reshape(*x.shape[:-1], b_t.shape[-1])
 
 
+def _rows_of(t: torch.Tensor, ix: torch.Tensor) -> torch.Tensor:
+    """``t.index_select(0, ix)`` in ``t``'s memory format (index_select itself returns NCHW from NHWC)."""
+    if _nhwc(t):
+        return t.permute(0, 2, 3, 1).index_select(0, ix).permute(0, 3, 1, 2)
+    return t.index_select(0, ix)
+
+
 def _slice(v, ix):
-    return v.index_select(0, ix) if isinstance(v, torch.Tensor) else v
+    return _rows_of(v, ix) if isinstance(v, torch.Tensor) else v
 
 
 def _run_pieces(slot: _Slot, prep, args, kwargs):
@@ -259,7 +281,7 @@ def _run_pieces(slot: _Slot, prep, args, kwargs):
         raise TypeError(f"layer {slot.slot_name!r} returns {type(outs[0]).__name__}; a mixed batch needs tensors")
     dtype = outs[0].dtype
     y = torch.cat([o.to(dtype) for o in outs])
-    return y if inverse is None else y.index_select(0, inverse)
+    return y if inverse is None else _rows_of(y, inverse)
 
 
 class AdapterBank(nn.Module):
@@ -353,7 +375,7 @@ class AdapterBank(nn.Module):
                 raise CalibrationError(f"adapter lacks tensor {k!r}")
             if k not in sd or tuple(tensors[k].shape) != tuple(sd[k].shape):
                 raise CalibrationError(f"adapter tensor {k!r} does not fit the parent")
-            over[k] = tensors.pop(k).detach().to(sd[k].device, sd[k].dtype)
+            over[k] = _like(tensors.pop(k).detach(), sd[k])
 
         if config.get("bn_stats"):
             for bn in self._bn:
@@ -365,7 +387,7 @@ class AdapterBank(nn.Module):
                         raise CalibrationError(
                             f"adapter tensor {k!r} has shape {tuple(tensors[k].shape)}, expected {tuple(sd[k].shape)}"
                         )
-                    over[k] = tensors.pop(k).detach().to(sd[k].device, sd[k].dtype)
+                    over[k] = _like(tensors.pop(k).detach(), sd[k])
         if config.get("bn_params"):
             for bn in self._bn:
                 for part in ("weight", "bias"):
@@ -389,7 +411,7 @@ class AdapterBank(nn.Module):
                 k = f"{last}.{part}"
                 if k not in tensors or tuple(tensors[k].shape) != tuple(sd[k].shape):
                     raise CalibrationError(f"adapter tensor {k!r} is missing or has the wrong shape")
-                over[k] = tensors.pop(k).detach().to(sd[k].device, sd[k].dtype)
+                over[k] = _like(tensors.pop(k).detach(), sd[k])
             lowrank.pop(last, None)  # adapt_model copies the head over whatever LoRA merged into it
         if config.get("affine"):
             w, b = tensors.pop("affine.weight", None), tensors.pop("affine.bias", None)

@@ -131,6 +131,17 @@ def _null_threshold(null: dict, n: int) -> float:
     return float(null[str(at)])
 
 
+def _is_channels_last(model) -> bool:
+    """Whether the model's convolutions hold channels_last weights (what its input's layout should then be)."""
+    import torch
+
+    # any one that is strictly NHWC: a first convolution's (C, 1, k, k) weight is contiguous in both layouts
+    return any(
+        p.dim() == 4 and not p.is_contiguous() and p.is_contiguous(memory_format=torch.channels_last)
+        for p in model.parameters()
+    )
+
+
 def white_fraction(images: np.ndarray) -> np.ndarray:
     """Per image, the fraction of pixels that are white (> 127): a cheap model-free image statistic."""
     imgs = np.asarray(images)
@@ -275,9 +286,10 @@ class Predictor:
         import torch
 
         outs = []
+        layout = torch.channels_last if self._bank_channels_last else torch.contiguous_format
         with torch.inference_mode():
             for i in range(0, len(arr), self.max_batch):
-                x = to_tensor(arr[i : i + self.max_batch]).float().contiguous()
+                x = to_tensor(arr[i : i + self.max_batch]).float().contiguous(memory_format=layout)
                 ads = adapters[i : i + self.max_batch]
                 f = self.bank.features(x, ads)
                 y = self.bank.head_from_features(f, ads)
@@ -286,10 +298,27 @@ class Predictor:
 
     def attach_bank(self, bank) -> None:
         """Serve calibration adapters of this model (a :class:`tactile.adapter_bank.AdapterBank` over
-        ``self.model``): frames naming an adapter in :meth:`serve_processed` go through it."""
+        ``self.model`` or :meth:`bank_parent`): frames naming an adapter in :meth:`serve_processed` go through it."""
         self.bank = bank
+        self._bank_channels_last = _is_channels_last(bank.model)
 
     bank = None
+    _bank_channels_last = False
+
+    def bank_parent(self):
+        """The fp32 module an adapter bank should share: the serving copy when that is fp32 (so its channels_last
+        layout, which makes a 96-px CNN ~1.6x faster on CPU, serves calibrated sensors too), else the model."""
+        if self.precision == "fp32":
+            return self._uncompiled_serving()
+        return self.model
+
+    def ensure_bank(self):
+        """The attached adapter bank, made over :meth:`bank_parent` on first use."""
+        if self.bank is None:
+            from tactile.adapter_bank import AdapterBank
+
+            self.attach_bank(AdapterBank(self.bank_parent(), self.meta.arch))
+        return self.bank
 
     def serve_processed(self, images: np.ndarray | list[np.ndarray], adapters: list | None = None) -> np.ndarray:
         """``(B, S, S)`` uint8 -> ``(B, T + 1)`` float32: the targets in units, then each frame's embedding distance

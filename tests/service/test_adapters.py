@@ -200,6 +200,12 @@ def test_served_version_infer_mixes_adapters_in_one_model_call(tmp_path, default
             return await asyncio.gather(*(version.infer([FR[0]], Priority.BATCH, None, k) for k in keys))
 
         results = c.portal.call(together)
+        # the bank shares the fp32 serving copy, channels_last as the settings ask, not the plain model
+        predictor = version.predictor
+        assert settings.channels_last and predictor.precision == "fp32"
+        shared = {p.data_ptr() for p in predictor.bank.model.parameters()}
+        assert shared == {p.data_ptr() for p in predictor._serve_model.parameters()}
+        assert predictor._bank_channels_last
         for k, res in zip(keys, results):
             ref = f"{k[0]}:{k[1]}" if k else "default:1"
             np.testing.assert_allclose(res.values[0], _merged(store, ref, FR[0]), rtol=1e-4, atol=1e-4)

@@ -356,3 +356,40 @@ def test_shared_layers_run_once_per_batch(arch):
     assert set(calls) == layers
     for n, sizes in calls.items():
         assert sizes == ([1] if n == last else [6]), (n, sizes)  # the replaced output layer: the parent's row only
+
+
+def test_a_channels_last_parent_keeps_its_layout_and_its_answers():
+    """Over a channels_last parent (the service's serving copy) every convolution, batch norm and pooling of the
+    bank sees NHWC activations, and the answers equal the merged models' (a batch norm turned into an addcmul once
+    came back NCHW, and the pooling after it ran ~5x slower on the mixed layout)."""
+    parent = _cnn().to(memory_format=torch.channels_last)
+    g = torch.Generator().manual_seed(3)
+    bank = AdapterBank(parent, "simple_cnn_lite")
+    full = {"bn_stats", "bn_params", "convs", "lora", "head", "affine"}
+    adapters = {f"tip{i}": _cnn_adapter(parent, full, g) for i in range(2)}
+    for k, (cfg, ten) in adapters.items():
+        bank.add(k, cfg, _clone(ten))
+    layouts = []
+
+    def record(module, args):
+        x = args[0]
+        if x.dim() == 4 and x.shape[1] > 1:  # one channel is contiguous in both layouts
+            layouts.append((type(module).__name__, x.is_contiguous(memory_format=torch.channels_last)))
+
+    hooks = [
+        m.register_forward_pre_hook(record)
+        for m in bank.model.modules()
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.MaxPool2d, torch.nn.ReLU, _Slot))
+    ]
+    rows = ["tip0", None, "tip1"]
+    x = torch.rand(len(rows), 1, 32, 32, generator=g).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        bank(x, rows)
+    for h in hooks:
+        h.remove()
+    assert {name for name, _ in layouts} >= {"Conv2d", "MaxPool2d", "_Slot"}
+    assert all(nhwc for _, nhwc in layouts), layouts
+    conv = bank._state.entries["tip0"][adapters["tip0"][0]["convs"][0]][1]["weight"]
+    assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+    worst, change = _check_rows(bank, parent, "simple_cnn_lite", adapters, rows, x)
+    assert change > 1e-3
