@@ -317,10 +317,11 @@ def memory_worker(mode: str, n: int, store_root: str) -> None:
     proc = psutil.Process()
     store = ModelStore(store_root)
     names = [f"tip_{i:03d}" for i in range(n)]
-    x = torch.rand(5, 1, 64, 64)
     with torch.inference_mode():
         # The baseline holds the imports, the store and a first model run (allocator, kernels) for both modes.
-        warm, _, _ = load_version(store, "default", "1")
+        warm, warm_meta, _ = load_version(store, "default", "1")
+        size = warm_meta.preprocess.size  # the parent's input size (64 px for default, 96 for tactip)
+        x = torch.rand(5, 1, size, size)
         warm(x)
         del warm
         base = proc.memory_info().rss

@@ -54,15 +54,22 @@ _BN = nn.modules.batchnorm._BatchNorm
 
 
 def _nhwc(t: torch.Tensor) -> bool:
-    """Strictly channels_last (a tensor with one channel is contiguous in both layouts)."""
-    return t.dim() == 4 and not t.is_contiguous() and t.is_contiguous(memory_format=torch.channels_last)
+    """Laid out channels_last. A tensor with one channel (the frames, a first convolution's weight) is contiguous
+    in both layouts, and its channel stride says which one it was made in: oneDNN follows that stride when it
+    chooses the layout of a convolution's output."""
+    return (
+        t.dim() == 4
+        and t.is_contiguous(memory_format=torch.channels_last)
+        and (not t.is_contiguous() or (t.shape[1] == 1 and t.stride(1) == 1 and t.shape[2] * t.shape[3] > 1))
+    )
 
 
 def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """``t`` on ``ref``'s device, in its dtype and memory format: a convolution an adapter replaces in a
     channels_last parent gets channels_last weights, as the parent's own layers have."""
     t = t.to(ref.device, ref.dtype)
-    return t.contiguous(memory_format=torch.channels_last) if _nhwc(ref) else t
+    # .to restrides a one-channel tensor too, where .contiguous(memory_format=...) would leave it as it is
+    return t.to(memory_format=torch.channels_last) if _nhwc(ref) else t
 
 
 def _inner_module(m: nn.Module) -> nn.Module:

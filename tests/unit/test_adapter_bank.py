@@ -60,9 +60,9 @@ def _cnn_adapter(m, kinds: set[str], g: torch.Generator) -> tuple[dict, dict]:
             c = sd[f"{n}.weight"].shape[0]
             ten[f"{n}.weight"] = 1 + 0.3 * torch.randn(c, generator=g)
             ten[f"{n}.bias"] = 0.2 * torch.randn(c, generator=g)
-    if "convs" in kinds:
+    if "convs" in kinds or "all-convs" in kinds:
         convs = [n for n, mod in m.named_modules() if isinstance(mod, torch.nn.Conv2d)]
-        cfg["convs"] = [convs[-1], convs[1]]
+        cfg["convs"] = convs if "all-convs" in kinds else [convs[-1], convs[1]]
         for c in cfg["convs"]:
             for k in [k for k in sd if k.startswith(c + ".")]:
                 ten[k] = sd[k] * (1 + 0.3 * torch.randn(sd[k].shape, generator=g))
@@ -365,15 +365,16 @@ def test_a_channels_last_parent_keeps_its_layout_and_its_answers():
     parent = _cnn().to(memory_format=torch.channels_last)
     g = torch.Generator().manual_seed(3)
     bank = AdapterBank(parent, "simple_cnn_lite")
-    full = {"bn_stats", "bn_params", "convs", "lora", "head", "affine"}
-    adapters = {f"tip{i}": _cnn_adapter(parent, full, g) for i in range(2)}
+    full = {"bn_stats", "bn_params", "lora", "head", "affine"}
+    # the last and the second convolution replaced, and every one (the first sees the one-channel frames)
+    adapters = {f"tip{i}": _cnn_adapter(parent, full | {convs}, g) for i, convs in enumerate(("convs", "all-convs"))}
     for k, (cfg, ten) in adapters.items():
         bank.add(k, cfg, _clone(ten))
     layouts = []
 
     def record(module, args):
         x = args[0]
-        if x.dim() == 4 and x.shape[1] > 1:  # one channel is contiguous in both layouts
+        if x.dim() == 4 and x.shape[1] > 1:  # the frames' one channel is contiguous in both layouts
             layouts.append((type(module).__name__, x.is_contiguous(memory_format=torch.channels_last)))
 
     hooks = [
@@ -389,7 +390,8 @@ def test_a_channels_last_parent_keeps_its_layout_and_its_answers():
         h.remove()
     assert {name for name, _ in layouts} >= {"Conv2d", "MaxPool2d", "_Slot"}
     assert all(nhwc for _, nhwc in layouts), layouts
-    conv = bank._state.entries["tip0"][adapters["tip0"][0]["convs"][0]][1]["weight"]
-    assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+    for name in adapters["tip1"][0]["convs"]:  # replaced weights in the parent's layout, the first one's too
+        w = bank._state.entries["tip1"][name][1]["weight"]
+        assert w.is_contiguous(memory_format=torch.channels_last) and (w.shape[1] > 1 or w.stride(1) == 1), name
     worst, change = _check_rows(bank, parent, "simple_cnn_lite", adapters, rows, x)
     assert change > 1e-3
