@@ -1175,6 +1175,16 @@ def calibrate(
     t0 = time.monotonic()
     torch = _torch()
     torch.manual_seed(options.seed)
+    if meta.arch in CNN_ARCHS:
+        # Every copy of a CNN parent runs channels_last (NHWC), oneDNN's fast layout on CPU: a fine-tuning step of
+        # simple_cnn_lite at 96 px, batch 16, took 49 ms against 96 ms NCHW on one core (55 -> 32 ms on two), and
+        # the rotation search and closed-form fits run forward passes only. The adapter's tensors are stored
+        # contiguous as before.
+        load_nchw = base_loader
+
+        def base_loader():
+            return load_nchw().to(memory_format=torch.channels_last)
+
     spec = meta.targets
     fit, held = split_heldout(len(cal.names), options.holdout, options.seed)
     Y = np.asarray(spec.normalise(cal.values), np.float64)

@@ -312,8 +312,8 @@ def test_the_fine_tune_trains_every_convolution_unless_told_fewer(tmp_path):
     progress = _Progress(lambda f, eta, stage: None, None, 600.0)
 
     def fit(**kw):
-        return _fit_cnn_gd(
-            lambda: load_model(ckpt / "model.safetensors", meta),
+        return _fit_cnn_gd(  # on a channels_last copy, as calibrate() makes them
+            lambda: load_model(ckpt / "model.safetensors", meta).to(memory_format=torch.channels_last),
             meta,
             images,
             Y,
@@ -326,6 +326,7 @@ def test_the_fine_tune_trains_every_convolution_unless_told_fewer(tmp_path):
 
     cfg, ten = fit()
     assert cfg["convs"] == names
+    assert all(t.is_contiguous() for t in ten.values())  # stored as the store's safetensors want them
     for c in names:  # each one trained, not copied
         assert not torch.allclose(ten[f"{c}.weight"], parent[f"{c}.weight"]), c
     cfg1, ten1 = fit(gd_convs=1)
@@ -443,6 +444,32 @@ def test_the_served_adapter_is_refitted_on_every_frame_once_the_held_back_ones_h
     cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
     refused = run(True)
     assert not refused.improved and refused.served_frames == refused.fit_frames == 18
+
+
+def test_a_cnn_calibration_runs_its_parent_copies_channels_last(tmp_path):
+    """oneDNN's NHWC convolutions make a CNN fine-tuning step about twice as fast on CPU: every copy of the parent
+    the calibration builds (rotation search, closed-form fits, fine-tunes, the before/after merge) is made
+    channels_last (the fine-tune's stored tensors are contiguous: see the every-convolution test)."""
+    from tactile.calibration import CalibrationOptions, calibrate
+
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(24, store, "base")
+    info = store.resolve("base")
+    meta = read_manifest(info.manifest)
+    weights = store.weights_bytes(info.name, info.version)
+    cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
+    built = []
+
+    def loader():
+        built.append(load_model(weights, meta))
+        return built[-1]
+
+    calibrate(loader, meta, load_model(weights, meta), cal, CalibrationOptions(gd_epochs=3, refit_all=False))
+    assert len(built) >= 5  # rotation search, closed-form fit, the trial fine-tune, the judge, the merge
+    for model in built:
+        convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d) and m.in_channels > 1]
+        assert convs and all(c.weight.is_contiguous(memory_format=torch.channels_last) for c in convs)
+        assert not any(c.weight.is_contiguous() for c in convs)
 
 
 def test_a_fine_tune_is_refitted_only_when_the_time_left_affords_the_epochs_it_was_judged_with(tmp_path, monkeypatch):
