@@ -105,6 +105,10 @@ class TrainConfig:
     max_shift: int = 0
     # Torch CPU threads; None = all cores.
     threads: int | None = None
+    # A CNN on the CPU trains channels_last (NHWC, oneDNN's fast layout): one step (batch 64) of simple_cnn_lite
+    # at 96 px took 288 ms against 434 ms NCHW on one core of a 2-core EPYC, 158 against 287 ms on two
+    # (2026-12-22). Only float rounding differs; checkpoints are written contiguous either way. TacViT ignores it.
+    channels_last: bool = True
     # "cpu" (every test and the cpu profile), "cuda"/"cuda:N" for the paper profile on a GPU machine. The returned
     # model is always on the CPU: checkpoints, reference statistics and serving are CPU-side.
     device: str = "cpu"
@@ -547,6 +551,10 @@ def _setup(
 ) -> _Run:
     model = _build_model(cfg, spec, params, resume)
     model.to(device)  # before the optimizer is built, so its state lives beside the weights
+    if cfg.channels_last and device.type == "cpu" and not cfg.arch.startswith("tacvit"):
+        import torch
+
+        model.to(memory_format=torch.channels_last)  # see TrainConfig.channels_last
     schedule_text = cfg.unfreeze or default_unfreeze(model)
     schedule = parse_unfreeze(schedule_text)
     try:

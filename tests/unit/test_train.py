@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from tactile.checkpoint import read_manifest
+from tactile.checkpoint import read_manifest, read_weights, save_checkpoint
 from tactile.dataset import TactileDataset, folder_fingerprint, merged_target_spec
 from tactile.frames import read_frame_file
 from tactile.models import create_model
@@ -302,7 +302,8 @@ def test_two_epochs_give_the_losses_and_weights_recorded_at_b1a9b58(sensors):
         ),
         "AMD EPYC (no AVX-512)": ([0.3675563467873467, 0.28379159834649825], [0.4319936964246962, 0.4479771123992073]),
     }
-    res, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2)
+    # b1a9b58 trained NCHW; channels_last (the default since) sums in another order, see the test below
+    res, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2, channels_last=False)
     got = ([h["train_loss"] for h in res.history], [h["val_score"] for h in res.history])
     assert any(
         got[0] == pytest.approx(loss, rel=1e-4) and got[1] == pytest.approx(val, rel=1e-4)
@@ -311,6 +312,34 @@ def test_two_epochs_give_the_losses_and_weights_recorded_at_b1a9b58(sensors):
     assert [h["lr"] for h in res.history] == [0.001, 0.001] and res.best_epoch == 1
     weight_sum = sum(float(v.double().abs().sum()) for v in res.model.state_dict().values())
     assert weight_sum == pytest.approx(11156.781718325428, rel=1e-5)
+
+
+def test_a_cnn_trains_channels_last_and_computes_what_nchw_does(sensors, tmp_path):
+    """The CNN trains NHWC by default (about 1.5-1.8x faster steps on CPU); the same seeded run NCHW gives the same
+    losses and weights up to float rounding, and the checkpoint written is contiguous either way."""
+    seen = []
+    original = torch.nn.Conv2d.forward
+
+    def record(self, x):
+        seen.append(self.weight.is_contiguous(memory_format=torch.channels_last) and not self.weight.is_contiguous())
+        return original(self, x)
+
+    torch.nn.Conv2d.forward = record
+    try:
+        nhwc, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2)
+        during_nhwc, seen[:] = [s for s in seen], []
+        nchw, *_ = _fit(list(sensors), arch="simple_cnn", model={"dropout": 0.2}, max_shift=2, channels_last=False)
+    finally:
+        torch.nn.Conv2d.forward = original
+    assert during_nhwc and any(during_nhwc) and not any(seen)  # (the first conv's one-channel weight is in both)
+    a = [h["train_loss"] for h in nhwc.history] + [h["val_score"] for h in nhwc.history]
+    b = [h["train_loss"] for h in nchw.history] + [h["val_score"] for h in nchw.history]
+    # measured on the 2-core EPYC (2026-12-22): losses and scores 1.2e-4 apart (relative), weights 8e-4 (absolute)
+    assert a == pytest.approx(b, rel=1e-3) and a != b  # the same computation, summed in another order
+    for k, v in nhwc.model.state_dict().items():
+        torch.testing.assert_close(v, nchw.model.state_dict()[k], rtol=0.02, atol=2e-3)
+    save_checkpoint(nhwc.model, nhwc.meta, tmp_path / "ck")
+    assert all(t.is_contiguous() for t in read_weights(tmp_path / "ck").values())
 
 
 def test_reseeding_the_dataset_repeats_its_augmentation(sensors):
