@@ -526,6 +526,12 @@ class CalibrationOptions:
     # lower at 25 frames, 9 % at 100 and 8 % at 400 (100 frames: Rx 1.40 -> 1.27, Ry 1.65 -> 1.32 deg); the held-out
     # simulated fingertip on its simple_cnn parent level (score 1 % higher at 100 frames, 1 % lower at 400).
     gd_convs: int | None = None
+    # L2-SP (Li et al. 2018): lam * ||theta - theta_parent||^2 on the fine-tuned weights (and ||B||^2 on LoRA's B),
+    # added to each batch's loss, so that what few frames cannot pin down stays the parent's. Off: measured on
+    # 2026-12-22 at 100 frames, seeds 0-1, franka_tactip_1 on the tactip parent scored 3 % worse at 0.003 and
+    # 16-22 % worse at 0.03 (its parent's prior is far from the new skin); on the held-out simulated fingertip the
+    # closed form won the inner comparison either way, except seed 0 at 0.03 (18 % better).
+    gd_l2sp: float = 0.0
     cnn_lora_rank: int = 8  # LoRA on the CNN's fully connected layers during fine-tuning
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
@@ -806,13 +812,18 @@ def shift_frames(x, max_shift: int, generator):
     return torch.stack([padded[i, :, oy : oy + h, ox : ox + w] for i, (oy, ox) in enumerate(offsets)])
 
 
-def _masked_epoch(model, opt, x_all, y, mask, perm, batch_size: int, max_shift: int = 0, shift_gen=None) -> None:
+def _masked_epoch(
+    model, opt, x_all, y, mask, perm, batch_size: int, max_shift: int = 0, shift_gen=None, penalty=None
+) -> None:
     """One pass over ``perm`` in mini-batches: masked MSE (unlabelled targets add nothing), one step each; each
-    batch randomly shifted by up to ``max_shift`` pixels when that is above 0."""
+    batch randomly shifted by up to ``max_shift`` pixels when that is above 0; ``penalty()`` (a scalar) added to
+    every batch's loss when given."""
     for i in range(0, len(perm), batch_size):
         b = perm[i : i + batch_size]
         x = shift_frames(x_all[b], max_shift, shift_gen)  # the batch itself when max_shift is 0
         loss = (((model(x) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+        if penalty is not None:
+            loss = loss + penalty()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -849,6 +860,18 @@ def _fit_cnn_gd(
     for n, p in model.named_parameters():
         p.requires_grad_(n in train)
     params = [p for p in model.parameters() if p.requires_grad]
+    penalty = None
+    if options.gd_l2sp > 0:
+        # L2-SP: the parent's weights are the prior. A LoRA delta B A starts at zero with B = 0, so B decays to 0.
+        trained = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        anchored = [(p, p.detach().clone()) for n, p in trained if "lora_" not in n]
+        lora_b = [p for n, p in trained if "lora_B" in n]
+        lam = options.gd_l2sp
+
+        def penalty():
+            total = sum(((p - p0) ** 2).sum() for p, p0 in anchored) + sum((p**2).sum() for p in lora_b)
+            return lam * total
+
     # The cosine schedule runs over the epochs this fit can afford: planned from the caps, then shortened once the
     # first epochs show what one costs, so a fit cut by the time budget still anneals to a low learning rate
     # instead of stopping at a high one.
@@ -869,7 +892,7 @@ def _fit_cnn_gd(
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
         perm = torch.randperm(len(x_all), generator=g)
-        _masked_epoch(model, opt, x_all, y, mask, perm, options.batch_size, options.gd_max_shift, shift_gen)
+        _masked_epoch(model, opt, x_all, y, mask, perm, options.batch_size, options.gd_max_shift, shift_gen, penalty)
         ep += 1
         elapsed = time.monotonic() - t0
         affordable = ep + int(max(0.0, seconds - elapsed) // (elapsed / ep))

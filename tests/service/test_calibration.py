@@ -337,6 +337,37 @@ def test_the_fine_tune_trains_every_convolution_unless_told_fewer(tmp_path):
             CalibrationOptions(**bad)
 
 
+def test_the_l2sp_penalty_keeps_the_fine_tune_near_the_parent(tmp_path):
+    """``gd_l2sp`` adds lam * ||theta - theta_parent||^2 to the loss: the larger lam, the nearer the parent the
+    fine-tuned convolutions stay; 0 (the default) leaves the fit as it was."""
+    from tactile.calibration import CalibrationOptions, _fit_cnn_gd, _Progress
+
+    ckpt = make_checkpoint(tmp_path / "p", size=32)
+    meta = read_manifest(ckpt)
+    parent = load_model(ckpt / "model.safetensors", meta).state_dict()
+    rng = np.random.default_rng(2)
+    images = rng.integers(0, 2, (24, 32, 32), dtype=np.uint8) * 255
+    Y = rng.uniform(-0.5, 0.5, (24, len(meta.targets.names)))
+
+    def moved(lam: float) -> float:
+        torch.manual_seed(0)
+        cfg, ten = _fit_cnn_gd(
+            lambda: load_model(ckpt / "model.safetensors", meta).to(memory_format=torch.channels_last),
+            meta,
+            images,
+            Y,
+            CalibrationOptions(gd_epochs=4, gd_l2sp=lam, lr=3e-3),
+            _Progress(lambda f, eta, stage: None, None, 600.0),
+            0.0,
+            1.0,
+            600.0,
+        )
+        return sum(float(((ten[f"{c}.weight"] - parent[f"{c}.weight"]) ** 2).sum()) for c in cfg["convs"])
+
+    free, light, heavy = moved(0.0), moved(1.0), moved(100.0)
+    assert free > light > heavy > 0, (free, light, heavy)
+
+
 def test_adapter_chain_verify_parent_hash_and_rm_refused(tmp_path):
     from typer.testing import CliRunner
 
