@@ -446,17 +446,22 @@ def test_calibration_that_cannot_help_is_refused_and_keeps_the_binding(tmp_path)
     assert store.get_sensor("tip").model == "base" and store.list_models() == ["base"]
 
 
+def _parent_and_upload(tmp_path, n: int = 24):
+    """A store with the parent ``base``, its manifest and weights, and ``n`` uploaded frames prepared against it."""
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(n, store, "base")
+    info = store.resolve("base")
+    meta = read_manifest(info.manifest)
+    weights = store.weights_bytes(info.name, info.version)
+    return store, meta, weights, prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
+
+
 def test_the_served_adapter_is_refitted_on_every_frame_once_the_held_back_ones_have_judged_it(tmp_path):
     """The held-back frames judge the recipe on a fit that never saw them; the adapter served is the same recipe
     fitted again on all the uploaded frames, and the before/after figures stay the judged fit's."""
     from tactile.calibration import CalibrationOptions, calibrate
 
-    store = _store_with_parent(tmp_path)
-    names, fr, labels = _upload(24, store, "base")
-    info = store.resolve("base")
-    meta = read_manifest(info.manifest)
-    weights = store.weights_bytes(info.name, info.version)
-    cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
+    store, meta, weights, cal = _parent_and_upload(tmp_path)
 
     def run(refit: bool):
         opts = CalibrationOptions(refit_all=refit, gd_epochs=3, estimate_rotation=False)
@@ -483,12 +488,7 @@ def test_a_cnn_calibration_runs_its_parent_copies_channels_last(tmp_path):
     channels_last (the fine-tune's stored tensors are contiguous: see the every-convolution test)."""
     from tactile.calibration import CalibrationOptions, calibrate
 
-    store = _store_with_parent(tmp_path)
-    names, fr, labels = _upload(24, store, "base")
-    info = store.resolve("base")
-    meta = read_manifest(info.manifest)
-    weights = store.weights_bytes(info.name, info.version)
-    cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
+    _, meta, weights, cal = _parent_and_upload(tmp_path)
     built = []
 
     def loader():
