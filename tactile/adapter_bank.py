@@ -635,13 +635,22 @@ def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
         bank = AdapterBank(parent, arch)
         keys = [f"tip{i}" for i in range(5)]
         merged = []
+        bank_args = {}
         for k in keys:
             cfg, ten = make(parent, kind) if make is cnn_adapter else make(parent, 4)
+            bank_args[k] = (cfg, {n: v.clone() for n, v in ten.items()})
             bank.add(k, cfg, ten)
             merged.append(adapt_model(copy.deepcopy(parent), arch, cfg, {n: v.clone() for n, v in ten.items()}))
         x = torch.rand(5, 1, size, size, generator=g)
+        # a CNN also as the service serves it by default: channels_last (TACTILE_CHANNELS_LAST), the bank over it
+        cnn = make is cnn_adapter
+        parent_cl = copy.deepcopy(parent).to(memory_format=torch.channels_last).eval() if cnn else None
+        bank_cl = AdapterBank(parent_cl, arch) if cnn else None
+        if cnn:
+            for k in keys:
+                bank_cl.add(k, *bank_args[k])
         with torch.inference_mode():
-            t_parent, t_bank, t_none, t_miss, t_five = medians(
+            t_parent, t_bank, t_none, t_miss, t_five, *t_cl = medians(
                 [
                     lambda: parent(x),
                     lambda: bank(x, keys),
@@ -649,6 +658,7 @@ def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
                     lambda: (bank._state.plans.clear(), bank(x, keys)),
                     lambda: [m(x[i : i + 1]) for i, m in enumerate(merged)],
                 ]
+                + ([lambda: parent_cl(x), lambda: bank_cl(x, keys)] if cnn else [])
             )
         label = arch if not extra.get("num_layers") else f"{arch} ({extra['num_layers']} layers)"
         row = {
@@ -661,6 +671,12 @@ def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
             "bank_mixed_uncached_ms": round(t_miss, 3),
             "five_merged_models_ms": round(t_five, 3),
         }
+        if t_cl:
+            row.update(
+                parent_nhwc_ms=round(t_cl[0], 3),
+                bank_mixed_nhwc_ms=round(t_cl[1], 3),
+                ratio_nhwc=round(t_cl[1] / t_cl[0], 2),
+            )
         out.append(row)
         print(row, flush=True)
     return out
