@@ -307,7 +307,8 @@ class Predictor:
 
     def bank_parent(self):
         """The fp32 module an adapter bank should share: the serving copy when that is fp32 (so its channels_last
-        layout, which makes a 96-px CNN ~1.6x faster on CPU, serves calibrated sensors too), else the model."""
+        layout serves calibrated sensors too: the 96-px tactip CNN runs a batch of five in 4.7 ms NHWC against
+        9.4 ms NCHW on one core, docs/performance.md), else the model."""
         if self.precision == "fp32":
             return self._uncompiled_serving()
         return self.model
