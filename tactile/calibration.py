@@ -559,6 +559,8 @@ class CalibrationOptions:
             raise ValueError(f"gd_convs must be at least 1 (or None for every convolution), not {self.gd_convs}")
         if self.gd_max_shift < 0:
             raise ValueError(f"gd_max_shift must be 0 (off) or a number of pixels, not {self.gd_max_shift}")
+        if not self.gd_l2sp >= 0:  # (also refuses NaN)
+            raise ValueError(f"gd_l2sp must be 0 (off) or a positive weight, not {self.gd_l2sp}")
 
 
 @dataclass

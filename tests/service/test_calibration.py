@@ -332,7 +332,7 @@ def test_the_fine_tune_trains_every_convolution_unless_told_fewer(tmp_path):
     cfg1, ten1 = fit(gd_convs=1)
     assert cfg1["convs"] == names[-1:]
     assert not any(k.startswith(tuple(c + "." for c in names[:-1])) for k in ten1)
-    for bad in ({"gd_convs": 0}, {"gd_max_shift": -1}):
+    for bad in ({"gd_convs": 0}, {"gd_max_shift": -1}, {"gd_l2sp": -0.1}, {"gd_l2sp": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             CalibrationOptions(**bad)
 
