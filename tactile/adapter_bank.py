@@ -316,6 +316,8 @@ class AdapterBank(nn.Module):
         self._parent_ptrs = {t.data_ptr() for t in self._sd.values()}
         self._last = _last_linear(self.model, arch)
         self._bn = _bn_names(self.model)
+        # a channels_last parent wants its input in that layout too (what a caller asks before it builds the batch)
+        self.channels_last = any(_nhwc(p) for p in parent.parameters())
 
     def train(self, mode: bool = True):
         if mode:

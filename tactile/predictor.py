@@ -131,17 +131,6 @@ def _null_threshold(null: dict, n: int) -> float:
     return float(null[str(at)])
 
 
-def _is_channels_last(model) -> bool:
-    """Whether the model's convolutions hold channels_last weights (what its input's layout should then be)."""
-    import torch
-
-    # any one that is strictly NHWC: a first convolution's (C, 1, k, k) weight is contiguous in both layouts
-    return any(
-        p.dim() == 4 and not p.is_contiguous() and p.is_contiguous(memory_format=torch.channels_last)
-        for p in model.parameters()
-    )
-
-
 def white_fraction(images: np.ndarray) -> np.ndarray:
     """Per image, the fraction of pixels that are white (> 127): a cheap model-free image statistic."""
     imgs = np.asarray(images)
@@ -286,7 +275,7 @@ class Predictor:
         import torch
 
         outs = []
-        layout = torch.channels_last if self._bank_channels_last else torch.contiguous_format
+        layout = torch.channels_last if self.bank.channels_last else torch.contiguous_format
         with torch.inference_mode():
             for i in range(0, len(arr), self.max_batch):
                 x = to_tensor(arr[i : i + self.max_batch]).float().contiguous(memory_format=layout)
@@ -300,10 +289,8 @@ class Predictor:
         """Serve calibration adapters of this model (a :class:`tactile.adapter_bank.AdapterBank` over
         ``self.model`` or :meth:`bank_parent`): frames naming an adapter in :meth:`serve_processed` go through it."""
         self.bank = bank
-        self._bank_channels_last = _is_channels_last(bank.model)
 
     bank = None
-    _bank_channels_last = False
 
     def bank_parent(self):
         """The fp32 module an adapter bank should share: the serving copy when that is fp32 (so its channels_last

@@ -205,7 +205,7 @@ def test_served_version_infer_mixes_adapters_in_one_model_call(tmp_path, default
         assert settings.channels_last and predictor.precision == "fp32"
         shared = {p.data_ptr() for p in predictor.bank.model.parameters()}
         assert shared == {p.data_ptr() for p in predictor._serve_model.parameters()}
-        assert predictor._bank_channels_last
+        assert predictor.bank.channels_last
         for k, res in zip(keys, results):
             ref = f"{k[0]}:{k[1]}" if k else "default:1"
             np.testing.assert_allclose(res.values[0], _merged(store, ref, FR[0]), rtol=1e-4, atol=1e-4)

@@ -365,6 +365,7 @@ def test_a_channels_last_parent_keeps_its_layout_and_its_answers():
     parent = _cnn().to(memory_format=torch.channels_last)
     g = torch.Generator().manual_seed(3)
     bank = AdapterBank(parent, "simple_cnn_lite")
+    assert bank.channels_last and not AdapterBank(_cnn(), "simple_cnn_lite").channels_last
     full = {"bn_stats", "bn_params", "lora", "head", "affine"}
     # the last and the second convolution replaced, and every one (the first sees the one-channel frames)
     adapters = {f"tip{i}": _cnn_adapter(parent, full | {convs}, g) for i, convs in enumerate(("convs", "all-convs"))}
