@@ -40,7 +40,7 @@ import numpy as np
 from tactile.checkpoint import CheckpointMeta, load_model, read_manifest, read_weights
 from tactile.frames import FrameError, decode_frame
 from tactile.preprocess import preprocess
-from tactile.targets import TargetSpec, target
+from tactile.targets import TargetSpec, target, turn_in_plane, turnable
 
 ADAPTER_FORMAT = 1
 # CSV columns a calibration may label (the Bristol layout's names), and the targets they are.
@@ -532,6 +532,17 @@ class CalibrationOptions:
     # 16-22 % worse at 0.03 (its parent's prior is far from the new skin); on the held-out simulated fingertip the
     # closed form won the inner comparison either way, except seed 0 at 0.03 (18 % better).
     gd_l2sp: float = 0.0
+    # Label-preserving rotations for the fine-tune: every frame is also preprocessed with the skin turned by each
+    # of gd_rotate_views angles evenly over [-gd_rotate_deg, +gd_rotate_deg] around the angle it is fitted at,
+    # with its in-plane targets ((Rx, Ry), (Fx, Fy)) turned to match, and each epoch shows each frame at one of
+    # them, drawn at random. Turning a TacTip about its axis turns the image and those vectors together, so a few
+    # frames teach more tilt directions. The direction the labels turn with the image is found from the parent on
+    # the fitting frames (``label_turn_sign``). CNN fine-tunes only. Off: measured on 2026-12-22 (seeds 0-1),
+    # +-10 deg (5 views) scored 3 % lower on franka_tactip_1 at 100 frames on the tactip parent (Rx 1.29 / 1.24 ->
+    # 1.24 / 1.18 deg) but 8 % higher (seed 0) and level (seed 1) on the held-out simulated fingertip at 400;
+    # +-20 deg (9 views) was level on franka.
+    gd_rotate_deg: float = 0.0
+    gd_rotate_views: int = 5
     cnn_lora_rank: int = 8  # LoRA on the CNN's fully connected layers during fine-tuning
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
@@ -561,6 +572,13 @@ class CalibrationOptions:
             raise ValueError(f"gd_max_shift must be 0 (off) or a number of pixels, not {self.gd_max_shift}")
         if not self.gd_l2sp >= 0:  # (also refuses NaN)
             raise ValueError(f"gd_l2sp must be 0 (off) or a positive weight, not {self.gd_l2sp}")
+        if not 0 <= self.gd_rotate_deg <= 45:  # (also refuses NaN)
+            raise ValueError(f"gd_rotate_deg must be 0 (off) or an angle up to 45 degrees, not {self.gd_rotate_deg}")
+        if self.gd_rotate_views < 3 or self.gd_rotate_views % 2 == 0:
+            raise ValueError(
+                f"gd_rotate_views must be an odd number of at least 3 (the fitted angle in the middle), "
+                f"not {self.gd_rotate_views}"
+            )
 
 
 @dataclass
@@ -841,10 +859,12 @@ def _fit_cnn_gd(
     p0: float,
     p1: float,
     seconds: float,
+    views: RotatedViews | None = None,
 ):
     """AdaBN, then AdamW on the batch-norm scales and shifts, the convolutions (``options.gd_convs``: all by
     default), LoRA on the fully connected layers and the output layer, then the affine map on top. The large
-    fully connected weights stay the parent's (LoRA only), so the adapter stays small."""
+    fully connected weights stay the parent's (LoRA only), so the adapter stays small. With ``views`` (the same
+    frames, turned) each epoch shows every frame at one of its views; AdaBN and the affine map use ``images``."""
     torch = _torch()
     from tactile.preprocess import to_tensor
 
@@ -884,6 +904,13 @@ def _fit_cnn_gd(
     mask = torch.tensor(np.isfinite(Y), dtype=torch.float32)
     g = torch.Generator().manual_seed(options.seed)
     shift_gen = torch.Generator().manual_seed(options.seed + 2)  # its own: without shifts g draws as before
+    epoch_data = (x_all, y, mask)
+    if views is not None:
+        V, N = views.images.shape[:2]
+        x_views = to_tensor(views.images.reshape(V * N, *views.images.shape[2:])).reshape(V, N, *x_all.shape[1:])
+        y_views = torch.tensor(np.nan_to_num(views.Y, nan=0.0), dtype=torch.float32)
+        m_views = torch.tensor(np.isfinite(views.Y), dtype=torch.float32)
+        view_gen, rows = torch.Generator().manual_seed(options.seed + 3), torch.arange(N)
     t0 = time.monotonic()
     ep = 0
     while ep < planned:
@@ -894,7 +921,10 @@ def _fit_cnn_gd(
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
         perm = torch.randperm(len(x_all), generator=g)
-        _masked_epoch(model, opt, x_all, y, mask, perm, options.batch_size, options.gd_max_shift, shift_gen, penalty)
+        if views is not None:
+            pick = torch.randint(V, (N,), generator=view_gen)
+            epoch_data = (x_views[pick, rows], y_views[pick, rows], m_views[pick, rows])
+        _masked_epoch(model, opt, *epoch_data, perm, options.batch_size, options.gd_max_shift, shift_gen, penalty)
         ep += 1
         elapsed = time.monotonic() - t0
         affordable = ep + int(max(0.0, seconds - elapsed) // (elapsed / ep))
@@ -928,6 +958,8 @@ def _fit_cnn_gd(
         "epochs": ep,
         "max_shift": options.gd_max_shift,
     }
+    if views is not None:
+        config["rotate_views"] = views.info
     return config, tensors
 
 
@@ -955,6 +987,7 @@ def _fit_cnn(
     options: CalibrationOptions,
     progress: _Progress,
     refit_frames: int = 0,
+    views: RotatedViews | None = None,
 ):
     """The closed-form candidates by k-fold CV; then, on an inner split of the fitting frames, the best of them
     against gradient fine-tuning; the winner is fitted again on all the fitting frames.
@@ -971,7 +1004,16 @@ def _fit_cnn(
     # The budget's share: the trial run a third of what is left, the final run (on more frames) most of the rest.
     t_trial = time.monotonic()
     cfg_g, ten_g = _fit_cnn_gd(
-        base_loader, meta, images[inner_tr], Y[inner_tr], options, progress, 0.1, 0.45, progress.left() / 3
+        base_loader,
+        meta,
+        images[inner_tr],
+        Y[inner_tr],
+        options,
+        progress,
+        0.1,
+        0.45,
+        progress.left() / 3,
+        views.take(inner_tr) if views is not None else None,
     )
     trial_s = time.monotonic() - t_trial
     scores = {}
@@ -1006,18 +1048,21 @@ def _fit_cnn(
             0.45,
             0.95,
             max(1.0, left - need_refit if refit_planned else left),
+            views,
         )
         per_pass = (time.monotonic() - t_fit) / (cfg["epochs"] * n)  # the judged fit's own cost, for the refit
 
-        def refit_gd(images_all, Y_all, sub):
+        def refit_gd(images_all, Y_all, sub, views_all=None):
             seconds = sub.left() - 10 - 0.05 * options.time_budget_s
             # The judged fit's epochs (fewer when the frame-pass cap says so) on all the frames, or no refit.
             epochs = min(cfg["epochs"], _gd_epochs(options, len(images_all)))
             if not refit_planned or per_pass * epochs * len(images_all) > seconds:
                 return None
-            return _fit_cnn_gd(base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds)
+            return _fit_cnn_gd(base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds, views_all)
 
         shifts = f", {cfg['max_shift']}-px shifts" if cfg["max_shift"] else ""
+        if views is not None:
+            shifts += f", {len(views.deltas)} views over +-{max(views.deltas):g} deg"
         return (
             cfg,
             ten,
@@ -1030,7 +1075,7 @@ def _fit_cnn(
         )
     cfg, ten, method, more = _fit_cnn_closed(base_loader, meta, images, Y, options, _scaled(progress, 0.45, 0.95))
 
-    def refit_closed(images_all, Y_all, sub):
+    def refit_closed(images_all, Y_all, sub, views_all=None):
         cfg, ten, _, _ = _fit_cnn_closed(base_loader, meta, images_all, Y_all, options, sub, only=method)
         return cfg, ten
 
@@ -1063,6 +1108,7 @@ def _fit_tacvit(
     progress: _Progress,
     refit_frames: int = 0,
     seconds: float | None = None,
+    views: RotatedViews | None = None,  # not used: the rotated views are a CNN fine-tune's (gd_rotate_deg)
 ):
     """A fresh LoRA adapter plus the head's last layer by AdamW on the fitting frames, then the affine map; it stops
     early when the next epochs would not fit in ``seconds`` (default: the rest of the budget).
@@ -1128,7 +1174,7 @@ def _fit_tacvit(
 
     per_frame_epoch = (time.monotonic() - t0) / ((ep + 1) * len(images))
 
-    def refit(images_all, Y_all, sub):
+    def refit(images_all, Y_all, sub, views_all=None):
         # The judged fit's epochs on all the frames, or no refit (see _fit_cnn).
         if not refit_planned or per_frame_epoch * (ep + 1) * len(images_all) > sub.left() - 10:
             return None
@@ -1172,6 +1218,57 @@ def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.nda
         "angles": len(scores),
     }
     return chosen, info
+
+
+@dataclass
+class RotatedViews:
+    """Frames at several skin angles around the fitted one, each view with its targets turned to match."""
+
+    images: np.ndarray  # (V, N, S, S) uint8; the middle view is the frames as fitted
+    Y: np.ndarray  # (V, N, T) normalised targets, NaN where unlabelled
+    deltas: tuple[float, ...]  # each view's turn of the skin, degrees
+    sign: int  # the targets turned by sign x delta
+    info: dict = field(default_factory=dict)  # how the sign was found (the adapter's manifest records it)
+
+    def take(self, idx) -> RotatedViews:
+        return RotatedViews(self.images[:, idx], self.Y[:, idx], self.deltas, self.sign, self.info)
+
+
+def label_turn_sign(parent, spec: TargetSpec, cal: CalibrationSet, idx, at_deg: float, probe_deg: float):
+    """+1 or -1: the way the in-plane targets turn when the frames' skin is turned by ``probe_deg``, from the
+    parent on frames ``idx``: its predictions at ``at_deg +- probe_deg`` against the labels turned either way.
+    A camera that sees the skin mirrored turns them the other way, so this is measured, not assumed.
+
+    Returns ``(sign, info)``; ``info`` has the parent's error under either sign (normalised MAE over the pairs)."""
+    pairs = [j for j, t in enumerate(spec.names) if t in ("Rx", "Ry", "Fx", "Fy") and t in cal.labelled]
+    errs = {1: [], -1: []}
+    for d in (probe_deg, -probe_deg):
+        pred = _predict_norm(parent, cal.at_rotation(at_deg + d, idx))
+        for sgn in errs:
+            Y = spec.normalise(turn_in_plane(cal.values[idx], spec.names, sgn * d))
+            errs[sgn].append(np.nanmean(np.abs(pred[:, pairs] - Y[:, pairs])))
+    err = {sgn: float(np.mean(e)) for sgn, e in errs.items()}
+    sign = min(err, key=err.get)
+    return sign, {"probe_deg": probe_deg, "error_if_+1": round(err[1], 5), "error_if_-1": round(err[-1], 5)}
+
+
+def rotated_views(parent, spec: TargetSpec, cal: CalibrationSet, fit_idx, at_deg: float, options) -> tuple:
+    """``(RotatedViews over every uploaded frame, None)`` for ``options.gd_rotate_deg``, or ``(None, reason)``
+    when the frames cannot be turned (no decoded frames, or a model with half of an in-plane pair)."""
+    if cal.decoded is None:
+        return None, "no decoded frames to turn"
+    if not turnable(spec.names):
+        return None, f"targets {', '.join(spec.names)} hold half of an in-plane pair"
+    if not any(t in cal.labelled for t in ("Rx", "Ry", "Fx", "Fy")):
+        sign, info = 1, {}  # nothing turns: the views only vary the image
+    else:
+        sign, info = label_turn_sign(parent, spec, cal, fit_idx, at_deg, max(options.gd_rotate_deg, 10.0))
+    deltas = tuple(
+        float(d) for d in np.linspace(-options.gd_rotate_deg, options.gd_rotate_deg, options.gd_rotate_views)
+    )
+    images = np.stack([cal.at_rotation(at_deg + d) for d in deltas])
+    Y = np.stack([spec.normalise(turn_in_plane(cal.values, spec.names, sign * d)) for d in deltas])
+    return RotatedViews(images, Y, deltas, sign, {**info, "sign": sign, "deltas": list(deltas)}), None
 
 
 def split_heldout(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -1222,14 +1319,27 @@ def calibrate(
         chosen, rotation = estimate_rotation(base_loader(), spec, cal, fit, options)
         if chosen != rotate_deg:
             images, rotate_deg = cal.at_rotation(chosen), chosen
+    views, why_not = None, None
+    if options.gd_rotate_deg > 0 and meta.arch in CNN_ARCHS:
+        progress(0.03, "turning the frames for the fine-tune's rotated views")
+        views, why_not = rotated_views(base_loader(), spec, cal, fit, rotate_deg, options)
     refitting = options.refit_all
     sub = _Sub(progress, 0.05, 0.5 if refitting else 0.85)
     fit_method = _fit_cnn if meta.arch in CNN_ARCHS else _fit_tacvit
     config, tensors, method, cands, refit = fit_method(
-        base_loader, meta, images[fit], Y[fit], options, sub, len(images) if refitting else 0
+        base_loader,
+        meta,
+        images[fit],
+        Y[fit],
+        options,
+        sub,
+        len(images) if refitting else 0,
+        views=views.take(fit) if views is not None else None,
     )
     if rotation is not None and rotate_deg != rotation["current_deg"]:
         method = f"rotate {rotate_deg:g} deg + {method}"
+    if why_not:
+        method = f"{method} (no rotated views: {why_not})"
     progress(0.5 if refitting else 0.9, "before/after on the held-back frames")
     adapted = merge_adapter(adapt_model(base_loader(), meta.arch, config, {k: v.clone() for k, v in tensors.items()}))
     vals = cal.values[held]
@@ -1241,7 +1351,7 @@ def calibrate(
     served = len(fit)
     if refitting and sa < sb and tensors:
         # Judged on frames it never saw, the recipe is now fitted on all of them; the figures above stay the judge's.
-        refitted = refit(images, Y, _Sub(progress, 0.55, 0.98))
+        refitted = refit(images, Y, _Sub(progress, 0.55, 0.98), views)
         if refitted is None:
             method = f"{method}, not refitted (the time left could not afford it)"
         else:

@@ -104,3 +104,28 @@ class TargetSpec(BaseModel):
         """Units per normalised unit, per target: turns a normalised MAE into one in units."""
         lo, hi = self.bounds()
         return ((hi - lo) / 2.0).astype(np.float32)
+
+
+# Targets that are the two in-plane components of one vector in the sensor's frame: turning the skin about its axis
+# turns each pair as a 2-D vector and leaves depth and normal force as they are.
+IN_PLANE_PAIRS: tuple[tuple[str, str], ...] = (("Rx", "Ry"), ("Fx", "Fy"))
+
+
+def turnable(names: tuple[str, ...]) -> bool:
+    """Whether ``names`` can be turned in plane: every target of a pair comes with its partner."""
+    return all((a in names) == (b in names) for a, b in IN_PLANE_PAIRS)
+
+
+def turn_in_plane(values: np.ndarray, names: tuple[str, ...], degrees: float) -> np.ndarray:
+    """``values`` (N, T) in physical units over ``names``, with every in-plane pair turned by ``degrees``
+    (counter-clockwise, x towards y). A pair with either component NaN becomes NaN in both."""
+    if not turnable(names):
+        raise ValueError(f"targets {names} hold half of an in-plane pair; they cannot be turned")
+    out = np.array(values, dtype=np.float64, copy=True)
+    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    for a, b in IN_PLANE_PAIRS:
+        if a in names:
+            i, j = names.index(a), names.index(b)
+            x, y = out[:, i].copy(), out[:, j].copy()
+            out[:, i], out[:, j] = c * x - s * y, s * x + c * y
+    return out.astype(np.asarray(values).dtype if np.asarray(values).dtype.kind == "f" else np.float64)

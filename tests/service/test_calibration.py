@@ -892,3 +892,153 @@ def test_the_rotation_estimate_on_real_sensors_finds_franka_turned_and_leaves_cr
     assert found["cr_tactip"][0] == 0.0, found["cr_tactip"]
     deg, info = found["franka_tactip_1"]
     assert 110.0 <= deg <= 135.0 and info["best_score"] < 0.6 * info["current_score"], info
+
+
+def test_turning_the_targets_in_plane_turns_tilt_and_shear_and_keeps_depth_and_normal_force():
+    from tactile.targets import turn_in_plane, turnable
+
+    names = ("z", "Rx", "Ry", "Fx", "Fy", "Fz")
+    v = np.array([[2.0, 10.0, 0.0, 0.5, 0.0, 3.0], [1.0, 3.0, 4.0, np.nan, 1.0, 2.0]], np.float32)
+    out = turn_in_plane(v, names, 90.0)
+    np.testing.assert_allclose(out[0], [2.0, 0.0, 10.0, 0.0, 0.5, 3.0], atol=1e-5)  # x towards y
+    np.testing.assert_allclose(out[1, :3], [1.0, -4.0, 3.0], atol=1e-5)
+    assert np.isnan(out[1, 3:5]).all() and out[1, 5] == 2.0  # half a pair labelled: the pair is unknown turned
+    np.testing.assert_allclose(turn_in_plane(out, names, -90.0)[0], v[0], atol=1e-5)
+    assert out.dtype == np.float32
+    assert turnable(("z", "Rx", "Ry")) and not turnable(("z", "Rx"))
+    with pytest.raises(ValueError, match="half of an in-plane pair"):
+        turn_in_plane(v[:, :2], ("z", "Rx"), 10.0)
+
+
+class _Centroid(torch.nn.Module):
+    """A 'parent' that reads (Rx, Ry) off where a frame's brightness sits: x right, y down the image, or y up when
+    ``mirrored`` (a camera that sees the skin the other way round)."""
+
+    def __init__(self, size: int, reach: float, mirrored: bool):
+        super().__init__()
+        c = (size - 1) / 2.0
+        ys, xs = torch.meshgrid(torch.arange(size) - c, torch.arange(size) - c, indexing="ij")
+        self.register_buffer("xs", xs.flatten() / reach)
+        self.register_buffer("ys", ys.flatten() / reach * (-1.0 if mirrored else 1.0))
+
+    def forward(self, x):
+        w = x.flatten(1)
+        w = w / w.sum(1, keepdim=True)
+        rx, ry = (w * self.xs).sum(1), (w * self.ys).sum(1)
+        return torch.stack([torch.zeros_like(rx), rx, ry], 1)
+
+
+def _blob_set(mirrored: bool, n: int = 30, size: int = 64, reach: float = 20.0):
+    """Frames with a bright spot placed by their (Rx, Ry) labels, as ``_Centroid(mirrored)`` reads them."""
+    from tactile.calibration import CalibrationSet
+    from tactile.preprocess import PreprocessParams, preprocess
+    from tactile.targets import TargetSpec
+
+    spec = TargetSpec(names=("z", "Rx", "Ry"), ranges={"z": (0.0, 5.0), "Rx": (-25.0, 25.0), "Ry": (-25.0, 25.0)})
+    rng = np.random.default_rng(0)
+    values = np.column_stack([rng.uniform(1, 4, n), rng.uniform(-18, 18, (n, 2))]).astype(np.float32)
+    c = (size - 1) / 2.0
+    yy, xx = np.mgrid[:size, :size]
+    decoded = []
+    for _, rx, ry in values:
+        px, py = c + rx / 25.0 * reach, c + (-ry if mirrored else ry) / 25.0 * reach
+        decoded.append((255 * np.exp(-((xx - px) ** 2 + (yy - py) ** 2) / 18.0)).astype(np.uint8))
+    params = PreprocessParams(size=size, input_mode="raw")
+    images = np.stack([preprocess(f, params) for f in decoded])
+    cal = CalibrationSet([f"{i}.png" for i in range(n)], values, spec.names, images, decoded, params)
+    return spec, cal, _Centroid(size, reach, mirrored).eval()
+
+
+@pytest.mark.parametrize("mirrored, expected", [(False, -1), (True, 1)])
+def test_the_way_the_targets_turn_with_the_image_is_measured_from_the_parent(mirrored, expected):
+    """Turning the image counter-clockwise on screen (y down) turns its (Rx, Ry) the other way for a camera that
+    sees the skin as the image does, and the same way for a mirrored one; ``label_turn_sign`` tells them apart."""
+    from tactile.calibration import CalibrationOptions, label_turn_sign, rotated_views
+
+    spec, cal, parent = _blob_set(mirrored)
+    idx = np.arange(len(cal.names))
+    sign, info = label_turn_sign(parent, spec, cal, idx, 0.0, 15.0)
+    assert sign == expected, info
+    assert min(info["error_if_+1"], info["error_if_-1"]) < 0.2 * max(info["error_if_+1"], info["error_if_-1"]), info
+    views, why_not = rotated_views(parent, spec, cal, idx, 0.0, CalibrationOptions(gd_rotate_deg=10.0))
+    assert why_not is None and views.deltas == (-10.0, -5.0, 0.0, 5.0, 10.0) and views.sign == expected
+    assert views.images.shape == (5, *cal.images.shape) and np.array_equal(views.images[2], cal.images)
+    from tactile.targets import turn_in_plane
+
+    for k, d in enumerate(views.deltas):  # each view's labels are what the parent reads off its turned frames
+        np.testing.assert_allclose(views.Y[k], spec.normalise(turn_in_plane(cal.values, spec.names, expected * d)))
+        read = parent(torch.from_numpy(views.images[k]).float().unsqueeze(1)).numpy()
+        assert np.abs(read[:, 1:] - views.Y[k][:, 1:]).mean() < 0.02
+    sub = views.take(idx[:7])
+    assert sub.images.shape[:2] == (5, 7) and sub.sign == views.sign
+
+
+def test_the_fine_tune_trains_on_turned_views_when_asked(tmp_path, monkeypatch):
+    """With views, each epoch shows every frame at one of them: views that are the frames themselves fit what no
+    views fit, turned ones another adapter, which records its views; ``calibrate`` hands the fit the views of its
+    fitting frames when ``gd_rotate_deg`` asks; a bad angle or view count is refused."""
+    import tactile.calibration as calmod
+    from tactile.calibration import CalibrationOptions, RotatedViews, _fit_cnn_gd, _last_linear, _Progress
+
+    ckpt = make_checkpoint(tmp_path / "p", size=32)
+    meta = read_manifest(ckpt)
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 2, (24, 32, 32), dtype=np.uint8) * 255
+    Y = rng.uniform(-0.5, 0.5, (24, len(meta.targets.names)))
+    progress = _Progress(lambda f, eta, stage: None, None, 600.0)
+
+    def fit(views):
+        torch.manual_seed(0)
+        return _fit_cnn_gd(
+            lambda: load_model(ckpt / "model.safetensors", meta),
+            meta,
+            images,
+            Y,
+            CalibrationOptions(gd_epochs=3),
+            progress,
+            0.0,
+            1.0,
+            600.0,
+            views,
+        )
+
+    same = RotatedViews(np.stack([images] * 3), np.stack([Y] * 3), (-5.0, 0.0, 5.0), -1, {"sign": -1})
+    turned = RotatedViews(
+        np.stack([np.rot90(images, 1, (1, 2)), images, np.rot90(images, -1, (1, 2))]),
+        np.stack([-Y, Y, Y[:, ::-1]]),
+        (-5.0, 0.0, 5.0),
+        -1,
+        {"sign": -1},
+    )
+    cfg_0, ten_0 = fit(None)
+    cfg_s, ten_s = fit(same)
+    cfg_t, ten_t = fit(turned)
+    last = _last_linear(load_model(ckpt / "model.safetensors", meta), meta.arch)
+    assert "rotate_views" not in cfg_0 and cfg_t["rotate_views"] == {"sign": -1}
+    assert all(torch.equal(ten_s[k], ten_0[k]) for k in ten_0)
+    assert not torch.allclose(ten_t[f"{last}.weight"], ten_0[f"{last}.weight"])
+
+    store = _store_with_parent(tmp_path)
+    names, fr, labels = _upload(24, store, "base")
+    info = store.resolve("base")
+    weights = store.weights_bytes(info.name, info.version)
+    cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
+    seen = []
+    real_fit = calmod._fit_cnn
+    monkeypatch.setattr(calmod, "_fit_cnn", lambda *a, **k: seen.append(k["views"]) or real_fit(*a, **k))
+    opts = dict(gd_epochs=2, estimate_rotation=False, refit_all=False)
+    res = calmod.calibrate(
+        lambda: load_model(weights, meta), meta, load_model(weights, meta), cal, CalibrationOptions(**opts)
+    )
+    calmod.calibrate(
+        lambda: load_model(weights, meta),
+        meta,
+        load_model(weights, meta),
+        cal,
+        CalibrationOptions(**opts, gd_rotate_deg=10.0, gd_rotate_views=3),
+    )
+    assert seen[0] is None and seen[1].deltas == (-10.0, 0.0, 10.0) and seen[1].sign in (1, -1)
+    assert seen[1].images.shape[:2] == (3, res.fit_frames)
+    for bad in ({"gd_rotate_deg": -1.0}, {"gd_rotate_deg": float("nan")}, {"gd_rotate_views": 4}):
+        with pytest.raises(ValueError, match="gd_rotate"):
+            CalibrationOptions(**bad)

@@ -151,6 +151,8 @@ def main(argv=None) -> int:
                     if not res.improved:  # refused: the sensor keeps its parent, as the service does
                         pred = base_pred
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
+                    if "rotate_views" in res.config:  # the served adapter's turned views and how their sign was found
+                        run["rotate_views"] = res.config["rotate_views"]
                 score, per = norm_score(pred, values[test], spec, labelled)
                 row = {
                     **run,
