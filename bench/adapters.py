@@ -40,6 +40,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import REPO, Server, free_port, machine_facts, ws_streams  # noqa: E402
+from tactile.adapter_bank import random_cnn_adapter as cnn_adapter  # noqa: E402
+from tactile.adapter_bank import random_lora_adapter as vit_adapter  # noqa: E402
 
 SENSORS = [f"sim_tip_{i}" for i in range(5)]
 # The five calibrations of the hand: what the closed-form fit and gradient fine-tuning publish for the CNN.
@@ -47,78 +49,6 @@ CNN_KINDS = ["head", "affine", "bn_stats+head", "bn_stats", "bn_params+convs+lor
 
 
 # ---- adapters and stores --------------------------------------------------------------------------------------
-
-
-def cnn_adapter(model, kind: str, seed: int) -> tuple[dict, dict]:
-    """(config, tensors) of one CNN adapter of ``kind`` (``+``-joined parts) on ``model``, random but plausible."""
-    import torch
-
-    from tactile.calibration import ADAPTER_FORMAT, _bn_names
-
-    g = torch.Generator().manual_seed(seed)
-    parts = set(kind.split("+"))
-    cfg: dict = {"format": ADAPTER_FORMAT, "kind": "cnn"}
-    ten: dict = {}
-    if "bn_stats" in parts:
-        cfg["bn_stats"] = True
-        for n in _bn_names(model):
-            c = model.get_submodule(n).num_features
-            ten[f"{n}.running_mean"] = torch.randn(c, generator=g) * 0.1
-            ten[f"{n}.running_var"] = torch.rand(c, generator=g) + 0.5
-    if "bn_params" in parts:
-        cfg["bn_params"] = True
-        for n in _bn_names(model):
-            c = model.get_submodule(n).num_features
-            ten[f"{n}.weight"] = 1 + 0.1 * torch.randn(c, generator=g)
-            ten[f"{n}.bias"] = 0.1 * torch.randn(c, generator=g)
-    if "convs" in parts or "all-convs" in parts:  # the last convolution, or every one (CalibrationOptions.gd_convs)
-        convs = [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)]
-        cfg["convs"] = convs if "all-convs" in parts else convs[-1:]
-        for conv in cfg["convs"]:
-            for k, v in model.get_submodule(conv).state_dict().items():
-                ten[f"{conv}.{k}"] = v * (1 + 0.1 * torch.randn(v.shape, generator=g))
-    if "lora" in parts:
-        cfg["lora"] = {"r": 8, "alpha": 16, "module": "fc", "targets": ["1", "4"]}
-        for t in ("1", "4"):
-            lin = model.fc.get_submodule(t)
-            ten[f"lora.model.{t}.lora_A.calibration.weight"] = 0.1 * torch.randn(8, lin.in_features, generator=g)
-            ten[f"lora.model.{t}.lora_B.calibration.weight"] = 0.1 * torch.randn(lin.out_features, 8, generator=g)
-    if "head" in parts:
-        cfg["head"] = True
-        w = model.out.weight.detach()
-        ten["out.weight"] = w + 0.05 * torch.randn(w.shape, generator=g)
-        ten["out.bias"] = 0.05 * torch.randn(w.shape[0], generator=g)
-    if "affine" in parts:
-        cfg["affine"] = True
-        t = model.num_targets
-        ten["affine.weight"] = torch.eye(t) + 0.1 * torch.randn(t, t, generator=g)
-        ten["affine.bias"] = 0.1 * torch.randn(t, generator=g)
-    return cfg, ten
-
-
-def vit_adapter(model, r: int, seed: int) -> tuple[dict, dict]:
-    """A TacViT LoRA adapter: rank ``r`` on every q/k/v projection, plus a new head layer and an affine map."""
-    import torch
-
-    from tactile.adapter_bank import _inner_module, _linear_of
-    from tactile.calibration import ADAPTER_FORMAT, _last_linear
-
-    g = torch.Generator().manual_seed(seed)
-    cfg = {"format": ADAPTER_FORMAT, "kind": "lora", "lora": {"r": r, "alpha": 2 * r}, "head": True, "affine": True}
-    ten = {}
-    for n, m in _inner_module(model.encoder).named_modules():
-        if n.endswith(("q_proj", "k_proj", "v_proj")) and not n.endswith("base_layer"):
-            lin = _linear_of(m)
-            ten[f"lora.model.{n}.lora_A.calibration.weight"] = 0.05 * torch.randn(r, lin.in_features, generator=g)
-            ten[f"lora.model.{n}.lora_B.calibration.weight"] = 0.05 * torch.randn(lin.out_features, r, generator=g)
-    name = _last_linear(model, "tacvit")
-    last = model.get_submodule(name)
-    ten[f"{name}.weight"] = last.weight.detach() + 0.05 * torch.randn(last.weight.shape, generator=g)
-    ten[f"{name}.bias"] = last.bias.detach().clone()
-    t = model.num_targets
-    ten["affine.weight"] = torch.eye(t) + 0.1 * torch.randn(t, t, generator=g)
-    ten["affine.bias"] = 0.1 * torch.randn(t, generator=g)
-    return cfg, ten
 
 
 def publish_parent(store, folder: Path) -> None:

@@ -537,6 +537,71 @@ class AdapterBank(nn.Module):
         return self._run(head, f, adapters)
 
 
+def random_cnn_adapter(model, kind: str, seed: int) -> tuple[dict, dict]:
+    """(config, tensors) of one CNN adapter of ``kind`` (``+``-joined parts: bn_stats, bn_params, convs (the last
+    convolution) or all-convs, lora, head, affine) on ``model``, random but plausible: what timing needs, since the
+    cost of an adapter does not depend on its values (``timing`` and bench/adapters.py)."""
+    g = torch.Generator().manual_seed(seed)
+    parts = set(kind.split("+"))
+    cfg: dict = {"format": ADAPTER_FORMAT, "kind": "cnn"}
+    ten: dict = {}
+    if "bn_stats" in parts:
+        cfg["bn_stats"] = True
+        for n in _bn_names(model):
+            c = model.get_submodule(n).num_features
+            ten[f"{n}.running_mean"] = torch.randn(c, generator=g) * 0.1
+            ten[f"{n}.running_var"] = torch.rand(c, generator=g) + 0.5
+    if "bn_params" in parts:
+        cfg["bn_params"] = True
+        for n in _bn_names(model):
+            c = model.get_submodule(n).num_features
+            ten[f"{n}.weight"] = 1 + 0.1 * torch.randn(c, generator=g)
+            ten[f"{n}.bias"] = 0.1 * torch.randn(c, generator=g)
+    if "convs" in parts or "all-convs" in parts:  # the last convolution, or every one (CalibrationOptions.gd_convs)
+        convs = [n for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)]
+        cfg["convs"] = convs if "all-convs" in parts else convs[-1:]
+        for conv in cfg["convs"]:
+            for k, v in model.get_submodule(conv).state_dict().items():
+                ten[f"{conv}.{k}"] = v * (1 + 0.1 * torch.randn(v.shape, generator=g))
+    if "lora" in parts:
+        cfg["lora"] = {"r": 8, "alpha": 16, "module": "fc", "targets": ["1", "4"]}
+        for t in ("1", "4"):
+            lin = model.fc.get_submodule(t)
+            ten[f"lora.model.{t}.lora_A.calibration.weight"] = 0.1 * torch.randn(8, lin.in_features, generator=g)
+            ten[f"lora.model.{t}.lora_B.calibration.weight"] = 0.1 * torch.randn(lin.out_features, 8, generator=g)
+    if "head" in parts:
+        cfg["head"] = True
+        w = model.out.weight.detach()
+        ten["out.weight"] = w + 0.05 * torch.randn(w.shape, generator=g)
+        ten["out.bias"] = 0.05 * torch.randn(w.shape[0], generator=g)
+    if "affine" in parts:
+        cfg["affine"] = True
+        t = model.num_targets
+        ten["affine.weight"] = torch.eye(t) + 0.1 * torch.randn(t, t, generator=g)
+        ten["affine.bias"] = 0.1 * torch.randn(t, generator=g)
+    return cfg, ten
+
+
+def random_lora_adapter(model, r: int, seed: int) -> tuple[dict, dict]:
+    """A random TacViT LoRA adapter: rank ``r`` on every q/k/v projection, plus a new head layer and an affine map."""
+    g = torch.Generator().manual_seed(seed)
+    cfg = {"format": ADAPTER_FORMAT, "kind": "lora", "lora": {"r": r, "alpha": 2 * r}, "head": True, "affine": True}
+    ten = {}
+    for n, m in _inner_module(model.encoder).named_modules():
+        if n.endswith(("q_proj", "k_proj", "v_proj")) and not n.endswith("base_layer"):
+            lin = _linear_of(m)
+            ten[f"lora.model.{n}.lora_A.calibration.weight"] = 0.05 * torch.randn(r, lin.in_features, generator=g)
+            ten[f"lora.model.{n}.lora_B.calibration.weight"] = 0.05 * torch.randn(lin.out_features, r, generator=g)
+    name = _last_linear(model, "tacvit")
+    last = model.get_submodule(name)
+    ten[f"{name}.weight"] = last.weight.detach() + 0.05 * torch.randn(last.weight.shape, generator=g)
+    ten[f"{name}.bias"] = last.bias.detach().clone()
+    t = model.num_targets
+    ten["affine.weight"] = torch.eye(t) + 0.1 * torch.randn(t, t, generator=g)
+    ten["affine.bias"] = 0.1 * torch.randn(t, generator=g)
+    return cfg, ten
+
+
 def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
     """One uncalibrated parent against a bank of five adapters on a mixed batch of five (one frame per adapter),
     for simple_cnn_lite at 64 px and a tiny TacViT; ms per batch (median of ``repeats``). Not a test: prints."""
@@ -561,75 +626,14 @@ def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
                 ts[j].append(time.perf_counter() - t0)
         return [sorted(t)[len(t) // 2] * 1e3 for t in ts]
 
-    def cnn_adapter(model, kind):
-        tensors, cfg = {}, {"format": ADAPTER_FORMAT, "kind": "cnn"}
-        if "bn" in kind:
-            cfg["bn_stats"] = True
-            for n in _bn_names(model):
-                c = model.get_submodule(n).num_features
-                tensors[f"{n}.running_mean"] = torch.randn(c, generator=g) * 0.1
-                tensors[f"{n}.running_var"] = torch.rand(c, generator=g) + 0.5
-        if "affine" in kind:
-            cfg["affine"] = True
-            t = model.num_targets
-            tensors["affine.weight"] = torch.eye(t) + 0.1 * torch.randn(t, t, generator=g)
-            tensors["affine.bias"] = 0.1 * torch.randn(t, generator=g)
-        if "convs" in kind:  # what gradient fine-tuning publishes: also the last conv (or all), BN parameters, LoRA
-            convs = [n for n, m in model.named_modules() if isinstance(m, nn.Conv2d)]
-            convs = convs if "all-convs" in kind else convs[-1:]
-            cfg.update(bn_params=True, convs=convs, lora={"r": 8, "alpha": 16, "module": "fc", "targets": ["1", "4"]})
-            for conv in convs:
-                w = model.get_submodule(conv).weight.detach()
-                tensors[f"{conv}.weight"] = w * (1 + 0.1 * torch.randn(w.shape, generator=g))
-            for n in _bn_names(model):
-                c = model.get_submodule(n).num_features
-                tensors[f"{n}.weight"] = 1 + 0.1 * torch.randn(c, generator=g)
-                tensors[f"{n}.bias"] = 0.1 * torch.randn(c, generator=g)
-            for t in ("1", "4"):
-                lin = model.fc.get_submodule(t)
-                tensors[f"lora.model.{t}.lora_A.calibration.weight"] = 0.1 * torch.randn(
-                    8, lin.in_features, generator=g
-                )
-                tensors[f"lora.model.{t}.lora_B.calibration.weight"] = 0.1 * torch.randn(
-                    lin.out_features, 8, generator=g
-                )
-        if "head" in kind:
-            cfg["head"] = True
-            w = model.out.weight
-            tensors["out.weight"] = w.detach() + 0.05 * torch.randn(w.shape, generator=g)
-            tensors["out.bias"] = 0.05 * torch.randn(w.shape[0], generator=g)
-        return cfg, tensors
-
-    def vit_adapter(model, r):
-        cfg = {"format": ADAPTER_FORMAT, "kind": "lora", "lora": {"r": r, "alpha": 2 * r}, "head": True, "affine": True}
-        enc = _inner_module(model.encoder)
-        tensors = {}
-        for n, m in enc.named_modules():
-            if n.endswith(("q_proj", "k_proj", "v_proj")) and not n.endswith("base_layer"):
-                lin = _linear_of(m)
-                tensors[f"lora.model.{n}.lora_A.calibration.weight"] = 0.1 * torch.randn(
-                    r, lin.in_features, generator=g
-                )
-                tensors[f"lora.model.{n}.lora_B.calibration.weight"] = 0.1 * torch.randn(
-                    lin.out_features, r, generator=g
-                )
-        last = model.get_submodule(_last_linear(model, "tacvit"))
-        name = _last_linear(model, "tacvit")
-        tensors[f"{name}.weight"] = last.weight.detach() + 0.05 * torch.randn(last.weight.shape, generator=g)
-        tensors[f"{name}.bias"] = last.bias.detach().clone()
-        t = model.num_targets
-        tensors["affine.weight"] = torch.eye(t) + 0.1 * torch.randn(t, t, generator=g)
-        tensors["affine.bias"] = 0.1 * torch.randn(t, generator=g)
-        return cfg, tensors
-
     cases = [
-        ("simple_cnn_lite", 64, {}, "bn_stats+affine", cnn_adapter),
-        ("simple_cnn_lite", 64, {}, "bn_stats+head", cnn_adapter),
-        ("simple_cnn_lite", 64, {}, "bn_stats+bn_params+convs+lora+head+affine", cnn_adapter),
-        ("simple_cnn_lite", 96, {}, "bn_stats+bn_params+convs+lora+head+affine", cnn_adapter),
-        ("simple_cnn_lite", 96, {}, "bn_stats+bn_params+all-convs+lora+head+affine", cnn_adapter),
-        ("tacvit_test", 32, {"lora_r": 0}, "lora r=4 + head + affine", vit_adapter),
-        ("tacvit_ti16_128", 128, {"lora_r": 0, "num_layers": 4}, "lora r=4 + head + affine", vit_adapter),
+        ("simple_cnn_lite", 64, {}, "bn_stats+affine", random_cnn_adapter),
+        ("simple_cnn_lite", 64, {}, "bn_stats+head", random_cnn_adapter),
+        ("simple_cnn_lite", 64, {}, "bn_stats+bn_params+convs+lora+head+affine", random_cnn_adapter),
+        ("simple_cnn_lite", 96, {}, "bn_stats+bn_params+convs+lora+head+affine", random_cnn_adapter),
+        ("simple_cnn_lite", 96, {}, "bn_stats+bn_params+all-convs+lora+head+affine", random_cnn_adapter),
+        ("tacvit_test", 32, {"lora_r": 0}, "lora r=4 + head + affine", random_lora_adapter),
+        ("tacvit_ti16_128", 128, {"lora_r": 0, "num_layers": 4}, "lora r=4 + head + affine", random_lora_adapter),
     ]
     for arch, size, extra, kind, make in cases:
         torch.manual_seed(0)
@@ -639,13 +643,14 @@ def timing(repeats: int = 300, threads: int = 2) -> list[dict]:
         merged = []
         bank_args = {}
         for k in keys:
-            cfg, ten = make(parent, kind) if make is cnn_adapter else make(parent, 4)
+            seed = len(bank_args)
+            cfg, ten = make(parent, kind, seed) if make is random_cnn_adapter else make(parent, 4, seed)
             bank_args[k] = (cfg, {n: v.clone() for n, v in ten.items()})
             bank.add(k, cfg, ten)
             merged.append(adapt_model(copy.deepcopy(parent), arch, cfg, {n: v.clone() for n, v in ten.items()}))
         x = torch.rand(5, 1, size, size, generator=g)
         # a CNN also as the service serves it by default: channels_last (TACTILE_CHANNELS_LAST), the bank over it
-        cnn = make is cnn_adapter
+        cnn = make is random_cnn_adapter
         parent_cl = copy.deepcopy(parent).to(memory_format=torch.channels_last).eval() if cnn else None
         bank_cl = AdapterBank(parent_cl, arch) if cnn else None
         if cnn:

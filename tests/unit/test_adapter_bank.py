@@ -396,3 +396,24 @@ def test_a_channels_last_parent_keeps_its_layout_and_its_answers():
         assert w.is_contiguous(memory_format=torch.channels_last) and (w.shape[1] > 1 or w.stride(1) == 1), name
     worst, change = _check_rows(bank, parent, "simple_cnn_lite", adapters, rows, x)
     assert change > 1e-3
+
+
+@pytest.mark.parametrize(
+    "kind", ["head", "affine", "bn_stats+head", "bn_stats", "bn_params+convs+lora+head", "bn_params+all-convs+lora"]
+)
+def test_the_random_adapters_that_timings_use_are_adapters_the_bank_serves(kind):
+    """``random_cnn_adapter`` / ``random_lora_adapter`` stand in for fitted calibrations in ``timing`` and
+    bench/adapters.py: each kind must load, change what the parent answers, and serve what its merged model does."""
+    from tactile.adapter_bank import random_cnn_adapter, random_lora_adapter
+
+    for parent, arch, make in (
+        (_cnn(), "simple_cnn_lite", lambda p: random_cnn_adapter(p, kind, seed=1)),
+        (_vit(), "tacvit_test", lambda p: random_lora_adapter(p, 2, seed=1)),
+    ):
+        cfg, ten = make(parent)
+        bank = AdapterBank(parent, arch)
+        bank.add("tip", cfg, _clone(ten))
+        size = 32
+        x = torch.rand(2, 1, size, size, generator=torch.Generator().manual_seed(0))
+        worst, change = _check_rows(bank, parent, arch, {"tip": (cfg, ten)}, ["tip", None], x)
+        assert worst < ATOL and change > 1e-3, (arch, kind, worst, change)
