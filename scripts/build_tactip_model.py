@@ -69,6 +69,12 @@ def main() -> None:
     ap.add_argument("--fc-units", type=int, default=None, help="fully connected width (default: the architecture's)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--max-shift", type=int, default=2, help="random translation augmentation in pixels (0 = off)")
+    ap.add_argument(
+        "--max-rotate",
+        type=float,
+        default=0.0,
+        help="random turns of the skin up to this many degrees, tilt labels turned with it (0 = off)",
+    )
     ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
@@ -143,6 +149,7 @@ def main() -> None:
             lr_schedule="cosine",
             patience=args.epochs,
             max_shift=args.max_shift,
+            max_rotate_deg=args.max_rotate,
             seed=args.seed,
             val_fraction=args.val_fraction,
             threads=args.threads,

@@ -21,7 +21,7 @@ import numpy as np
 
 from tactile.frames import FrameError, read_frame_file
 from tactile.preprocess import PreprocessParams, preprocess
-from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec, target
+from tactile.targets import DEFAULT_TARGET_NAMES, IMAGE_TURN_SIGN, TargetSpec, target, turn_in_plane, turnable
 
 
 class DatasetError(ValueError):
@@ -237,8 +237,11 @@ class TactileDataset:
     mask (T,) float32 1 = labelled, sensor index)``. Frames are preprocessed once and cached as uint8.
 
     Augmentation is a small random integer translation (``max_shift`` pixels, zero fill): the pins'
-    pattern moves but its deformation, which encodes the contact, does not. No flips or rotations:
-    they would change the sign or axis of Rx/Ry without the labels following.
+    pattern moves but its deformation, which encodes the contact, does not. With ``max_rotate_deg`` each frame is
+    also read at ``rotate_views`` skin angles evenly over [-max_rotate_deg, +max_rotate_deg] (preprocessed again at
+    full resolution, as a sensor's ``rotate_deg`` is), its in-plane targets turned to match
+    (:func:`tactile.targets.turn_in_plane`, by :data:`IMAGE_TURN_SIGN` x the angle), and each item is one view drawn
+    at random. No flips: a mirror is not a turn of the skin.
     """
 
     def __init__(
@@ -249,30 +252,55 @@ class TactileDataset:
         max_shift: int = 0,
         seed: int = 0,
         progress: bool = False,
+        max_rotate_deg: float = 0.0,
+        rotate_views: int = 5,
     ):
         import torch
 
+        if max_rotate_deg and not turnable(spec.names):
+            raise DatasetError(f"targets {spec.names} hold half of an in-plane pair; frames cannot be turned")
         self.spec = spec
         self.params = params
         self.max_shift = max_shift
+        self.deltas = tuple(np.linspace(-max_rotate_deg, max_rotate_deg, rotate_views)) if max_rotate_deg else (0.0,)
         self.sensor_ids = [f.sensor_id for f, _ in parts]
         images, values, sensors = [], [], []
         for s, (folder, idx) in enumerate(parts):
             idx = np.asarray(idx, dtype=np.int64)
             # Each folder's frames are already processed or are raw frames of that folder's own camera.
             folder_params = folder.preprocess.with_overrides(size=params.size)
-            images.append(load_processed_frames(folder, folder_params, idx, progress=progress))
+            images.append(
+                np.stack(
+                    [
+                        load_processed_frames(
+                            folder, folder_params.with_overrides(rotate_deg=folder_params.rotate_deg + d), idx, progress
+                        )
+                        for d in self.deltas
+                    ]
+                )
+            )
             cols = [folder.target_names.index(t) if t in folder.target_names else None for t in spec.names]
             v = np.stack(
                 [folder.values[idx, c] if c is not None else np.full(len(idx), np.nan, np.float32) for c in cols], 1
             )
             values.append(v)
             sensors.append(np.full(len(idx), s, np.int64))
-        self.images = np.concatenate(images) if images else np.empty((0, params.size, params.size), np.uint8)
+        # (views, N, S, S): view k is every frame with the skin turned by deltas[k]; one view (0) without turns
+        views = (
+            np.concatenate(images, 1) if images else np.empty((len(self.deltas), 0, params.size, params.size), np.uint8)
+        )
+        self.images = views[len(self.deltas) // 2]  # the frames as they are
+        self._views = views if len(self.deltas) > 1 else None
         raw = np.concatenate(values) if values else np.empty((0, len(spec.names)), np.float32)
         self.values = raw  # physical units, NaN absent
         self.mask = np.isfinite(raw).astype(np.float32)
         self.targets = np.nan_to_num(spec.normalise(raw), nan=0.0).astype(np.float32)
+        if self._views is not None:
+            turned = [turn_in_plane(raw, spec.names, IMAGE_TURN_SIGN * d) for d in self.deltas]
+            self._view_mask = np.stack([np.isfinite(t).astype(np.float32) for t in turned])
+            self._view_targets = np.stack([np.nan_to_num(spec.normalise(t), nan=0.0) for t in turned]).astype(
+                np.float32
+            )
         self.sensor_index = np.concatenate(sensors) if sensors else np.empty(0, np.int64)
         self._rng = np.random.default_rng(seed)
         self._torch = torch
@@ -299,8 +327,11 @@ class TactileDataset:
 
     def __getitem__(self, i: int):
         torch = self._torch
-        img = self.images[i]
+        img, targets, mask = self.images[i], self.targets[i], self.mask[i]
+        if self._views is not None:
+            v = int(self._rng.integers(len(self.deltas)))
+            img, targets, mask = self._views[v, i], self._view_targets[v, i], self._view_mask[v, i]
         if self.max_shift:
             img = self._shift(img)
         x = torch.from_numpy(np.ascontiguousarray(img)).to(torch.float32).div_(255.0).unsqueeze(0)
-        return x, torch.from_numpy(self.targets[i]), torch.from_numpy(self.mask[i]), int(self.sensor_index[i])
+        return x, torch.from_numpy(targets), torch.from_numpy(mask), int(self.sensor_index[i])

@@ -109,6 +109,12 @@ class TargetSpec(BaseModel):
 # Targets that are the two in-plane components of one vector in the sensor's frame: turning the skin about its axis
 # turns each pair as a 2-D vector and leaves depth and normal force as they are.
 IN_PLANE_PAIRS: tuple[tuple[str, str], ...] = (("Rx", "Ry"), ("Fx", "Fy"))
+# Which way those pairs turn when a frame is turned by +d degrees (``PreprocessParams.rotate_deg``, counter-clockwise
+# on screen): by IMAGE_TURN_SIGN x d. -1 is what a camera that sees the skin as the image shows gives (the frame's x
+# right, y down), and it is what was measured on every sensor here (2026-12-22, ``calibration.label_turn_sign``):
+# the tactip parent on cr_tactip and franka_tactip_1, the simulated parent on its held-out fingertip. Training
+# uses it; a calibration measures it again for its own sensor.
+IMAGE_TURN_SIGN = -1
 
 
 def turnable(names: tuple[str, ...]) -> bool:

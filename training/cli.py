@@ -83,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--time-limit", type=float, metavar="MINUTES", help="stop after the epoch that would overrun this budget"
     )
     p.add_argument("--max-shift", type=int, help="random translation augmentation in px (default 0 = off)")
+    p.add_argument(
+        "--max-rotate",
+        type=float,
+        help="random turns of the skin up to this many degrees, (Rx, Ry) and (Fx, Fy) turned with it (default 0 = off)",
+    )
     p.add_argument("--dropout", type=float, help="dropout of the CNN's FC layers / the TacViT head")
     p.add_argument("--lora-r", type=int, help="LoRA rank (TacViT; 0 = no adapters)")
     p.add_argument("--resume", metavar="CKPT_DIR", help="continue the run whose resume state is in CKPT_DIR")
@@ -202,6 +207,7 @@ def run(args) -> int:
                 raise TrainError("--lora-r applies to TacViT architectures only")
             model_cfg["lora_r"] = args.lora_r
         cfg.model = model_cfg
+    flag_of = {"max_rotate_deg": "max-rotate"}  # config fields whose flag is not the field's own name
     for name, value in (
         ("epochs", args.epochs),
         ("batch_size", args.batch_size),
@@ -211,6 +217,7 @@ def run(args) -> int:
         ("precision", args.precision),
         ("patience", args.patience),
         ("max_shift", args.max_shift),
+        ("max_rotate_deg", args.max_rotate),
         ("threads", args.threads),
         ("lr_patience", args.lr_patience),
         ("lr_schedule", args.lr_schedule),
@@ -221,7 +228,8 @@ def run(args) -> int:
         if value is not None:
             if resume_info is not None and name not in ("epochs", "patience", "threads", "time_limit_s"):
                 raise TrainError(
-                    f"--{name.replace('_', '-')} cannot change when resuming (only --epochs, --patience, --threads, --time-limit)"
+                    f"--{flag_of.get(name, name.replace('_', '-'))} cannot change when resuming "
+                    "(only --epochs, --patience, --threads, --time-limit)"
                 )
             setattr(cfg, name, value)
     cfg.workers = args.workers

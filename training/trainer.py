@@ -103,6 +103,10 @@ class TrainConfig:
     val_fraction: float = 0.2
     # Random translation augmentation in pixels (0 = off); the pins move, their deformation does not.
     max_shift: int = 0
+    # Random turns of the skin up to this many degrees either way (0 = off), its (Rx, Ry) and (Fx, Fy) turned with
+    # it: each frame is read at rotate_views angles evenly over the range (TactileDataset), one drawn per item.
+    max_rotate_deg: float = 0.0
+    rotate_views: int = 5
     # Torch CPU threads; None = all cores.
     threads: int | None = None
     # A CNN on the CPU trains channels_last (NHWC, oneDNN's fast layout): one step (batch 64) of simple_cnn_lite
@@ -476,6 +480,10 @@ def _check_config(cfg: TrainConfig):
         raise TrainError(f"warm-up ({cfg.warmup_epochs} epochs) needs the cosine schedule and must be >= 0")
     if cfg.grad_clip is not None and not cfg.grad_clip > 0:
         raise TrainError(f"grad clip must be > 0, got {cfg.grad_clip}")
+    if not 0 <= cfg.max_rotate_deg <= 45:  # (also refuses NaN)
+        raise TrainError(f"max rotate must be 0 (off) or an angle up to 45 degrees, got {cfg.max_rotate_deg}")
+    if cfg.max_rotate_deg and (cfg.rotate_views < 3 or cfg.rotate_views % 2 == 0):
+        raise TrainError(f"rotate views must be an odd number of at least 3, got {cfg.rotate_views}")
     try:
         device = torch.device(cfg.device)
     except RuntimeError as e:
@@ -488,7 +496,16 @@ def _check_config(cfg: TrainConfig):
 
 
 def _datasets(cfg: TrainConfig, train_parts, val_parts, spec: TargetSpec, params: PreprocessParams):
-    train_ds = TactileDataset(train_parts, spec, params, max_shift=cfg.max_shift, seed=cfg.seed, progress=cfg.progress)
+    train_ds = TactileDataset(
+        train_parts,
+        spec,
+        params,
+        max_shift=cfg.max_shift,
+        seed=cfg.seed,
+        progress=cfg.progress,
+        max_rotate_deg=cfg.max_rotate_deg,
+        rotate_views=cfg.rotate_views,
+    )
     val_ds = TactileDataset(val_parts, spec, params, progress=cfg.progress)
     if len(train_ds) == 0:
         raise DatasetError("no training frames")
@@ -810,6 +827,8 @@ def finalise(run: _Run, state: RunState, train_ds: TactileDataset, val_ds: Tacti
         "seed": cfg.seed,
         "val_fraction": cfg.val_fraction,
         "max_shift": cfg.max_shift,
+        "max_rotate_deg": cfg.max_rotate_deg,
+        "rotate_views": cfg.rotate_views,
         "threads": torch.get_num_threads(),
         "wall_s": round(wall, 1),
         "torch": torch.__version__,

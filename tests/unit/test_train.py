@@ -354,6 +354,44 @@ def test_reseeding_the_dataset_repeats_its_augmentation(sensors):
     assert not all(torch.equal(a, ds[i][0]) for i, a in enumerate(first))
 
 
+def test_the_dataset_turns_frames_with_their_labels_when_asked(sensors):
+    """With ``max_rotate_deg`` every item is one of the frame's turned views, with its (Rx, Ry) and (Fx, Fy)
+    turned by IMAGE_TURN_SIGN x the view's angle and z, Fz as they are; the middle view is the frame itself. A
+    model with half of a pair, or a bad angle for training, is refused."""
+    from tactile.dataset import DatasetError
+    from tactile.preprocess import preprocess
+    from tactile.targets import IMAGE_TURN_SIGN, TargetSpec, turn_in_plane
+
+    fs = load_folders(list(sensors), size=32)
+    tr, _ = make_parts(fs, 0.25, 0)
+    spec = merged_target_spec(fs)
+    plain = TactileDataset(tr, spec, fs[0].preprocess)
+    ds = TactileDataset(tr, spec, fs[0].preprocess, max_rotate_deg=10.0, rotate_views=3, seed=1)
+    assert ds.deltas == (-10.0, 0.0, 10.0) and np.array_equal(ds.images, plain.images)
+    folder, idx = tr[0]
+    first = folder.frame_paths[int(idx[0])]
+    params = folder.preprocess.with_overrides(size=32)
+    for k, d in enumerate(ds.deltas):  # each view is the frame read with its skin turned, labels turned to match
+        assert np.array_equal(ds._views[k, 0], preprocess(read_frame_file(first), params.with_overrides(rotate_deg=d)))
+        turned = spec.normalise(turn_in_plane(ds.values[:1], spec.names, IMAGE_TURN_SIGN * d))
+        np.testing.assert_allclose(ds._view_targets[k, 0], np.nan_to_num(turned[0]), atol=1e-6)
+    seen = set()
+    for _ in range(30):
+        x, y, m, _s = ds[0]
+        k = [j for j in range(3) if torch.equal(x[0], torch.from_numpy(ds._views[j, 0]).float() / 255)]
+        assert len(k) == 1 and torch.equal(y, torch.from_numpy(ds._view_targets[k[0], 0]))
+        seen.add(k[0])
+    assert seen == {0, 1, 2}
+    z = spec.names.index("z")
+    assert np.allclose(ds._view_targets[:, :, z], plain.targets[None, :, z])
+    half = TargetSpec(names=("z", "Rx"), ranges={"z": (0.0, 5.0), "Rx": (-25.0, 25.0)})
+    with pytest.raises(DatasetError, match="half of an in-plane pair"):
+        TactileDataset(tr, half, fs[0].preprocess, max_rotate_deg=5.0)
+    for bad in ({"max_rotate_deg": -1.0}, {"max_rotate_deg": float("nan")}, {"max_rotate_deg": 5.0, "rotate_views": 2}):
+        with pytest.raises(TrainError, match="rotate"):
+            _fit(list(sensors), epochs=1, **bad)
+
+
 def test_resume_continues_exactly(sensors, tmp_path):
     fs = load_folders(list(sensors), size=32)
     tr, va = make_parts(fs, 0.25, 0)
