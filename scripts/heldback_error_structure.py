@@ -42,7 +42,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     names = [str(m) for m in args.models]
-    preds, truth, targets = {}, None, None
+    preds, truth, targets, test_files = {}, None, None, []
     for name, folder in zip(names, args.models):
         meta = read_manifest(folder)
         model = load_model((folder / "model.safetensors").read_bytes(), meta)
@@ -51,6 +51,7 @@ def main() -> None:
         frames = load_processed_frames(data, data.preprocess.with_overrides(size=meta.preprocess.size), split.test)
         if targets is None:
             targets, truth = meta.targets.names, data.values[split.test]
+            test_files = [data.frame_paths[i] for i in split.test]
         elif meta.targets.names != targets:
             ap.error(f"{folder} predicts {meta.targets.names}, the first build {targets}")
         preds[name] = Predictor(model, meta).predict_processed(frames)
@@ -73,6 +74,17 @@ def main() -> None:
     for t, name in enumerate(targets):
         r = np.corrcoef(errors[:, :, t])[np.triu_indices(len(names), 1)]
         print(f"| {name} | {r.mean():.3f} | {r.min():.3f} |")
+    # Drift of the skin during collection would make the shared error follow the collection order (the frames'
+    # numbers): compare the spread of its running mean over neighbours in that order with the order shuffled.
+    k = 25
+    numbers = np.array([int("".join(c for c in Path(f).stem if c.isdigit()) or 0) for f in test_files])
+    shared = errors.mean(0)[np.argsort(numbers)]
+    shuffled = np.random.default_rng(0).permutation(shared)
+    print(f"\nThe builds' mean error, averaged over {k} neighbours in collection order (sd; the same shuffled):\n")
+    for t, name in enumerate(targets):
+        run = np.convolve(shared[:, t], np.ones(k) / k, mode="valid").std()
+        ref = np.convolve(shuffled[:, t], np.ones(k) / k, mode="valid").std()
+        print(f"- {name}: {run:.4f} ({ref:.4f} shuffled; the error itself {shared[:, t].std():.4f})")
 
 
 if __name__ == "__main__":
