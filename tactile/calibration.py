@@ -40,7 +40,7 @@ import numpy as np
 from tactile.checkpoint import CheckpointMeta, load_model, read_manifest, read_weights
 from tactile.frames import FrameError, decode_frame
 from tactile.preprocess import preprocess
-from tactile.targets import TargetSpec, target, turn_in_plane, turnable
+from tactile.targets import IN_PLANE_TARGETS, TargetSpec, target, turn_in_plane, turnable
 
 ADAPTER_FORMAT = 1
 # CSV columns a calibration may label (the Bristol layout's names), and the targets they are.
@@ -1240,7 +1240,7 @@ def label_turn_sign(parent, spec: TargetSpec, cal: CalibrationSet, idx, at_deg: 
     A camera that sees the skin mirrored turns them the other way, so this is measured, not assumed.
 
     Returns ``(sign, info)``; ``info`` has the parent's error under either sign (normalised MAE over the pairs)."""
-    pairs = [j for j, t in enumerate(spec.names) if t in ("Rx", "Ry", "Fx", "Fy") and t in cal.labelled]
+    pairs = [j for j, t in enumerate(spec.names) if t in IN_PLANE_TARGETS and t in cal.labelled]
     errs = {1: [], -1: []}
     for d in (probe_deg, -probe_deg):
         pred = _predict_norm(parent, cal.at_rotation(at_deg + d, idx))
@@ -1259,7 +1259,7 @@ def rotated_views(parent, spec: TargetSpec, cal: CalibrationSet, fit_idx, at_deg
         return None, "no decoded frames to turn"
     if not turnable(spec.names):
         return None, f"targets {', '.join(spec.names)} hold half of an in-plane pair"
-    if not any(t in cal.labelled for t in ("Rx", "Ry", "Fx", "Fy")):
+    if not IN_PLANE_TARGETS & set(cal.labelled):
         sign, info = 1, {}  # nothing turns: the views only vary the image
     else:
         sign, info = label_turn_sign(parent, spec, cal, fit_idx, at_deg, max(options.gd_rotate_deg, 10.0))

@@ -109,6 +109,7 @@ class TargetSpec(BaseModel):
 # Targets that are the two in-plane components of one vector in the sensor's frame: turning the skin about its axis
 # turns each pair as a 2-D vector and leaves depth and normal force as they are.
 IN_PLANE_PAIRS: tuple[tuple[str, str], ...] = (("Rx", "Ry"), ("Fx", "Fy"))
+IN_PLANE_TARGETS: frozenset[str] = frozenset(t for pair in IN_PLANE_PAIRS for t in pair)
 # Which way those pairs turn when a frame is turned by +d degrees (``PreprocessParams.rotate_deg``, counter-clockwise
 # on screen): by IMAGE_TURN_SIGN x d. -1 is what a camera that sees the skin as the image shows gives (the frame's x
 # right, y down), and it is what was measured on every sensor here (2026-12-22, ``calibration.label_turn_sign``):
