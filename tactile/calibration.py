@@ -40,7 +40,7 @@ import numpy as np
 from tactile.checkpoint import CheckpointMeta, load_model, read_manifest, read_weights
 from tactile.frames import FrameError, decode_frame
 from tactile.preprocess import preprocess
-from tactile.targets import IN_PLANE_TARGETS, TargetSpec, target, turn_in_plane, turnable
+from tactile.targets import IN_PLANE_TARGETS, TargetSpec, target, turn_angles, turn_in_plane, turnable
 
 ADAPTER_FORMAT = 1
 # CSV columns a calibration may label (the Bristol layout's names), and the targets they are.
@@ -572,13 +572,10 @@ class CalibrationOptions:
             raise ValueError(f"gd_max_shift must be 0 (off) or a number of pixels, not {self.gd_max_shift}")
         if not self.gd_l2sp >= 0:  # (also refuses NaN)
             raise ValueError(f"gd_l2sp must be 0 (off) or a positive weight, not {self.gd_l2sp}")
-        if not 0 <= self.gd_rotate_deg <= 45:  # (also refuses NaN)
-            raise ValueError(f"gd_rotate_deg must be 0 (off) or an angle up to 45 degrees, not {self.gd_rotate_deg}")
-        if self.gd_rotate_views < 3 or self.gd_rotate_views % 2 == 0:
-            raise ValueError(
-                f"gd_rotate_views must be an odd number of at least 3 (the fitted angle in the middle), "
-                f"not {self.gd_rotate_views}"
-            )
+        try:
+            turn_angles(self.gd_rotate_deg, self.gd_rotate_views)
+        except ValueError as e:
+            raise ValueError(f"gd_rotate_deg / gd_rotate_views: {e}") from None
 
 
 @dataclass
@@ -1263,9 +1260,7 @@ def rotated_views(parent, spec: TargetSpec, cal: CalibrationSet, fit_idx, at_deg
         sign, info = 1, {}  # nothing turns: the views only vary the image
     else:
         sign, info = label_turn_sign(parent, spec, cal, fit_idx, at_deg, max(options.gd_rotate_deg, 10.0))
-    deltas = tuple(
-        float(d) for d in np.linspace(-options.gd_rotate_deg, options.gd_rotate_deg, options.gd_rotate_views)
-    )
+    deltas = turn_angles(options.gd_rotate_deg, options.gd_rotate_views)
     images = np.stack([cal.at_rotation(at_deg + d) for d in deltas])
     Y = np.stack([spec.normalise(turn_in_plane(cal.values, spec.names, sign * d)) for d in deltas])
     return RotatedViews(images, Y, deltas, sign, {**info, "sign": sign, "deltas": list(deltas)}), None

@@ -21,7 +21,15 @@ import numpy as np
 
 from tactile.frames import FrameError, read_frame_file
 from tactile.preprocess import PreprocessParams, preprocess
-from tactile.targets import DEFAULT_TARGET_NAMES, IMAGE_TURN_SIGN, TargetSpec, target, turn_in_plane, turnable
+from tactile.targets import (
+    DEFAULT_TARGET_NAMES,
+    IMAGE_TURN_SIGN,
+    TargetSpec,
+    target,
+    turn_angles,
+    turn_in_plane,
+    turnable,
+)
 
 
 class DatasetError(ValueError):
@@ -262,7 +270,10 @@ class TactileDataset:
         self.spec = spec
         self.params = params
         self.max_shift = max_shift
-        self.deltas = tuple(np.linspace(-max_rotate_deg, max_rotate_deg, rotate_views)) if max_rotate_deg else (0.0,)
+        try:
+            self.deltas = turn_angles(max_rotate_deg, rotate_views)
+        except ValueError as e:
+            raise DatasetError(str(e)) from None
         self.sensor_ids = [f.sensor_id for f, _ in parts]
         images, values, sensors = [], [], []
         for s, (folder, idx) in enumerate(parts):

@@ -123,11 +123,25 @@ def turnable(names: tuple[str, ...]) -> bool:
     return all((a in names) == (b in names) for a, b in IN_PLANE_PAIRS)
 
 
+def turn_angles(max_deg: float, views: int) -> tuple[float, ...]:
+    """The skin angles of turned views: ``views`` evenly over [-max_deg, +max_deg], the unturned one in the middle;
+    ``(0.0,)`` when ``max_deg`` is 0 (off). Raises ValueError for an angle outside [0, 45] (or NaN) or a view count
+    that is not odd and at least 3. The one check of the calibration's and the training's turned views."""
+    if not 0 <= max_deg <= 45:  # (also refuses NaN)
+        raise ValueError(f"the largest turn must be 0 (off) or an angle up to 45 degrees, not {max_deg}")
+    if views < 3 or views % 2 == 0:
+        raise ValueError(
+            f"the turned views must be an odd number of at least 3 (the unturned in the middle), not {views}"
+        )
+    return tuple(float(d) for d in np.linspace(-max_deg, max_deg, views)) if max_deg else (0.0,)
+
+
 def turn_in_plane(values: np.ndarray, names: tuple[str, ...], degrees: float) -> np.ndarray:
     """``values`` (N, T) in physical units over ``names``, with every in-plane pair turned by ``degrees``
     (counter-clockwise, x towards y). A pair with either component NaN becomes NaN in both."""
     if not turnable(names):
         raise ValueError(f"targets {names} hold half of an in-plane pair; they cannot be turned")
+    dtype = np.asarray(values).dtype
     out = np.array(values, dtype=np.float64, copy=True)
     c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
     for a, b in IN_PLANE_PAIRS:
@@ -135,4 +149,4 @@ def turn_in_plane(values: np.ndarray, names: tuple[str, ...], degrees: float) ->
             i, j = names.index(a), names.index(b)
             x, y = out[:, i].copy(), out[:, j].copy()
             out[:, i], out[:, j] = c * x - s * y, s * x + c * y
-    return out.astype(np.asarray(values).dtype if np.asarray(values).dtype.kind == "f" else np.float64)
+    return out.astype(dtype if dtype.kind == "f" else np.float64)

@@ -51,7 +51,7 @@ from tactile.dataset import (
     split_indices,
 )
 from tactile.preprocess import PreprocessParams
-from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec
+from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec, turn_angles
 
 RESUME_DIR = "resume"
 RESUME_FORMAT = 1
@@ -480,10 +480,10 @@ def _check_config(cfg: TrainConfig):
         raise TrainError(f"warm-up ({cfg.warmup_epochs} epochs) needs the cosine schedule and must be >= 0")
     if cfg.grad_clip is not None and not cfg.grad_clip > 0:
         raise TrainError(f"grad clip must be > 0, got {cfg.grad_clip}")
-    if not 0 <= cfg.max_rotate_deg <= 45:  # (also refuses NaN)
-        raise TrainError(f"max rotate must be 0 (off) or an angle up to 45 degrees, got {cfg.max_rotate_deg}")
-    if cfg.max_rotate_deg and (cfg.rotate_views < 3 or cfg.rotate_views % 2 == 0):
-        raise TrainError(f"rotate views must be an odd number of at least 3, got {cfg.rotate_views}")
+    try:
+        turn_angles(cfg.max_rotate_deg, cfg.rotate_views)
+    except ValueError as e:
+        raise TrainError(f"max rotate / rotate views: {e}") from None
     try:
         device = torch.device(cfg.device)
     except RuntimeError as e:
