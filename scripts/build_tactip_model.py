@@ -67,6 +67,12 @@ def main() -> None:
     ap.add_argument("--arch", default="simple_cnn_lite")
     ap.add_argument("--filters", type=int, default=None, help="conv filters (default: the architecture's)")
     ap.add_argument("--fc-units", type=int, default=None, help="fully connected width (default: the architecture's)")
+    ap.add_argument(
+        "--pool",
+        choices=("max", "blurmax"),
+        default="max",
+        help="down-sampling: max-pool, or blurmax (anti-aliased, Zhang 2019)",
+    )
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--max-shift", type=int, default=2, help="random translation augmentation in pixels (0 = off)")
     ap.add_argument(
@@ -122,6 +128,8 @@ def main() -> None:
             model["filters"] = args.filters
         if args.fc_units:
             model["fc_units"] = args.fc_units
+        if args.pool != "max":
+            model["pool"] = args.pool
         init = None
         if args.sim_pretrain:
             from training.sim_pretrain import SimPretrainConfig, sim_pretrain

@@ -90,6 +90,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dropout", type=float, help="dropout of the CNN's FC layers / the TacViT head")
     p.add_argument("--lora-r", type=int, help="LoRA rank (TacViT; 0 = no adapters)")
+    p.add_argument(
+        "--pool",
+        choices=("max", "blurmax"),
+        help="the CNN's down-sampling: max (default) or blurmax, an anti-aliased max-pool (Zhang 2019)",
+    )
     p.add_argument("--resume", metavar="CKPT_DIR", help="continue the run whose resume state is in CKPT_DIR")
     p.add_argument("--limit", type=int, metavar="N", help="use only the first N frames of each folder")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0: frames are cached in memory)")
@@ -206,6 +211,10 @@ def run(args) -> int:
             if not args.arch.startswith("tacvit"):
                 raise TrainError("--lora-r applies to TacViT architectures only")
             model_cfg["lora_r"] = args.lora_r
+        if args.pool is not None:
+            if not args.arch.startswith("simple_cnn"):
+                raise TrainError("--pool applies to the CNN architectures (simple_cnn, simple_cnn_lite) only")
+            model_cfg["pool"] = args.pool
         cfg.model = model_cfg
     flag_of = {"max_rotate_deg": "max-rotate"}  # config fields whose flag is not the field's own name
     for name, value in (

@@ -8,11 +8,40 @@ the targets. At 128x128 input the conv stack ends at 32 x 8 x 8.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from tactile.models import register_model
 
 KERNELS = (11, 9, 7, 5)
+POOLS = ("max", "blurmax")
+
+
+class BlurMaxPool2d(nn.Module):
+    """Anti-aliased 2x down-sampling (Zhang 2019, "Making convolutional networks shift-invariant again"): the max
+    over 2x2 windows at stride 1, then a [1 2 1] x [1 2 1] / 16 blur taken at stride 2. A plain stride-2 max-pool
+    lets a 1-px shift of the pins change which pixel wins, so the output jumps with the shift; blurring before the
+    subsampling keeps it close. Not an ``nn.Conv2d`` (the calibration and the adapter bank adapt those), and the
+    blur is a fixed, non-persistent buffer, so checkpoints hold exactly what a max-pool network holds."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        k = torch.tensor([1.0, 2.0, 1.0])
+        k = torch.outer(k, k) / 16.0
+        self.register_buffer("blur", k.expand(channels, 1, 3, 3).contiguous(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.max_pool2d(x, 2, stride=1)  # H -> H - 1
+        x = F.pad(x, (1, 1, 1, 1), mode="reflect")  # H + 1, so the stride-2 blur gives H / 2 as a max-pool does
+        return F.conv2d(x, self.blur.to(x.dtype), stride=2, groups=x.shape[1])
+
+
+def _pool(kind: str, channels: int) -> nn.Module:
+    if kind == "max":
+        return nn.MaxPool2d(2)
+    if kind == "blurmax":
+        return BlurMaxPool2d(channels)
+    raise ValueError(f"pool must be one of {', '.join(POOLS)}, not {kind!r}")
 
 
 class SimpleCNN(nn.Module):
@@ -24,6 +53,7 @@ class SimpleCNN(nn.Module):
         kernels: tuple[int, ...] | list[int] = KERNELS,
         fc_units: int = 512,
         dropout: float = 0.0,
+        pool: str = "max",
     ):
         super().__init__()
         kernels = tuple(int(k) for k in kernels)
@@ -39,6 +69,8 @@ class SimpleCNN(nn.Module):
             "fc_units": int(fc_units),
             "dropout": float(dropout),
         }
+        if pool != "max":  # only recorded when it differs, so max-pool checkpoints keep the config they always had
+            self.config["pool"] = str(pool)
         blocks: list[nn.Module] = []
         c_in = 1
         for k in kernels:
@@ -46,7 +78,7 @@ class SimpleCNN(nn.Module):
                 nn.Conv2d(c_in, filters, k, padding="same", bias=False),  # bias is redundant before batch norm
                 nn.BatchNorm2d(filters),
                 nn.ReLU(inplace=True),
-                nn.MaxPool2d(2),
+                _pool(pool, filters),
             ]
             c_in = filters
         self.conv = nn.Sequential(*blocks)
@@ -95,8 +127,9 @@ def simple_cnn(
     kernels: tuple[int, ...] | list[int] = KERNELS,
     fc_units: int = 512,
     dropout: float = 0.0,
+    pool: str = "max",
 ) -> SimpleCNN:
-    return SimpleCNN(num_targets, image_size, filters, kernels, fc_units, dropout)
+    return SimpleCNN(num_targets, image_size, filters, kernels, fc_units, dropout, pool)
 
 
 # The serving CNN: the same blocks at half the width with smaller kernels, sized for a hand rig on 2 CPU cores.
@@ -118,5 +151,6 @@ def simple_cnn_lite(
     kernels: tuple[int, ...] | list[int] = LITE_KERNELS,
     fc_units: int = 256,
     dropout: float = 0.0,
+    pool: str = "max",
 ) -> SimpleCNN:
-    return SimpleCNN(num_targets, image_size, filters, kernels, fc_units, dropout)
+    return SimpleCNN(num_targets, image_size, filters, kernels, fc_units, dropout, pool)

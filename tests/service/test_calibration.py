@@ -194,11 +194,11 @@ def test_cnn_affine_adapter_folds_into_the_output_layer(tmp_path):
 # ------------------------------------------------------------------------------------------------ store chain
 
 
-def _store_with_parent(tmp_path) -> ModelStore:
+def _store_with_parent(tmp_path, **config) -> ModelStore:
     from tactile.checkpoint import validate_checkpoint
 
     store = ModelStore(tmp_path / "store")
-    ckpt = make_checkpoint(tmp_path / "parent", size=32)
+    ckpt = make_checkpoint(tmp_path / "parent", size=32, **config)
     store.publish(
         "base",
         ckpt / "model.safetensors",
@@ -446,9 +446,9 @@ def test_calibration_that_cannot_help_is_refused_and_keeps_the_binding(tmp_path)
     assert store.get_sensor("tip").model == "base" and store.list_models() == ["base"]
 
 
-def _parent_and_upload(tmp_path, n: int = 24):
+def _parent_and_upload(tmp_path, n: int = 24, **config):
     """A store with the parent ``base``, its manifest and weights, and ``n`` uploaded frames prepared against it."""
-    store = _store_with_parent(tmp_path)
+    store = _store_with_parent(tmp_path, **config)
     names, fr, labels = _upload(n, store, "base")
     info = store.resolve("base")
     meta = read_manifest(info.manifest)
@@ -480,6 +480,26 @@ def test_the_served_adapter_is_refitted_on_every_frame_once_the_held_back_ones_h
     cal = prepare_set(_csv(names, labels), dict(zip(names, fr)), meta)
     refused = run(True)
     assert not refused.improved and refused.served_frames == refused.fit_frames == 18
+
+
+def test_a_blurmax_parent_is_calibrated_and_its_adapter_serves_on_the_same_architecture(tmp_path):
+    """An anti-aliased parent (pool "blurmax") goes through the same fine-tune: its blur is fixed, not an adapted
+    convolution, so the adapter holds only the parent's own tensors and loads back onto a blurmax network."""
+    from tactile.calibration import CalibrationOptions, calibrate
+
+    _, meta, weights, cal = _parent_and_upload(tmp_path, pool="blurmax")
+    assert meta.config["pool"] == "blurmax"
+    opts = CalibrationOptions(gd_epochs=3, refit_all=False, estimate_rotation=False)
+    result = calibrate(lambda: load_model(weights, meta), meta, load_model(weights, meta), cal, opts)
+    assert result.improved and result.tensors
+    assert not any("blur" in k for k in result.tensors)
+    parent = load_model(weights, meta)
+    served = adapt_model(load_model(weights, meta), meta.arch, result.config, result.tensors)
+    pools = [type(m).__name__ for m in served.conv if "Pool" in type(m).__name__]
+    assert pools == ["BlurMaxPool2d"] * 4
+    x = torch.rand(4, 1, 32, 32)
+    with torch.inference_mode():
+        assert not torch.allclose(served(x), parent(x))
 
 
 def test_a_cnn_calibration_runs_its_parent_copies_channels_last(tmp_path):

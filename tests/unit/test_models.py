@@ -105,6 +105,43 @@ def test_simple_cnn_is_the_bristol_baseline():
     assert m.out.out_features == 3
 
 
+def _pin_frames(n: int, size: int, seed: int = 0) -> torch.Tensor:
+    """Frames of bright dots on black, a TacTip's pins after thresholding, in [0, 1] (n, 1, size + 1, size + 1)."""
+    from support import tip_image
+    from tactile.preprocess import preprocess
+
+    rng = np.random.default_rng(seed)
+    params = PreprocessParams(size=size + 1, thresh=(11, -5))
+    return torch.from_numpy(np.stack([preprocess(tip_image(rng), params) for _ in range(n)])).float()[:, None] / 255.0
+
+
+def test_blurmax_cnn_keeps_the_max_pool_networks_tensors_and_grid_and_is_steadier_under_a_1px_shift():
+    """An anti-aliased max-pool (Zhang 2019) down-samples to the same grid as nn.MaxPool2d and adds no tensor to the
+    checkpoint, so the same weights load in either; under a 1-px shift of the pins its output moves less."""
+    torch.manual_seed(0)
+    plain = create_model("simple_cnn", num_targets=3, image_size=64).eval()
+    blur = create_model("simple_cnn", num_targets=3, image_size=64, pool="blurmax").eval()
+    assert blur.config["pool"] == "blurmax" and "pool" not in plain.config  # max-pool checkpoints keep their config
+    assert blur.state_dict().keys() == plain.state_dict().keys()
+    blur.load_state_dict(plain.state_dict())
+    x = _pin_frames(8, 64)
+    here, shifted = x[..., :64, :64], x[..., 1:, 1:]
+    change = {}
+    with torch.inference_mode():
+        for name, model in (("max", plain), ("blurmax", blur)):
+            y = model.conv(here)
+            assert y.shape == (8, 32, 4, 4)  # 64 px / 2^4, the grid the FC layers were built for
+            change[name] = ((model.conv(shifted) - y).abs().mean() / y.abs().mean()).item()
+        # channels_last (what the calibration runs) gives what NCHW gives
+        nchw = blur(here)
+        blur.to(memory_format=torch.channels_last)
+        nhwc = blur(here.contiguous(memory_format=torch.channels_last))
+        torch.testing.assert_close(nhwc, nchw, rtol=1e-5, atol=1e-6)
+    assert change["blurmax"] < 0.5 * change["max"], change
+    with pytest.raises(ValueError, match="max, blurmax"):
+        create_model("simple_cnn", pool="avg")
+
+
 # ---------------------------------------------------------------- LoRA
 def test_lora_sits_on_the_attention_projections():
     m = create_model("tacvit_test", num_targets=3)
@@ -149,10 +186,12 @@ def test_merged_and_unmerged_lora_agree_and_round_trip(tmp_path):
 
 
 # ---------------------------------------------------------------- checkpoints
-@pytest.mark.parametrize("arch,size", [("simple_cnn", 32), ("tacvit_test", 32)])
-def test_checkpoint_round_trip_is_exact(tmp_path, arch, size):
+@pytest.mark.parametrize(
+    "arch,size,config", [("simple_cnn", 32, {}), ("simple_cnn", 32, {"pool": "blurmax"}), ("tacvit_test", 32, {})]
+)
+def test_checkpoint_round_trip_is_exact(tmp_path, arch, size, config):
     torch.manual_seed(1)
-    m = create_model(arch, num_targets=3, image_size=size).eval()
+    m = create_model(arch, num_targets=3, image_size=size, **config).eval()
     if arch.startswith("tacvit"):
         _randomise_lora(m)
     out = save_checkpoint(m, _meta(m, arch, size), tmp_path)

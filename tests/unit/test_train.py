@@ -627,6 +627,9 @@ def test_cli_errors_are_one_line_and_exit_2(sensors, tmp_path, capsys):
         ["--arch", "simple_cnn", "--size", "32", "--data", str(tip_a), "--out", str(a_file / "ck"), "--no-progress"],
         capsys,
     )
+    assert "--pool applies to the CNN" in _cli_error(
+        ["--arch", "tacvit_test", "--data", str(tip_a), "--out", str(tmp_path / "o"), "--pool", "blurmax"], capsys
+    )
     assert "patch size" in _cli_error(
         ["--arch", "tacvit_test", "--size", "40", "--data", str(tip_a), "--out", str(tmp_path / "o"), "--no-progress"],
         capsys,
