@@ -24,16 +24,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def shifted(frames: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """``frames`` (N, S, S) moved by dx columns and dy rows, what leaves the frame dropped and zeros brought in."""
-    out = np.zeros_like(frames)
-    s = frames.shape[1]
-    ys, yd = (slice(0, s - dy), slice(dy, s)) if dy >= 0 else (slice(-dy, s), slice(0, s + dy))
-    xs, xd = (slice(0, s - dx), slice(dx, s)) if dx >= 0 else (slice(-dx, s), slice(0, s + dx))
-    out[:, yd, xd] = frames[:, ys, xs]
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("model", type=Path, help="checkpoint folder (model.safetensors + manifest.json)")
@@ -52,6 +42,7 @@ def main() -> None:
     from tactile.checkpoint import load_model, read_manifest
     from tactile.dataset import load_processed_frames, read_sensor_folder
     from tactile.predictor import Predictor
+    from training.evaluate import shift_frames, view_shifts
     from training.experiments.splits import sensor_split
 
     torch.set_num_threads(args.threads)
@@ -65,11 +56,11 @@ def main() -> None:
 
     p = args.px
     view_sets = {
-        "the frame alone": [(0, 0)],
-        f"5 views (a cross, {p} px)": [(0, 0), (p, 0), (-p, 0), (0, p), (0, -p)],
-        f"9 views (a 3 x 3 grid, {p} px)": [(dx, dy) for dx in (-p, 0, p) for dy in (-p, 0, p)],
+        "the frame alone": view_shifts(1, p),
+        f"5 views (a cross, {p} px)": view_shifts(5, p),
+        f"9 views (a 3 x 3 grid, {p} px)": view_shifts(9, p),
     }
-    views = {v: predictor.predict_processed(shifted(frames, *v)) for s in view_sets.values() for v in s}
+    views = {v: predictor.predict_processed(shift_frames(frames, *v)) for s in view_sets.values() for v in s}
     print(
         f"{args.model}: {meta.arch} at {meta.preprocess.size} px; {len(truth)} held-back frames of {args.data.name}\n"
     )

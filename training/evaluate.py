@@ -41,3 +41,36 @@ def evaluate(predictor_or_model, dataset, precision: str = "fp32") -> Evaluation
         if np.isfinite(col).any():
             mae[n] = float(np.nanmean(col))
     return Evaluation(errors, mae)
+
+
+# Test-time shifted views: how many views each frame is predicted from, and the shifts (columns, rows) they take.
+TEST_VIEWS = (1, 5, 9)
+
+
+def view_shifts(views: int, px: int) -> list[tuple[int, int]]:
+    """The frame alone (1), a cross of 5 (0 and +-px along each axis) or a 3 x 3 grid of 9 (-px, 0, +px on each)."""
+    if views not in TEST_VIEWS:
+        raise ValueError(f"views must be one of {', '.join(map(str, TEST_VIEWS))}, not {views}")
+    if px < 1 and views > 1:
+        raise ValueError(f"a view's shift must be at least 1 px, not {px}")
+    if views == 1:
+        return [(0, 0)]
+    if views == 5:
+        return [(0, 0), (px, 0), (-px, 0), (0, px), (0, -px)]
+    return [(dx, dy) for dx in (-px, 0, px) for dy in (-px, 0, px)]
+
+
+def shift_frames(frames: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """Processed ``frames`` (N, S, S) moved by dx columns and dy rows; what leaves is dropped and zeros come in (the
+    circle mask's black), so a view shows no pin that was not in the frame."""
+    out = np.zeros_like(frames)
+    s = frames.shape[1]
+    ys, yd = (slice(0, s - dy), slice(dy, s)) if dy >= 0 else (slice(-dy, s), slice(0, s + dy))
+    xs, xd = (slice(0, s - dx), slice(dx, s)) if dx >= 0 else (slice(-dx, s), slice(0, s + dx))
+    out[:, yd, xd] = frames[:, ys, xs]
+    return out
+
+
+def predict_views(predictor: Predictor, frames: np.ndarray, views: int = 1, px: int = 2) -> np.ndarray:
+    """The mean, in units, of ``predictor``'s predictions on ``views`` shifted copies of each processed frame."""
+    return np.mean([predictor.predict_processed(shift_frames(frames, *s)) for s in view_shifts(views, px)], axis=0)

@@ -524,6 +524,17 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     table = (out / "calibration_curve.md").read_text()
     assert (out / "calibration_curve.png").stat().st_size > 0 and "| frames |" in table
     assert "| simple_cnn_lite (tiny-cnn, rotation estimated) | 12 | 1 |" in table
+    # Shifted test views: the zero-shot row is the parent's mean over 5 views, and the curve says so.
+    args = ["newsensor", "--parent", str(parent), "--name", "tiny-cnn", "--data", str(tmp_path / "hand" / "sim_tip_1")]
+    args += ["--frames", "0", "--seeds", "0", "--test", "10", "--test-views", "5", "--out", str(tmp_path / "views")]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    viewed = json.loads((tmp_path / "views" / "calibration_curve.json").read_text())
+    assert viewed[0]["test_views"] == {"views": 5, "px": 2} and viewed[0]["score"] != rows[0]["score"]
+    assert (
+        "(tiny-cnn, rotation estimated, 5 test views) | 0 |"
+        in (tmp_path / "views" / "calibration_curve.md").read_text()
+    )
     # A calibration that runs past its time budget is a failed row that still says what it was run with.
     args = ["newsensor", "--parent", str(parent), "--data", str(tmp_path / "hand" / "sim_tip_1"), "--frames", "0"]
     args += ["12", "--seeds", "0", "--test", "10", "--option", "time_budget_s=0.001", "--out", str(tmp_path / "cut")]
@@ -532,6 +543,36 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     rows = json.loads((tmp_path / "cut" / "calibration_curve.json").read_text())
     assert rows[1]["method"].startswith("failed: the calibration ran past its time budget"), rows[1]
     assert rows[1]["options"] == {"time_budget_s": 0.001}
+
+
+def test_shifted_views_move_the_pins_bring_in_black_and_average_the_predictions():
+    from training.evaluate import predict_views, shift_frames, view_shifts
+
+    assert view_shifts(1, 2) == [(0, 0)]
+    assert sorted(view_shifts(5, 2)) == [(-2, 0), (0, -2), (0, 0), (0, 2), (2, 0)]
+    assert len(set(view_shifts(9, 1))) == 9 and (1, -1) in view_shifts(9, 1)
+    with pytest.raises(ValueError, match="1, 5, 9"):
+        view_shifts(4, 2)
+    with pytest.raises(ValueError, match="at least 1 px"):
+        view_shifts(5, 0)
+    f = np.zeros((1, 6, 6), np.uint8)
+    f[0, 2, 3] = 200  # row 2, column 3
+    moved = shift_frames(f, 2, -1)  # two columns right, one row up
+    assert moved[0, 1, 5] == 200 and moved.sum() == 200 and moved.dtype == np.uint8
+    assert shift_frames(f, 3, 0).sum() == 0  # pushed past the edge: gone, not wrapped round
+
+    class Recorder:
+        def __init__(self):
+            self.seen = []
+
+        def predict_processed(self, frames):
+            self.seen.append(frames)
+            return np.full((len(frames), 1), float(len(self.seen)))
+
+    rec = Recorder()
+    out = predict_views(rec, np.repeat(f, 2, axis=0), views=5, px=1)
+    assert len(rec.seen) == 5 and np.array_equal(rec.seen[0], np.repeat(f, 2, axis=0))
+    assert out.shape == (2, 1) and np.allclose(out, 3.0)  # the mean of views 1..5
 
 
 def test_newsensor_options_are_typed_and_a_bad_one_is_named():

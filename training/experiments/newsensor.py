@@ -48,6 +48,15 @@ def main(argv=None) -> int:
         help="do not let the calibration estimate the skin's rotation (what it did before 2026-12-21)",
     )
     ap.add_argument(
+        "--test-views",
+        type=int,
+        choices=(1, 5, 9),
+        default=1,
+        help="score the mean prediction over this many shifted views of each test frame "
+        "(training.evaluate.view_shifts; default 1: the frame alone, as the service serves it)",
+    )
+    ap.add_argument("--view-px", type=int, default=2, help="the shifted views' shift in pixels (default 2)")
+    ap.add_argument(
         "--option",
         action="append",
         default=[],
@@ -83,6 +92,16 @@ def main(argv=None) -> int:
     except ValueError as e:
         ap.error(str(e))
     options = {"options": overrides} if overrides else {}  # what every row records of them
+    if args.test_views > 1:
+        if args.view_px < 1:
+            ap.error("--view-px must be at least 1")
+        options["test_views"] = {"views": args.test_views, "px": args.view_px}
+
+    from training.evaluate import predict_views
+
+    def predict(model, meta, frames):
+        return predict_views(Predictor(model, meta), frames, args.test_views, args.view_px)
+
     torch.set_num_threads(args.threads)
     rows = []
     for parent, name in zip(args.parent, names):
@@ -112,7 +131,7 @@ def main(argv=None) -> int:
                 test = np.sort(
                     np.random.default_rng(2000 + seed).choice(test, min(args.test, len(test)), replace=False)
                 )
-            base_pred = Predictor(parent_model, meta).predict_processed(images[test])
+            base_pred = predict(parent_model, meta, images[test])
             # The pool's decoded frames, as an upload has them (the calibration may turn the skin), read once per
             # seed: every N takes a prefix of the pool. The test frames at each angle an adapter was fitted at, too.
             pool_decoded = [read_frame_file(folder.frame_paths[i]) for i in pool] if args.rotation else None
@@ -147,7 +166,7 @@ def main(argv=None) -> int:
                         test_at[res.rotate_deg] = load_processed_frames(
                             folder, params.with_overrides(rotate_deg=res.rotate_deg), test
                         )
-                    pred = Predictor(adapted, meta).predict_processed(test_at[res.rotate_deg])
+                    pred = predict(adapted, meta, test_at[res.rotate_deg])
                     if not res.improved:  # refused: the sensor keeps its parent, as the service does
                         pred = base_pred
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
@@ -206,7 +225,8 @@ def _label(r: dict) -> str:
     """A curve's name: the parent, and whether its calibrations could turn the skin (rows written before
     2026-12-21 carry no "rotation" field: they could not)."""
     name = r.get("name") or Path(r["parent"]).name
-    return f"{r['arch']} ({name}{', rotation estimated' if r.get('rotation') else ''})"
+    views = f", {r['test_views']['views']} test views" if r.get("test_views") else ""
+    return f"{r['arch']} ({name}{', rotation estimated' if r.get('rotation') else ''}{views})"
 
 
 def _table(rows, path: Path, targets) -> None:
