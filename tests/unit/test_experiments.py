@@ -526,11 +526,14 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     assert "| simple_cnn_lite (tiny-cnn, rotation estimated) | 12 | 1 |" in table
     # Shifted test views: the zero-shot row is the parent's mean over 5 views, and the curve says so.
     args = ["newsensor", "--parent", str(parent), "--name", "tiny-cnn", "--data", str(tmp_path / "hand" / "sim_tip_1")]
-    args += ["--frames", "0", "--seeds", "0", "--test", "10", "--test-views", "5", "--out", str(tmp_path / "views")]
+    args += ["--frames", "0", "12", "--seeds", "0", "--test", "10", "--option", "gd_epochs=3", "--test-views", "5"]
+    args += ["--out", str(tmp_path / "views")]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     viewed = json.loads((tmp_path / "views" / "calibration_curve.json").read_text())
     assert viewed[0]["test_views"] == {"views": 5, "px": 2} and viewed[0]["score"] != rows[0]["score"]
+    for plain, views in zip(rows, viewed):  # the same test frames and fits, and the frame alone scored as before
+        assert views["one_view"] == {k: plain[k] for k in views["one_view"]}
     assert (
         "(tiny-cnn, rotation estimated, 5 test views) | 0 |"
         in (tmp_path / "views" / "calibration_curve.md").read_text()

@@ -99,8 +99,13 @@ def main(argv=None) -> int:
 
     from training.evaluate import predict_views
 
-    def predict(model, meta, frames):
-        return predict_views(Predictor(model, meta), frames, args.test_views, args.view_px)
+    def predict(model, meta, frames) -> tuple[np.ndarray, np.ndarray]:
+        """The prediction scored (the mean over the test views) and the frame alone's, for the same fit."""
+        predictor = Predictor(model, meta)
+        alone = predictor.predict_processed(frames)
+        if args.test_views == 1:
+            return alone, alone
+        return predict_views(predictor, frames, args.test_views, args.view_px), alone
 
     torch.set_num_threads(args.threads)
     rows = []
@@ -131,7 +136,7 @@ def main(argv=None) -> int:
                 test = np.sort(
                     np.random.default_rng(2000 + seed).choice(test, min(args.test, len(test)), replace=False)
                 )
-            base_pred = predict(parent_model, meta, images[test])
+            base_pred, base_alone = predict(parent_model, meta, images[test])
             # The pool's decoded frames, as an upload has them (the calibration may turn the skin), read once per
             # seed: every N takes a prefix of the pool. The test frames at each angle an adapter was fitted at, too.
             pool_decoded = [read_frame_file(folder.frame_paths[i]) for i in pool] if args.rotation else None
@@ -140,7 +145,7 @@ def main(argv=None) -> int:
                 t1 = time.monotonic()
                 run = {"parent": str(parent), "name": name, "arch": meta.arch, "seed": seed, "frames": n}
                 if n == 0:
-                    pred, method = base_pred, "parent"
+                    pred, alone, method = base_pred, base_alone, "parent"
                 else:
                     idx = np.array(pool[:n])
                     decoded = pool_decoded[:n] if pool_decoded is not None else None
@@ -166,9 +171,9 @@ def main(argv=None) -> int:
                         test_at[res.rotate_deg] = load_processed_frames(
                             folder, params.with_overrides(rotate_deg=res.rotate_deg), test
                         )
-                    pred = predict(adapted, meta, test_at[res.rotate_deg])
+                    pred, alone = predict(adapted, meta, test_at[res.rotate_deg])
                     if not res.improved:  # refused: the sensor keeps its parent, as the service does
-                        pred = base_pred
+                        pred, alone = base_pred, base_alone
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
                     if "rotate_views" in res.config:  # the served adapter's turned views and how their sign was found
                         run["rotate_views"] = res.config["rotate_views"]
@@ -183,6 +188,9 @@ def main(argv=None) -> int:
                     "rotation": args.rotation,
                     **options,
                 }
+                if args.test_views > 1:  # the same fit on the frame alone, beside the views' figure
+                    s1, per1 = norm_score(alone, values[test], spec, labelled)
+                    row["one_view"] = {"score": round(s1, 5), **{t: round(v, 4) for t, v in per1.items()}}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     (out / "calibration_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
