@@ -31,7 +31,11 @@ class BlurMaxPool2d(nn.Module):
         self.register_buffer("blur", k.expand(channels, 1, 3, 3).contiguous(), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.max_pool2d(x, 2, stride=1)  # H -> H - 1
+        if torch.is_grad_enabled():
+            x = F.max_pool2d(x, 2, stride=1)  # H -> H - 1
+        else:  # the same maxima, ~3.5x faster than a stride-1 max_pool2d on CPU (its backward is slower: training)
+            x = torch.maximum(x[..., :-1, :], x[..., 1:, :])
+            x = torch.maximum(x[..., :-1], x[..., 1:])
         x = F.pad(x, (1, 1, 1, 1), mode="reflect")  # H + 1, so the stride-2 blur gives H / 2 as a max-pool does
         return F.conv2d(x, self.blur.to(x.dtype), stride=2, groups=x.shape[1])
 

@@ -138,6 +138,12 @@ def test_blurmax_cnn_keeps_the_max_pool_networks_tensors_and_grid_and_is_steadie
         nhwc = blur(here.contiguous(memory_format=torch.channels_last))
         torch.testing.assert_close(nhwc, nchw, rtol=1e-5, atol=1e-6)
     assert change["blurmax"] < 0.5 * change["max"], change
+    # serving takes a faster route to the same maxima than training (which needs max_pool2d's backward)
+    fresh = create_model("simple_cnn", num_targets=3, image_size=64, pool="blurmax").eval()
+    fresh.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        served = fresh(here)
+    assert torch.equal(fresh(here).detach(), served)
     with pytest.raises(ValueError, match="max, blurmax"):
         create_model("simple_cnn", pool="avg")
 
