@@ -40,6 +40,8 @@ TRAIN_SENSOR = "cr_tactip"
 
 
 def main() -> None:
+    from tactile.models.cnn import POOLS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--real-data", type=Path, default=ROOT.parent / "shared" / "data" / "tactip_real")
     ap.add_argument(
@@ -69,7 +71,7 @@ def main() -> None:
     ap.add_argument("--fc-units", type=int, default=None, help="fully connected width (default: the architecture's)")
     ap.add_argument(
         "--pool",
-        choices=("max", "blurmax"),
+        choices=POOLS,
         default="max",
         help="down-sampling: max-pool, or blurmax (anti-aliased, Zhang 2019)",
     )

@@ -40,9 +40,9 @@ def main() -> None:
     import torch
 
     from tactile.checkpoint import load_model, read_manifest
-    from tactile.dataset import load_processed_frames, read_sensor_folder
+    from tactile.dataset import find_targets_csv, load_processed_frames, read_sensor_folder
     from tactile.predictor import Predictor
-    from training.evaluate import shift_frames, view_shifts
+    from training.evaluate import predict_each_view, view_shifts
     from training.experiments.splits import sensor_split
 
     torch.set_num_threads(args.threads)
@@ -60,7 +60,8 @@ def main() -> None:
         f"5 views (a cross, {p} px)": view_shifts(5, p),
         f"9 views (a 3 x 3 grid, {p} px)": view_shifts(9, p),
     }
-    views = {v: predictor.predict_processed(shift_frames(frames, *v)) for s in view_sets.values() for v in s}
+    grid = view_shifts(9, p)  # holds every other set's shifts: each view is predicted once
+    views = dict(zip(grid, predict_each_view(predictor, frames, grid)))
     print(
         f"{args.model}: {meta.arch} at {meta.preprocess.size} px; {len(truth)} held-back frames of {args.data.name}\n"
     )
@@ -73,7 +74,7 @@ def main() -> None:
     tilts = [i for i, n in enumerate(names) if n in ("Rx", "Ry")]
     if not tilts:
         return
-    with open(args.data / "targets_images.csv", newline="") as f:
+    with open(find_targets_csv(args.data), newline="") as f:
         rows = {r["sensor_image"]: r for r in csv.DictReader(f)}
     if "shear_x" not in next(iter(rows.values())):
         print("\nno shear_x / shear_y columns: no shear table")

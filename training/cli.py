@@ -29,6 +29,7 @@ def _arch_table() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from tactile.models import list_models
+    from tactile.models.cnn import POOLS
 
     p = argparse.ArgumentParser(
         prog="tactile-train",
@@ -92,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lora-r", type=int, help="LoRA rank (TacViT; 0 = no adapters)")
     p.add_argument(
         "--pool",
-        choices=("max", "blurmax"),
+        choices=POOLS,
         help="the CNN's down-sampling: max (default) or blurmax, an anti-aliased max-pool (Zhang 2019)",
     )
     p.add_argument("--resume", metavar="CKPT_DIR", help="continue the run whose resume state is in CKPT_DIR")

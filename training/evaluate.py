@@ -71,6 +71,11 @@ def shift_frames(frames: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return out
 
 
+def predict_each_view(predictor: Predictor, frames: np.ndarray, shifts: list[tuple[int, int]]) -> list[np.ndarray]:
+    """``predictor``'s predictions, in units, on each processed frame shifted by each of ``shifts`` in turn."""
+    return [predictor.predict_processed(shift_frames(frames, *s)) for s in shifts]
+
+
 def predict_views(predictor: Predictor, frames: np.ndarray, views: int = 1, px: int = 2) -> np.ndarray:
     """The mean, in units, of ``predictor``'s predictions on ``views`` shifted copies of each processed frame."""
-    return np.mean([predictor.predict_processed(shift_frames(frames, *s)) for s in view_shifts(views, px)], axis=0)
+    return np.mean(predict_each_view(predictor, frames, view_shifts(views, px)), axis=0)

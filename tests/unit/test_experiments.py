@@ -538,6 +538,8 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
         "(tiny-cnn, rotation estimated, 5 test views) | 0 |"
         in (tmp_path / "views" / "calibration_curve.md").read_text()
     )
+    bad = CliRunner().invoke(app, args[:-2] + ["--test-views", "4", "--out", str(tmp_path / "bad")])
+    assert bad.exit_code == 2 and "1, 5, 9" in bad.output
     # A calibration that runs past its time budget is a failed row that still says what it was run with.
     args = ["newsensor", "--parent", str(parent), "--data", str(tmp_path / "hand" / "sim_tip_1"), "--frames", "0"]
     args += ["12", "--seeds", "0", "--test", "10", "--option", "time_budget_s=0.001", "--out", str(tmp_path / "cut")]

@@ -50,9 +50,8 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--test-views",
         type=int,
-        choices=(1, 5, 9),
         default=1,
-        help="score the mean prediction over this many shifted views of each test frame "
+        help="score the mean prediction over this many (1, 5 or 9) shifted views of each test frame "
         "(training.evaluate.view_shifts; default 1: the frame alone, as the service serves it)",
     )
     ap.add_argument("--view-px", type=int, default=2, help="the shifted views' shift in pixels (default 2)")
@@ -92,20 +91,19 @@ def main(argv=None) -> int:
     except ValueError as e:
         ap.error(str(e))
     options = {"options": overrides} if overrides else {}  # what every row records of them
-    if args.test_views > 1:
-        if args.view_px < 1:
-            ap.error("--view-px must be at least 1")
-        options["test_views"] = {"views": args.test_views, "px": args.view_px}
+    from training.evaluate import predict_each_view, view_shifts
 
-    from training.evaluate import predict_views
+    try:
+        shifts = view_shifts(args.test_views, args.view_px)
+    except ValueError as e:
+        ap.error(f"--test-views / --view-px: {e}")
+    if args.test_views > 1:
+        options["test_views"] = {"views": args.test_views, "px": args.view_px}
 
     def predict(model, meta, frames) -> tuple[np.ndarray, np.ndarray]:
         """The prediction scored (the mean over the test views) and the frame alone's, for the same fit."""
-        predictor = Predictor(model, meta)
-        alone = predictor.predict_processed(frames)
-        if args.test_views == 1:
-            return alone, alone
-        return predict_views(predictor, frames, args.test_views, args.view_px), alone
+        each = predict_each_view(Predictor(model, meta), frames, shifts)
+        return np.mean(each, axis=0), each[shifts.index((0, 0))]
 
     torch.set_num_threads(args.threads)
     rows = []
