@@ -564,12 +564,21 @@ class CalibrationOptions:
     # those of the fit that never saw the held-back frames, so they estimate the served adapter without having
     # seen its frames (the refit has more data, so they are if anything pessimistic).
     refit_all: bool = True
+    # When the time left cannot afford the judged fit and the refit at their planned epochs (a slower or busier
+    # machine), both are shortened to the same number of epochs, so long as that keeps at least this fraction of the
+    # plan; below it the judged fit gets all the time and is served as it is (1.0: never shorten). 0.4 because at 100
+    # frames 80 epochs scored within 3 % of 200, and the refit on all 100 frames is 9-14 % better than the judged
+    # fit on 75 (2026-12-22). A refit cut to a few epochs is not: 7 epochs instead of 15-19 lost at 400 frames on
+    # the simulated fingertip.
+    refit_min_epochs_fraction: float = 0.4
 
     def __post_init__(self) -> None:
         if self.gd_convs is not None and self.gd_convs < 1:
             raise ValueError(f"gd_convs must be at least 1 (or None for every convolution), not {self.gd_convs}")
         if self.gd_max_shift < 0:
             raise ValueError(f"gd_max_shift must be 0 (off) or a number of pixels, not {self.gd_max_shift}")
+        if not 0 < self.refit_min_epochs_fraction <= 1:  # (also refuses NaN)
+            raise ValueError(f"refit_min_epochs_fraction must be in (0, 1], not {self.refit_min_epochs_fraction}")
         if not self.gd_l2sp >= 0:  # (also refuses NaN)
             raise ValueError(f"gd_l2sp must be 0 (off) or a positive weight, not {self.gd_l2sp}")
         try:
@@ -857,6 +866,7 @@ def _fit_cnn_gd(
     p1: float,
     seconds: float,
     views: RotatedViews | None = None,
+    max_epochs: int | None = None,
 ):
     """AdaBN, then AdamW on the batch-norm scales and shifts, the convolutions (``options.gd_convs``: all by
     default), LoRA on the fully connected layers and the output layer, then the affine map on top. The large
@@ -895,6 +905,8 @@ def _fit_cnn_gd(
     # first epochs show what one costs, so a fit cut by the time budget still anneals to a low learning rate
     # instead of stopping at a high one.
     planned = _gd_epochs(options, len(images))
+    if max_epochs is not None:  # shortened by the caller to leave time for a refit
+        planned = max(1, min(planned, max_epochs))
     opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
     x_all = to_tensor(images)
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
@@ -971,9 +983,27 @@ def _gd_epochs(options: CalibrationOptions, frames: int) -> int:
     return max(1, min(options.gd_epochs, options.gd_frame_passes // max(1, frames)))
 
 
-def _gd_passes(options: CalibrationOptions, frames: int) -> int:
-    """Frame passes (forward + backward of one frame) a full fine-tune on ``frames`` frames plans."""
-    return _gd_epochs(options, frames) * frames
+def plan_fine_tunes(
+    per_pass_s: float, seconds: float, frames: int, refit_frames: int, options: CalibrationOptions
+) -> tuple[int, int | None]:
+    """Epochs for the judged fine-tune on ``frames`` frames and for its refit on ``refit_frames`` (None: no refit),
+    given the seconds one frame pass costs and the seconds left for both.
+
+    Both run at their planned epochs when that fits; otherwise both are shortened to the same epochs when that
+    keeps at least ``options.refit_min_epochs_fraction`` of the plan (with a tenth of the time spare for the
+    cost's noise); otherwise the judged fit keeps its plan and is served as it is: a refit cut to a few epochs is
+    worse than one full fit (on the simulated fingertip with a loaded box, 7 epochs instead of 15-19 at 400
+    frames)."""
+    planned = _gd_epochs(options, frames)
+    if not refit_frames:
+        return planned, None
+    refit_epochs = min(planned, _gd_epochs(options, refit_frames))  # the refit runs the judged fit's epochs
+    if per_pass_s * (planned * frames + refit_epochs * refit_frames) <= seconds:
+        return planned, refit_epochs
+    shared = int(0.9 * seconds // (per_pass_s * (frames + refit_frames)))
+    if shared >= max(1.0, options.refit_min_epochs_fraction * planned):
+        return shared, min(shared, refit_epochs)
+    return planned, None
 
 
 def _fit_cnn(
@@ -1026,14 +1056,12 @@ def _fit_cnn(
         f"inner-val fine-tuned bn-params+{'+'.join(cfg_g['convs'])}+lora(fc)+head+affine": round(scores["gd"], 5),
     }
     if scores["gd"] < scores["closed"]:
-        # The refit is planned only when the trial's cost per frame pass says the judged fit and the refit both
-        # fit, unshortened, in the time left. Otherwise the judged fit gets all of it and is served as it is: a
-        # fine-tune halved to make room for a refit, or a refit cut short, is worse than one full fit (on the
-        # simulated fingertip with a loaded box, 7 epochs instead of 15-19 at 400 frames).
+        # The trial's cost per frame pass says whether the judged fit and the refit both fit in the time left.
         trial_per_pass = trial_s / (cfg_g["epochs"] * len(inner_tr))
         left = progress.left() - margin
-        need_refit = trial_per_pass * _gd_passes(options, refit_frames) if refit_frames else math.inf
-        refit_planned = trial_per_pass * _gd_passes(options, n) + need_refit <= left
+        fit_epochs, refit_epochs = plan_fine_tunes(trial_per_pass, left, n, refit_frames, options)
+        refit_planned = refit_epochs is not None
+        need_refit = trial_per_pass * refit_epochs * refit_frames if refit_planned else 0.0
         t_fit = time.monotonic()
         cfg, ten = _fit_cnn_gd(
             base_loader,
@@ -1044,8 +1072,9 @@ def _fit_cnn(
             progress,
             0.45,
             0.95,
-            max(1.0, left - need_refit if refit_planned else left),
+            max(1.0, left - need_refit),
             views,
+            max_epochs=fit_epochs,
         )
         per_pass = (time.monotonic() - t_fit) / (cfg["epochs"] * n)  # the judged fit's own cost, for the refit
 

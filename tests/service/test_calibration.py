@@ -571,6 +571,28 @@ def test_a_fine_tune_is_refitted_only_when_the_time_left_affords_the_epochs_it_w
     assert tight.method.endswith("not refitted (the time left could not afford it)") and tight.served_frames == 18
 
 
+def test_a_short_budget_shortens_the_judged_fit_and_its_refit_alike_or_drops_the_refit():
+    """At the planned epochs when both fit; both shortened to the same epochs (a tenth of the time spare) when that
+    keeps refit_min_epochs_fraction of the plan; else the judged fit keeps its plan and no refit is planned."""
+    from tactile.calibration import CalibrationOptions, plan_fine_tunes
+
+    opts = CalibrationOptions()  # 200 epochs, 16,000 frame passes: 75 frames plan 200 epochs, 100 frames 160
+    assert plan_fine_tunes(5e-3, 155.0, 75, 100, opts) == (200, 160)  # 5 ms x (15,000 + 16,000) passes = 155 s
+    # 150 s: 0.9 x 150 / (5 ms x 175) = 154 epochs each, above 0.4 x 200.
+    assert plan_fine_tunes(5e-3, 150.0, 75, 100, opts) == (154, 154)
+    assert plan_fine_tunes(5e-3, 60.0, 75, 100, opts) == (200, None)  # 61 epochs: below 0.4 x 200
+    assert plan_fine_tunes(5e-3, 60.0, 75, 100, CalibrationOptions(refit_min_epochs_fraction=0.3)) == (61, 61)
+    assert plan_fine_tunes(5e-3, 150.0, 75, 100, CalibrationOptions(refit_min_epochs_fraction=1.0)) == (200, None)
+    assert plan_fine_tunes(5e-3, 1.0, 75, 0, opts) == (200, None)  # no refit asked for
+    # 300 frames judged, 400 refitted: the frame-pass cap plans 53 and 40 epochs (31.9 s at 1 ms a pass).
+    assert plan_fine_tunes(1e-3, 1e6, 300, 400, opts) == (53, 40)
+    assert plan_fine_tunes(1e-3, 25.0, 300, 400, opts) == (32, 32)  # 0.9 x 25 / 0.7 s an epoch of both
+    assert plan_fine_tunes(1e-3, 15.0, 300, 400, opts) == (53, None)  # 19 epochs: below 0.4 x 53
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="refit_min_epochs_fraction"):
+            CalibrationOptions(refit_min_epochs_fraction=bad)
+
+
 # ------------------------------------------------------------------------------------------------ service
 
 
