@@ -997,7 +997,9 @@ def plan_fine_tunes(
     planned = _gd_epochs(options, frames)
     if not refit_frames:
         return planned, None
-    refit_epochs = min(planned, _gd_epochs(options, refit_frames))  # the refit runs the judged fit's epochs
+    # The refit is planned as the judged fit's epochs (fewer if its frame-pass cap says so): the least it may run.
+    # With more time left when it starts, it runs up to its own plan (_fit_cnn's refit_gd).
+    refit_epochs = min(planned, _gd_epochs(options, refit_frames))
     if per_pass_s * (planned * frames + refit_epochs * refit_frames) <= seconds:
         return planned, refit_epochs
     shared = int(0.9 * seconds // (per_pass_s * (frames + refit_frames)))
@@ -1381,6 +1383,8 @@ def calibrate(
         else:
             (config, tensors), served = refitted, len(images)
             method = f"{method}, refitted on all {served} frames"
+            if "epochs" in config:  # a fine-tune's refit runs its own plan as far as the time left goes
+                method = f"{method} ({config['epochs']} epochs)"
     progress(1.0, "done")
     return CalibrationResult(
         config,

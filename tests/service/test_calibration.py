@@ -471,7 +471,8 @@ def test_the_served_adapter_is_refitted_on_every_frame_once_the_held_back_ones_h
     assert judged.improved and served.improved
     assert judged.served_frames == judged.fit_frames == 18 and judged.heldout_frames == 6
     assert served.served_frames == 24 and served.metrics()["served_frames"] == 24
-    assert served.method == f"{judged.method}, refitted on all 24 frames"
+    epochs = f" ({served.config['epochs']} epochs)" if "epochs" in served.config else ""  # a fine-tune's refit
+    assert served.method == f"{judged.method}, refitted on all 24 frames{epochs}"
     assert (served.before, served.after) == (judged.before, judged.after)
     assert served.tensors.keys() == judged.tensors.keys()
     assert any(not torch.equal(served.tensors[k], judged.tensors[k]) for k in judged.tensors)
@@ -556,8 +557,16 @@ def test_a_fine_tune_is_refitted_only_when_the_time_left_affords_the_epochs_it_w
 
     served = run()
     assert served.improved and served.method.startswith("fine-tuned"), served.method
-    assert served.method.endswith("refitted on all 24 frames") and served.served_frames == 24
+    assert served.method.endswith("refitted on all 24 frames (30 epochs)") and served.served_frames == 24
     assert served.config["epochs"] == 30
+    # A plan that shortens both (what plan_fine_tunes gives a slower machine): the judged fit runs it, and the
+    # refit, which the plan lets start, runs its own 30 epochs when the time left affords them (here it does).
+    plan = calibration.plan_fine_tunes
+    monkeypatch.setattr(calibration, "plan_fine_tunes", lambda *a: (12, 12))
+    shortened = run()
+    assert shortened.method.endswith("(12 epochs), refitted on all 24 frames (30 epochs)"), shortened.method
+    assert shortened.config["epochs"] == 30 and shortened.served_frames == 24
+    monkeypatch.setattr(calibration, "plan_fine_tunes", plan)
     # The same calibration with no time left after the held-back check: the judged fit is served as it is.
     left = calibration._Sub.left
     monkeypatch.setattr(calibration._Sub, "left", lambda self: 0.0 if self.a == 0.55 else left(self))
