@@ -1383,7 +1383,7 @@ def calibrate(
         else:
             (config, tensors), served = refitted, len(images)
             method = f"{method}, refitted on all {served} frames"
-            if "epochs" in config:  # a fine-tune's refit runs its own plan as far as the time left goes
+            if "epochs" in config:  # a fine-tune's refit: the epochs it ran (a CNN's may run more than judged)
                 method = f"{method} ({config['epochs']} epochs)"
     progress(1.0, "done")
     return CalibrationResult(
