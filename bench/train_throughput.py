@@ -21,7 +21,8 @@ def prepare(arch: str, precision: str, batch_size: int, size: int | None = None)
     import torch
 
     from tactile.models import create_model, model_info
-    from training.trainer import _masked_mse, _param_groups
+    from tactile.targets import masked_loss
+    from training.trainer import _param_groups
 
     size = size or model_info(arch)["default_size"]
     torch.manual_seed(0)
@@ -34,7 +35,7 @@ def prepare(arch: str, precision: str, batch_size: int, size: int | None = None)
     def step():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
             out = model(x)
-        loss = _masked_mse(out.float(), y, mask)
+        loss = masked_loss(out.float(), y, mask)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

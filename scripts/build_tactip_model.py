@@ -41,6 +41,7 @@ TRAIN_SENSOR = "cr_tactip"
 
 def main() -> None:
     from tactile.models.cnn import POOLS
+    from tactile.targets import LOSSES
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--real-data", type=Path, default=ROOT.parent / "shared" / "data" / "tactip_real")
@@ -83,6 +84,7 @@ def main() -> None:
         default=0.0,
         help="random turns of the skin up to this many degrees, tilt labels turned with it (0 = off)",
     )
+    ap.add_argument("--loss", choices=LOSSES, default="mse", help="loss of the real fine-tune (default mse)")
     ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
@@ -160,6 +162,7 @@ def main() -> None:
             patience=args.epochs,
             max_shift=args.max_shift,
             max_rotate_deg=args.max_rotate,
+            loss=args.loss,
             seed=args.seed,
             val_fraction=args.val_fraction,
             threads=args.threads,

@@ -40,7 +40,16 @@ import numpy as np
 from tactile.checkpoint import CheckpointMeta, load_model, read_manifest, read_weights
 from tactile.frames import FrameError, decode_frame
 from tactile.preprocess import preprocess
-from tactile.targets import IN_PLANE_TARGETS, TargetSpec, target, turn_angles, turn_in_plane, turnable
+from tactile.targets import (
+    IN_PLANE_TARGETS,
+    LOSSES,
+    TargetSpec,
+    masked_loss,
+    target,
+    turn_angles,
+    turn_in_plane,
+    turnable,
+)
 
 ADAPTER_FORMAT = 1
 # CSV columns a calibration may label (the Bristol layout's names), and the targets they are.
@@ -547,6 +556,9 @@ class CalibrationOptions:
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
     batch_size: int = 16
+    # The fine-tunes' loss on the normalised targets (tactile.targets.LOSSES): "mse", or "l1", the error the
+    # before/after check and the candidates' comparison score.
+    loss: str = "mse"
     # Estimate the new skin's in-plane rotation against the parent's training sensor from the fitting frames
     # (the parent's error over a grid of angles, coarse then fine) and fit at that angle. Two TacTips mounted at
     # different angles see the same contact as rotated images; an affine map of the outputs alone cannot undo that
@@ -579,6 +591,8 @@ class CalibrationOptions:
             raise ValueError(f"gd_max_shift must be 0 (off) or a number of pixels, not {self.gd_max_shift}")
         if not 0 < self.refit_min_epochs_fraction <= 1:  # (also refuses NaN)
             raise ValueError(f"refit_min_epochs_fraction must be in (0, 1], not {self.refit_min_epochs_fraction}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {', '.join(LOSSES)}, not {self.loss!r}")
         if not self.gd_l2sp >= 0:  # (also refuses NaN)
             raise ValueError(f"gd_l2sp must be 0 (off) or a positive weight, not {self.gd_l2sp}")
         try:
@@ -839,15 +853,25 @@ def shift_frames(x, max_shift: int, generator):
 
 
 def _masked_epoch(
-    model, opt, x_all, y, mask, perm, batch_size: int, max_shift: int = 0, shift_gen=None, penalty=None
+    model,
+    opt,
+    x_all,
+    y,
+    mask,
+    perm,
+    batch_size: int,
+    max_shift: int = 0,
+    shift_gen=None,
+    penalty=None,
+    loss_kind: str = "mse",
 ) -> None:
-    """One pass over ``perm`` in mini-batches: masked MSE (unlabelled targets add nothing), one step each; each
-    batch randomly shifted by up to ``max_shift`` pixels when that is above 0; ``penalty()`` (a scalar) added to
-    every batch's loss when given."""
+    """One pass over ``perm`` in mini-batches: the masked ``loss_kind`` loss (unlabelled targets add nothing), one
+    step each; each batch randomly shifted by up to ``max_shift`` pixels when that is above 0; ``penalty()`` (a
+    scalar) added to every batch's loss when given."""
     for i in range(0, len(perm), batch_size):
         b = perm[i : i + batch_size]
         x = shift_frames(x_all[b], max_shift, shift_gen)  # the batch itself when max_shift is 0
-        loss = (((model(x) - y[b]) ** 2) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+        loss = masked_loss(model(x), y[b], mask[b], loss_kind)
         if penalty is not None:
             loss = loss + penalty()
         opt.zero_grad()
@@ -933,7 +957,9 @@ def _fit_cnn_gd(
         if views is not None:
             pick = torch.randint(V, (N,), generator=view_gen)
             epoch_data = (x_views[pick, rows], y_views[pick, rows], m_views[pick, rows])
-        _masked_epoch(model, opt, *epoch_data, perm, options.batch_size, options.gd_max_shift, shift_gen, penalty)
+        _masked_epoch(
+            model, opt, *epoch_data, perm, options.batch_size, options.gd_max_shift, shift_gen, penalty, options.loss
+        )
         ep += 1
         elapsed = time.monotonic() - t0
         affordable = ep + int(max(0.0, seconds - elapsed) // (elapsed / ep))
@@ -966,6 +992,7 @@ def _fit_cnn_gd(
         "lora": lora,
         "epochs": ep,
         "max_shift": options.gd_max_shift,
+        "loss": options.loss,
     }
     if views is not None:
         config["rotate_views"] = views.info
@@ -1089,6 +1116,7 @@ def _fit_cnn(
             return _fit_cnn_gd(base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds, views_all)
 
         shifts = f", {cfg['max_shift']}-px shifts" if cfg["max_shift"] else ""
+        shifts += f", {cfg['loss']} loss" if cfg["loss"] != "mse" else ""
         if views is not None:
             shifts += f", {len(views.deltas)} views over +-{max(views.deltas):g} deg"
         return (
@@ -1165,7 +1193,8 @@ def _fit_tacvit(
     refit_planned = False
     for ep in range(epochs):
         model.train()
-        _masked_epoch(model, opt, x_all, y, mask, torch.randperm(len(x_all), generator=g), options.batch_size)
+        perm = torch.randperm(len(x_all), generator=g)
+        _masked_epoch(model, opt, x_all, y, mask, perm, options.batch_size, loss_kind=options.loss)
         progress(0.05 + 0.8 * (ep + 1) / epochs, f"LoRA epoch {ep + 1}/{epochs}")
         elapsed = time.monotonic() - t0
         per_epoch = elapsed / (ep + 1)

@@ -150,3 +150,22 @@ def turn_in_plane(values: np.ndarray, names: tuple[str, ...], degrees: float) ->
             x, y = out[:, i].copy(), out[:, j].copy()
             out[:, i], out[:, j] = c * x - s * y, s * x + c * y
     return out.astype(dtype if dtype.kind == "f" else np.float64)
+
+
+# The training losses on normalised targets. "mse" is what every model here was trained with until 2026-12-24;
+# "l1" is the error the targets are scored by (MAE), whose minimiser is the conditional median rather than the
+# mean, so a few frames whose labels disagree with their images pull on it less.
+LOSSES: tuple[str, ...] = ("mse", "l1")
+
+
+def masked_loss(pred, y, mask, kind: str = "mse"):
+    """Mean ``kind`` loss (``LOSSES``) of ``pred`` against ``y`` (torch tensors, normalised targets) over the
+    entries ``mask`` marks labelled: an unlabelled target (a folder without forces) adds neither loss nor
+    gradient. The one loss of training and calibration."""
+    if kind == "mse":
+        err = (pred - y) ** 2
+    elif kind == "l1":
+        err = (pred - y).abs()
+    else:
+        raise ValueError(f"loss must be one of {', '.join(LOSSES)}, not {kind!r}")
+    return (err * mask).sum() / mask.sum().clamp(min=1.0)

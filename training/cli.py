@@ -30,6 +30,7 @@ def _arch_table() -> str:
 def build_parser() -> argparse.ArgumentParser:
     from tactile.models import list_models
     from tactile.models.cnn import POOLS
+    from tactile.targets import LOSSES
 
     p = argparse.ArgumentParser(
         prog="tactile-train",
@@ -89,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="random turns of the skin up to this many degrees, (Rx, Ry) and (Fx, Fy) turned with it (default 0 = off)",
     )
+    p.add_argument("--loss", choices=LOSSES, help="training loss on the normalised targets (default mse)")
     p.add_argument("--dropout", type=float, help="dropout of the CNN's FC layers / the TacViT head")
     p.add_argument("--lora-r", type=int, help="LoRA rank (TacViT; 0 = no adapters)")
     p.add_argument(
@@ -228,6 +230,7 @@ def run(args) -> int:
         ("patience", args.patience),
         ("max_shift", args.max_shift),
         ("max_rotate_deg", args.max_rotate),
+        ("loss", args.loss),
         ("threads", args.threads),
         ("lr_patience", args.lr_patience),
         ("lr_schedule", args.lr_schedule),

@@ -51,7 +51,7 @@ from tactile.dataset import (
     split_indices,
 )
 from tactile.preprocess import PreprocessParams
-from tactile.targets import DEFAULT_TARGET_NAMES, TargetSpec, turn_angles
+from tactile.targets import DEFAULT_TARGET_NAMES, LOSSES, TargetSpec, masked_loss, turn_angles
 
 RESUME_DIR = "resume"
 RESUME_FORMAT = 1
@@ -107,6 +107,9 @@ class TrainConfig:
     # it: each frame is read at rotate_views angles evenly over the range (TactileDataset), one drawn per item.
     max_rotate_deg: float = 0.0
     rotate_views: int = 5
+    # The training loss on the normalised targets (tactile.targets.LOSSES): "mse", or "l1", the error the
+    # targets are scored by.
+    loss: str = "mse"
     # Torch CPU threads; None = all cores.
     threads: int | None = None
     # A CNN on the CPU trains channels_last (NHWC, oneDNN's fast layout): one step (batch 64) of simple_cnn_lite
@@ -393,11 +396,6 @@ def _epoch_seed(seed: int, epoch: int) -> int:
     return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
 
 
-def _masked_mse(pred, y, mask):
-    err = (pred - y) ** 2 * mask
-    return err.sum() / mask.sum().clamp_min(1.0)
-
-
 def _validate(
     model, dataset: TactileDataset, precision: str, batch: int = 256, device=None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -474,6 +472,8 @@ def _check_config(cfg: TrainConfig):
         raise TrainError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
     if cfg.epochs < 1 or cfg.batch_size < 1 or cfg.patience < 1:
         raise TrainError("epochs, batch size and patience must be >= 1")
+    if cfg.loss not in LOSSES:
+        raise TrainError(f"loss must be one of {', '.join(LOSSES)}, got {cfg.loss!r}")
     if cfg.lr_schedule not in ("plateau", "cosine"):
         raise TrainError(f"lr schedule must be plateau or cosine, got {cfg.lr_schedule!r}")
     if cfg.warmup_epochs < 0 or (cfg.warmup_epochs > 0 and cfg.lr_schedule != "cosine"):
@@ -634,7 +634,7 @@ def train_one_epoch(model, loader, opt, sched, cfg: TrainConfig, device, epoch: 
         x, y, mask = x.to(device), y.to(device), mask.to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
             out = model(x)
-        loss = _masked_mse(out.float(), y, mask)
+        loss = masked_loss(out.float(), y, mask, cfg.loss)
         if not torch.isfinite(loss):
             raise TrainError(f"training diverged at epoch {epoch + 1} (loss {loss.item()}); lower --lr")
         opt.zero_grad(set_to_none=True)
@@ -828,6 +828,7 @@ def finalise(run: _Run, state: RunState, train_ds: TactileDataset, val_ds: Tacti
         "val_fraction": cfg.val_fraction,
         "max_shift": cfg.max_shift,
         "max_rotate_deg": cfg.max_rotate_deg,
+        "loss": cfg.loss,
         "rotate_views": cfg.rotate_views,
         "threads": torch.get_num_threads(),
         "wall_s": round(wall, 1),

@@ -332,9 +332,13 @@ def test_the_fine_tune_trains_every_convolution_unless_told_fewer(tmp_path):
     cfg1, ten1 = fit(gd_convs=1)
     assert cfg1["convs"] == names[-1:]
     assert not any(k.startswith(tuple(c + "." for c in names[:-1])) for k in ten1)
-    for bad in ({"gd_convs": 0}, {"gd_max_shift": -1}, {"gd_l2sp": -0.1}, {"gd_l2sp": float("nan")}):
+    for bad in ({"gd_convs": 0}, {"gd_max_shift": -1}, {"gd_l2sp": -0.1}, {"gd_l2sp": float("nan")}, {"loss": "huber"}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             CalibrationOptions(**bad)
+    # The loss reaches the fine-tune and its record: the same fit under L1 learns other weights.
+    cfg_l1, ten_l1 = fit(loss="l1")
+    assert (cfg_l1["loss"], cfg["loss"]) == ("l1", "mse")
+    assert not torch.allclose(ten_l1[f"{names[-1]}.weight"], ten[f"{names[-1]}.weight"])
 
 
 def test_the_l2sp_penalty_keeps_the_fine_tune_near_the_parent(tmp_path):

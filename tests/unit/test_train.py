@@ -14,12 +14,12 @@ from tactile.dataset import TactileDataset, folder_fingerprint, merged_target_sp
 from tactile.frames import read_frame_file
 from tactile.models import create_model
 from tactile.predictor import Predictor
+from tactile.targets import masked_loss
 from training.cli import main as train_main
 from training.evaluate import evaluate
 from training.trainer import (
     TrainConfig,
     TrainError,
-    _masked_mse,
     fit,
     load_folders,
     make_parts,
@@ -501,7 +501,7 @@ def test_masked_targets_get_no_gradient(sensors):
     x = torch.rand(4, 1, 32, 32)
     y = torch.rand(4, 6) * 2 - 1
     mask = torch.tensor([[1, 1, 1, 0, 0, 0]] * 4, dtype=torch.float32)  # a folder without forces
-    loss = _masked_mse(model(x), y, mask)
+    loss = masked_loss(model(x), y, mask)
     loss.backward()
     g = model.out.weight.grad
     assert torch.isfinite(loss) and g[:3].abs().sum() > 0 and torch.equal(g[3:], torch.zeros_like(g[3:]))
@@ -510,6 +510,26 @@ def test_masked_targets_get_no_gradient(sensors):
     res, *_ = _fit(list(sensors), epochs=1, arch="simple_cnn")
     assert all(np.isfinite(h["train_loss"]) for h in res.history)
     assert set(res.meta.metrics["val_mae"]) == {"z", "Rx", "Ry", "Fx", "Fy", "Fz"}
+
+
+def test_the_l1_loss_is_the_masked_mae_and_reaches_the_training(sensors):
+    pred = torch.tensor([[0.5, -0.2, 0.9], [0.0, 0.4, -1.0]], requires_grad=True)
+    y = torch.tensor([[0.1, 0.3, 0.0], [0.0, -0.6, 5.0]])
+    mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]])  # the third target unlabelled
+    loss = masked_loss(pred, y, mask, "l1")
+    assert loss.item() == pytest.approx((0.4 + 0.5 + 0.0 + 1.0) / 4)
+    loss.backward()
+    assert torch.equal(pred.grad[:, 2], torch.zeros(2))  # no gradient from the unlabelled target
+    assert torch.allclose(pred.grad[0, :2], torch.tensor([0.25, -0.25]))  # sign(error) / labelled entries
+    assert masked_loss(pred, y, mask).item() == pytest.approx((0.16 + 0.25 + 0.0 + 1.0) / 4)  # mse by default
+    with pytest.raises(ValueError, match="huber"):
+        masked_loss(pred, y, mask, "huber")
+    res, fs, tr, va, spec = _fit(list(sensors), epochs=1, arch="simple_cnn", loss="l1")
+    assert res.meta.training["loss"] == "l1" and np.isfinite(res.history[0]["train_loss"])
+    mse, *_ = _fit(list(sensors), epochs=1, arch="simple_cnn")
+    assert mse.meta.training["loss"] == "mse" and mse.history[0]["train_loss"] != res.history[0]["train_loss"]
+    with pytest.raises(TrainError, match="loss"):
+        fit(TrainConfig(loss="huber", epochs=1, progress=False), tr, va, spec, fs[0].preprocess)
 
 
 def test_unfreeze_schedule_for_a_pretrained_tacvit(sensors, tmp_path):
