@@ -552,12 +552,24 @@ class CalibrationOptions:
     # +-20 deg (9 views) was level on franka.
     gd_rotate_deg: float = 0.0
     gd_rotate_views: int = 5
+    # Turns of the skin onto its own pin lattice: the views above are also taken at every multiple of
+    # 360 / gd_lattice_turns degrees (0 = off). A 331-pin TacTip's pins sit on a centred hexagonal lattice, so a
+    # turn by 60 degrees puts pins where pins were; the tactip parent on cr_tactip frames turned by 60 or 300
+    # degrees (labels turned to match) scored z 0.19-0.20 mm, tilt 0.5-1.1 deg, against 0.41-1.29 mm,
+    # 1.6-3.4 deg at 15, 30, 45 or 90 degrees (200 held-back frames, 2026-12-24). Each epoch still shows each
+    # frame once, at one view drawn at random, so an epoch costs the same. Off: at 6 turns, franka_tactip_1 on the
+    # tactip parent at 100 frames (seed 0, 2026-12-24) scored 0.0800 (z 0.235 mm, 1.46 / 1.60 deg) against 0.0625
+    # (0.179, 1.27 / 1.19): the parent tells the turned skins apart (5x its error unturned, above), and one network
+    # fitting all six costs more than the directions they add.
+    gd_lattice_turns: int = 0
     cnn_lora_rank: int = 8  # LoRA on the CNN's fully connected layers during fine-tuning
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
     lr: float = 1e-3
     batch_size: int = 16
     # The fine-tunes' loss on the normalised targets (tactile.targets.LOSSES): "mse", or "l1", the error the
-    # before/after check and the candidates' comparison score.
+    # before/after check and the candidates' comparison score. MSE: franka_tactip_1 on the tactip parent at 100
+    # frames (seeds 0-1, 2026-12-24) scored 0.0649 / 0.0650 under L1 (z 0.172 / 0.181 mm, Ry 1.45 / 1.43 deg)
+    # against 0.0625 / 0.0642 (0.179 / 0.183 mm, Ry 1.19 / 1.29 deg).
     loss: str = "mse"
     # Estimate the new skin's in-plane rotation against the parent's training sensor from the fitting frames
     # (the parent's error over a grid of angles, coarse then fine) and fit at that angle. Two TacTips mounted at
@@ -599,6 +611,10 @@ class CalibrationOptions:
             turn_angles(self.gd_rotate_deg, self.gd_rotate_views)
         except ValueError as e:
             raise ValueError(f"gd_rotate_deg / gd_rotate_views: {e}") from None
+        if self.gd_lattice_turns != 0 and not 2 <= self.gd_lattice_turns <= 12:
+            raise ValueError(
+                f"gd_lattice_turns must be 0 (off) or 2-12 turns of the lattice, not {self.gd_lattice_turns}"
+            )
 
 
 @dataclass
@@ -1118,7 +1134,9 @@ def _fit_cnn(
         shifts = f", {cfg['max_shift']}-px shifts" if cfg["max_shift"] else ""
         shifts += f", {cfg['loss']} loss" if cfg["loss"] != "mse" else ""
         if views is not None:
-            shifts += f", {len(views.deltas)} views over +-{max(views.deltas):g} deg"
+            k = options.gd_lattice_turns
+            spread = f" over +-{options.gd_rotate_deg:g} deg" if options.gd_rotate_deg else ""
+            shifts += f", {len(views.deltas)} views{spread}" + (f" x {k} lattice turns" if k else "")
         return (
             cfg,
             ten,
@@ -1281,7 +1299,7 @@ def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.nda
 class RotatedViews:
     """Frames at several skin angles around the fitted one, each view with its targets turned to match."""
 
-    images: np.ndarray  # (V, N, S, S) uint8; the middle view is the frames as fitted
+    images: np.ndarray  # (V, N, S, S) uint8; the view at delta 0 is the frames as fitted
     Y: np.ndarray  # (V, N, T) normalised targets, NaN where unlabelled
     deltas: tuple[float, ...]  # each view's turn of the skin, degrees
     sign: int  # the targets turned by sign x delta
@@ -1320,8 +1338,11 @@ def rotated_views(parent, spec: TargetSpec, cal: CalibrationSet, fit_idx, at_deg
         sign, info = 1, {}  # nothing turns: the views only vary the image
     else:
         sign, info = label_turn_sign(parent, spec, cal, fit_idx, at_deg, max(options.gd_rotate_deg, 10.0))
-    deltas = turn_angles(options.gd_rotate_deg, options.gd_rotate_views)
-    images = np.stack([cal.at_rotation(at_deg + d) for d in deltas])
+    small = turn_angles(options.gd_rotate_deg, options.gd_rotate_views)
+    k = options.gd_lattice_turns
+    deltas = tuple(360.0 * i / k + d for i in range(k) for d in small) if k else small
+    # (an angle past a whole turn is wrapped back: the preprocessing takes -360..360)
+    images = np.stack([cal.at_rotation(at_deg + d - 360.0 * ((at_deg + d) > 360)) for d in deltas])
     Y = np.stack([spec.normalise(turn_in_plane(cal.values, spec.names, sign * d)) for d in deltas])
     return RotatedViews(images, Y, deltas, sign, {**info, "sign": sign, "deltas": list(deltas)}), None
 
@@ -1375,7 +1396,7 @@ def calibrate(
         if chosen != rotate_deg:
             images, rotate_deg = cal.at_rotation(chosen), chosen
     views, why_not = None, None
-    if options.gd_rotate_deg > 0 and meta.arch in CNN_ARCHS:
+    if (options.gd_rotate_deg > 0 or options.gd_lattice_turns) and meta.arch in CNN_ARCHS:
         progress(0.03, "turning the frames for the fine-tune's rotated views")
         views, why_not = rotated_views(base_loader(), spec, cal, fit, rotate_deg, options)
     refitting = options.refit_all

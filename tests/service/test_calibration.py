@@ -1094,6 +1094,34 @@ def test_the_fine_tune_trains_on_turned_views_when_asked(tmp_path, monkeypatch):
     )
     assert seen[0] is None and seen[1].deltas == (-10.0, 0.0, 10.0) and seen[1].sign in (1, -1)
     assert seen[1].images.shape[:2] == (3, res.fit_frames)
+    # Turns onto the pin lattice: every multiple of 360 / k degrees, each with the small turns around it.
+    calmod.calibrate(
+        lambda: load_model(weights, meta),
+        meta,
+        load_model(weights, meta),
+        cal,
+        CalibrationOptions(**opts, gd_lattice_turns=3),
+    )
+    assert seen[2].deltas == (0.0, 120.0, 240.0) and seen[2].images.shape[:2] == (3, res.fit_frames)
+    fit_idx, _ = calmod.split_heldout(len(cal.names), 0.25, 0)
+    for i, d in enumerate(seen[2].deltas):  # each view is the fitting frames turned by its angle
+        assert np.array_equal(seen[2].images[i], cal.at_rotation(d)[fit_idx])
+    calmod.calibrate(
+        lambda: load_model(weights, meta),
+        meta,
+        load_model(weights, meta),
+        cal,
+        CalibrationOptions(**opts, gd_lattice_turns=2, gd_rotate_deg=5.0, gd_rotate_views=3),
+    )
+    assert seen[3].deltas == (-5.0, 0.0, 5.0, 175.0, 180.0, 185.0)
+    # A view past a whole turn is the frames at that angle less 360 (the preprocessing takes -360..360).
+    views, _ = calmod.rotated_views(
+        load_model(weights, meta), meta.targets, cal, fit_idx, 300.0, CalibrationOptions(gd_lattice_turns=2)
+    )
+    assert views.deltas == (0.0, 180.0) and np.array_equal(views.images[1], cal.at_rotation(120.0))
     for bad in ({"gd_rotate_deg": -1.0}, {"gd_rotate_deg": float("nan")}, {"gd_rotate_views": 4}):
         with pytest.raises(ValueError, match="gd_rotate"):
             CalibrationOptions(**bad)
+    for bad in (1, 13, -6):
+        with pytest.raises(ValueError, match="gd_lattice_turns"):
+            CalibrationOptions(gd_lattice_turns=bad)
