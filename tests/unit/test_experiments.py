@@ -392,6 +392,37 @@ def test_profiles_are_consistent():
     assert PAPER.family("tacvit").arch == "tacvit_b16_224" and PAPER.family("tacvit").init == "imagenet"
 
 
+def test_each_sim_pretrained_family_starts_from_its_own_architectures_pretraining(tmp_path):
+    """Two families that start from a supervised sim pretraining, a CNN and a TacViT: each gets its own, in its
+    own architecture (the first keeps the folder every earlier study used), and each run starts from its own."""
+    from dataclasses import replace
+
+    from tactile.checkpoint import read_manifest
+    from training.experiments.profiles import Family, Pretrain
+
+    cnn, tacvit = SMOKE.family("cnn"), SMOKE.family("tacvit")
+    profile = replace(
+        SMOKE,
+        families=(
+            cnn,
+            replace(cnn, key="cnn_sim", label="CNN (sim-pretrained)", init="simsup", role="vit", protocols=(TR4_TEU,)),
+            # (lora_r 0, as the cpu profile's TacViT: a sim pretraining is saved merged, so it fits no adapters)
+            Family(
+                "tacvit_sim", "TacViT", tacvit.arch, {**tacvit.config, "lora_r": 0}, tacvit.train, "simsup", (TR4_TEU,)
+            ),
+        ),
+        sim_pretrain=Pretrain(sim_fingertips=2, frames_per_fingertip=4, epochs=1, batch_size=8),
+    )
+    out = tmp_path / "study"
+    only = f"sim/{TR4_TEU}/cnn_sim/heldout=sim_tip_0,sim/{TR4_TEU}/tacvit_sim/heldout=sim_tip_0"
+    run_study(profile, StudyOptions(out=out, real_root=out / "no-real", threads=1, only=only))
+    first, second = out / "pretrained" / "sim_supervised", out / "pretrained" / "sim_supervised-tacvit_sim"
+    assert read_manifest(first).arch == cnn.arch and read_manifest(second).arch == tacvit.arch
+    for fam, start in (("cnn_sim", first), ("tacvit_sim", second)):
+        run = out / "runs" / "sim" / TR4_TEU / fam / "heldout=sim_tip_0"
+        assert read_manifest(run / "checkpoint").training["init_checkpoint"] == str(start.resolve()), fam
+
+
 def test_paper_profile_needs_a_local_snapshot(tmp_path):
     with pytest.raises(StudyError, match="--pretrained"):
         run_study(PAPER, StudyOptions(out=tmp_path / "paper"))

@@ -55,10 +55,14 @@ class Family:
     # "imagenet" = the --pretrained snapshot given on the command line.
     init: str | None = None
     protocols: tuple[str, ...] = ALL_PROTOCOLS
-    role: str = "vit"
-    size: int | None = (
-        None  # model input side; None = the profile's  # "cnn" = the baseline the TacViT/CNN ratios divide by
-    )
+    role: str = "vit"  # "cnn" = the baseline the TacViT/CNN ratios divide by
+    size: int | None = None  # model input side; None = the profile's
+
+    @property
+    def init_key(self) -> str | None:
+        """The key of this family's starting point among a study's initialisations: a supervised sim pretraining
+        is each family's own (its architecture), the others are shared."""
+        return f"simsup:{self.key}" if self.init == "simsup" else self.init
 
 
 @dataclass(frozen=True)
@@ -272,6 +276,17 @@ ABLATION = replace(
             "tacvit_ti16_128",
             dict(CPU_VIT_CONV_FLAT),
             dict(CPU_VIT_TRAIN),
+            init="simsup",
+            protocols=_ABLATION_PROTOCOLS,
+        ),
+        # The CNN from the same supervised sim pretraining (in its own architecture): whether what the TacViT gains
+        # from that start is the start's or the transformer's (2026-12-24).
+        Family(
+            "cnn_sim",
+            "CNN (sim-pretrained)",
+            "simple_cnn",
+            {"image_size": 64},
+            dict(CPU_CNN_TRAIN),
             init="simsup",
             protocols=_ABLATION_PROTOCOLS,
         ),

@@ -257,7 +257,7 @@ def execute_unit(
         val_parts=val_parts,
         spec=spec,
         size=size,
-        init=init_paths.get(fam.init) if fam.init else None,
+        init=init_paths.get(fam.init_key) if fam.init else None,
         device=device,
         seed=profile.seed,
         run_dir=unit.dir(out),

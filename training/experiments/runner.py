@@ -255,11 +255,22 @@ def ensure_pretrained_encoder(
     return target
 
 
-def ensure_sim_pretrained(profile: Profile, out: Path, console, threads: int | None = None) -> Path:
-    """Supervised pretraining on many random simulated fingertips for the family that starts from it."""
+def sim_pretrain_dir(profile: Profile, family: Family) -> Path:
+    """Where ``family``'s supervised sim pretraining goes, relative to the study folder: the profile's first family
+    that starts from one gets ``SIM_PRETRAIN_DIR`` (the layout of every study before 2026-12-24), every other one
+    its own folder beside it, since each architecture needs its own."""
+    first = next(f for f in profile.families if f.init == "simsup")
+    return SIM_PRETRAIN_DIR if family.key == first.key else SIM_PRETRAIN_DIR.with_name(f"sim_supervised-{family.key}")
+
+
+def ensure_sim_pretrained(
+    profile: Profile, out: Path, console, threads: int | None = None, family: Family | None = None
+) -> Path:
+    """Supervised pretraining on many random simulated fingertips for ``family`` (default: the profile's first
+    family that starts from it), in its own architecture."""
     from training.sim_pretrain import SimPretrainConfig, sim_pretrain
 
-    fam = next(f for f in profile.families if f.init == "simsup")
+    fam = family or next(f for f in profile.families if f.init == "simsup")
     sp = profile.sim_pretrain
     cfg = SimPretrainConfig(
         arch=fam.arch,
@@ -272,10 +283,10 @@ def ensure_sim_pretrained(profile: Profile, out: Path, console, threads: int | N
         lr=sp.lr,
         threads=threads,
     )
-    target = Path(out) / SIM_PRETRAIN_DIR
+    target = Path(out) / sim_pretrain_dir(profile, fam)
     console.print(
-        f"supervised sim pretraining: {sp.sim_fingertips} random fingertips x {sp.frames_per_fingertip} "
-        f"labelled frames, {sp.epochs} epochs -> {target}"
+        f"supervised sim pretraining of {fam.key} ({fam.arch}): {sp.sim_fingertips} random fingertips x "
+        f"{sp.frames_per_fingertip} labelled frames, {sp.epochs} epochs -> {target}"
     )
     t0 = time.time()
     sim_pretrain(target, cfg, progress=False)
@@ -369,10 +380,12 @@ def run_study(profile: Profile, opts: StudyOptions) -> dict:
             init_paths["tactile"] = ensure_pretrained_encoder(
                 profile, out, sim_dirs, real_dirs, opts.force and bool(todo), console, opts.threads
             )
-    if profile.sim_pretrain is not None and any(profile.family(u.family).init == "simsup" for u in todo):
-        init_paths["simsup"] = ensure_sim_pretrained(profile, out, console, opts.threads)
-    elif (out / SIM_PRETRAIN_DIR / "model.safetensors").is_file():
-        init_paths["simsup"] = out / SIM_PRETRAIN_DIR
+    for fam in (f for f in profile.families if f.init == "simsup"):
+        target = out / sim_pretrain_dir(profile, fam)
+        if profile.sim_pretrain is not None and any(u.family == fam.key for u in todo):
+            init_paths[fam.init_key] = ensure_sim_pretrained(profile, out, console, opts.threads, fam)
+        elif (target / "model.safetensors").is_file():
+            init_paths[fam.init_key] = target
     if (out / PRETRAIN_DIR).is_dir():
         from training.pretrain import load_meta
 
