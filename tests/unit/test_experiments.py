@@ -127,10 +127,21 @@ def test_smoke_writes_every_output(smoke):
 def test_rerun_skips_finished_runs_and_force_redoes_them(smoke):
     out, _ = smoke
     opts = StudyOptions(out=out, real_root=REAL if HAS_REAL else out / "no-real", threads=1)
+    figs = out / "figures"
+
+    def drawn():
+        return {p.name: p.stat().st_mtime_ns for p in figs.glob("*.png")}
+
+    first = drawn()
+    (figs / "strip_Tr5-Te1.png").unlink()  # a figure that went missing is drawn again
     run_study(SMOKE, opts)
     study = json.loads((out / "study.json").read_text())
     assert study["run_info"]["runs_done_now"] == 0
     assert study["run_info"]["runs_skipped"] == len(study["runs_planned"])
+    # Nothing changed, so no other figure was drawn again; the missing one's protocol was.
+    again = drawn()
+    assert again.keys() == first.keys()
+    assert {n for n in first if again[n] != first[n]} == {"strip_Tr5-Te1.png", "scatter_Tr5-Te1.png"}
     run_dir = out / "runs" / "sim" / TR1_TE1 / "cnn" / "sensor=sim_tip_0"
     before = (run_dir / "metrics.json").stat().st_ino, (run_dir / "metrics.json").stat().st_mtime_ns
     run_study(SMOKE, replace_opts(opts, force=True, only=f"sim/{TR1_TE1}/cnn/sensor=sim_tip_0"))
@@ -139,6 +150,9 @@ def test_rerun_skips_finished_runs_and_force_redoes_them(smoke):
     after = (run_dir / "metrics.json").stat().st_ino, (run_dir / "metrics.json").stat().st_mtime_ns
     assert after != before  # rewritten, by replacing the whole run folder: no temp folders left behind
     assert not list(run_dir.parent.glob(".*tmp*"))
+    # The rerun's protocol has new figures; the others are as they were.
+    last = drawn()
+    assert {n for n in last if last[n] != again[n]} == {f"strip_{TR1_TE1}.png", f"scatter_{TR1_TE1}.png"}
 
 
 def test_train_seed_changes_the_training_and_keeps_the_data_and_splits(smoke, tmp_path):

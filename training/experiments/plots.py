@@ -170,23 +170,60 @@ def scatter_plot(
     return path
 
 
+FIGURE_INPUTS = "figure_inputs.json"  # in figures/: each protocol's digest of what its figures were drawn from
+
+
+def _figure_inputs_digest(profile: Profile, units: Sequence[RunUnit], out: Path, protocol: str) -> str:
+    """A digest of everything a protocol's figures are drawn from: this module's code, the profile's plot settings
+    and families, and the finished runs' errors and metrics files."""
+    import hashlib
+    import json
+
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    labels = [(f.key, f.label) for f in profile.families]
+    h.update(json.dumps([profile.name, profile.plot_dpi, profile.plot_max_points, profile.seed, labels]).encode())
+    for u in units:
+        if any(e.protocol == protocol for e in u.evaluations) and u.done(out):
+            run = u.dir(out)
+            h.update(u.id.encode())
+            h.update((run / "errors.npz").read_bytes())
+            h.update((run / "metrics.json").read_bytes())
+    return h.hexdigest()
+
+
 def write_plots(profile: Profile, units: Sequence[RunUnit], out: Path, protocols: Sequence[str]) -> list[Path]:
+    """Each protocol's strip and scatter figures. A protocol whose figures are on disk, drawn from exactly the
+    runs there are now (``FIGURE_INPUTS``), is not drawn again: rerunning a finished study, or one where only
+    another protocol's runs changed, costs no figure time (35 s of the smoke study's 36 on a 2-core box)."""
+    import json
+    import os
+
     fig_dir = Path(out) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
+    record = fig_dir / FIGURE_INPUTS
+    try:
+        drawn = json.loads(record.read_text())
+    except (OSError, ValueError):
+        drawn = {}
     written = []
     for proto in protocols:
+        paths = (fig_dir / f"strip_{slug(proto)}.png", fig_dir / f"scatter_{slug(proto)}.png")
+        digest = _figure_inputs_digest(profile, units, out, proto)
+        if drawn.get(proto) == digest and all(p.is_file() for p in paths):
+            written.extend(paths)
+            continue
+        drawn.pop(proto, None)
         frames = collect_frames(out, units, proto)
         for p in (
-            strip_plot(profile, frames, proto, fig_dir / f"strip_{slug(proto)}.png", seed=profile.seed),
-            scatter_plot(
-                profile,
-                frames,
-                proto,
-                fig_dir / f"scatter_{slug(proto)}.png",
-                profile.plot_max_points,
-                seed=profile.seed,
-            ),
+            strip_plot(profile, frames, proto, paths[0], seed=profile.seed),
+            scatter_plot(profile, frames, proto, paths[1], profile.plot_max_points, seed=profile.seed),
         ):
             if p is not None:
                 written.append(p)
+        if all(p.is_file() for p in paths):
+            drawn[proto] = digest
+        # Recorded after the figures are saved, replaced whole: a crash leaves them to be drawn again.
+        tmp = record.with_suffix(".tmp")
+        tmp.write_text(json.dumps(drawn, indent=1))
+        os.replace(tmp, record)
     return written
