@@ -49,14 +49,16 @@ class CanaryLog:
         task.add_done_callback(self._tasks.discard)
 
     async def _compare(self, sensor: str, frames: list[bytes], primary, route) -> None:
-        rec = self._by_sensor.setdefault(sensor, CanaryRecord())
         try:
             cand = await route.infer(frames, Priority.BATCH)
         except Exception as e:  # the candidate's failure is recorded, never the client's problem
-            rec.errors += 1
+            self._by_sensor.setdefault(sensor, CanaryRecord()).errors += 1
             log.warning("canary run failed", extra={"sensor": sensor, "error": str(e)})
             return
         model = f"{cand.model}:{cand.version}"
+        # The record is looked up after the await: comparisons run concurrently, and one fetched before it could be
+        # one another comparison has replaced since, whose frames would then be lost.
+        rec = self._by_sensor.setdefault(sensor, CanaryRecord())
         if rec.model != model:  # a new candidate: start its comparison afresh
             self._by_sensor[sensor] = rec = CanaryRecord(model=model)
         diff = np.abs(np.asarray(cand.values, np.float64) - np.asarray(primary.values, np.float64))

@@ -61,3 +61,37 @@ def test_a_canary_records_both_answers_and_never_changes_the_sensors(tmp_path, d
         wait_for(lambda: not c.get("/v1/sensors/sim_tip_0/canary").json()["loaded"], what="canary off")
         c.post("/v1/predict", json={"sensor": "sim_tip_0", "frames": b64(FR)})
         assert c.get("/v1/sensors/sim_tip_0/canary").json()["frames_compared"] == 6
+
+
+def test_concurrent_first_comparisons_all_count():
+    """Comparisons run concurrently: each one counts its frames into the candidate's record, even when several
+    start before the first of them has made that record (they used to replace each other's)."""
+    import asyncio
+    from types import SimpleNamespace
+
+    from service.canary import CanaryLog
+
+    answer = SimpleNamespace(
+        model="default",
+        version="2",
+        values=[[0.0, 0.0]] * 2,
+        target_names=("z", "Rx"),
+        predictions=[{"z": 0.0, "Rx": 0.0}] * 2,
+    )
+    primary = SimpleNamespace(model="default", version="1", values=[[1.0, 1.0]] * 2, predictions=answer.predictions)
+
+    class Route:
+        async def infer(self, frames, priority):
+            await asyncio.sleep(0.01)
+            return answer
+
+    async def run():
+        log = CanaryLog()
+        for _ in range(3):
+            log.maybe_compare("tip", [b"a", b"b"], primary, (Route(), 1.0))
+        await log.drain()
+        return log.summary("tip")
+
+    summary = asyncio.run(run())
+    assert summary["candidate"] == "default:2" and summary["frames_compared"] == 6
+    assert summary["mean_abs_diff"] == {"z": 1.0, "Rx": 1.0}
