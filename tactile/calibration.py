@@ -93,8 +93,9 @@ class CalibrationSet:
     params: Any = None  # tactile.preprocess.PreprocessParams
 
     def at_rotation(self, degrees: float, idx=None) -> np.ndarray:
-        """The frames (all, or ``idx``) preprocessed as ``images`` were, but with the skin turned by ``degrees``."""
-        params = self.params.with_overrides(rotate_deg=float(degrees))
+        """The frames (all, or ``idx``) preprocessed as ``images`` were, but with the skin turned by ``degrees``
+        (any angle: past a whole turn either way it is brought back into the preprocessing's -360..360)."""
+        params = self.params.with_overrides(rotate_deg=math.fmod(float(degrees), 360.0))
         pick = range(len(self.decoded)) if idx is None else idx
         return np.stack([preprocess(self.decoded[i], params) for i in pick])
 
@@ -1341,8 +1342,7 @@ def rotated_views(parent, spec: TargetSpec, cal: CalibrationSet, fit_idx, at_deg
     small = turn_angles(options.gd_rotate_deg, options.gd_rotate_views)
     k = options.gd_lattice_turns
     deltas = tuple(360.0 * i / k + d for i in range(k) for d in small) if k else small
-    # (an angle past a whole turn is wrapped back: the preprocessing takes -360..360)
-    images = np.stack([cal.at_rotation(at_deg + d - 360.0 * ((at_deg + d) > 360)) for d in deltas])
+    images = np.stack([cal.at_rotation(at_deg + d) for d in deltas])
     Y = np.stack([spec.normalise(turn_in_plane(cal.values, spec.names, sign * d)) for d in deltas])
     return RotatedViews(images, Y, deltas, sign, {**info, "sign": sign, "deltas": list(deltas)}), None
 
