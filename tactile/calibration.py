@@ -65,6 +65,9 @@ CALIBRATION_COLUMNS = {
 # little (the franka fingertip's z reaches 6 mm against a cr-trained model's 1-5 mm), while a label in the wrong
 # unit (m for mm, a force in grams) lands far outside and is refused.
 RANGE_MARGIN = 0.25
+# A calibration binds only when its held-back score (normalised MAE) is lower by more than this: a millionth of half
+# a target's range, far below any label's precision and above float32 rounding of a near-zero score.
+MIN_IMPROVEMENT = 1e-6
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj")
 CNN_ARCHS = ("simple_cnn", "simple_cnn_lite")
 ENV_TEST_HOLD = "TACTILE_CALIBRATION_TEST_HOLD_S"
@@ -637,7 +640,9 @@ class CalibrationResult:
 
     @property
     def improved(self) -> bool:
-        return self.score_after < self.score_before
+        # Lower by more than float32 rounding: labels the parent already predicts exactly (score ~1e-7) otherwise
+        # "improved" by 3e-11 on an AVX-512 box and bound an adapter that changed nothing.
+        return self.score_after < self.score_before - MIN_IMPROVEMENT
 
     def metrics(self) -> dict:
         return {
@@ -1264,15 +1269,18 @@ def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.nda
     """The skin angle at which ``parent`` fits frames ``idx`` of ``cal`` best, from a coarse grid refined around its
     best point; the sensor's current angle is kept unless the best is ``rotation_min_gain`` better.
 
-    Returns ``(degrees, info)``; ``info`` records the current and best angles with the parent's scores there."""
+    Returns ``(degrees, info)``; ``info`` records the current and best angles with the parent's scores there, and
+    its MAE per target at both (``current_mae``, ``best_mae``): a turn changes tilt and shear, not depth."""
     current = float(cal.params.rotate_deg)
     if len(idx) > options.rotation_frames:
         idx = np.sort(np.random.default_rng(options.seed + 2).choice(idx, options.rotation_frames, replace=False))
     vals = cal.values[idx]
+    per_target: dict[float, dict[str, float]] = {}
 
     def score(deg: float) -> float:
         pred = spec.denormalise(_predict_norm(parent, cal.at_rotation(deg, idx)))
-        return norm_score(pred, vals, spec, cal.labelled)[0]
+        total, per_target[deg] = norm_score(pred, vals, spec, cal.labelled)
+        return total
 
     scores = {current: score(current)}
     for d in np.arange(0.0, 360.0, options.rotation_step_deg):
@@ -1289,6 +1297,8 @@ def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.nda
         "current_score": round(scores[current], 5),
         "best_deg": best,
         "best_score": round(scores[best], 5),
+        "current_mae": {t: round(v, 4) for t, v in per_target[current].items()},
+        "best_mae": {t: round(v, 4) for t, v in per_target[best].items()},
         "chosen_deg": chosen,
         "frames": len(idx),
         "angles": len(scores),

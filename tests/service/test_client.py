@@ -24,6 +24,7 @@ from tactile_client import (
 )
 
 from support import KEY, SENSORS, LiveServer, frames, make_settings, tip_image, wait_for
+from tactile.calibration import MIN_IMPROVEMENT
 from tactile.frames import encode_png
 
 FR = frames(6, seed=21)
@@ -433,7 +434,8 @@ def test_a_calibration_that_does_not_help_raises_calibration_failed(cal_server, 
 
     failed, cancelled, c = asyncio.run(main())
     assert failed.code == "failed" and failed.status == 0 and "does not help" in failed.message
-    assert failed.job.metrics["score_after"] >= failed.job.metrics["score_before"] and failed.job.frames == 24
+    m = failed.job.metrics  # "not better" as the rule reads it (float32 rounding either way)
+    assert m["score_after"] >= m["score_before"] - MIN_IMPROVEMENT and failed.job.frames == 24
     assert cancelled.status == "cancelled" and c.code == "cancelled" and c.job.id == cancelled.id
 
 

@@ -56,6 +56,12 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--view-px", type=int, default=2, help="the shifted views' shift in pixels (default 2)")
     ap.add_argument(
+        "--save-predictions",
+        action="store_true",
+        help="also write each row's predictions on its test frames to OUT/predictions/NAME_sSEED_nFRAMES.npz "
+        "(pred, target, names, test: the test frames' row numbers), to compare fits frame by frame",
+    )
+    ap.add_argument(
         "--option",
         action="append",
         default=[],
@@ -191,6 +197,15 @@ def main(argv=None) -> int:
                     row["one_view"] = {"score": round(s1, 5), **{t: round(v, 4) for t, v in per1.items()}}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+                if args.save_predictions:
+                    (out / "predictions").mkdir(exist_ok=True)
+                    np.savez_compressed(
+                        out / "predictions" / f"{name}_s{seed}_n{n}.npz",
+                        pred=pred.astype(np.float32),
+                        target=values[test].astype(np.float32),
+                        test=test,
+                        names=np.array(spec.names),
+                    )
     (out / "calibration_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
     _table(rows, out / "calibration_curve.md", labelled)
     _figure(rows, out / "calibration_curve.png", labelled)
