@@ -332,12 +332,30 @@ def test_a_cnn_trains_channels_last_and_computes_what_nchw_does(sensors, tmp_pat
     finally:
         torch.nn.Conv2d.forward = original
     assert during_nhwc and any(during_nhwc) and not any(seen)  # (the first conv's one-channel weight is in both)
+    # The computation itself: one forward and backward of the same weights on the same batch, in either layout,
+    # agree to float32 rounding.
+    import copy
+
+    x = torch.rand(8, 1, 32, 32, generator=torch.Generator().manual_seed(0))
+    grads = []
+    for fmt in (torch.contiguous_format, torch.channels_last):
+        m = copy.deepcopy(nchw.model).to(memory_format=fmt).eval()
+        out = m(x.contiguous(memory_format=fmt))
+        out.square().mean().backward()
+        grads.append((out.detach(), {n: p.grad.detach().contiguous() for n, p in m.named_parameters()}))
+    torch.testing.assert_close(grads[1][0], grads[0][0], rtol=1e-5, atol=1e-6)
+    for n, g in grads[0][1].items():
+        torch.testing.assert_close(grads[1][1][n], g, rtol=1e-4, atol=1e-6)
+    # Two epochs of training: the rounding apart compounds through the updates, by how much depends on the CPU's
+    # kernels. Measured: 1.2e-4 (relative) on the AVX2 EPYC (2026-12-22), and on the AVX-512 EPYC (2026-12-24)
+    # under 1e-3 after the first epoch and 5.5e-3 after the second; weights 8e-4 and 2.2e-3 apart (absolute).
     a = [h["train_loss"] for h in nhwc.history] + [h["val_score"] for h in nhwc.history]
     b = [h["train_loss"] for h in nchw.history] + [h["val_score"] for h in nchw.history]
-    # measured on the 2-core EPYC (2026-12-22): losses and scores 1.2e-4 apart (relative), weights 8e-4 (absolute)
-    assert a == pytest.approx(b, rel=1e-3) and a != b  # the same computation, summed in another order
+    first = [0, len(nhwc.history)]  # the first epoch's training loss and validation score
+    assert [a[i] for i in first] == pytest.approx([b[i] for i in first], rel=1e-3)
+    assert a == pytest.approx(b, rel=1e-2) and a != b  # the same computation, summed in another order
     for k, v in nhwc.model.state_dict().items():
-        torch.testing.assert_close(v, nchw.model.state_dict()[k], rtol=0.02, atol=2e-3)
+        torch.testing.assert_close(v, nchw.model.state_dict()[k], rtol=0.02, atol=5e-3)
     save_checkpoint(nhwc.model, nhwc.meta, tmp_path / "ck")
     assert all(t.is_contiguous() for t in read_weights(tmp_path / "ck").values())
 
