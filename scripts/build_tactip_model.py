@@ -11,7 +11,13 @@ What it is trained on, and why:
   that earlier recipe;
 - for 120 epochs (cosine): the held-back tilt error kept falling with the length of the fine-tune, 0.32 / 0.31 deg
   at 20 epochs, 0.29 / 0.28 at 30, 0.25 / 0.24 at 50, 0.21 / 0.22 at 80 and 0.20 / 0.19 at 120 (2026-12-22,
-  docs/training.md), at no cost to serving; 38 min on one core of the 2-core box;
+  docs/training.md), at no cost to serving; 38 min (MSE, max-pool) and 54 min (L1, blurmax) on one core of the
+  slower 2-core box;
+- an L1 loss on the real frames and anti-aliased down-sampling (``pool="blurmax"``): each took 12-15 % off the
+  held-back tilt error, together 26-28 % (z 0.065 mm, Rx 0.150, Ry 0.140 deg against 0.066 / 0.204 / 0.194 for
+  the MSE max-pool build, 2026-12-24), and as a calibration parent on franka_tactip_1 at 100 frames it scored
+  9-11 % better where the calibration could afford its refit (docs/training.md); ``--loss mse --pool max`` is the
+  build shipped until then;
 - never ``franka_tactip_1``: that sensor is the new fingertip of every evaluation here. Its frames are read only
   to record, in the manifest, how the generalist does on it zero-shot (nothing is chosen on that figure).
 
@@ -73,8 +79,8 @@ def main() -> None:
     ap.add_argument(
         "--pool",
         choices=POOLS,
-        default="max",
-        help="down-sampling: max-pool, or blurmax (anti-aliased, Zhang 2019)",
+        default="blurmax",
+        help="down-sampling: blurmax (anti-aliased, Zhang 2019; the default) or max-pool",
     )
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--max-shift", type=int, default=2, help="random translation augmentation in pixels (0 = off)")
@@ -84,7 +90,7 @@ def main() -> None:
         default=0.0,
         help="random turns of the skin up to this many degrees, tilt labels turned with it (0 = off)",
     )
-    ap.add_argument("--loss", choices=LOSSES, default="mse", help="loss of the real fine-tune (default mse)")
+    ap.add_argument("--loss", choices=LOSSES, default="l1", help="loss of the real fine-tune (default l1)")
     ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
