@@ -557,6 +557,7 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
             "10",
             "--option",
             "gd_epochs=3",
+            "--save-predictions",
             "--out",
             str(out),
         ],
@@ -564,6 +565,11 @@ def test_newsensor_protocol_goes_from_zero_shot_to_calibrated_and_draws_the_curv
     assert res.exit_code == 0, res.output
     rows = json.loads((out / "calibration_curve.json").read_text())
     assert [r["frames"] for r in rows] == [0, 12] and rows[0]["method"] == "parent"
+    for r in rows:  # each row's predictions, scored again, give its figures
+        saved = np.load(out / "predictions" / f"tiny-cnn_s0_n{r['frames']}.npz")
+        assert saved["pred"].shape == saved["target"].shape == (10, len(saved["names"])) and len(saved["test"]) == 10
+        z = list(saved["names"]).index("z")
+        assert np.mean(np.abs(saved["pred"][:, z] - saved["target"][:, z])) == pytest.approx(r["z"], abs=1e-4)
     assert rows[1]["options"] == {"gd_epochs": 3}
     assert all(r["test_frames"] == 10 and r["z"] >= 0 for r in rows)
     table = (out / "calibration_curve.md").read_text()

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -59,6 +60,7 @@ def main(argv=None) -> int:
         "--save-predictions",
         action="store_true",
         help="also write each row's predictions on its test frames to OUT/predictions/NAME_sSEED_nFRAMES.npz "
+        "(NAME with anything but letters, digits, '.', '-' and '_' as '_') "
         "(pred, target, names, test: the test frames' row numbers), to compare fits frame by frame",
     )
     ap.add_argument(
@@ -199,8 +201,9 @@ def main(argv=None) -> int:
                 print(json.dumps(row), flush=True)
                 if args.save_predictions:
                     (out / "predictions").mkdir(exist_ok=True)
+                    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_")  # names like "tactip, L1 + blurmax"
                     np.savez_compressed(
-                        out / "predictions" / f"{name}_s{seed}_n{n}.npz",
+                        out / "predictions" / f"{stem}_s{seed}_n{n}.npz",
                         pred=pred.astype(np.float32),
                         target=values[test].astype(np.float32),
                         test=test,
