@@ -20,12 +20,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
+    from tactile.models.cnn import POOLS
+    from tactile.targets import LOSSES
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "tactip_real" / "franka_tactip_1")
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--size", type=int, default=96)
-    ap.add_argument("--pool", default="blurmax")
-    ap.add_argument("--loss", default="l1")
+    ap.add_argument("--pool", choices=POOLS, default="blurmax")
+    ap.add_argument("--loss", choices=LOSSES, default="l1")
     ap.add_argument("--val-fraction", type=float, default=0.2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
