@@ -599,6 +599,14 @@ class CalibrationOptions:
     # fit on 75 (2026-12-22). A refit cut to a few epochs is not: 7 epochs instead of 15-19 lost at 400 frames on
     # the simulated fingertip.
     refit_min_epochs_fraction: float = 0.4
+    # When the judged fit and the refit at their planned epochs (the frame-pass cap above) would leave time unused,
+    # both are lengthened by the same factor to take up to this fraction of the time left, each to at most
+    # gd_epochs (0 = off: the cap is the plan). The cap is what a slow machine must afford; on a faster one it left
+    # a 400-frame calibration at 40-53 epochs using 120 of its 300 s. Measured on franka_tactip_1 against the
+    # tactip parent (2026-12-24, AVX-512 box) with the cap raised to 40,000 passes: 400 frames 10-11 % better
+    # (2 seeds; Rx / Ry 0.76-0.78 / 0.75-0.81 deg against 0.87-0.92 / 0.92-0.94), 100 frames 0.1-2.5 % (4 seeds;
+    # the refit 200 epochs instead of 160). A fifth of the time stays spare: a shared box's speed varies.
+    gd_budget_fill: float = 0.8
 
     def __post_init__(self) -> None:
         if self.gd_convs is not None and self.gd_convs < 1:
@@ -607,6 +615,8 @@ class CalibrationOptions:
             raise ValueError(f"gd_max_shift must be 0 (off) or a number of pixels, not {self.gd_max_shift}")
         if not 0 < self.refit_min_epochs_fraction <= 1:  # (also refuses NaN)
             raise ValueError(f"refit_min_epochs_fraction must be in (0, 1], not {self.refit_min_epochs_fraction}")
+        if not 0 <= self.gd_budget_fill < 1:  # (also refuses NaN)
+            raise ValueError(f"gd_budget_fill must be in [0, 1) (0 = off), not {self.gd_budget_fill}")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {', '.join(LOSSES)}, not {self.loss!r}")
         if not self.gd_l2sp >= 0:  # (also refuses NaN)
@@ -912,7 +922,7 @@ def _fit_cnn_gd(
     p1: float,
     seconds: float,
     views: RotatedViews | None = None,
-    max_epochs: int | None = None,
+    epochs: int | None = None,
 ):
     """AdaBN, then AdamW on the batch-norm scales and shifts, the convolutions (``options.gd_convs``: all by
     default), LoRA on the fully connected layers and the output layer, then the affine map on top. The large
@@ -951,8 +961,8 @@ def _fit_cnn_gd(
     # first epochs show what one costs, so a fit cut by the time budget still anneals to a low learning rate
     # instead of stopping at a high one.
     planned = _gd_epochs(options, len(images))
-    if max_epochs is not None:  # shortened by the caller to leave time for a refit
-        planned = max(1, min(planned, max_epochs))
+    if epochs is not None:  # the caller's plan: shortened to leave time for a refit, or lengthened into spare time
+        planned = max(1, min(options.gd_epochs, epochs))
     opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
     x_all = to_tensor(images)
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
@@ -1038,19 +1048,24 @@ def plan_fine_tunes(
     """Epochs for the judged fine-tune on ``frames`` frames and for its refit on ``refit_frames`` (None: no refit),
     given the seconds one frame pass costs and the seconds left for both.
 
-    Both run at their planned epochs when that fits; otherwise both are shortened to the same epochs when that
-    keeps at least ``options.refit_min_epochs_fraction`` of the plan (with a tenth of the time spare for the
-    cost's noise); otherwise the judged fit keeps its plan and is served as it is: a refit cut to a few epochs is
-    worse than one full fit (on the simulated fingertip with a loaded box, 7 epochs instead of 15-19 at 400
-    frames)."""
+    Both run at their planned epochs when that fits, lengthened alike into the time it leaves
+    (``options.gd_budget_fill``); otherwise both are shortened to the same epochs when that keeps at least
+    ``options.refit_min_epochs_fraction`` of the plan (with a tenth of the time spare for the cost's noise);
+    otherwise the judged fit keeps its plan and is served as it is: a refit cut to a few epochs is worse than one
+    full fit (on the simulated fingertip with a loaded box, 7 epochs instead of 15-19 at 400 frames)."""
     planned = _gd_epochs(options, frames)
-    if not refit_frames:
-        return planned, None
     # The refit is planned as the judged fit's epochs (fewer if its frame-pass cap says so): the least it may run.
     # With more time left when it starts, it runs up to its own plan (_fit_cnn's refit_gd).
-    refit_epochs = min(planned, _gd_epochs(options, refit_frames))
-    if per_pass_s * (planned * frames + refit_epochs * refit_frames) <= seconds:
-        return planned, refit_epochs
+    refit_epochs = min(planned, _gd_epochs(options, refit_frames)) if refit_frames else 0
+    cost = per_pass_s * (planned * frames + refit_epochs * refit_frames)
+    if cost <= seconds:
+        scale = options.gd_budget_fill * seconds / cost if cost > 0 else 0.0
+        if scale > 1:
+            planned = min(options.gd_epochs, int(planned * scale))
+            refit_epochs = min(options.gd_epochs, int(refit_epochs * scale))
+        return planned, (refit_epochs if refit_frames else None)
+    if not refit_frames:
+        return planned, None
     shared = int(0.9 * seconds // (per_pass_s * (frames + refit_frames)))
     if shared >= max(1.0, options.refit_min_epochs_fraction * planned):
         return shared, min(shared, refit_epochs)
@@ -1125,17 +1140,21 @@ def _fit_cnn(
             0.95,
             max(1.0, left - need_refit),
             views,
-            max_epochs=fit_epochs,
+            epochs=fit_epochs,
         )
         per_pass = (time.monotonic() - t_fit) / (cfg["epochs"] * n)  # the judged fit's own cost, for the refit
 
         def refit_gd(images_all, Y_all, sub, views_all=None):
             seconds = sub.left() - 10 - 0.05 * options.time_budget_s
             # The judged fit's epochs (fewer when the frame-pass cap says so) on all the frames, or no refit.
-            epochs = min(cfg["epochs"], _gd_epochs(options, len(images_all)))
-            if not refit_planned or per_pass * epochs * len(images_all) > seconds:
+            least = min(cfg["epochs"], _gd_epochs(options, len(images_all)))
+            if not refit_planned or per_pass * least * len(images_all) > seconds:
                 return None
-            return _fit_cnn_gd(base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds, views_all)
+            # Its own plan, or the planner's when that lengthened it; shortened to what the time left affords.
+            plan = max(_gd_epochs(options, len(images_all)), refit_epochs)
+            return _fit_cnn_gd(
+                base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds, views_all, epochs=plan
+            )
 
         shifts = f", {cfg['max_shift']}-px shifts" if cfg["max_shift"] else ""
         shifts += f", {cfg['loss']} loss" if cfg["loss"] != "mse" else ""

@@ -4,6 +4,7 @@ through the real app (worker processes included) and tactile-calibrate."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import time
@@ -573,6 +574,14 @@ def test_a_fine_tune_is_refitted_only_when_the_time_left_affords_the_epochs_it_w
     assert shortened.method.endswith("(12 epochs), refitted on all 24 frames (30 epochs)"), shortened.method
     assert shortened.config["epochs"] == 30 and shortened.served_frames == 24
     monkeypatch.setattr(calibration, "plan_fine_tunes", plan)
+    # A frame-pass cap under gd_epochs (18 judged frames x 10 epochs, the refit 7 on 24) with the time to spare:
+    # the planner lengthens both to gd_epochs, and the refit runs the lengthened plan, not its cap's 7.
+    capped = dataclasses.replace(opts, gd_frame_passes=180)
+    res = calibration.calibrate(lambda: load_model(weights, meta), meta, load_model(weights, meta), cal, capped)
+    assert res.method.endswith("(30 epochs), refitted on all 24 frames (30 epochs)"), res.method
+    unlengthened = dataclasses.replace(capped, gd_budget_fill=0.0)
+    res = calibration.calibrate(lambda: load_model(weights, meta), meta, load_model(weights, meta), cal, unlengthened)
+    assert res.method.endswith("(10 epochs), refitted on all 24 frames (7 epochs)"), res.method
     # The same calibration with no time left after the held-back check: the judged fit is served as it is.
     left = calibration._Sub.left
     monkeypatch.setattr(calibration._Sub, "left", lambda self: 0.0 if self.a == 0.55 else left(self))
@@ -600,12 +609,34 @@ def test_a_short_budget_shortens_the_judged_fit_and_its_refit_alike_or_drops_the
     assert plan_fine_tunes(5e-3, 150.0, 75, 100, CalibrationOptions(refit_min_epochs_fraction=1.0)) == (200, None)
     assert plan_fine_tunes(5e-3, 1.0, 75, 0, opts) == (200, None)  # no refit asked for
     # 300 frames judged, 400 refitted: the frame-pass cap plans 53 and 40 epochs (31.9 s at 1 ms a pass).
-    assert plan_fine_tunes(1e-3, 1e6, 300, 400, opts) == (53, 40)
+    assert plan_fine_tunes(1e-3, 32.0, 300, 400, opts) == (53, 40)
     assert plan_fine_tunes(1e-3, 25.0, 300, 400, opts) == (32, 32)  # 0.9 x 25 / 0.7 s an epoch of both
     assert plan_fine_tunes(1e-3, 15.0, 300, 400, opts) == (53, None)  # 19 epochs: below 0.4 x 53
     for bad in (0.0, 1.5, float("nan")):
         with pytest.raises(ValueError, match="refit_min_epochs_fraction"):
             CalibrationOptions(refit_min_epochs_fraction=bad)
+
+
+def test_spare_time_lengthens_the_judged_fit_and_its_refit_alike_up_to_gd_epochs():
+    """The frame-pass cap is what a slow machine must afford; where the cap's plan leaves time unused, both fits
+    are lengthened by one factor into gd_budget_fill of the time left, each to at most gd_epochs."""
+    from tactile.calibration import CalibrationOptions, plan_fine_tunes
+
+    opts = CalibrationOptions()  # gd_budget_fill 0.8
+    # 31.9 s of planned passes at 1 ms; 100 s left: 0.8 x 100 / 31.9 = 2.51x, so 53 -> 132 and 40 -> 100 epochs.
+    assert plan_fine_tunes(1e-3, 100.0, 300, 400, opts) == (132, 100)
+    assert plan_fine_tunes(1e-3, 1e6, 300, 400, opts) == (200, 200)  # never past gd_epochs
+    # 100 frames: 75 judged at 200 (gd_epochs already), the refit's 160 lengthened to 200.
+    assert plan_fine_tunes(2e-3, 250.0, 75, 100, opts) == (200, 200)
+    # Within a fifth of the plan's cost nothing is lengthened: 0.8 x 35 / 31.9 s < 1.
+    assert plan_fine_tunes(1e-3, 35.0, 300, 400, opts) == (53, 40)
+    # No refit asked for: the judged fit alone is lengthened (400 frames: 40 epochs, 16 s at 1 ms a pass).
+    assert plan_fine_tunes(1e-3, 60.0, 400, 0, opts) == (120, None)
+    # Off: the cap is the plan, as before.
+    assert plan_fine_tunes(1e-3, 1e6, 300, 400, CalibrationOptions(gd_budget_fill=0.0)) == (53, 40)
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="gd_budget_fill"):
+            CalibrationOptions(gd_budget_fill=bad)
 
 
 # ------------------------------------------------------------------------------------------------ service
