@@ -602,10 +602,11 @@ class CalibrationOptions:
     # When the judged fit and the refit at their planned epochs (the frame-pass cap above) would leave time unused,
     # both are lengthened by the same factor to take up to this fraction of the time left, each to at most
     # gd_epochs (0 = off: the cap is the plan). The cap is what a slow machine must afford; on a faster one it left
-    # a 400-frame calibration at 40-53 epochs using 120 of its 300 s. Measured on franka_tactip_1 against the
-    # tactip parent (2026-12-24, AVX-512 box) with the cap raised to 40,000 passes: 400 frames 10-11 % better
-    # (2 seeds; Rx / Ry 0.76-0.78 / 0.75-0.81 deg against 0.87-0.92 / 0.92-0.94), 100 frames 0.1-2.5 % (4 seeds;
-    # the refit 200 epochs instead of 160). A fifth of the time stays spare: a shared box's speed varies.
+    # a 400-frame calibration at 40-53 epochs using 120 of its 300 s. Measured against 0 (2026-12-24, AVX-512 box):
+    # franka_tactip_1 on the tactip parent, 400 frames 11 % better (2 seeds; Rx / Ry 0.77-0.78 / 0.76-0.80 deg
+    # against 0.87-0.92 / 0.92-0.94), 100 frames 0.1-2.5 % (4 seeds; the refit 200 epochs instead of 160); the
+    # held-out simulated fingertip at 400 frames 6-7 % (2 seeds). Raising the cap instead made that fingertip's
+    # judged fit leave no time for its refit. A fifth of the time stays spare: a shared box's speed varies.
     gd_budget_fill: float = 0.8
 
     def __post_init__(self) -> None:
