@@ -1148,11 +1148,11 @@ def _fit_cnn(
         def refit_gd(images_all, Y_all, sub, views_all=None):
             seconds = sub.left() - 10 - 0.05 * options.time_budget_s
             # The judged fit's epochs (fewer when the frame-pass cap says so) on all the frames, or no refit.
-            least = min(cfg["epochs"], _gd_epochs(options, len(images_all)))
-            if not refit_planned or per_pass * least * len(images_all) > seconds:
+            own = _gd_epochs(options, len(images_all))
+            if not refit_planned or per_pass * min(cfg["epochs"], own) * len(images_all) > seconds:
                 return None
             # Its own plan, or the planner's when that lengthened it; shortened to what the time left affords.
-            plan = max(_gd_epochs(options, len(images_all)), refit_epochs)
+            plan = max(own, refit_epochs)
             return _fit_cnn_gd(
                 base_loader, meta, images_all, Y_all, options, sub, 0.0, 1.0, seconds, views_all, epochs=plan
             )
