@@ -961,9 +961,8 @@ def _fit_cnn_gd(
     # The cosine schedule runs over the epochs this fit can afford: planned from the caps, then shortened once the
     # first epochs show what one costs, so a fit cut by the time budget still anneals to a low learning rate
     # instead of stopping at a high one.
-    planned = _gd_epochs(options, len(images))
-    if epochs is not None:  # the caller's plan: shortened to leave time for a refit, or lengthened into spare time
-        planned = max(1, min(options.gd_epochs, epochs))
+    # The caller's plan (shortened to leave time for a refit, or lengthened into spare time), else the frame-pass cap's.
+    planned = _gd_epochs(options, len(images)) if epochs is None else max(1, min(options.gd_epochs, epochs))
     opt = torch.optim.AdamW(params, lr=options.lr, weight_decay=0.0)
     x_all = to_tensor(images)
     y = torch.tensor(np.nan_to_num(Y, nan=0.0), dtype=torch.float32)
