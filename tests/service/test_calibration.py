@@ -970,7 +970,8 @@ def test_the_rotation_estimate_on_real_sensors_finds_franka_turned_and_leaves_cr
     0.64x there, with its tilt at the turn as low as that build's (Rx 5.54 against 5.55 deg, Ry 6.72 against 6.03)
     and only its zero-shot depth larger (1.06 against 0.85 mm at either angle). The score's ratio measured how much
     of a parent's zero-shot error was depth; the turn is about tilt, so the bound is now on tilt, per target, and
-    tighter: 0.43 / 0.41x for the MSE build, 0.44 / 0.47x for the L1 + blurmax build."""
+    tighter: 0.43 / 0.41x for the MSE build, 0.44 / 0.47x for the L1 + blurmax build, 0.41 / 0.41x (depth 0.98x)
+    for the 500-fingertip build shipped since 2026-12-24."""
     from pathlib import Path
 
     from tactile.calibration import CalibrationOptions, estimate_rotation, read_bristol_dir
