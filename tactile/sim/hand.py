@@ -18,6 +18,15 @@ from tactile.sim.model import Fingertip, SimError
 # Median pin blob area (px at 256) the calibration aims at, drawn per fingertip: the real sets measure
 # 42 (franka_tactip_1) and 46 (cr_tactip).
 PIN_AREA_RANGE = (41.0, 45.5)
+
+
+def _pin_radius_bound(kind: str) -> float:
+    """The Fingertip field's own ``gt`` / ``lt`` for the pin radius, so the calibration and the model cannot drift apart."""
+    return next(getattr(m, kind) for m in Fingertip.model_fields["pin_radius_mm"].metadata if getattr(m, kind, None))
+
+
+# Just inside those bounds: the calibration never tries a radius the model would refuse.
+_PIN_RADIUS_BOUNDS = (_pin_radius_bound("gt") * 1.001, _pin_radius_bound("lt") * 0.999)
 # Contact states the calibration renders (pose rows): light to deep, straight and tilted.
 _CALIBRATION_POSES = np.array(
     [[0.8, 0, 0, 0, 0, 0], [2.2, 10, -8, 2, 0, 0], [3.6, -12, 12, 0, -2, 2], [5.0, 15, 5, 0, 3, -3]]
@@ -125,18 +134,24 @@ def calibrate_pin_radius(tip: Fingertip, target_area: float, tolerance: float = 
         frames = render_frames(t, _CALIBRATION_POSES, rng=0)
         return t, float(np.median([frame_statistics(f)["pin_area"] for f in frames]))
 
+    # Every radius tried stays inside the model's bounds: a fingertip drawn with small, dense pins (spread >= 1.5)
+    # could step under them (rand_tip_1020 of seed 11 stepped to 0.090 mm and failed validation). Radii inside the
+    # bounds are tried exactly as before, so every fingertip that drew before draws the same.
+    lo, hi = _PIN_RADIUS_BOUNDS
+    legal = lambda r: float(np.clip(r, lo, hi))  # noqa: E731
+
     # Secant steps on sqrt(area) against the radius (blob radius = pin radius + a blur margin).
-    r0 = tip.pin_radius_mm
+    r0 = legal(tip.pin_radius_mm)
     tip, a0 = area_of(r0)
-    r1 = r0 * math.sqrt(target_area / max(a0, 1.0))
+    r1 = legal(r0 * math.sqrt(target_area / max(a0, 1.0)))
     for _ in range(5):
-        if abs(a0 - target_area) <= tolerance:
+        if abs(a0 - target_area) <= tolerance or r1 == r0:
             break
         tip, a1 = area_of(r1)
         if abs(a1 - target_area) <= tolerance or abs(math.sqrt(a1) - math.sqrt(a0)) < 1e-6:
             break
         r0, r1, a0 = r1, r1 + (math.sqrt(target_area) - math.sqrt(a1)) * (r1 - r0) / (math.sqrt(a1) - math.sqrt(a0)), a1
-        r1 = float(np.clip(r1, 0.5 * r0, 1.5 * r0))
+        r1 = legal(np.clip(r1, 0.5 * r0, 1.5 * r0))
     return Fingertip.model_validate(tip.model_dump())
 
 

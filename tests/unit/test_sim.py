@@ -278,6 +278,16 @@ def test_random_fingertips_for_pretraining_are_valid_and_varied():
         random_fingertip(rng, spread=5.0)
 
 
+def test_a_fingertip_that_wants_pins_thinner_than_the_bound_gets_the_thinnest_legal_ones():
+    """rand_tip_1020 of seed 11 (``training.sim_pretrain``'s own seed, spread 1.5) has small, dense pins: its pin-area
+    calibration stepped to 0.090 mm, under the 0.1 mm the model accepts, and a 2000-fingertip pretraining failed
+    there. It now stops at the bound and the fingertip renders."""
+    tip = random_fingertip(np.random.default_rng([11, 1020, 0]), "rand_tip_1020", seed=11, spread=1.5)
+    assert 0.1 < tip.pin_radius_mm < 0.101, tip.pin_radius_mm
+    frames = render_frames(tip, sample_poses(np.random.default_rng(0), 2), 0)
+    assert frames.shape[0] == 2 and set(np.unique(frames)) <= {0, 255}
+
+
 def test_bad_inputs_raise_clear_errors(hand):
     with pytest.raises(SimError, match="poses must be"):
         render_frames(hand[0], np.zeros((2, 5)))
