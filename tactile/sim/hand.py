@@ -135,8 +135,8 @@ def calibrate_pin_radius(tip: Fingertip, target_area: float, tolerance: float = 
         return t, float(np.median([frame_statistics(f)["pin_area"] for f in frames]))
 
     # Every radius tried stays inside the model's bounds: a fingertip drawn with small, dense pins (spread >= 1.5)
-    # could step under them (rand_tip_1020 of seed 11 stepped to 0.090 mm and failed validation). Radii inside the
-    # bounds are tried exactly as before, so every fingertip that drew before draws the same.
+    # could step under them (rand_tip_1020 of seed 11 stepped to 0.090 mm and failed validation). A fingertip whose
+    # steps all stayed inside draws as before: the first 500 of seed 11 and the hand's five are unchanged.
     lo, hi = _PIN_RADIUS_BOUNDS
     legal = lambda r: float(np.clip(r, lo, hi))  # noqa: E731
 
