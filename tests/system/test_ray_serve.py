@@ -193,17 +193,18 @@ def test_a_killed_replicas_stream_closes_and_the_client_reconnects(ray_app):
     # Until a client stream lands on the same replica as the raw socket. A stream that lands on the other one is
     # held open: Ray's router sends a new request to the less loaded replica when it knows their queues, so
     # closing each miss could send every retry to the same other replica (seen once with the box loaded).
-    missed = []
+    missed, landed = [], False
     for _ in range(20):
         s = client.stream(SENSORS[0]).__enter__()
         s.send(FR[0])
         first = s.recv(timeout=30)
         if first is not None and first.raw.get("replica") == victim:
+            landed = True
             break
         missed.append(s)
-    else:
-        for m in missed:
-            m.close()
+    for m in missed:  # they have done their part once the search ends
+        m.close()
+    if not landed:
         pytest.fail(f"no client stream landed on replica {victim}")
     try:  # (not `with s`: entering a stream again opens another socket)
         os.kill(_replica_pid(victim), signal.SIGKILL)
@@ -231,8 +232,6 @@ def test_a_killed_replicas_stream_closes_and_the_client_reconnects(ray_app):
         assert time.monotonic() - t_kill < 60
     finally:
         s.close()
-        for m in missed:
-            m.close()
     raw.close()
     # Ray replaces the killed replica: two replicas answer again, one of them new.
     seen = wait_for(_when(lambda: _replicas_seen(base, 20), lambda s: len(s) == 2), 90, 0.5, "two replicas again")
