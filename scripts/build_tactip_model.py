@@ -74,6 +74,13 @@ def main() -> None:
         default=500,
         help="random fingertips of the sim pretraining (default 500; 100 is the build shipped until 2026-12-24)",
     )
+    ap.add_argument(
+        "--sim-pretrain-dir",
+        type=Path,
+        default=None,
+        help="keep the sim pretraining checkpoint here and reuse it when its settings match (a build on another "
+        "split then skips drawing and training the fingertips again); default: a temporary folder",
+    )
     ap.add_argument("--size", type=int, default=96)
     ap.add_argument("--epochs", type=int, default=120)
     ap.add_argument("--arch", default="simple_cnn_lite")
@@ -149,7 +156,7 @@ def main() -> None:
 
             init = str(
                 sim_pretrain(
-                    work / "sim_pretrained",
+                    args.sim_pretrain_dir or work / "sim_pretrained",
                     SimPretrainConfig(
                         arch=args.arch,
                         model=model,
