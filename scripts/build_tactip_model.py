@@ -80,7 +80,8 @@ def main() -> None:
         type=Path,
         default=None,
         help="keep the sim pretraining checkpoint here and reuse it when its settings match (a build on another "
-        "split then skips drawing and training the fingertips again); default: a temporary folder",
+        "split then skips drawing and training the fingertips again); one with other settings is trained again in "
+        "its place; default: a temporary folder",
     )
     ap.add_argument("--size", type=int, default=96)
     ap.add_argument("--epochs", type=int, default=120)
