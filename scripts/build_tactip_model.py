@@ -76,6 +76,12 @@ def main() -> None:
         help="random fingertips of the sim pretraining (default 5000; 500 and 100 are the builds shipped before)",
     )
     ap.add_argument(
+        "--sim-pretrain-epochs",
+        type=int,
+        default=5,
+        help="epochs of the sim pretraining over its fingertips' frames (default 5)",
+    )
+    ap.add_argument(
         "--sim-pretrain-dir",
         type=Path,
         default=None,
@@ -164,6 +170,7 @@ def main() -> None:
                         model=model,
                         size=args.size,
                         fingertips=args.sim_pretrain_fingertips,
+                        epochs=args.sim_pretrain_epochs,
                         threads=args.threads,
                     ),
                 )
