@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tactile.sim.hand import hand_fingertips
+from tactile.sim.hand import hand_fingertip
 from tactile.sim.model import (
     FORCE_NOISE_N,
     POSE_LLIMS,
@@ -109,6 +109,40 @@ def _worker_init() -> None:
     import cv2
 
     cv2.setNumThreads(1)  # parallelism comes from the processes
+
+
+def _draw_fingertips(n: int, seed: int, spread: float, prefix: str, workers: int, progress: bool) -> list[Fingertip]:
+    """``hand_fingertips(n, seed, spread, prefix)``, drawn in ``workers`` processes.
+
+    Each fingertip comes from its own stream, so the list does not depend on the number of workers. Drawing is
+    worth spreading: every fingertip calibrates its pin radius with a few renders, about 0.3 s each, so 5000
+    of them took 26 min on one core before their frames were rendered.
+    """
+    workers = min(workers, n // 8)  # a few fingertips do not pay for starting worker processes
+    bar = None
+    if progress and n >= 100:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc="drawing fingertips", unit="tip", dynamic_ncols=True)
+    try:
+        if workers <= 1:
+            tips = []
+            for i in range(n):
+                tips.append(hand_fingertip(i, seed, spread, prefix))
+                if bar:
+                    bar.update(1)
+            return tips
+        with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(), initializer=_worker_init) as pool:
+            futures = [pool.submit(hand_fingertip, i, seed, spread, prefix) for i in range(n)]
+            tips = []
+            for fut in futures:  # in order: the list is the hand's, fingertip i at index i
+                tips.append(fut.result())
+                if bar:
+                    bar.update(1)
+            return tips
+    finally:
+        if bar:
+            bar.close()
 
 
 def _pool_context():
@@ -229,10 +263,10 @@ def generate(
     existing = [str(p) for p in finals if p.exists()]
     if existing and not overwrite:
         raise SimError(f"{', '.join(existing)} already exist(s); pass --overwrite to replace")
-    if tips is None:
-        tips = hand_fingertips(n_sensors, seed, spread=spread, prefix=prefix)
-    out.mkdir(parents=True, exist_ok=True)
     workers = max(1, min(os.cpu_count() or 1, 8) if workers is None else workers)
+    if tips is None:
+        tips = _draw_fingertips(n_sensors, seed, spread, prefix, workers, progress)
+    out.mkdir(parents=True, exist_ok=True)
 
     partials = [out / f".{t.id}.partial" for t in tips]
     plans = []  # (sensor index, pose chunk, seed, image dir, first index)

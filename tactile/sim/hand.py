@@ -155,11 +155,13 @@ def calibrate_pin_radius(tip: Fingertip, target_area: float, tolerance: float = 
     return Fingertip.model_validate(tip.model_dump())
 
 
+def hand_fingertip(index: int, seed: int, spread: float = 1.0, prefix: str = "sim_tip") -> Fingertip:
+    """Fingertip ``<prefix>_<index>`` of the hand drawn from ``seed``: its own stream, so it can be drawn alone."""
+    return random_fingertip(np.random.default_rng([seed, index, 0]), f"{prefix}_{index}", seed=seed, spread=spread)
+
+
 def hand_fingertips(n_sensors: int, seed: int, spread: float = 1.0, prefix: str = "sim_tip") -> list[Fingertip]:
     """The fingertips ``<prefix>_0 .. <prefix>_{n-1}`` of a hand drawn from ``seed`` (each from its own stream)."""
     if n_sensors < 1:
         raise SimError(f"need at least one sensor, got {n_sensors}")
-    return [
-        random_fingertip(np.random.default_rng([seed, i, 0]), f"{prefix}_{i}", seed=seed, spread=spread)
-        for i in range(n_sensors)
-    ]
+    return [hand_fingertip(i, seed, spread, prefix) for i in range(n_sensors)]

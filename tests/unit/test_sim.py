@@ -26,7 +26,7 @@ from tactile.sim import (
     sample_poses,
 )
 from tactile.sim.cli import app
-from tactile.sim.generate import CHUNK, CSV_COLUMNS, generate
+from tactile.sim.generate import CHUNK, CSV_COLUMNS, _draw_fingertips, generate
 from tactile.sim.realism import frame_statistics, pin_shift
 from tactile.sim.render import _assets
 
@@ -142,6 +142,15 @@ def test_same_seed_same_bytes_whatever_the_workers(tmp_path: Path):
     assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
     assert _tree_hash(tmp_path / "a") != _tree_hash(tmp_path / "c")
     assert not list(tmp_path.glob("*/.*partial"))
+
+
+def test_fingertips_drawn_in_workers_are_the_hands():
+    # 16 fingertips are enough for two drawing workers; each comes from its own stream, so the order of the
+    # workers' answers must not reorder or change the hand.
+    hand = hand_fingertips(16, 11, spread=1.5, prefix="rand_tip")
+    assert _draw_fingertips(16, 11, 1.5, "rand_tip", workers=2, progress=False) == hand
+    assert _draw_fingertips(16, 11, 1.5, "rand_tip", workers=1, progress=False) == hand
+    assert [t.id for t in hand] == [f"rand_tip_{i}" for i in range(16)] and len(set(hand)) == 16
 
 
 def test_existing_output_is_refused_without_overwrite(generated: Path):
