@@ -1,13 +1,16 @@
 """Rebuild ``service/tactip_model/``: the real-TacTip generalist an empty store is seeded with, as model ``tactip``.
 
 What it is trained on, and why:
-- labelled frames of 5000 random simulated fingertips (``training.sim_pretrain``: spread 1.5, 20 frames each, 5
+- labelled frames of 5000 random simulated fingertips (``training.sim_pretrain``: spread 1.5, 20 frames each, 10
   epochs), as the start: it has seen fingertips that differ in lens, lighting and pin layout rather than one
   sensor's look. Over two builds of each (splits 0 and 1), franka_tactip_1's mean calibrated tilt at 100 frames
   fell from 1.144 deg (100 fingertips) to 1.099 (500), 1.048 (2000) and 1.033 (5000), and 5000 against 500 took
-  5 % off its score and 4 % off its depth (2026-12-24, results/calibration/README.md);
-  ``--sim-pretrain-fingertips 500`` is the build shipped until then. The pretraining is most of the build's time
-  (67 of 91 min on one core), so ``--sim-pretrain-dir`` keeps it for a build on the other split;
+  5 % off its score and 4 % off its depth (2026-12-24, results/calibration/README.md); ``--sim-pretrain-fingertips
+  500`` is the build shipped until then. Ten pretraining epochs rather than five took another 7 % off that tilt
+  over two builds and franka seeds 0-3 (1.054 -> 0.979 deg, depth level; 2026-12-25); ``--sim-pretrain-epochs 5``
+  is the build shipped until then. The pretraining is most of the build's time (50 min with ``--threads 2``: 20
+  drawing and rendering 100,000 frames, 30 training), so ``--sim-pretrain-dir`` keeps it for a build on the other
+  split;
 - then real ``cr_tactip`` frames (the train part of a seeded train / val / test split of its folder; val stops
   early, test is held back and only measured), so the model works on a real TacTip as it comes. On 2026-12-22 this
   start beat mixing 40 x 25 simulated frames into the real training set (the build until then) by 42-44 % on tilt and
@@ -78,8 +81,8 @@ def main() -> None:
     ap.add_argument(
         "--sim-pretrain-epochs",
         type=int,
-        default=5,
-        help="epochs of the sim pretraining over its fingertips' frames (default 5)",
+        default=10,
+        help="epochs of the sim pretraining over its fingertips' frames (default 10; 5 is the build shipped before)",
     )
     ap.add_argument(
         "--sim-pretrain-dir",

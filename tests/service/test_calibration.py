@@ -971,8 +971,9 @@ def test_the_rotation_estimate_on_real_sensors_finds_franka_turned_and_leaves_cr
     and only its zero-shot depth larger (1.06 against 0.85 mm at either angle). The score's ratio measured how much
     of a parent's zero-shot error was depth; the turn is about tilt, so the bound is now on tilt, per target, and
     tighter: 0.43 / 0.41x for the MSE build, 0.44 / 0.47x for the L1 + blurmax build, 0.41 / 0.41x (depth 0.98x)
-    for the 500-fingertip build and 0.43 / 0.40x (depth 1.02x) for the 5000-fingertip build shipped since the
-    evening of 2026-12-24."""
+    for the 500-fingertip build, 0.43 / 0.40x (depth 1.02x) for the 5000-fingertip build of the evening of
+    2026-12-24 and 0.40 / 0.39x (depth 1.09x, the closest any build has come to the depth bound) for its rebuild
+    with ten pretraining epochs, shipped since 2026-12-25."""
     from pathlib import Path
 
     from tactile.calibration import CalibrationOptions, estimate_rotation, read_bristol_dir
