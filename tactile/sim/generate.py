@@ -115,8 +115,8 @@ def _draw_fingertips(n: int, seed: int, spread: float, prefix: str, workers: int
     """``hand_fingertips(n, seed, spread, prefix)``, drawn in ``workers`` processes.
 
     Each fingertip comes from its own stream, so the list does not depend on the number of workers. Drawing is
-    worth spreading: every fingertip calibrates its pin radius with a few renders, about 0.3 s each, so 5000
-    of them took 26 min on one core before their frames were rendered.
+    worth spreading: every fingertip calibrates its pin radius with a few renders, about 0.3 s a fingertip, so
+    5000 of them took 26 min on one core before their frames were rendered.
     """
     workers = min(workers, n // 8)  # a few fingertips do not pay for starting worker processes
     bar = None
@@ -135,10 +135,15 @@ def _draw_fingertips(n: int, seed: int, spread: float, prefix: str, workers: int
         with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(), initializer=_worker_init) as pool:
             futures = [pool.submit(hand_fingertip, i, seed, spread, prefix) for i in range(n)]
             tips = []
-            for fut in futures:  # in order: the list is the hand's, fingertip i at index i
-                tips.append(fut.result())
-                if bar:
-                    bar.update(1)
+            try:
+                for fut in futures:  # in order: the list is the hand's, fingertip i at index i
+                    tips.append(fut.result())
+                    if bar:
+                        bar.update(1)
+            except BaseException:  # a failed fingertip or Ctrl-C: do not draw the thousands still queued
+                for fut in futures:
+                    fut.cancel()
+                raise
             return tips
     finally:
         if bar:
