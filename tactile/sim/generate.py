@@ -118,36 +118,24 @@ def _draw_fingertips(n: int, seed: int, spread: float, prefix: str, workers: int
     worth spreading: every fingertip calibrates its pin radius with a few renders, about 0.3 s a fingertip, so
     5000 of them took 26 min on one core before their frames were rendered.
     """
-    workers = min(workers, n // 8)  # a few fingertips do not pay for starting worker processes
-    bar = None
-    if progress and n >= 100:
-        from tqdm import tqdm
+    from tqdm import tqdm
 
-        bar = tqdm(total=n, desc="drawing fingertips", unit="tip", dynamic_ncols=True)
-    try:
-        if workers <= 1:
-            tips = []
-            for i in range(n):
-                tips.append(hand_fingertip(i, seed, spread, prefix))
-                if bar:
-                    bar.update(1)
-            return tips
-        with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(), initializer=_worker_init) as pool:
-            futures = [pool.submit(hand_fingertip, i, seed, spread, prefix) for i in range(n)]
-            tips = []
-            try:
-                for fut in futures:  # in order: the list is the hand's, fingertip i at index i
-                    tips.append(fut.result())
-                    if bar:
-                        bar.update(1)
-            except BaseException:  # a failed fingertip or Ctrl-C: do not draw the thousands still queued
-                for fut in futures:
-                    fut.cancel()
-                raise
-            return tips
-    finally:
-        if bar:
-            bar.close()
+    workers = min(workers, n // 8)  # a few fingertips do not pay for starting worker processes
+
+    def collect(drawn) -> list[Fingertip]:  # in order: the list is the hand's, fingertip i at index i
+        with tqdm(drawn, total=n, desc="drawing fingertips", unit="tip", disable=not (progress and n >= 100)) as bar:
+            return list(bar)
+
+    if workers <= 1:
+        return collect(hand_fingertip(i, seed, spread, prefix) for i in range(n))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(), initializer=_worker_init) as pool:
+        futures = [pool.submit(hand_fingertip, i, seed, spread, prefix) for i in range(n)]
+        try:
+            return collect(fut.result() for fut in futures)
+        except BaseException:  # a failed fingertip or Ctrl-C: do not draw the thousands still queued
+            for fut in futures:
+                fut.cancel()
+            raise
 
 
 def _pool_context():
