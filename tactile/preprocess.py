@@ -183,7 +183,12 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
     if processed:
         grey = _binarise(grey)
         if params.rotate_deg % 360:
-            grey = rotate_frame(grey, params.rotate_deg, binary=True)
+            # Not snapped back to 0/255: thresholding the interpolated edges changes every pin's area by how the
+            # turn falls on the pixel grid. A quarter turn of a frame whose width and height differ by an odd number
+            # samples every edge halfway between two pixels, and the snap grew the pins by 8 % of the frame's white
+            # (franka_tactip_1, 440x445), which made 90 and 270 deg look better to a parent than the skin's own angle.
+            # The resize below averages the grey edges as it averages any processed frame's.
+            grey = rotate_frame(grey, params.rotate_deg, binary=False)
         return cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
 
     if params.bbox is not None:

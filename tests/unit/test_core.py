@@ -375,8 +375,15 @@ def test_rotate_deg_turns_the_skin_before_the_resize():
     turned = preprocess(frame, base.with_overrides(rotate_deg=90.0))
     assert np.array_equal(turned, np.rot90(same))
     assert not np.array_equal(turned, same)
-    # A turned processed frame stays binary (what the model was trained on), also at an angle that interpolates.
-    assert set(np.unique(preprocess(frame, base.with_overrides(rotate_deg=33.0)))) <= {0, 255}
+    # A turned processed frame keeps its pins' area at every angle: the same white within 1 %, also for a quarter
+    # turn of a frame whose width and height differ by an odd number (every edge sampled halfway between pixels).
+    pins = np.zeros((64, 65), np.uint8)
+    for y in range(6, 60, 6):
+        for x in range(6, 60, 6):
+            if (y - 31.5) ** 2 + (x - 32) ** 2 < 26**2:
+                cv2.circle(pins, (x, y), 2, 255, -1)
+    white = [preprocess(pins, base.with_overrides(rotate_deg=d)).mean() for d in (0.0, 33.0, 90.0, 117.5, 270.0)]
+    assert max(white) / min(white) < 1.01, white
     raw = (rng.random((100, 120)) * 200).astype(np.uint8)
     p = PreprocessParams(size=32, bbox=(10, 0, 110, 100))
     assert np.array_equal(preprocess(raw, p.with_overrides(rotate_deg=-90.0)), np.rot90(preprocess(raw, p), k=-1))
