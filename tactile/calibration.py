@@ -27,6 +27,7 @@ parent ``name:version`` and the parent's weights sha256) next to the parent's ``
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import time
@@ -95,10 +96,13 @@ class CalibrationSet:
     decoded: list[np.ndarray] | None = None
     params: Any = None  # tactile.preprocess.PreprocessParams
 
-    def at_rotation(self, degrees: float, idx=None) -> np.ndarray:
+    def at_rotation(self, degrees: float, idx=None, gamma: float | None = None) -> np.ndarray:
         """The frames (all, or ``idx``) preprocessed as ``images`` were, but with the skin turned by ``degrees``
-        (any angle: past a whole turn either way it is brought back into the preprocessing's -360..360)."""
+        (any angle: past a whole turn either way it is brought back into the preprocessing's -360..360), and at
+        ``gamma`` when given (``PreprocessParams.gamma``)."""
         params = self.params.with_overrides(rotate_deg=math.fmod(float(degrees), 360.0))
+        if gamma is not None:
+            params = params.with_overrides(gamma=float(gamma))
         pick = range(len(self.decoded)) if idx is None else idx
         return np.stack([preprocess(self.decoded[i], params) for i in pick])
 
@@ -587,6 +591,14 @@ class CalibrationOptions:
     # The estimate replaces the sensor's angle only when the parent's error there is this much lower, so a sensor
     # already aligned (the parent's own) keeps its angle rather than moving with noise.
     rotation_min_gain: float = 0.1
+    # Then estimate how large the new skin's pins should look to the parent (``PreprocessParams.gamma``, the
+    # parent's error on the same frames at each of gamma_grid, at the angle found) and fit at that gamma. A parent
+    # trained on one skin is sensitive to the size of its pins at the model's resolution; a skin of another type
+    # (franka_tactip_1 is a standard TacTip, the tactip parent's cr_tactip a "midi") draws them differently.
+    # Kept unless gamma_min_gain better, as the angle is.
+    estimate_gamma: bool = True
+    gamma_grid: tuple[float, ...] = (0.4, 0.5, 0.6, 0.7, 0.85, 1.0, 1.2, 1.4)
+    gamma_min_gain: float = 0.1
     # Once the held-back frames have judged the recipe (before/after), fit it again on every uploaded frame and
     # serve that: with 100 frames the served adapter learns from 100 rather than 75. The before/after figures stay
     # those of the fit that never saw the held-back frames, so they estimate the served adapter without having
@@ -626,6 +638,10 @@ class CalibrationOptions:
             turn_angles(self.gd_rotate_deg, self.gd_rotate_views)
         except ValueError as e:
             raise ValueError(f"gd_rotate_deg / gd_rotate_views: {e}") from None
+        if not self.gamma_grid or not all(0.2 <= g <= 5.0 for g in self.gamma_grid):  # (also refuses NaN)
+            raise ValueError(f"gamma_grid must hold gammas in [0.2, 5], not {self.gamma_grid}")
+        if not 0 <= self.gamma_min_gain < 1:
+            raise ValueError(f"gamma_min_gain must be in [0, 1), not {self.gamma_min_gain}")
         if self.gd_lattice_turns != 0 and not 2 <= self.gd_lattice_turns <= 12:
             raise ValueError(
                 f"gd_lattice_turns must be 0 (off) or 2-12 turns of the lattice, not {self.gd_lattice_turns}"
@@ -648,6 +664,8 @@ class CalibrationResult:
     rotate_deg: float = 0.0  # the skin angle the adapter was fitted at (the sensor's preprocessing from now on)
     rotation: dict | None = None  # the estimate: angle -> the parent's score there, and what was chosen
     served_frames: int = 0  # frames the served adapter was fitted on (fit_frames, or all of them after a refit)
+    gamma: float = 1.0  # the pins' gamma the adapter was fitted at (the sensor's preprocessing from now on)
+    gamma_estimate: dict | None = None  # the parent's score at each gamma tried, and what was chosen
 
     @property
     def improved(self) -> bool:
@@ -670,7 +688,14 @@ class CalibrationResult:
             "rotate_deg": self.rotate_deg,
             "rotation": self.rotation,
             "served_frames": self.served_frames,
+            "gamma": self.gamma,
+            "gamma_estimate": self.gamma_estimate,
         }
+
+    @property
+    def preprocess_overrides(self) -> dict[str, float]:
+        """What the calibration sets in the sensor's preprocessing: the angle and gamma it was fitted at."""
+        return {"rotate_deg": self.rotate_deg, "gamma": self.gamma}
 
 
 class _Progress:
@@ -1325,6 +1350,40 @@ def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.nda
     return chosen, info
 
 
+def estimate_gamma(
+    parent, spec: TargetSpec, cal: CalibrationSet, idx: np.ndarray, at_deg: float, options: CalibrationOptions
+):
+    """The pins' gamma (``PreprocessParams.gamma``) at which ``parent`` fits frames ``idx`` of ``cal`` best, turned
+    by ``at_deg``, from ``options.gamma_grid``; the sensor's current gamma is kept unless the best is
+    ``gamma_min_gain`` better. Returns ``(gamma, info)`` as :func:`estimate_rotation` does."""
+    current = float(cal.params.gamma)
+    if len(idx) > options.rotation_frames:  # the same frames as the angle's estimate
+        idx = np.sort(np.random.default_rng(options.seed + 2).choice(idx, options.rotation_frames, replace=False))
+    probe = cal.at_rotation(at_deg, idx, gamma=1.0)
+    if np.all((probe == 0) | (probe == 255)):
+        # Thresholded at the model's size: every gamma gives the same frames, so there is nothing to estimate.
+        why = "the frames are binary at the model's size: a gamma does not change them"
+        return current, {"current_gamma": current, "chosen_gamma": current, "skipped": why, "frames": len(idx)}
+    vals = cal.values[idx]
+    scores: dict[float, float] = {}
+    per_target: dict[float, dict[str, float]] = {}
+    for g in sorted({current, *map(float, options.gamma_grid)}):
+        pred = spec.denormalise(_predict_norm(parent, cal.at_rotation(at_deg, idx, gamma=g)))
+        scores[g], per_target[g] = norm_score(pred, vals, spec, cal.labelled)
+    best = min(scores, key=lambda g: (scores[g], g != current))  # a tie keeps the current gamma
+    chosen = best if scores[best] < (1.0 - options.gamma_min_gain) * scores[current] else current
+    info = {
+        "current_gamma": current,
+        "best_gamma": best,
+        "chosen_gamma": chosen,
+        "scores": {f"{g:g}": round(v, 5) for g, v in scores.items()},
+        "current_mae": {t: round(v, 4) for t, v in per_target[current].items()},
+        "best_mae": {t: round(v, 4) for t, v in per_target[best].items()},
+        "frames": len(idx),
+    }
+    return chosen, info
+
+
 @dataclass
 class RotatedViews:
     """Frames at several skin angles around the fitted one, each view with its targets turned to match."""
@@ -1418,12 +1477,22 @@ def calibrate(
     if meta.arch not in CNN_ARCHS and not meta.arch.startswith("tacvit"):
         raise CalibrationError(f"no calibration method for architecture {meta.arch!r}")
     progress(0.0, "starting")
+    as_served = cal.images  # the frames as the sensor's preprocessing makes them now (the "before")
     images, rotate_deg, rotation = cal.images, float(cal.params.rotate_deg) if cal.params else 0.0, None
+    gamma, gamma_estimate = float(cal.params.gamma) if cal.params else 1.0, None
     if options.estimate_rotation and cal.decoded is not None:
         progress(0.01, "estimating the skin's rotation")
         chosen, rotation = estimate_rotation(base_loader(), spec, cal, fit, options)
         if chosen != rotate_deg:
             images, rotate_deg = cal.at_rotation(chosen), chosen
+    if options.estimate_gamma and cal.decoded is not None:
+        progress(0.02, "estimating the pins' gamma")
+        chosen, gamma_estimate = estimate_gamma(base_loader(), spec, cal, fit, rotate_deg, options)
+        if chosen != gamma:
+            # From here on the frames are this sensor's at that gamma (the rotated views below too).
+            gamma = chosen
+            cal = dataclasses.replace(cal, params=cal.params.with_overrides(gamma=gamma))
+            images = cal.at_rotation(rotate_deg)
     views, why_not = None, None
     if (options.gd_rotate_deg > 0 or options.gd_lattice_turns) and meta.arch in CNN_ARCHS:
         progress(0.03, "turning the frames for the fine-tune's rotated views")
@@ -1441,6 +1510,8 @@ def calibrate(
         len(images) if refitting else 0,
         views=views.take(fit) if views is not None else None,
     )
+    if gamma_estimate is not None and gamma != gamma_estimate["current_gamma"]:
+        method = f"gamma {gamma:g} + {method}"
     if rotation is not None and rotate_deg != rotation["current_deg"]:
         method = f"rotate {rotate_deg:g} deg + {method}"
     if why_not:
@@ -1448,8 +1519,8 @@ def calibrate(
     progress(0.5 if refitting else 0.9, "before/after on the held-back frames")
     adapted = merge_adapter(adapt_model(base_loader(), meta.arch, config, {k: v.clone() for k, v in tensors.items()}))
     vals = cal.values[held]
-    # "Before" is the sensor as it is served now (its own angle); "after" the adapter at the angle it was fitted at.
-    before = spec.denormalise(_predict_norm(current, cal.images[held]))
+    # "Before" is the sensor as it is served now (its own angle and gamma); "after" the adapter as it was fitted.
+    before = spec.denormalise(_predict_norm(current, as_served[held]))
     after = spec.denormalise(_predict_norm(adapted, images[held]))
     sb, pb = norm_score(before, vals, spec, cal.labelled)
     sa, pa = norm_score(after, vals, spec, cal.labelled)
@@ -1480,6 +1551,8 @@ def calibrate(
         rotate_deg,
         rotation,
         served,
+        gamma,
+        gamma_estimate,
     )
 
 
@@ -1597,11 +1670,15 @@ def calibrate_sensor(
     }
 
     def rebound(fresh: SensorRecord, ref: str) -> SensorRecord:
-        """The sensor bound to ``ref``, at the skin angle the calibration was fitted at (the earlier binding and
-        preprocessing are kept for a rollback)."""
+        """The sensor bound to ``ref``, at the skin angle and pins' gamma the calibration was fitted at (the earlier
+        binding and preprocessing are kept for a rollback)."""
+        from tactile.preprocess import PreprocessParams
+
         overrides = dict(fresh.preprocess_overrides or {})
-        if float(overrides.get("rotate_deg", 0.0)) != result.rotate_deg:
-            fields = with_preprocess_overrides(fresh, {**overrides, "rotate_deg": result.rotate_deg})
+        unset = {k: PreprocessParams.model_fields[k].default for k in result.preprocess_overrides}
+        changed = {k: v for k, v in result.preprocess_overrides.items() if float(overrides.get(k, unset[k])) != v}
+        if changed:
+            fields = with_preprocess_overrides(fresh, {**overrides, **changed})
         else:
             fields = {**fresh.model_dump(), "previous_preprocess_overrides": None}
         return SensorRecord(**{**fields, "model": ref, "previous_model": fresh.model})

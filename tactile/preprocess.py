@@ -17,6 +17,7 @@ channel axis. Everything is OpenCV with fixed interpolation, so the same params 
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Literal
@@ -49,6 +50,14 @@ class PreprocessParams(BaseModel):
     # rotated images: rotating the new one's frames onto the model's training sensor makes its tilt axes agree.
     # 0 = as the camera sees it. Set at registration when the mounting is known; a calibration estimates it.
     rotate_deg: float = Field(0.0, ge=-360.0, le=360.0)
+    # Gamma on the processed frame's grey levels, applied last (255 * (v / 255) ** gamma). The resize leaves a
+    # pin's edge pixels grey in proportion to how much of them the pin covers; below 1 brightens them, so pins look
+    # larger, above 1 smaller. A model trained on one skin is sensitive to how large its pins look: the shipped
+    # tactip's zero-shot tilt error on 150 frames of franka_tactip_1 (a standard TacTip; its own cr_tactip is a
+    # "midi"), turned 117.5 deg, falls from 4.9 / 5.8 to 3.8 / 4.1 deg at 0.7, while on cr_tactip 0.85 doubles its
+    # error. 1 = as preprocessed; a calibration estimates it. No effect on a binary output (a threshold at the
+    # model's size), whose pixels are all 0 or 255.
+    gamma: float = Field(1.0, ge=0.2, le=5.0)
 
     @field_validator("bbox")
     @classmethod
@@ -78,9 +87,9 @@ class PreprocessParams(BaseModel):
 
 
 # What a sensor may change about its model's preprocessing: where its skin sits in the camera frame and at what
-# angle, its lighting (threshold) and what its frames are. Never ``size``: that is the model's input, and a different one makes every
+# angle, its lighting (threshold), how large its pins look (gamma) and what its frames are. Never ``size``: that is the model's input, and a different one makes every
 # prediction fail.
-OVERRIDE_KEYS = ("bbox", "thresh", "circle_mask_radius", "input_mode", "rotate_deg")
+OVERRIDE_KEYS = ("bbox", "thresh", "circle_mask_radius", "input_mode", "rotate_deg", "gamma")
 
 
 class OverrideError(ValueError):
@@ -172,6 +181,16 @@ def rotate_frame(image: np.ndarray, degrees: float, binary: bool) -> np.ndarray:
     return _binarise(out) if binary else out
 
 
+@functools.lru_cache(maxsize=64)
+def _gamma_table(gamma: float) -> np.ndarray:
+    return np.round(255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.uint8)
+
+
+def apply_gamma(processed: np.ndarray, gamma: float) -> np.ndarray:
+    """``PreprocessParams.gamma`` on processed uint8 frames (the last step of :func:`preprocess`)."""
+    return processed if gamma == 1.0 else _gamma_table(float(gamma))[processed]
+
+
 def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
     """Decoded frame (uint8, grey or BGR) -> processed uint8 ``(size, size)`` image."""
     if image.dtype != np.uint8:
@@ -189,7 +208,7 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
             # (franka_tactip_1, 440x445), which made 90 and 270 deg look better to a parent than the skin's own angle.
             # The resize below averages the grey edges as it averages any processed frame's.
             grey = rotate_frame(grey, params.rotate_deg, binary=False)
-        return cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA)
+        return apply_gamma(cv2.resize(grey, (params.size, params.size), interpolation=cv2.INTER_AREA), params.gamma)
 
     if params.bbox is not None:
         x0, y0, x1, y1 = params.bbox
@@ -213,7 +232,7 @@ def preprocess(image: np.ndarray, params: PreprocessParams) -> np.ndarray:
     if params.circle_mask_radius is not None:
         r = params.circle_mask_radius * params.size / crop_w
         out = cv2.bitwise_and(out, _circle_mask(params.size, r))
-    return out
+    return apply_gamma(out, params.gamma)
 
 
 def to_tensor(processed: np.ndarray | list[np.ndarray]):

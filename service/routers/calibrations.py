@@ -248,7 +248,7 @@ async def rollback_sensor(sensor_id: str, _: ApiKeyDep, store: StoreDep, table: 
         raise ApiError(409, f"sensor {sensor_id!r} has no earlier binding to roll back to", code="conflict")
     fields = record.model_dump()
     if record.previous_preprocess_overrides is not None:
-        # The calibration also turned the skin (rotate_deg): its preprocessing goes back with the binding.
+        # The calibration also turned the skin or set its gamma: its preprocessing goes back with the binding.
         from tactile.calibration import with_preprocess_overrides
 
         fields = with_preprocess_overrides(record, record.previous_preprocess_overrides)

@@ -22,6 +22,7 @@ from tactile.calibration import (
     ENV_TEST_HOLD,
     MIN_IMPROVEMENT,
     CalibrationError,
+    CalibrationOptions,
     adapt_model,
     calibrate_sensor,
     load_version,
@@ -936,6 +937,8 @@ def test_a_turned_skin_is_found_and_the_sensor_is_bound_at_that_angle_and_rolled
     rot = out["metrics"]["rotation"]
     assert rot["chosen_deg"] == 270.0 and rot["best_score"] < 1e-4 < rot["current_score"], rot
     assert out["metrics"]["rotate_deg"] == 270.0 and out["metrics"]["method"].startswith("rotate 270 deg")
+    # The parent thresholds at its input size: the frames are binary there, so no gamma is estimated.
+    assert "binary" in out["metrics"]["gamma_estimate"]["skipped"] and out["metrics"]["gamma"] == 1.0
     rec = store.get_sensor("tip")
     assert rec.preprocess_overrides == {"input_mode": "raw", "rotate_deg": 270.0}
     assert rec.previous_preprocess_overrides == {"input_mode": "raw"} and rec.previous_model == "base"
@@ -959,6 +962,53 @@ def test_a_turned_skin_is_found_and_the_sensor_is_bound_at_that_angle_and_rolled
     assert rec.previous_preprocess_overrides == {"input_mode": "raw", "rotate_deg": 270.0}
 
 
+def test_pins_that_look_smaller_are_matched_by_a_gamma_and_the_sensor_is_bound_at_it(tmp_path):
+    """Frames labelled with what the parent says about them at gamma 0.6 (their pins brightened): the calibration
+    finds that gamma from the parent's error over its grid, fits there and binds the sensor at it, the earlier
+    preprocessing kept for a rollback; the served adapter's answers at that gamma are the labels'. (No threshold:
+    a frame thresholded at the model's size is binary, and a gamma does not change it.)"""
+    store = _store_with_parent(tmp_path)
+    own = {"input_mode": "raw", "thresh": None}
+    store.put_sensor(SensorRecord(id="tip", model="base", preprocess_overrides=own))
+    fr = tip_frames(40, seed=6)
+    info = store.resolve("base")
+    parent = Predictor.from_files(store.weights_bytes(info.name, info.version), info.manifest)
+    decoded = [decode_frame(f) for f in fr]
+    lo, hi = parent.meta.targets.bounds()
+    labels = np.clip(parent.predict(decoded, {**own, "gamma": 0.6}), lo, hi)
+    assert not np.allclose(labels, np.clip(parent.predict(decoded, own), lo, hi), atol=1e-3)
+    names = [f"image_{i}.png" for i in range(len(fr))]
+    out = calibrate_sensor(
+        store, "tip", _csv(names, labels), dict(zip(names, fr)), CalibrationOptions(estimate_rotation=False)
+    )
+    assert out["status"] == "succeeded", out
+    est = out["metrics"]["gamma_estimate"]
+    # (An untrained parent moves little with the gamma, but its own answers at 0.6 are matched exactly.)
+    assert est["chosen_gamma"] == 0.6 and est["scores"]["0.6"] < 0.1 * est["scores"]["1"], est
+    assert out["metrics"]["gamma"] == 0.6 and out["metrics"]["method"].startswith("gamma 0.6 + ")
+    rec = store.get_sensor("tip")
+    assert rec.preprocess_overrides == {**own, "gamma": 0.6}
+    assert rec.previous_preprocess_overrides == own and rec.previous_model == "base"
+    model, ameta, _ = load_version(store, *out["model"].split(":"))
+    got = Predictor(model, ameta).predict(decoded, rec.preprocess_overrides)
+    np.testing.assert_allclose(got, labels, atol=0.05 * float(np.max(hi - lo)))
+
+
+def _tactip_on_real(real_data):
+    """The shipped tactip model, its manifest and 40 labelled frames (seed 0) of each real sensor as uploads."""
+    from pathlib import Path
+
+    from tactile.calibration import read_bristol_dir
+
+    parent = Path(__file__).resolve().parents[2] / "service" / "tactip_model"
+    meta = read_manifest(parent)
+    model = load_model((parent / "model.safetensors").read_bytes(), meta)
+    cals = {
+        s: prepare_set(*read_bristol_dir(real_data / s, n=40, seed=0), meta) for s in ("cr_tactip", "franka_tactip_1")
+    }
+    return model, meta, cals
+
+
 def test_the_rotation_estimate_on_real_sensors_finds_franka_turned_and_leaves_cr_tactip_alone(real_data):
     """The shipped tactip model was trained on cr_tactip: 40 labelled frames of cr_tactip keep its angle (0), 40 of
     franka_tactip_1 find it turned (the full 3000-frame scan's best is 120-125 deg), where the parent's tilt error is
@@ -973,26 +1023,43 @@ def test_the_rotation_estimate_on_real_sensors_finds_franka_turned_and_leaves_cr
     tighter: 0.43 / 0.41x for the MSE build, 0.44 / 0.47x for the L1 + blurmax build, 0.41 / 0.41x (depth 0.98x)
     for the 500-fingertip build, 0.43 / 0.40x (depth 1.02x) for the 5000-fingertip build of the evening of
     2026-12-24 and 0.40 / 0.39x (depth 1.09x, the closest any build has come to the depth bound) for its rebuild
-    with ten pretraining epochs, shipped since 2026-12-25."""
-    from pathlib import Path
+    with ten pretraining epochs, shipped since 2026-12-25; 0.39 / 0.38x (depth 1.085x) since turned processed frames
+    keep their pins' area (2026-12-25)."""
+    from tactile.calibration import estimate_rotation
 
-    from tactile.calibration import CalibrationOptions, estimate_rotation, read_bristol_dir
-
-    parent = Path(__file__).resolve().parents[2] / "service" / "tactip_model"
-    meta = read_manifest(parent)
-    model = load_model((parent / "model.safetensors").read_bytes(), meta)
-    found = {}
-    for sensor in ("cr_tactip", "franka_tactip_1"):
-        csv_text, fr = read_bristol_dir(real_data / sensor, n=40, seed=0)
-        cal = prepare_set(csv_text, fr, meta)
-        deg, info = estimate_rotation(model, meta.targets, cal, np.arange(40), CalibrationOptions())
-        found[sensor] = (deg, info)
+    model, meta, cals = _tactip_on_real(real_data)
+    found = {
+        s: estimate_rotation(model, meta.targets, cal, np.arange(40), CalibrationOptions()) for s, cal in cals.items()
+    }
     assert found["cr_tactip"][0] == 0.0, found["cr_tactip"]
     deg, info = found["franka_tactip_1"]
     assert 110.0 <= deg <= 135.0 and info["best_deg"] == deg, info
     unturned, turned = info["current_mae"], info["best_mae"]
     assert turned["Rx"] < 0.5 * unturned["Rx"] and turned["Ry"] < 0.5 * unturned["Ry"], info
     assert turned["z"] < 1.1 * unturned["z"], info
+
+
+def test_the_gamma_estimate_on_real_sensors_leaves_cr_tactip_alone_and_brightens_franka(real_data):
+    """The shipped tactip model on 40 labelled frames of each real sensor, each at the angle the rotation estimate
+    finds for it: cr_tactip, its own sensor, is best at gamma 1 (every other gamma of the grid at least 1.5x its
+    error); franka_tactip_1, a TacTip of another type, is best below 1, where its tilt error falls by more than a
+    tenth and its depth error is not made worse by more than one. Measured 2026-12-25: 0.7, tilt 0.80 / 0.71x, depth
+    1.02x, the score 0.89x (just past the 0.9x at which the calibration takes it)."""
+    from tactile.calibration import estimate_gamma, estimate_rotation
+
+    model, meta, cals = _tactip_on_real(real_data)
+    found = {}
+    for sensor, cal in cals.items():
+        deg, _ = estimate_rotation(model, meta.targets, cal, np.arange(40), CalibrationOptions())
+        found[sensor] = estimate_gamma(model, meta.targets, cal, np.arange(40), deg, CalibrationOptions())
+    gamma, info = found["cr_tactip"]
+    assert gamma == 1.0 and info["best_gamma"] == 1.0, info
+    assert all(v > 1.5 * info["scores"]["1"] for g, v in info["scores"].items() if g != "1"), info
+    _, info = found["franka_tactip_1"]
+    assert 0.4 < info["best_gamma"] < 1.0, info
+    at_one, best = info["current_mae"], info["best_mae"]
+    assert best["Rx"] < 0.9 * at_one["Rx"] and best["Ry"] < 0.9 * at_one["Ry"], info
+    assert best["z"] < 1.1 * at_one["z"], info
 
 
 def test_turning_the_targets_in_plane_turns_tilt_and_shear_and_keeps_depth_and_normal_force():

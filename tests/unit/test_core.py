@@ -389,6 +389,32 @@ def test_rotate_deg_turns_the_skin_before_the_resize():
     assert np.array_equal(preprocess(raw, p.with_overrides(rotate_deg=-90.0)), np.rot90(preprocess(raw, p), k=-1))
 
 
+def test_gamma_brightens_the_grey_pin_edges_and_leaves_black_white_and_binary_frames_alone():
+    """``gamma`` maps the processed frame's grey levels last: below 1 the partly covered edge pixels brighten (the
+    pins look larger), 0 and 255 stay; a raw frame thresholded at the model's size is binary, so it is untouched;
+    it is a sensor override, range-checked."""
+    from tactile.preprocess import OverrideError, apply_gamma, validate_overrides
+
+    pins = np.zeros((64, 64), np.uint8)
+    for y in range(8, 60, 8):
+        for x in range(8, 60, 8):
+            cv2.circle(pins, (x, y), 2, 255, -1)
+    base = PreprocessParams(size=24)  # 64 -> 24 px: the pins' edges come out grey
+    plain, bright = preprocess(pins, base), preprocess(pins, base.with_overrides(gamma=0.5))
+    edge = (plain > 0) & (plain < 255)
+    assert edge.any() and np.all(bright[edge] > plain[edge])
+    assert np.array_equal(bright[~edge], plain[~edge])
+    assert np.all(preprocess(pins, base.with_overrides(gamma=1.5)) <= plain)
+    assert np.array_equal(apply_gamma(plain, 0.5), bright) and apply_gamma(plain, 1.0) is plain
+    raw = (np.random.default_rng(1).random((80, 80)) * 255).astype(np.uint8)
+    thresholded = PreprocessParams(size=40, thresh=(11, 2), input_mode="raw")
+    assert np.array_equal(preprocess(raw, thresholded.with_overrides(gamma=0.5)), preprocess(raw, thresholded))
+    assert validate_overrides({"gamma": 0.6}).gamma == 0.6
+    for bad in (0.0, 0.1, 9.0, float("nan")):
+        with pytest.raises(OverrideError, match="gamma"):
+            validate_overrides({"gamma": bad})
+
+
 def test_rotate_deg_is_a_sensor_override_and_is_range_checked():
     from tactile.preprocess import OverrideError, validate_overrides
 

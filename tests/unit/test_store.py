@@ -221,8 +221,8 @@ def test_sensor_records(store):
     assert [r.id for r in store.list_sensors()] == ["franka_tactip_1"]
     with pytest.raises(NotFoundError):
         store.put_sensor(SensorRecord(id="tip2", model="unknown:latest"))
-    with pytest.raises(InvalidReferenceError, match=r"may set .*not \['gamma'\]"):
-        store.put_sensor(SensorRecord(id="tip2", model="m", preprocess_overrides={"gamma": 2}))
+    with pytest.raises(InvalidReferenceError, match=r"may set .*not \['contrast'\]"):
+        store.put_sensor(SensorRecord(id="tip2", model="m", preprocess_overrides={"contrast": 2}))
     # size is the model's input: a sensor changing it made every prediction fail (the store used to accept it)
     with pytest.raises(InvalidReferenceError, match=r"not \['size'\]"):
         store.put_sensor(SensorRecord(id="tip2", model="m", preprocess_overrides={"size": 128}))

@@ -146,7 +146,7 @@ def main(argv=None) -> int:
             # The pool's decoded frames, as an upload has them (the calibration may turn the skin), read once per
             # seed: every N takes a prefix of the pool. The test frames at each angle an adapter was fitted at, too.
             pool_decoded = [read_frame_file(folder.frame_paths[i]) for i in pool] if args.rotation else None
-            test_at = {params.rotate_deg: images[test]}
+            test_at = {(params.rotate_deg, params.gamma): images[test]}
             for n in args.frames:
                 t1 = time.monotonic()
                 run = {"parent": str(parent), "name": name, "arch": meta.arch, "seed": seed, "frames": n}
@@ -173,11 +173,12 @@ def main(argv=None) -> int:
                     from tactile.calibration import adapt_model, merge_adapter
 
                     adapted = merge_adapter(adapt_model(load_model(weights, meta), meta.arch, res.config, res.tensors))
-                    if res.rotate_deg not in test_at:  # served at the angle it was fitted at
-                        test_at[res.rotate_deg] = load_processed_frames(
-                            folder, params.with_overrides(rotate_deg=res.rotate_deg), test
+                    at = (res.rotate_deg, res.gamma)
+                    if at not in test_at:  # served at the angle and gamma it was fitted at
+                        test_at[at] = load_processed_frames(
+                            folder, params.with_overrides(rotate_deg=res.rotate_deg, gamma=res.gamma), test
                         )
-                    pred, alone = predict(adapted, meta, test_at[res.rotate_deg])
+                    pred, alone = predict(adapted, meta, test_at[at])
                     if not res.improved:  # refused: the sensor keeps its parent, as the service does
                         pred, alone = base_pred, base_alone
                     method = res.method + ("" if res.improved else " (refused: not better on its held-back frames)")
