@@ -572,6 +572,13 @@ class CalibrationOptions:
     gd_lattice_turns: int = 0
     cnn_lora_rank: int = 8  # LoRA on the CNN's fully connected layers during fine-tuning
     inner_val: float = 0.2  # fraction of the fitting frames that compares fine-tuning against the closed-form fit
+    # The closed-form fit replaces the fine-tune only when it is this much better on that inner split. The split
+    # is small (8 frames at 50 uploads), and the fine-tune is fitted again on every frame while the inner split
+    # judged it on 80 % of them, so a near tie goes to the fine-tune. Measured 2026-12-25 (franka_tactip_1 on the
+    # tactip parents, 50 frames, pins' gamma estimated): the closed-form output layer won the split by 2 % and 9 %
+    # on two of eight runs and scored 0.084 / 0.088 on the test frames, where the fine-tunes of the other six
+    # scored 0.060-0.068.
+    closed_form_min_gain: float = 0.1
     lr: float = 1e-3
     batch_size: int = 16
     # The fine-tunes' loss on the normalised targets (tactile.targets.LOSSES): "mse", or "l1", the error the
@@ -640,6 +647,8 @@ class CalibrationOptions:
             raise ValueError(f"gd_rotate_deg / gd_rotate_views: {e}") from None
         if not self.gamma_grid or not all(0.2 <= g <= 5.0 for g in self.gamma_grid):  # (also refuses NaN)
             raise ValueError(f"gamma_grid must hold gammas in [0.2, 5], not {self.gamma_grid}")
+        if not 0 <= self.closed_form_min_gain < 1:
+            raise ValueError(f"closed_form_min_gain must be in [0, 1), not {self.closed_form_min_gain}")
         if not 0 <= self.gamma_min_gain < 1:
             raise ValueError(f"gamma_min_gain must be in [0, 1), not {self.gamma_min_gain}")
         if self.gd_lattice_turns != 0 and not 2 <= self.gd_lattice_turns <= 12:
@@ -1146,7 +1155,7 @@ def _fit_cnn(
         f"inner-val {method_c}": round(scores["closed"], 5),
         f"inner-val fine-tuned bn-params+{'+'.join(cfg_g['convs'])}+lora(fc)+head+affine": round(scores["gd"], 5),
     }
-    if scores["gd"] < scores["closed"]:
+    if not scores["closed"] < (1.0 - options.closed_form_min_gain) * scores["gd"]:
         # The trial's cost per frame pass says whether the judged fit and the refit both fit in the time left.
         trial_per_pass = trial_s / (cfg_g["epochs"] * len(inner_tr))
         left = progress.left() - margin
