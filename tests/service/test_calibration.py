@@ -491,6 +491,29 @@ def test_the_served_adapter_is_refitted_on_every_frame_once_the_held_back_ones_h
     assert not refused.improved and refused.served_frames == refused.fit_frames == 18
 
 
+def test_the_closed_form_fit_replaces_the_fine_tune_only_by_its_margin_on_the_inner_split(tmp_path):
+    """Labels that an affine map of the parent's outputs fits: the closed form wins the inner split. It is chosen
+    while its lead there is larger than ``closed_form_min_gain``, and the fine-tune is chosen once the margin asks
+    for more than that lead."""
+    from tactile.calibration import calibrate
+
+    store, meta, weights, cal = _parent_and_upload(tmp_path)
+
+    def run(gain: float):
+        opts = CalibrationOptions(gd_epochs=3, estimate_rotation=False, refit_all=False, closed_form_min_gain=gain)
+        return calibrate(lambda: load_model(weights, meta), meta, load_model(weights, meta), cal, opts)
+
+    free = run(0.0)
+    inner = {k.split(" ")[1].split("(")[0]: v for k, v in free.candidates.items() if k.startswith("inner-val")}
+    closed, tuned = min(v for k, v in inner.items() if k != "fine-tuned"), inner["fine-tuned"]
+    assert closed < tuned and not free.method.startswith("fine-tuned"), free.candidates
+    lead = 1.0 - closed / tuned
+    assert not run(0.9 * lead).method.startswith("fine-tuned")
+    assert run(min(0.99, 1.1 * lead)).method.startswith("fine-tuned")
+    with pytest.raises(ValueError, match="closed_form_min_gain"):
+        CalibrationOptions(closed_form_min_gain=1.0)
+
+
 def test_a_blurmax_parent_is_calibrated_and_its_adapter_serves_on_the_same_architecture(tmp_path):
     """An anti-aliased parent (pool "blurmax") goes through the same fine-tune: its blur is fixed, not an adapted
     convolution, so the adapter holds only the parent's own tensors and loads back onto a blurmax network."""
