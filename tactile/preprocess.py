@@ -87,8 +87,8 @@ class PreprocessParams(BaseModel):
 
 
 # What a sensor may change about its model's preprocessing: where its skin sits in the camera frame and at what
-# angle, its lighting (threshold), how large its pins look (gamma) and what its frames are. Never ``size``: that is the model's input, and a different one makes every
-# prediction fail.
+# angle, its lighting (threshold), how large its pins look (gamma) and what its frames are. Never ``size``: that is
+# the model's input, and a different one makes every prediction fail.
 OVERRIDE_KEYS = ("bbox", "thresh", "circle_mask_radius", "input_mode", "rotate_deg", "gamma")
 
 
