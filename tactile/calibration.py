@@ -40,7 +40,7 @@ import numpy as np
 
 from tactile.checkpoint import CheckpointMeta, load_model, read_manifest, read_weights
 from tactile.frames import FrameError, decode_frame
-from tactile.preprocess import preprocess
+from tactile.preprocess import apply_gamma, preprocess
 from tactile.targets import (
     IN_PLANE_TARGETS,
     LOSSES,
@@ -1318,6 +1318,20 @@ def _fit_tacvit(
     return config, tensors, f"lora(r={options.lora_rank})+head+affine", {}, refit
 
 
+def _estimate_frames(idx: np.ndarray, options: CalibrationOptions) -> np.ndarray:
+    """The fitting frames an estimate of the skin (its angle, its pins' gamma) scores the parent on: at most
+    ``rotation_frames`` of them (one pass of the parent per value tried), the same ones for every estimate."""
+    if len(idx) <= options.rotation_frames:
+        return idx
+    return np.sort(np.random.default_rng(options.seed + 2).choice(idx, options.rotation_frames, replace=False))
+
+
+def _keep_unless_better(scores: dict[float, float], current: float, best: float, min_gain: float) -> float:
+    """``best`` when its score is ``min_gain`` lower than ``current``'s, else ``current``: an estimate moves a
+    sensor's setting only for a clear gain, not with noise."""
+    return best if scores[best] < (1.0 - min_gain) * scores[current] else current
+
+
 def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.ndarray, options: CalibrationOptions):
     """The skin angle at which ``parent`` fits frames ``idx`` of ``cal`` best, from a coarse grid refined around its
     best point; the sensor's current angle is kept unless the best is ``rotation_min_gain`` better.
@@ -1325,8 +1339,7 @@ def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.nda
     Returns ``(degrees, info)``; ``info`` records the current and best angles with the parent's scores there, and
     its MAE per target at both (``current_mae``, ``best_mae``): a turn changes tilt and shear, not depth."""
     current = float(cal.params.rotate_deg)
-    if len(idx) > options.rotation_frames:
-        idx = np.sort(np.random.default_rng(options.seed + 2).choice(idx, options.rotation_frames, replace=False))
+    idx = _estimate_frames(idx, options)
     vals = cal.values[idx]
     per_target: dict[float, dict[str, float]] = {}
 
@@ -1344,7 +1357,7 @@ def estimate_rotation(parent, spec: TargetSpec, cal: CalibrationSet, idx: np.nda
         deg = float(d) % 360.0
         scores.setdefault(deg, score(deg))
     best = min(scores, key=scores.get)
-    chosen = best if scores[best] < (1.0 - options.rotation_min_gain) * scores[current] else current
+    chosen = _keep_unless_better(scores, current, best, options.rotation_min_gain)
     info = {
         "current_deg": current,
         "current_score": round(scores[current], 5),
@@ -1366,10 +1379,10 @@ def estimate_gamma(
     by ``at_deg``, from ``options.gamma_grid``; the sensor's current gamma is kept unless the best is
     ``gamma_min_gain`` better. Returns ``(gamma, info)`` as :func:`estimate_rotation` does."""
     current = float(cal.params.gamma)
-    if len(idx) > options.rotation_frames:  # the same frames as the angle's estimate
-        idx = np.sort(np.random.default_rng(options.seed + 2).choice(idx, options.rotation_frames, replace=False))
-    probe = cal.at_rotation(at_deg, idx, gamma=1.0)
-    if np.all((probe == 0) | (probe == 255)):
+    idx = _estimate_frames(idx, options)
+    # The gamma is the preprocessing's last step: the frames are preprocessed once and mapped to each gamma.
+    plain = cal.at_rotation(at_deg, idx, gamma=1.0)
+    if np.all((plain == 0) | (plain == 255)):
         # Thresholded at the model's size: every gamma gives the same frames, so there is nothing to estimate.
         why = "the frames are binary at the model's size: a gamma does not change them"
         return current, {"current_gamma": current, "chosen_gamma": current, "skipped": why, "frames": len(idx)}
@@ -1377,10 +1390,10 @@ def estimate_gamma(
     scores: dict[float, float] = {}
     per_target: dict[float, dict[str, float]] = {}
     for g in sorted({current, *map(float, options.gamma_grid)}):
-        pred = spec.denormalise(_predict_norm(parent, cal.at_rotation(at_deg, idx, gamma=g)))
+        pred = spec.denormalise(_predict_norm(parent, apply_gamma(plain, g)))
         scores[g], per_target[g] = norm_score(pred, vals, spec, cal.labelled)
     best = min(scores, key=lambda g: (scores[g], g != current))  # a tie keeps the current gamma
-    chosen = best if scores[best] < (1.0 - options.gamma_min_gain) * scores[current] else current
+    chosen = _keep_unless_better(scores, current, best, options.gamma_min_gain)
     info = {
         "current_gamma": current,
         "best_gamma": best,
@@ -1489,14 +1502,17 @@ def calibrate(
     as_served = cal.images  # the frames as the sensor's preprocessing makes them now (the "before")
     images, rotate_deg, rotation = cal.images, float(cal.params.rotate_deg) if cal.params else 0.0, None
     gamma, gamma_estimate = float(cal.params.gamma) if cal.params else 1.0, None
-    if options.estimate_rotation and cal.decoded is not None:
+    # One copy of the parent scores the frames for both estimates of the skin (angle, then gamma).
+    wanted = (options.estimate_rotation or options.estimate_gamma) and cal.decoded is not None
+    estimator = base_loader() if wanted else None
+    if options.estimate_rotation and estimator is not None:
         progress(0.01, "estimating the skin's rotation")
-        chosen, rotation = estimate_rotation(base_loader(), spec, cal, fit, options)
+        chosen, rotation = estimate_rotation(estimator, spec, cal, fit, options)
         if chosen != rotate_deg:
             images, rotate_deg = cal.at_rotation(chosen), chosen
-    if options.estimate_gamma and cal.decoded is not None:
+    if options.estimate_gamma and estimator is not None:
         progress(0.02, "estimating the pins' gamma")
-        chosen, gamma_estimate = estimate_gamma(base_loader(), spec, cal, fit, rotate_deg, options)
+        chosen, gamma_estimate = estimate_gamma(estimator, spec, cal, fit, rotate_deg, options)
         if chosen != gamma:
             # From here on the frames are this sensor's at that gamma (the rotated views below too).
             gamma = chosen
