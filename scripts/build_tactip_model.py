@@ -25,6 +25,9 @@ What it is trained on, and why:
   the MSE max-pool build, 2026-12-24), and as a calibration parent on franka_tactip_1 at 100 frames it scored
   9-11 % better where the calibration could afford its refit (docs/training.md); ``--loss mse --pool max`` is the
   build shipped until then;
+- an equal weight on every target: weighting depth 3x (or depth alone) made the held-back depth worse, and
+  weighting it 1/3 took 12-17 % off the tilt for 2-3 % more depth (2026-12-25, results/tactip_depth_2026-12-25);
+  the depth error falls only with more frames of the sensor (z ~ N^-0.10 over 540-2160 frames);
 - never ``franka_tactip_1``: that sensor is the new fingertip of every evaluation here. Its frames are read only
   to record, in the manifest, how the generalist does on it zero-shot (nothing is chosen on that figure).
 
