@@ -27,7 +27,7 @@ What it is trained on, and why:
   build shipped until then;
 - an equal weight on every target: weighting depth 3x (or depth alone) made the held-back depth worse, and
   weighting it 1/3 took 12-17 % off the tilt for 2-3 % more depth (2026-12-25, results/tactip_depth_2026-12-25);
-  the depth error falls only with more frames of the sensor (z ~ N^-0.10 over 540-2160 frames);
+  the depth error falls only with more frames of the sensor (z ~ N^-0.10 to N^-0.11 over 540-2160 frames);
 - never ``franka_tactip_1``: that sensor is the new fingertip of every evaluation here. Its frames are read only
   to record, in the manifest, how the generalist does on it zero-shot (nothing is chosen on that figure).
 
