@@ -1155,7 +1155,7 @@ def _fit_cnn(
         f"inner-val {method_c}": round(scores["closed"], 5),
         f"inner-val fine-tuned bn-params+{'+'.join(cfg_g['convs'])}+lora(fc)+head+affine": round(scores["gd"], 5),
     }
-    if not scores["closed"] < (1.0 - options.closed_form_min_gain) * scores["gd"]:
+    if _keep_unless_better(scores, "gd", "closed", options.closed_form_min_gain) == "gd":
         # The trial's cost per frame pass says whether the judged fit and the refit both fit in the time left.
         trial_per_pass = trial_s / (cfg_g["epochs"] * len(inner_tr))
         left = progress.left() - margin
@@ -1326,9 +1326,9 @@ def _estimate_frames(idx: np.ndarray, options: CalibrationOptions) -> np.ndarray
     return np.sort(np.random.default_rng(options.seed + 2).choice(idx, options.rotation_frames, replace=False))
 
 
-def _keep_unless_better(scores: dict[float, float], current: float, best: float, min_gain: float) -> float:
+def _keep_unless_better(scores: dict, current, best, min_gain: float):
     """``best`` when its score is ``min_gain`` lower than ``current``'s, else ``current``: an estimate moves a
-    sensor's setting only for a clear gain, not with noise."""
+    sensor's setting, and the closed-form fit replaces the fine-tune, only for a clear gain, not with noise."""
     return best if scores[best] < (1.0 - min_gain) * scores[current] else current
 
 
